@@ -1,0 +1,181 @@
+"""Sampled-data closed loop (MODEL.md section 6) and the batch API.
+
+At ``t_k = k Ts`` the controller reads the state and returns ``u_k``, held
+(zero-order hold) while a diffrax solver integrates the plant over
+``[t_k, t_k + Ts]``. A ``lax.scan`` runs over the periods; metrics accumulate
+in its carry, and a decimated trajectory is kept only when asked for.
+
+Compiled structure: the controller, reference and disturbance *types*, the
+solver, ``n_steps``, ``substeps`` and ``save_every``. Everything else is a
+numeric leaf, so a batch of :class:`Scenario` with stacked leaves is one
+compiled, vmapped call, and new values never recompile.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from . import metrics as _metrics
+from ._numerics import safe_sqrt  # noqa: F401  (enables float64 on import)
+from .controllers import AbstractController
+from .disturbances import AbstractDisturbance
+from .plant import PlantParams, _f, project_pressure, saturate, vector_field
+from .references import AbstractReference, derivatives
+from .solvers import DEFAULT_SOLVER, get_solver
+
+
+class SimParams(eqx.Module):
+    """Numeric simulation settings: sample period ``ts`` [s], steady-state window
+    fraction ``ss_fraction`` (last 30 % by default) and settling band [m]."""
+
+    ts: jnp.ndarray = eqx.field(converter=_f, default=1e-5)
+    ss_fraction: jnp.ndarray = eqx.field(converter=_f, default=0.3)
+    settle_band: jnp.ndarray = eqx.field(converter=_f, default=1e-3)
+
+
+class Scenario(eqx.Module):
+    """Everything one rollout needs. ``t_final = n_steps * sim.ts``."""
+
+    plant: PlantParams
+    controller: AbstractController
+    reference: AbstractReference
+    disturbance: AbstractDisturbance
+    sim: SimParams
+    x0: jnp.ndarray = eqx.field(converter=_f, default=(0.0, 0.0, 0.0))
+    n_steps: int = eqx.field(static=True, default=1_000_000)
+    solver: str = eqx.field(static=True, default=DEFAULT_SOLVER)
+    substeps: int = eqx.field(static=True, default=1)
+
+    @property
+    def t_final(self):
+        return self.n_steps * self.sim.ts
+
+
+class Trajectory(NamedTuple):
+    """Decimated samples: ``t`` [s], state ``x`` (x1, x2, x3), reference ``r`` [m] and
+    ``u`` [A], the current held over the period that ends at ``t``."""
+
+    t: jnp.ndarray
+    x: jnp.ndarray
+    r: jnp.ndarray
+    u: jnp.ndarray
+
+
+class _Carry(NamedTuple):
+    k: jnp.ndarray
+    x: jnp.ndarray
+    ctrl: object
+    solver_state: object
+    acc: _metrics.Accumulator
+
+
+# Incremented each time the rollout is traced; tests read it to prove that a
+# second call with new values does not recompile.
+TRACE_COUNT = 0
+
+
+def _block_sizes(n_steps: int, block: int):
+    block = max(1, min(block, n_steps))
+    return n_steps // block, block, n_steps % block
+
+
+def rollout(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int = 1):
+    """Simulate one scenario. Returns ``Metrics`` (and a ``Trajectory`` every
+    ``save_every`` periods when ``save_every > 0``).
+
+    The scan is nested in blocks of ``block`` periods with ``jax.checkpoint`` on
+    each block, so reverse-mode gradients store one carry per block, not per period.
+    """
+    global TRACE_COUNT
+    TRACE_COUNT += 1
+    p = scn.plant
+    ctrl = scn.controller
+    ref = scn.reference
+    dist = scn.disturbance.realize()
+    ts = scn.sim.ts
+    t_final = scn.n_steps * ts
+    t_ss = (1.0 - scn.sim.ss_fraction) * t_final
+    band = scn.sim.settle_band
+    solver = get_solver(scn.solver)
+    term = diffrax.ODETerm(lambda t, x, u: vector_field(t, x, u, dist(t), p))
+    h = ts / scn.substeps
+
+    def step(c: _Carry, _):
+        t = c.k * ts
+        rd = derivatives(ref, t)
+        u_cmd, ctrl_state = ctrl.step(t, c.x, c.ctrl, rd, p)
+        u = saturate(u_cmd, p)
+        xn, sstate = c.x, c.solver_state
+        for i in range(scn.substeps):
+            xn, _, _, sstate, _ = solver.step(term, t + i * h, t + (i + 1) * h, xn, u, sstate, True)
+        xn = project_pressure(xn, p)
+        acc = _metrics.update(
+            c.acc, t, ts, c.x[2] - rd[0], u, jnp.abs(u_cmd) > p.u_max,
+            jnp.abs(c.x[0]) / p.Pd, t_ss, band,
+        )
+        bad = ~jnp.all(jnp.isfinite(xn)) | (jnp.abs(xn[2]) > p.stroke)
+        acc = _metrics.mark_diverged(acc, bad, t + ts)
+        # A diverged rollout is frozen at its last finite state, so nothing downstream sees NaN.
+        x = jnp.where(acc.diverged, c.x, xn)
+        return _Carry(c.k + 1, x, ctrl_state, sstate, acc), None
+
+    def run(c, n):
+        if n == 0:
+            return c
+        return jax.lax.scan(step, c, None, length=n, unroll=min(unroll, n))[0]
+
+    x0 = scn.x0
+    carry = _Carry(
+        jnp.zeros((), jnp.int64), x0, ctrl.init(p),
+        solver.init(term, 0.0, h, x0, jnp.zeros(())), _metrics.init(),
+    )
+    if save_every > 0:
+        n_out, blk, rem = _block_sizes(scn.n_steps, save_every)
+    else:
+        n_out, blk, rem = _block_sizes(scn.n_steps, block)
+
+    @jax.checkpoint
+    def outer(c, _):
+        c = run(c, blk)
+        if save_every <= 0:
+            return c, None
+        t = c.k * ts
+        return c, Trajectory(t, c.x, ref(t), c.acc.u_prev)
+
+    carry, traj = jax.lax.scan(outer, carry, None, length=n_out)
+    carry = run(carry, rem)
+    m = _metrics.finalize(carry.acc, ts, t_final)
+    if save_every <= 0:
+        return m
+    first = Trajectory(jnp.zeros((1,)), x0[None], ref(0.0)[None], jnp.zeros((1,)))
+    traj = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, traj)
+    return m, traj
+
+
+@eqx.filter_jit
+def simulate_batch(scenarios: Scenario, save_every: int = 0, block: int = 1000, unroll: int = 1):
+    """Batch API: a :class:`Scenario` whose leaves carry a leading batch axis in,
+    batched ``Metrics`` (and ``Trajectory``) out. One compiled program per
+    structure; shard the leaves over devices and the computation follows."""
+    return jax.vmap(lambda s: rollout(s, save_every, block, unroll))(scenarios)
+
+
+@eqx.filter_jit
+def simulate(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int = 1):
+    """One rollout, compiled: ``Metrics`` (and ``Trajectory`` if ``save_every > 0``)."""
+    return rollout(scn, save_every, block, unroll)
+
+
+def stack(scenarios) -> Scenario:
+    """Stack scenarios of one structure into a batch (leading axis)."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *scenarios)
+
+
+def broadcast(scn: Scenario, n: int) -> Scenario:
+    """A batch of ``n`` copies of ``scn``, ready for :func:`eqx.tree_at` per-rollout values."""
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)), scn)

@@ -1,0 +1,93 @@
+"""EHSS plant: the valve-controlled cylinder of thesis (4.1), Table 4.1.
+
+States ``x = (x1, x2, x3) = (P_L [Pa], v [m/s], x_p [m])``; input the valve
+current ``u`` [A]; disturbance ``d`` [m/s] enters the position equation.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from ._numerics import safe_sqrt
+
+Array = jnp.ndarray
+
+
+def _f(x) -> Array:
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+class PlantParams(eqx.Module):
+    """Physical constants, all numeric leaves (Table 4.1, SI units).
+
+    ``dkl`` is the true stiffness error, unknown to every controller: the plant
+    uses ``beta = kl + dkl`` while controllers use ``kl``. ``u_max`` is the valve
+    saturation [A] (``inf`` means none); ``stroke`` [m] is the position beyond
+    which a rollout counts as diverged.
+    """
+
+    B: Array = eqx.field(converter=_f, default=2.2e9)          # bulk modulus [Pa]
+    Vt: Array = eqx.field(converter=_f, default=1e-3)          # total volume [m^3]
+    gamma: Array = eqx.field(converter=_f, default=8571.0)     # leakage-current coeff [1/A]
+    alpha: Array = eqx.field(converter=_f, default=4.1816e-12)  # leakage [m^3/(s Pa)]
+    k: Array = eqx.field(converter=_f, default=5.12e-5)        # flow gain [m^3/(s A sqrt(Pa))]
+    Ps: Array = eqx.field(converter=_f, default=300e5)         # supply pressure [Pa]
+    Pr: Array = eqx.field(converter=_f, default=1e5)           # return pressure [Pa]
+    S: Array = eqx.field(converter=_f, default=1.5e-3)         # piston area [m^2]
+    b: Array = eqx.field(converter=_f, default=590.0)          # viscous damping [kg/s]
+    kl: Array = eqx.field(converter=_f, default=12500.0)       # nominal load stiffness [N/m]
+    dkl: Array = eqx.field(converter=_f, default=2500.0)       # stiffness error [N/m]
+    mt: Array = eqx.field(converter=_f, default=70.0)          # moving mass [kg]
+    u_max: Array = eqx.field(converter=_f, default=0.05)       # valve saturation [A]
+    stroke: Array = eqx.field(converter=_f, default=1.0)       # divergence limit on |x3| [m]
+
+    @property
+    def Pd(self) -> Array:
+        """Supply difference ``Ps - Pr`` [Pa], the bound on ``|x1|``."""
+        return self.Ps - self.Pr
+
+    @property
+    def beta(self) -> Array:
+        """True load stiffness ``kl + dkl`` [N/m]."""
+        return self.kl + self.dkl
+
+    def natural_frequency(self) -> Array:
+        """Hydraulic natural frequency ``sqrt(4 B S^2 / (Vt mt))`` [rad/s]."""
+        return jnp.sqrt(4.0 * self.B * self.S**2 / (self.Vt * self.mt))
+
+    def max_force(self) -> Array:
+        """Largest piston force ``S * Pd`` [N]."""
+        return self.S * self.Pd
+
+
+def valve_flow_factor(u, x1, p: PlantParams) -> Array:
+    """``m(u, x1) = sqrt(max(Pd - sign(u) x1, 0))`` of (4.1) [sqrt(Pa)].
+
+    The floor keeps the derivative finite where the argument touches zero.
+    """
+    return safe_sqrt(p.Pd - jnp.sign(u) * x1)
+
+
+def vector_field(t, x, u, d, p: PlantParams) -> Array:
+    """Right-hand side of (4.1): ``dx/dt`` for held current ``u`` and disturbance ``d``."""
+    del t
+    x1, x2, x3 = x[0], x[1], x[2]
+    dx1 = (4.0 * p.B / p.Vt) * (
+        p.k * u * valve_flow_factor(u, x1, p)
+        - p.alpha * x1 / (1.0 + p.gamma * jnp.abs(u))
+        - p.S * x2
+    )
+    dx2 = (p.S * x1 - p.b * x2 - p.beta * x3) / p.mt
+    dx3 = x2 + d
+    return jnp.stack([dx1, dx2, dx3])
+
+
+def saturate(u, p: PlantParams) -> Array:
+    """Valve saturation ``|u| <= u_max`` (``u_max = inf`` passes ``u`` through)."""
+    return jnp.clip(u, -p.u_max, p.u_max)
+
+
+def project_pressure(x, p: PlantParams) -> Array:
+    """Keep ``|x1| <= Pd``: the load pressure cannot exceed the supply difference."""
+    return x.at[0].set(jnp.clip(x[0], -p.Pd, p.Pd))
