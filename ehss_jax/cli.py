@@ -1,0 +1,141 @@
+"""``ehss`` command line: ``list``, ``simulate``, ``sweep``.
+
+Bad input is refused before any compute with one line on stderr and exit
+status 2; nothing is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import sys
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise SystemExit(_fail(f"{self.prog}: {message}"))
+
+
+def _fail(message: str) -> int:
+    print(f"ehss: error: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _parse_sets(items):
+    from .scenarios import ConfigError
+
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. controller.lam=20")
+        key, value = item.split("=", 1)
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _check_out_path(path, suffix, flag):
+    from .scenarios import ConfigError
+
+    if path is None:
+        return
+    if not path.lower().endswith(suffix):
+        raise ConfigError(f"{flag} {path!r}: the file name must end in {suffix}")
+    parent = os.path.dirname(os.path.abspath(path))
+    if os.path.exists(parent) and not os.path.isdir(parent):
+        raise ConfigError(f"{flag} {path!r}: {parent} is not a folder")
+
+
+def cmd_list(args) -> int:
+    from .scenarios import REGISTRY
+
+    width = max(len(n) for n in REGISTRY)
+    for name, spec in REGISTRY.items():
+        print(f"{name:<{width}}  {spec.description}")
+    return 0
+
+
+def _format_table(metrics: dict) -> str:
+    lines = []
+    for k, v in metrics.items():
+        if isinstance(v, bool):
+            s = str(v).lower()
+        elif v is None:
+            s = "-"
+        else:
+            s = f"{v:.6g}"
+        lines.append(f"  {k:<20} {s}")
+    return "\n".join(lines)
+
+
+def cmd_simulate(args) -> int:
+    from .scenarios import ConfigError, build
+
+    try:
+        overrides = _parse_sets(args.set)
+        _check_out_path(args.plot, ".png", "--plot")
+        _check_out_path(args.save_trajectory, ".npz", "--save-trajectory")
+        scn = build(args.name, overrides)
+    except ConfigError as e:
+        return _fail(str(e))
+
+    import numpy as np
+
+    from ._io import atomic_write_bytes, dumps
+    from .closed_loop import simulate
+
+    want_traj = bool(args.plot or args.save_trajectory)
+    if want_traj:
+        metrics, traj = simulate(scn, save_every=max(1, scn.n_steps // 5000))
+    else:
+        metrics = simulate(scn)
+    result = {}
+    for k, v in metrics.as_dict().items():
+        v = v.item()
+        result[k] = v if k != "diverged" else bool(v)
+    if want_traj:
+        traj = type(traj)(*(np.asarray(a) for a in traj))
+        if args.save_trajectory:
+            buf = io.BytesIO()
+            np.savez(buf, t=traj.t, x=traj.x, r=traj.r, u=traj.u)
+            atomic_write_bytes(args.save_trajectory, buf.getvalue())
+        if args.plot:
+            from .plotting import plot_trajectory
+
+            sets = ", ".join(f"{k}={v}" for k, v in overrides.items())
+            plot_trajectory(traj, args.name + (f" ({sets})" if sets else ""), args.plot)
+    if args.json:
+        print(dumps({"scenario": args.name, "overrides": overrides, "metrics": result}))
+    else:
+        print(f"scenario {args.name}" + "".join(f"\n  --set {k}={v}" for k, v in overrides.items()))
+        print(_format_table(result))
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = _Parser(prog="ehss", description="Batch simulator for robust control of EHSS")
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+    sub.required = True
+    p = sub.add_parser("list", help="list the named scenarios")
+    p.set_defaults(func=cmd_list)
+    p = sub.add_parser("simulate", help="run one scenario")
+    p.add_argument("name")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", metavar="FILE.png")
+    p.add_argument("--save-trajectory", metavar="FILE.npz")
+    p.set_defaults(func=cmd_simulate)
+    try:
+        from .sweep.cli import add_parser as add_sweep
+    except ImportError:  # pragma: no cover
+        add_sweep = None
+    if add_sweep is not None:
+        add_sweep(sub)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,340 @@
+"""Registry of named scenarios (the thesis's figures, MODEL.md section 8) and the
+``--set KEY=VALUE`` override mapping shared by ``ehss simulate`` and ``ehss sweep``.
+
+Keys are ``section.param`` with sections ``plant``, ``controller``,
+``reference``, ``disturbance`` and ``sim``. Numeric keys set a leaf and may take
+an array (one value per rollout); *structural* keys change the compiled program
+(``controller.kind``, ``disturbance.kind``, ``sim.ts``, ``sim.t_final``,
+``sim.solver``, ``sim.substeps``) and take one value per compiled batch.
+All validation lives here, once, for the CLI and the sweep alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .closed_loop import Scenario, SimParams, broadcast
+from .controllers import (
+    BacksteppingConstant,
+    BacksteppingTimeVarying,
+    SlidingModeClassical,
+    SlidingModeDiscontinuous,
+)
+from .disturbances import ConstantDisturbance, RandomDisturbance, SineDisturbance
+from .plant import PlantParams
+from .references import Chirp, Constant, Sine, SumOfSines
+from .solvers import DEFAULT_SOLVER, SOLVERS
+
+
+class ConfigError(ValueError):
+    """Bad user input: a one-line message naming the key and what is allowed."""
+
+
+CONTROLLERS = {
+    "bs_const": BacksteppingConstant,
+    "bs_tv": BacksteppingTimeVarying,
+    "smc": SlidingModeClassical,
+    "smcd": SlidingModeDiscontinuous,
+}
+DISTURBANCES = {"constant": ConstantDisturbance, "sine": SineDisturbance, "random": RandomDisturbance}
+REFERENCES = {"constant": Constant, "sine": Sine, "sum_of_sines": SumOfSines, "chirp": Chirp}
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioSpec:
+    name: str
+    description: str
+    controller: str
+    controller_kwargs: dict
+    reference: Callable
+    disturbance: Callable
+    t_final: float = 10.0
+    ts: float = 1e-5
+
+
+def _ref(cls, **kw):
+    return lambda: cls(**kw)
+
+
+SINE_T = 1.0 / (2.0 * math.pi)  # 1 rad/s in Hz
+
+REGISTRY: dict[str, ScenarioSpec] = {}
+
+
+def _register(name, description, controller, reference, disturbance, t_final=10.0, **kw):
+    REGISTRY[name] = ScenarioSpec(name, description, controller, kw, reference, disturbance, t_final)
+
+
+_d01 = _ref(ConstantDisturbance, amplitude=0.1)
+_r02 = _ref(Constant, amplitude=0.2)
+_r03 = _ref(Constant, amplitude=0.3)
+_rsin = _ref(Sine, amplitude=0.05, frequency=SINE_T)
+_rsum = _ref(SumOfSines, amplitude=0.05)
+
+_register("fig4.2", "constant-gain backstepping (lam 20), r = 0.2 m, d = 0.1", "bs_const", _r02, _d01, lam=20.0)
+_register("fig4.3", "constant-gain backstepping, r = 0.2 m, d = 0.1 sin t", "bs_const", _r02,
+          _ref(SineDisturbance, amplitude=0.1), lam=20.0)
+_register("fig4.4", "constant-gain backstepping, r = 0.05 sin t, d = 0.1", "bs_const", _rsin, _d01, lam=20.0)
+_register("fig4.5", "constant-gain backstepping, r = 0.05(sin t + sin 2t + sin 3t), d = 0.1", "bs_const",
+          _rsum, _d01, lam=20.0)
+_register("fig4.6", "time-varying backstepping, r = 0.2 m, d = 0.1", "bs_tv", _r02, _d01)
+_register("fig4.7", "time-varying backstepping, r = 0.3 m, d = 0.1", "bs_tv", _r03, _d01)
+_register("fig4.8", "time-varying backstepping, r = 0.05 sin t, d = 0.1", "bs_tv", _rsin, _d01)
+_register("fig4.9", "time-varying backstepping, r = 0.05(sin t + sin 2t + sin 3t), d = 0.1", "bs_tv", _rsum, _d01)
+for _fig, _f_hz in (("4.10", 5.0), ("4.11", 10.0), ("4.12", 15.0), ("4.13", 17.0)):
+    _register(f"fig{_fig}", f"time-varying backstepping (eps1 3), r = 0.05 sin(2 pi {_f_hz:g} t), d = 0.1, 2 s",
+              "bs_tv", _ref(Sine, amplitude=0.05, frequency=_f_hz), _d01, t_final=2.0, eps1=3.0)
+_SMC_LABEL = {"smc": "classical-surface SMC", "smcd": "discontinuous-surface SMC",
+              "tv": "time-varying backstepping (lam_max 35, eps1 0.9)"}
+_KIND = {"smc": "smc", "smcd": "smcd", "tv": "bs_tv"}
+for _fig, _refn, _dist, _rtxt, _dtxt, _variants in (
+    ("4.14", _r02, _d01, "0.2 m", "0.1", ("smc", "smcd")),
+    ("4.15", _r02, _d01, "0.2 m", "0.1", ("tv", "smc", "smcd")),
+    ("4.16", _r03, _d01, "0.3 m", "0.1", ("tv", "smc", "smcd")),
+    ("4.17", _r03, _ref(SineDisturbance, amplitude=0.3), "0.3 m", "0.3 sin t", ("tv", "smc", "smcd")),
+):
+    for _v in _variants:
+        _register(f"fig{_fig}-{_v}", f"{_SMC_LABEL[_v]}, r = {_rtxt}, d = {_dtxt}", _KIND[_v], _refn, _dist)
+
+
+# ---------------------------------------------------------------- overrides
+
+def _numeric_fields(module) -> list[str]:
+    return [f.name for f in dataclasses.fields(module) if not f.metadata.get("static", False)
+            and f.name != "key"]
+
+
+# (lower, lower_inclusive, upper, upper_inclusive); None is unbounded.
+_POS = (0.0, False, None, False)
+_NONNEG = (0.0, True, None, False)
+_REAL = (None, False, None, False)
+_RANGES: dict[str, tuple] = {
+    "plant.B": _POS, "plant.Vt": _POS, "plant.gamma": _NONNEG, "plant.alpha": _NONNEG,
+    "plant.k": _POS, "plant.Ps": _POS, "plant.Pr": _NONNEG, "plant.S": _POS, "plant.b": _NONNEG,
+    "plant.kl": _POS, "plant.dkl": _REAL, "plant.mt": _POS, "plant.u_max": _POS, "plant.stroke": _POS,
+    "controller.lam": _POS, "controller.lam_max": _POS, "controller.eps1": _POS,
+    "controller.ko": _NONNEG, "controller.d_max": _NONNEG, "controller.phi": _NONNEG,
+    "controller.phi1": _NONNEG, "controller.phi2": _NONNEG, "controller.lam_s": _POS,
+    "controller.W": _NONNEG, "controller.W1": _NONNEG, "controller.W2": _NONNEG,
+    "controller.W3": _POS, "controller.eps": (0.0, False, 1.0, False),
+    "reference.amplitude": _REAL, "reference.frequency": _NONNEG, "reference.phase": _REAL,
+    "reference.f0": _NONNEG, "reference.f1": _NONNEG, "reference.duration": _POS,
+    "reference.taper": (0.0, True, 0.5, True),
+    "disturbance.amplitude": _REAL, "disturbance.omega": _NONNEG, "disturbance.bandwidth": _POS,
+    "disturbance.seed": (0.0, True, None, False),
+    "sim.ts": _POS, "sim.t_final": _POS, "sim.ss_fraction": (0.0, False, 1.0, True),
+    "sim.settle_band": _POS, "sim.substeps": (1.0, True, 100.0, True),
+}
+STRUCTURAL = {"controller.kind": tuple(CONTROLLERS), "disturbance.kind": tuple(DISTURBANCES),
+              "sim.solver": tuple(SOLVERS)}
+STRUCTURAL_NUMERIC = ("sim.ts", "sim.t_final", "sim.substeps")
+MAX_STEPS = 50_000_000
+
+
+def _range_text(rng) -> str:
+    lo, loi, hi, hii = rng
+    parts = []
+    if lo is not None:
+        parts.append(f"{'>=' if loi else '>'} {lo:g}")
+    if hi is not None:
+        parts.append(f"{'<=' if hii else '<'} {hi:g}")
+    return "a finite number " + " and ".join(parts) if parts else "a finite number"
+
+
+def known_keys(spec: ScenarioSpec, controller_kind: str | None = None, disturbance_kind: str | None = None):
+    """Every key ``--set`` accepts for this scenario (with the given structure)."""
+    ctrl = CONTROLLERS[controller_kind or spec.controller]
+    dist = spec.disturbance() if disturbance_kind is None else _disturbance(disturbance_kind, 0.1)
+    keys = {f"plant.{n}" for n in _numeric_fields(PlantParams())}
+    keys |= {f"controller.{n}" for n in _numeric_fields(ctrl())}
+    keys |= {f"reference.{n}" for n in _numeric_fields(spec.reference())}
+    keys |= {f"disturbance.{n}" for n in _numeric_fields(dist)}
+    if isinstance(dist, RandomDisturbance):
+        keys.add("disturbance.seed")
+    keys |= {"sim.ts", "sim.t_final", "sim.ss_fraction", "sim.settle_band", "sim.substeps"}
+    keys |= set(STRUCTURAL)
+    return keys
+
+
+def all_keys() -> set[str]:
+    """Keys valid for at least one scenario and structure (what a sweep may name)."""
+    keys = set(STRUCTURAL)
+    for spec in REGISTRY.values():
+        for ck in CONTROLLERS:
+            for dk in DISTURBANCES:
+                keys |= known_keys(spec, ck, dk)
+    return keys
+
+
+def parse_value(key: str, raw):
+    """Turn a CLI/TOML value into a float (or a string for structural choices)."""
+    if key in STRUCTURAL:
+        if raw not in STRUCTURAL[key]:
+            raise ConfigError(f"{key}: {raw!r} is not allowed; allowed: {', '.join(STRUCTURAL[key])}")
+        return raw
+    if key == "plant.u_max" and isinstance(raw, str) and raw.strip().lower() in ("none", "inf"):
+        return math.inf
+    if isinstance(raw, bool):
+        raise ConfigError(f"{key}: {raw!r} is not a number; allowed: {_range_text(_RANGES.get(key, _REAL))}")
+    try:
+        value = float(raw)
+    except (TypeError, ValueError):
+        allowed = _range_text(_RANGES.get(key, _REAL))
+        if key == "plant.u_max":
+            allowed += ", or 'none'"
+        raise ConfigError(f"{key}: {raw!r} is not a number; allowed: {allowed}") from None
+    return value
+
+
+def check_range(key: str, values) -> None:
+    """Refuse values outside the key's physical range (scalars or arrays)."""
+    if key in STRUCTURAL:
+        return
+    v = np.asarray(values, dtype=float)
+    rng = _RANGES.get(key, _REAL)
+    lo, loi, hi, hii = rng
+    finite = np.isfinite(v) | ((key == "plant.u_max") & (v == np.inf))
+    ok = finite.copy()
+    if lo is not None:
+        ok &= (v >= lo) if loi else (v > lo)
+    if hi is not None:
+        ok &= (v <= hi) if hii else (v < hi)
+    if not np.all(ok):
+        bad = v[~ok].ravel()[0]
+        allowed = _range_text(rng) + (", or 'none'" if key == "plant.u_max" else "")
+        raise ConfigError(f"{key}: {bad:g} is out of range; allowed: {allowed}")
+
+
+def _disturbance(kind: str, amplitude, seed=0):
+    if kind == "random":
+        return RandomDisturbance(key=jax.random.PRNGKey(int(seed)), amplitude=amplitude)
+    return DISTURBANCES[kind](amplitude=amplitude)
+
+
+def get_spec(name: str) -> ScenarioSpec:
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise ConfigError(f"unknown scenario {name!r}; allowed: {', '.join(REGISTRY)} (see 'ehss list')") from None
+
+
+def split_overrides(overrides: Mapping[str, object]):
+    """(structural, numeric) parts of an override mapping."""
+    structural = {k: v for k, v in overrides.items() if k in STRUCTURAL or k in STRUCTURAL_NUMERIC}
+    numeric = {k: v for k, v in overrides.items() if k not in structural}
+    return structural, numeric
+
+
+def validate(name: str, overrides: Mapping[str, object], lenient_controller_keys: bool = False) -> None:
+    """Check every key and value against the scenario before any compute."""
+    spec = get_spec(name)
+    ck = overrides.get("controller.kind", spec.controller)
+    dk = overrides.get("disturbance.kind")
+    keys = all_keys() if lenient_controller_keys else known_keys(spec, ck, dk)
+    for key, value in overrides.items():
+        if key not in keys:
+            near = sorted(k for k in keys if k.split(".")[0] == key.split(".")[0])
+            raise ConfigError(
+                f"unknown key {key!r} for scenario {name}; allowed: {', '.join(near) if near else ', '.join(sorted(keys))}"
+            )
+        if key in STRUCTURAL:
+            parse_value(key, value)
+        else:
+            check_range(key, value)
+    ts = float(overrides.get("sim.ts", spec.ts))
+    tf = float(overrides.get("sim.t_final", spec.t_final))
+    if ts > tf:
+        raise ConfigError(f"sim.ts: {ts:g} exceeds sim.t_final = {tf:g}; allowed: 0 < sim.ts <= sim.t_final")
+    if round(tf / ts) > MAX_STEPS:
+        raise ConfigError(f"sim.t_final/sim.ts: {tf / ts:.3g} sample periods; allowed: at most {MAX_STEPS:g}")
+    ps = np.asarray(overrides.get("plant.Ps", 300e5), float)
+    pr = np.asarray(overrides.get("plant.Pr", 1e5), float)
+    if np.any(ps <= pr):
+        raise ConfigError("plant.Ps: must exceed plant.Pr (the supply difference Ps - Pr must be positive)")
+    dkl = np.asarray(overrides.get("plant.dkl", 0.0), float)
+    kl = np.asarray(overrides.get("plant.kl", 12500.0), float)
+    if np.any(kl + dkl <= 0):
+        raise ConfigError("plant.dkl: kl + dkl must be positive (the true stiffness); allowed: dkl > -kl")
+
+
+def structure(name: str, structural: Mapping[str, object]) -> Scenario:
+    """The scenario with its structure fixed and every leaf at its default."""
+    spec = get_spec(name)
+    ck = structural.get("controller.kind", spec.controller)
+    kwargs = spec.controller_kwargs if ck == spec.controller else {}
+    base_dist = spec.disturbance()
+    if "disturbance.kind" in structural:
+        dist = _disturbance(structural["disturbance.kind"], base_dist.amplitude)
+    else:
+        dist = base_dist
+    ctrl = CONTROLLERS[ck](**kwargs)
+    if hasattr(ctrl, "d_max"):
+        ctrl = eqx.tree_at(lambda c: c.d_max, ctrl, jnp.abs(dist.amplitude))
+    ts = float(structural.get("sim.ts", spec.ts))
+    tf = float(structural.get("sim.t_final", spec.t_final))
+    return Scenario(
+        plant=PlantParams(),
+        controller=ctrl,
+        reference=spec.reference(),
+        disturbance=dist,
+        sim=SimParams(ts=ts),
+        n_steps=int(round(tf / ts)),
+        solver=str(structural.get("sim.solver", DEFAULT_SOLVER)),
+        substeps=int(structural.get("sim.substeps", 1)),
+    )
+
+
+def _getter(key: str):
+    section, param = key.split(".", 1)
+    return lambda s: getattr(getattr(s, section), param)
+
+
+def set_leaves(scn: Scenario, numeric: Mapping[str, object], batch: int | None = None,
+               skip_missing: bool = False) -> Scenario:
+    """Set numeric leaves; values are scalars, or arrays of length ``batch``.
+
+    ``controller.d_max`` follows ``disturbance.amplitude`` (as ``|amplitude|``)
+    unless it is set itself. ``disturbance.seed`` becomes the random
+    disturbance's key (``PRNGKey(seed)``). With ``skip_missing`` a key that this
+    controller lacks is ignored (a paired sweep over several laws).
+    """
+    if batch is not None:
+        scn = broadcast(scn, batch)
+    values = dict(numeric)
+    if "disturbance.amplitude" in values and "controller.d_max" not in values and hasattr(scn.controller, "d_max"):
+        values["controller.d_max"] = np.abs(np.asarray(values["disturbance.amplitude"], float))
+    for key, value in values.items():
+        if key == "disturbance.seed":
+            if not isinstance(scn.disturbance, RandomDisturbance):
+                continue
+            seeds = np.asarray(value).astype(np.uint32)
+            keys = jax.vmap(jax.random.PRNGKey)(jnp.atleast_1d(seeds))
+            keys = keys if batch is not None else keys[0]
+            scn = eqx.tree_at(lambda s: s.disturbance.key, scn, keys)
+            continue
+        section, param = key.split(".", 1)
+        if not hasattr(getattr(scn, section), param):
+            if skip_missing:
+                continue
+            raise ConfigError(f"unknown key {key!r}")
+        arr = jnp.asarray(value, jnp.float64)
+        if batch is not None:
+            arr = jnp.broadcast_to(arr, (batch,))
+        scn = eqx.tree_at(_getter(key), scn, arr)
+    return scn
+
+
+def build(name: str, overrides: Mapping[str, object] | None = None) -> Scenario:
+    """One scenario with validated scalar overrides (``ehss simulate``)."""
+    overrides = {k: parse_value(k, v) for k, v in (overrides or {}).items()}
+    validate(name, overrides)
+    structural, numeric = split_overrides(overrides)
+    numeric.pop("sim.t_final", None)
+    return set_leaves(structure(name, structural), numeric)
