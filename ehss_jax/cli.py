@@ -127,6 +127,10 @@ def main(argv=None) -> int:
     p.add_argument("--plot", metavar="FILE.png")
     p.add_argument("--save-trajectory", metavar="FILE.npz")
     p.set_defaults(func=cmd_simulate)
+    p = sub.add_parser("claims", help="measure the thesis's Chapter 4 claims")
+    p.add_argument("--out", metavar="FILE.md")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=lambda a: __import__("ehss_jax.claims", fromlist=["cmd_claims"]).cmd_claims(a))
     try:
         from .sweep.cli import add_parser as add_sweep
     except ImportError:  # pragma: no cover

@@ -157,18 +157,38 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int =
     return m, traj
 
 
+def canonical(tree):
+    """Float leaves as strong float64, so that a weakly-typed value (``jnp.full(4, 30.0)``)
+    does not change the compiled signature and force a retrace."""
+
+    def fix(x):
+        if eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.floating) and x.weak_type:
+            return jnp.asarray(x, jnp.float64)
+        return x
+
+    return jax.tree.map(fix, tree)
+
+
 @eqx.filter_jit
-def simulate_batch(scenarios: Scenario, save_every: int = 0, block: int = 1000, unroll: int = 1):
-    """Batch API: a :class:`Scenario` whose leaves carry a leading batch axis in,
-    batched ``Metrics`` (and ``Trajectory``) out. One compiled program per
-    structure; shard the leaves over devices and the computation follows."""
+def _batch(scenarios, save_every, block, unroll):
     return jax.vmap(lambda s: rollout(s, save_every, block, unroll))(scenarios)
 
 
 @eqx.filter_jit
+def _single(scn, save_every, block, unroll):
+    return rollout(scn, save_every, block, unroll)
+
+
+def simulate_batch(scenarios: Scenario, save_every: int = 0, block: int = 1000, unroll: int = 1):
+    """Batch API: a :class:`Scenario` whose leaves carry a leading batch axis in,
+    batched ``Metrics`` (and ``Trajectory``) out. One compiled program per
+    structure; shard the leaves over devices and the computation follows."""
+    return _batch(canonical(scenarios), save_every, block, unroll)
+
+
 def simulate(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int = 1):
     """One rollout, compiled: ``Metrics`` (and ``Trajectory`` if ``save_every > 0``)."""
-    return rollout(scn, save_every, block, unroll)
+    return _single(canonical(scn), save_every, block, unroll)
 
 
 def stack(scenarios) -> Scenario:

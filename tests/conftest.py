@@ -1,0 +1,8 @@
+import os
+
+# Two host devices so the sharded paths run in CI as they do on a multi-core box.
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)

@@ -1,0 +1,120 @@
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ehss_jax import closed_loop
+from ehss_jax.closed_loop import broadcast, simulate, simulate_batch, stack
+from ehss_jax.plant import project_pressure, saturate, vector_field
+from ehss_jax.scenarios import build
+from ehss_jax.solvers import RK4, RK4Tableau
+
+SHORT = {"sim.ts": "1e-4", "sim.t_final": "0.5"}
+
+
+def _metrics_np(m):
+    return {k: np.asarray(v) for k, v in m.as_dict().items()}
+
+
+def test_batch_equals_loop_of_single_runs():
+    values = [(-2500.0, 0.0), (0.0, 0.05), (2500.0, 0.1)]
+    singles = [build("fig4.10", {**SHORT, "plant.dkl": a, "disturbance.amplitude": d}) for a, d in values]
+    batch = simulate_batch(stack(singles))
+    for i, s in enumerate(singles):
+        one = _metrics_np(simulate(s))
+        for k, v in _metrics_np(batch).items():
+            np.testing.assert_allclose(v[i], one[k], rtol=1e-12, atol=0)
+
+
+def test_no_retrace_with_new_values():
+    base = build("fig4.6", SHORT)
+    b1 = eqx.tree_at(lambda s: s.plant.dkl, broadcast(base, 4), jnp.array([0.0, 1.0, 2.0, 3.0]))
+    jax.block_until_ready(simulate_batch(b1))
+    n = closed_loop.TRACE_COUNT
+    b2 = eqx.tree_at(lambda s: (s.plant.dkl, s.controller.lam_max), b1,
+                     (jnp.array([-5.0, 1e3, 2e3, 0.0]), jnp.full(4, 30.0)))
+    m2 = simulate_batch(b2)
+    jax.block_until_ready(m2)
+    assert closed_loop.TRACE_COUNT == n
+    assert not np.allclose(np.asarray(m2.rms_error), np.asarray(simulate_batch(b1).rms_error))
+    assert closed_loop.TRACE_COUNT == n
+
+
+def test_metrics_converge_as_ts_halves():
+    vals = []
+    for ts in ("4e-5", "2e-5", "1e-5"):
+        m = simulate(build("fig4.10", {"sim.ts": ts, "sim.t_final": "1.0"}))
+        vals.append(np.array([float(m.rms_error), float(m.iae), float(m.control_effort)]))
+    d1 = np.abs(vals[1] - vals[0])
+    d2 = np.abs(vals[2] - vals[1])
+    assert np.all(d2 < d1), (d1, d2)
+    assert np.all(np.abs(vals[2] - vals[1]) / np.abs(vals[2]) < 0.05)
+
+
+def test_closed_loop_matches_hand_written_loop():
+    """An independent Python-level sampled loop with RK4 gives the same trajectory."""
+    scn = build("fig4.4", {"sim.ts": "1e-4", "sim.t_final": "0.05"})
+    m, traj = simulate(scn, save_every=1)
+    p, ctrl, ref, dist = scn.plant, scn.controller, scn.reference, scn.disturbance
+    ts = float(scn.sim.ts)
+    f = jax.jit(lambda t, x, u: vector_field(t, x, u, dist(t), p))
+    step = jax.jit(lambda t, x: ctrl.step(t, x, (), ref.derivatives(t), p)[0])
+    x = jnp.zeros(3)
+    xs = [np.asarray(x)]
+    for kk in range(scn.n_steps):
+        t = kk * ts
+        u = saturate(step(t, x), p)
+        k1 = f(t, x, u); k2 = f(t + ts / 2, x + ts / 2 * k1, u)
+        k3 = f(t + ts / 2, x + ts / 2 * k2, u); k4 = f(t + ts, x + ts * k3, u)
+        x = project_pressure(x + ts / 6 * (k1 + 2 * k2 + 2 * k3 + k4), p)
+        xs.append(np.asarray(x))
+    np.testing.assert_allclose(np.asarray(traj.x), np.array(xs), rtol=1e-9, atol=1e-12)
+
+
+def test_unrolled_rk4_equals_diffrax_tableau_rk4():
+    term = diffrax.ODETerm(lambda t, y, a: jnp.stack([y[1], -jnp.sin(y[0]) + jnp.cos(3 * t)]))
+    y0 = jnp.array([0.3, 0.0])
+    sols = [diffrax.diffeqsolve(term, s, 0.0, 2.0, 0.01, y0, saveat=diffrax.SaveAt(t1=True)).ys
+            for s in (RK4(), RK4Tableau())]
+    np.testing.assert_allclose(sols[0], sols[1], rtol=1e-13)
+
+
+@pytest.mark.parametrize("solver", ["tsit5", "heun"])
+def test_other_diffrax_solvers_agree(solver):
+    ref = simulate(build("fig4.6", SHORT))
+    other = simulate(build("fig4.6", {**SHORT, "sim.solver": solver}))
+    np.testing.assert_allclose(float(other.rms_error), float(ref.rms_error), rtol=1e-3)
+
+
+def test_divergence_is_flagged_with_time_and_stays_finite():
+    base = build("fig4.6", SHORT)
+    # A stroke limit of 5 cm is crossed on the way to 0.2 m; a normal one is not.
+    b = eqx.tree_at(lambda s: s.plant.stroke, broadcast(base, 2), jnp.array([0.05, 1.0]))
+    m = simulate_batch(b)
+    assert list(np.asarray(m.diverged)) == [True, False]
+    t_div = float(m.diverged_time[0])
+    assert 0 < t_div < 0.5 and np.isinf(float(m.diverged_time[1]))
+    for v in _metrics_np(m).values():
+        assert np.all(np.isfinite(v[0].astype(float))) or v.dtype == bool
+
+
+def test_unstable_gain_diverges_without_nan():
+    # ko = 1e6 without valve saturation at Ts = 1 ms blows up in the first period.
+    over = {"sim.ts": "1e-3", "sim.t_final": "2", "controller.ko": "1e6", "plant.u_max": "none"}
+    m = simulate(build("fig4.2", over))
+    assert bool(m.diverged)
+    assert float(m.diverged_time) == pytest.approx(1e-3)
+    for k, v in _metrics_np(m).items():
+        assert np.isfinite(float(v)), k
+
+
+def test_trajectory_decimation_and_metrics_unchanged():
+    scn = build("fig4.6", SHORT)
+    m0 = simulate(scn)
+    m1, traj = simulate(scn, save_every=7)  # 5000 steps: 714 blocks and a remainder of 2
+    assert traj.t.shape == (1 + 5000 // 7,)
+    np.testing.assert_allclose(np.diff(np.asarray(traj.t)), 7e-4, rtol=1e-9)
+    for k, v in _metrics_np(m0).items():
+        np.testing.assert_allclose(np.asarray(getattr(m1, k)), v, rtol=1e-12)

@@ -1,0 +1,23 @@
+import jax
+import numpy as np
+
+from ehss_jax.closed_loop import rollout
+from ehss_jax.scenarios import build
+import equinox as eqx
+
+
+def test_grad_of_metric_wrt_gain_matches_central_differences():
+    """MODEL.md 6: with a boundary layer phi = 1000 the gradient through the
+    sampled loop is finite and agrees with central differences."""
+    scn = build("fig4.10", {"sim.ts": "1e-4", "sim.t_final": "0.5", "controller.phi": "1000"})
+
+    def loss(lam_max):
+        s = eqx.tree_at(lambda s: s.controller.lam_max, scn, lam_max)
+        return rollout(s, block=100).ise
+
+    f = jax.jit(loss)
+    g = float(jax.jit(jax.grad(loss))(35.0))
+    h = 1e-3
+    fd = (float(f(35.0 + h)) - float(f(35.0 - h))) / (2 * h)
+    assert np.isfinite(g) and g != 0.0
+    assert abs(g - fd) <= 0.02 * abs(fd), (g, fd)

@@ -1,0 +1,48 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ehss_jax.references import Chirp, Constant, Sine, SumOfSines, jvp_derivatives
+
+REFS = [
+    Constant(0.3),
+    Sine(0.05, 17.0, 0.3),
+    Sine(0.05, 1 / (2 * np.pi)),
+    SumOfSines(0.05),
+    Chirp(0.05, 1.0, 17.0, 2.0, 0.1),
+]
+
+
+@pytest.mark.parametrize("ref", REFS, ids=lambda r: type(r).__name__)
+def test_closed_form_matches_nested_jvp(ref):
+    for t in (0.0, 0.013, 0.7, 1.93):
+        np.testing.assert_allclose(ref.derivatives(t), jvp_derivatives(ref, t), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("ref", REFS, ids=lambda r: type(r).__name__)
+def test_derivatives_match_finite_differences(ref):
+    # Each derivative against a central difference of the one below it.
+    h = 1e-6
+    for t in (0.05, 0.7, 1.5):
+        d0 = np.asarray(ref.derivatives(t))
+        dp = np.asarray(ref.derivatives(t + h))
+        dm = np.asarray(ref.derivatives(t - h))
+        fd = (dp[:3] - dm[:3]) / (2 * h)
+        scale = np.maximum(np.abs(d0[1:]), 1e-3)
+        assert np.all(np.abs(fd - d0[1:]) / scale < 1e-5), (fd, d0[1:])
+
+
+def test_sine_values():
+    s = Sine(0.05, 5.0)
+    d = np.asarray(s.derivatives(0.0))
+    w = 2 * np.pi * 5
+    np.testing.assert_allclose(d, [0.0, 0.05 * w, 0.0, -0.05 * w**3], atol=1e-12)
+
+
+def test_chirp_taper_and_end():
+    c = Chirp(0.05, 1.0, 17.0, 2.0, 0.1)
+    assert float(c(0.0)) == 0.0
+    assert float(c(2.5)) == 0.0
+    ts = jnp.linspace(0, 2, 20001)
+    assert float(jnp.max(jnp.abs(jax.vmap(c)(ts)))) <= 0.05 + 1e-12
