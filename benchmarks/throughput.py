@@ -1,0 +1,195 @@
+"""Closed-loop throughput: rollout-steps per second (sample periods x rollouts / s).
+
+Case: ``fig4.10`` (time-varying backstepping, 5 Hz sine) at ``Ts = 1e-5`` over
+1 s (1e5 periods), 512 rollouts with ``plant.dkl`` over [-2500, 2500] and
+``disturbance.amplitude`` over [0, 0.1], sharded over every local device.
+
+Three figures from one run:
+- ``api``: :func:`ehss_jax.closed_loop.simulate_batch` (diffrax solver step in a scan);
+- ``fused``: the yardstick, a hand-written fixed-step RK4 closed loop in one
+  ``lax.scan`` with the same controller, guards and metrics, without diffrax;
+- ``python_loop``: what a user would write first, a NumPy time loop over the
+  batch (timed on a few hundred periods and scaled).
+
+Compile time is reported apart and excluded from the rates.
+
+    python benchmarks/throughput.py [--devices N] [--batch 512] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def _args():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--devices", type=int, default=os.cpu_count() or 1,
+                   help="CPU host devices to shard over (default: one per core)")
+    p.add_argument("--batch", type=int, default=512)
+    p.add_argument("--t-final", type=float, default=1.0)
+    p.add_argument("--ts", type=float, default=1e-5)
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--python-steps", type=int, default=300)
+    p.add_argument("--json", action="store_true")
+    return p.parse_args()
+
+
+ARGS = _args() if __name__ == "__main__" else None
+if ARGS is not None and "XLA_FLAGS" not in os.environ:
+    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ARGS.devices}"
+
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
+
+from ehss_jax import metrics as M  # noqa: E402
+from ehss_jax.closed_loop import canonical, simulate_batch  # noqa: E402
+from ehss_jax.plant import project_pressure, saturate, vector_field  # noqa: E402
+from ehss_jax.scenarios import build, set_leaves, split_overrides, structure  # noqa: E402
+
+
+def make_batch(n, ts, t_final):
+    structural, _ = split_overrides({"sim.ts": ts, "sim.t_final": t_final})
+    base = structure("fig4.10", structural)
+    return set_leaves(base, {"plant.dkl": np.linspace(-2500.0, 2500.0, n),
+                             "disturbance.amplitude": np.linspace(0.0, 0.1, n)}, batch=n)
+
+
+def shard(tree):
+    devices = jax.devices()
+    mesh = Mesh(np.array(devices), ("batch",))
+    sh = NamedSharding(mesh, PartitionSpec("batch"))
+    return jax.device_put(canonical(tree), sh)
+
+
+def fused_rollout(s):
+    """Hand-written RK4 sampled loop: same law, guards and metrics as the API."""
+    p, ctrl, ref, dist = s.plant, s.controller, s.reference, s.disturbance
+    ts = s.sim.ts
+    t_final = s.n_steps * ts
+    t_ss = (1.0 - s.sim.ss_fraction) * t_final
+
+    def f(t, x, u):
+        return vector_field(t, x, u, dist(t), p)
+
+    def step(c, _):
+        k, x, acc = c
+        t = k * ts
+        rd = ref.derivatives(t)
+        u_cmd, _ = ctrl.step(t, x, (), rd, p)
+        u = saturate(u_cmd, p)
+        k1 = f(t, x, u)
+        k2 = f(t + 0.5 * ts, x + 0.5 * ts * k1, u)
+        k3 = f(t + 0.5 * ts, x + 0.5 * ts * k2, u)
+        k4 = f(t + ts, x + ts * k3, u)
+        xn = project_pressure(x + (ts / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4), p)
+        acc = M.update(acc, t, ts, x[2] - rd[0], u, jnp.abs(u_cmd) > p.u_max, jnp.abs(x[0]) / p.Pd,
+                       t_ss, s.sim.settle_band)
+        bad = ~jnp.all(jnp.isfinite(xn)) | (jnp.abs(xn[2]) > p.stroke)
+        acc = M.mark_diverged(acc, bad, t + ts)
+        return (k + 1, jnp.where(acc.diverged, x, xn), acc), None
+
+    c, _ = jax.lax.scan(step, (jnp.zeros((), jnp.int64), s.x0, M.init()), None, length=s.n_steps)
+    return M.finalize(c[2], ts, t_final)
+
+
+def python_loop_rate(n, ts, steps):
+    """NumPy time loop over the whole batch (the baseline a user writes first)."""
+    scn = build("fig4.10")
+    p = {k: float(getattr(scn.plant, k)) for k in ("B", "Vt", "gamma", "alpha", "k", "Ps", "Pr", "S", "b",
+                                                   "kl", "mt", "u_max")}
+    dkl = np.linspace(-2500.0, 2500.0, n)
+    dam = np.linspace(0.0, 0.1, n)
+    lam_max, eps1, ko = 35.0, 3.0, 1.0
+    Pd = p["Ps"] - p["Pr"]
+    beta = p["kl"] + dkl
+    c4 = 4 * p["B"] / p["Vt"]
+    mtVt = p["mt"] * p["Vt"]
+    A = 4 * p["B"] * p["S"] * p["k"] / mtVt
+
+    def f(x, u):
+        x1, x2, x3 = x
+        m = np.sqrt(np.maximum(Pd - np.sign(u) * x1, 1e-6))
+        return np.array([c4 * (p["k"] * u * m - p["alpha"] * x1 / (1 + p["gamma"] * np.abs(u)) - p["S"] * x2),
+                         (p["S"] * x1 - p["b"] * x2 - beta * x3) / p["mt"], x2 + dam])
+
+    x = np.zeros((3, n))
+    w = 2 * np.pi * 5.0
+    t0 = time.perf_counter()
+    for k in range(steps):
+        t = k * ts
+        r = 0.05 * np.array([np.sin(w * t), w * np.cos(w * t), -w**2 * np.sin(w * t), -w**3 * np.cos(w * t)])
+        x1, x2, x3 = x
+        e1, e2 = x3 - r[0], x2 - r[1]
+        e3 = (p["S"] * x1 - p["b"] * x2 - p["kl"] * x3) / p["mt"] - r[2]
+        F0 = -(4 * p["B"] * p["S"] ** 2 / mtVt) * x2 - p["b"] / p["mt"] * (e3 + r[2]) - p["kl"] / p["mt"] * x2 - r[3]
+        leak = 4 * p["B"] * p["S"] * p["alpha"] / mtVt * x1
+        mmin = np.sqrt(np.maximum(Pd - np.abs(x1), 1e-3 * Pd))
+        lam = lam_max * (1 - np.exp(-eps1 * t))
+        dl = eps1 * (lam_max - lam)
+        a1 = 1.5 + eps1 * lam_max + lam + 0.5 * eps1 * lam_max * lam + 0.5 * lam**4
+        a2 = 1 + lam + 0.5 * lam**3 + 0.5 * eps1 * lam_max
+        h = a1 * e1 + a2 * e2 + e3
+        f3 = (e2 + lam * e1) + a1 * e2 + a2 * e3 + F0 + dl * (1 + 0.5 * eps1 * lam_max + 2 * lam**3) * e1 \
+            + dl * (1 + 1.5 * lam**2) * e2
+        v = -ko * h - np.sign(h) * (np.abs(f3) + dam * np.abs(a1 - p["kl"] / p["mt"]) + np.abs(leak))
+        u = np.clip(v / (A * mmin), -p["u_max"], p["u_max"])
+        k1 = f(x, u); k2 = f(x + 0.5 * ts * k1, u); k3 = f(x + 0.5 * ts * k2, u); k4 = f(x + ts * k3, u)
+        x = x + ts / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x[0] = np.clip(x[0], -Pd, Pd)
+    dt = time.perf_counter() - t0
+    return n * steps / dt
+
+
+def timed(fn, arg, repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(arg))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(arg))
+        best = min(best, time.perf_counter() - t0)
+    return first - best, best
+
+
+def main(a):
+    batch = shard(make_batch(a.batch, a.ts, a.t_final))
+    n_steps = int(round(a.t_final / a.ts))
+    work = a.batch * n_steps
+    compile_api, api_s = timed(simulate_batch, batch, a.repeats)
+    fused = eqx.filter_jit(jax.vmap(fused_rollout))
+    compile_fused, fused_s = timed(fused, batch, a.repeats)
+    # Same results from both paths: the yardstick measures the same computation. The
+    # pure-sign law amplifies rounding-order differences over 1e5 periods, hence 1 %.
+    m_api, m_fused = simulate_batch(batch), fused(batch)
+    np.testing.assert_allclose(np.asarray(m_api.rms_error), np.asarray(m_fused.rms_error), rtol=1e-2)
+    py = python_loop_rate(a.batch, a.ts, a.python_steps)
+    out = {
+        "api_rollout_steps_per_s": work / api_s,
+        "fused_rollout_steps_per_s": work / fused_s,
+        "python_loop_steps_per_s": py,
+        "compile_s": compile_api,
+        "fused_compile_s": compile_fused,
+        "api_over_fused": fused_s / api_s,
+        "devices": len(jax.devices()),
+        "batch": a.batch,
+        "n_steps": n_steps,
+        "platform": jax.devices()[0].platform,
+    }
+    if a.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:28s} {v:.4g}" if isinstance(v, float) else f"{k:28s} {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(ARGS))

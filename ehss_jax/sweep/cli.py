@@ -1,0 +1,177 @@
+"""``ehss sweep``: Monte Carlo robustness sweeps from a TOML config."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+
+def add_parser(sub):
+    p = sub.add_parser("sweep", help="run a Monte Carlo robustness sweep from a TOML config")
+    p.add_argument("config", nargs="?", help="CONFIG.toml (optional with --resume DIR or --merge DIR)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/<config-name>-<timestamp>)")
+    p.add_argument("--resume", nargs="?", const=True, metavar="DIR",
+                   help="skip finished chunks of the sweep in DIR (or in --out)")
+    p.add_argument("--merge", metavar="DIR", help="only assemble results, summary and plots of DIR")
+    p.add_argument("--chunk-size", type=int, metavar="N", help="rollouts per compiled call (overrides config)")
+    p.add_argument("--devices", type=int, metavar="N", help="local devices to shard over (CPU: host devices)")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and an estimated time; run nothing")
+    p.add_argument("--no-progress", action="store_true")
+    g = p.add_argument_group("multi-process (jax.distributed)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="coordinator address of process 0")
+    g.add_argument("--num-processes", type=int, metavar="N")
+    g.add_argument("--process-id", type=int, metavar="I")
+    g.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() with cluster auto-detection (SLURM, ...)")
+    p.set_defaults(func=cmd_sweep)
+
+
+def _fail(msg):
+    print(f"ehss: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _resolve(args):
+    """(config path, out dir, resume?) after checking the flags against each other."""
+    from ..scenarios import ConfigError
+
+    if args.merge:
+        cfg = args.config or os.path.join(args.merge, "config.toml")
+        return cfg, args.merge, True
+    out, resume = args.out, False
+    if args.resume is not None:
+        resume = True
+        if isinstance(args.resume, str):
+            if args.out and os.path.abspath(args.out) != os.path.abspath(args.resume):
+                raise ConfigError("--resume DIR and --out DIR name different folders; give one")
+            out = args.resume
+        if out is None:
+            raise ConfigError("--resume: name the folder, --resume DIR")
+    cfg = args.config
+    if cfg is None:
+        if resume:
+            cfg = os.path.join(out, "config.toml")
+        else:
+            raise ConfigError("sweep: give CONFIG.toml (or --resume DIR / --merge DIR)")
+    if args.chunk_size is not None and args.chunk_size <= 0:
+        raise ConfigError(f"--chunk-size: {args.chunk_size}; allowed: a positive integer")
+    if args.devices is not None and args.devices <= 0:
+        raise ConfigError(f"--devices: {args.devices}; allowed: a positive integer")
+    multi = [args.coordinator, args.num_processes, args.process_id]
+    if any(v is not None for v in multi) and not all(v is not None for v in multi):
+        raise ConfigError("--coordinator, --num-processes and --process-id go together")
+    if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:
+        raise ConfigError(f"--process-id: {args.process_id}; allowed: 0 .. {args.num_processes - 1}")
+    return cfg, out, resume
+
+
+def cmd_sweep(args) -> int:
+    from ..scenarios import ConfigError
+
+    try:
+        cfg_path, out, resume = _resolve(args)
+        if args.devices and "XLA_FLAGS" not in os.environ:
+            os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
+        elif "XLA_FLAGS" not in os.environ:
+            os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        from . import config as C
+        from .plan import make_plan
+
+        cfg = C.load(cfg_path)
+        if args.chunk_size:
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, chunk_size=args.chunk_size)
+        plan = make_plan(cfg)
+        if out is None:
+            out = os.path.join("runs", f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        if args.merge:
+            return _finish(plan, out)
+    except ConfigError as e:
+        return _fail(str(e))
+
+    import jax
+
+    if args.coordinator is not None:
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    elif args.distributed:
+        jax.distributed.initialize()
+    from .run import Runner, execute, prepare_dir, wait_for_chunks
+
+    runner = Runner(plan, args.devices)
+    if args.dry_run:
+        return _dry_run(plan, runner)
+    pi, pc = jax.process_index(), jax.process_count()
+    try:
+        if pi == 0:
+            prepare_dir(plan, out, resume, runner.devices)
+        else:
+            _wait_for(os.path.join(out, "plan.json"))
+            prepare_dir(plan, out, True, runner.devices)
+    except ConfigError as e:
+        return _fail(str(e))
+    print(f"sweep {cfg.name}: {plan.rollouts} rollouts in {len(plan.chunks)} chunks on "
+          f"{len(runner.devices)} {jax.default_backend()} device(s) -> {out}", file=sys.stderr)
+    t0 = time.perf_counter()
+    execute(plan, out, runner, pi, pc, progress=not args.no_progress)
+    if pi != 0:
+        return 0
+    wait_for_chunks(plan, out)
+    rc = _finish(plan, out)
+    print(f"done in {time.perf_counter() - t0:.1f} s: {out}/summary.md", file=sys.stderr)
+    return rc
+
+
+def _wait_for(path, timeout_s=600.0):
+    t0 = time.time()
+    while not os.path.exists(path):
+        if time.time() - t0 > timeout_s:
+            raise RuntimeError(f"{path} did not appear in {timeout_s:.0f} s")
+        time.sleep(0.2)
+
+
+def _finish(plan, out) -> int:
+    from .._io import atomic_write_text, dumps
+    from .plots import make_plots
+    from .run import merge
+    from .summary import summarize, to_markdown
+
+    table = merge(plan, out)
+    summary = summarize(plan.cfg, table)
+    atomic_write_text(os.path.join(out, "summary.json"), dumps(summary, indent=1))
+    atomic_write_text(os.path.join(out, "summary.md"), to_markdown(summary))
+    make_plots(plan.cfg, table, out)
+    return 0
+
+
+def _dry_run(plan, runner) -> int:
+    """Plan, plus an estimate from a short calibration run of the first chunk's structure."""
+    import dataclasses
+
+    import jax
+
+    from ..closed_loop import canonical, simulate_batch
+
+    chunk = plan.chunks[0]
+    n_cal = min(2000, plan.n_steps[chunk.structural])
+    scn = runner.batch_for(chunk)
+    # The calibration program has its own (short) length; its compile time stands in for each structure's.
+    scn = dataclasses.replace(scn, n_steps=n_cal)
+    b = jax.device_put(canonical(scn), runner.sharding)
+    t0 = time.perf_counter()
+    jax.block_until_ready(simulate_batch(b))
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(simulate_batch(b))
+    rate = runner.width * n_cal / (time.perf_counter() - t0)
+    structures = {(c.controller, c.structural) for c in plan.chunks}
+    padded = sum(runner.width * plan.n_steps[c.structural] for c in plan.chunks)
+    est = padded / rate + len(structures) * t_compile
+    info = {"rollouts": plan.rollouts, "chunks": len(plan.chunks), "chunk_width": runner.width,
+            "structures": len(structures), "sample_periods": sorted(set(plan.n_steps.values())),
+            "rollout_steps": plan.rollout_steps, "devices": len(runner.devices),
+            "calibration_rollout_steps_per_s": rate, "estimated_s": est}
+    print(json.dumps(info, indent=1))
+    return 0

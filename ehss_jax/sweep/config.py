@@ -1,0 +1,229 @@
+"""Sweep configuration: TOML schema, validation and the deterministic plan.
+
+Every refusal raises :class:`~ehss_jax.scenarios.ConfigError` with one line
+naming the key and what is allowed, before any compute.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import tomllib
+
+import numpy as np
+
+from ..metrics import METRIC_NAMES
+from ..scenarios import (
+    CONTROLLERS,
+    STRUCTURAL,
+    STRUCTURAL_NUMERIC,
+    ConfigError,
+    all_keys,
+    check_range,
+    get_spec,
+    parse_value,
+    validate,
+)
+
+DISTRIBUTIONS = ("uniform", "normal", "loguniform", "choice")
+TOP_KEYS = ("name", "scenario", "controllers", "n_samples", "seed", "tolerance", "quantiles", "metric",
+            "chunk_size", "set", "sample", "grid")
+_DIST_FIELDS = {
+    "uniform": ({"low", "high"}, set()),
+    "normal": ({"mean", "std"}, {"low", "high"}),
+    "loguniform": ({"low", "high"}, set()),
+    "choice": ({"values"}, set()),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    name: str
+    scenario: str
+    controllers: tuple[str, ...]
+    n_samples: int
+    seed: int
+    tolerance: float
+    quantiles: tuple[float, ...]
+    metric: str
+    chunk_size: int
+    fixed: dict
+    sample: dict
+    grid: dict
+    text: str
+
+    @property
+    def swept_keys(self) -> list[str]:
+        return list(self.grid) + [k for k in self.sample if k not in self.grid]
+
+    def fingerprint(self) -> str:
+        """Hash of everything that determines the results (not the chunk size)."""
+        d = dataclasses.asdict(self)
+        for k in ("text", "name", "chunk_size"):
+            d.pop(k)
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _num(key, v, what="a number"):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(f"{key}: {v!r} is not {what}")
+    return float(v)
+
+
+def _sample_spec(key, spec):
+    if not isinstance(spec, dict):
+        raise ConfigError(f"sample.{key}: expected a table such as {{dist = \"uniform\", low = 0, high = 1}}")
+    dist = spec.get("dist")
+    if dist not in DISTRIBUTIONS:
+        raise ConfigError(f"sample.{key}.dist: {dist!r} is unknown; allowed: {', '.join(DISTRIBUTIONS)}")
+    need, opt = _DIST_FIELDS[dist]
+    extra = set(spec) - need - opt - {"dist"}
+    if extra:
+        raise ConfigError(f"sample.{key}: unknown field {sorted(extra)[0]!r} for {dist}; allowed: "
+                          f"{', '.join(sorted(need | opt))}")
+    missing = need - set(spec)
+    if missing:
+        raise ConfigError(f"sample.{key}: {dist} needs {', '.join(sorted(missing))}")
+    out = {"dist": dist}
+    if dist == "choice":
+        vals = spec["values"]
+        if not isinstance(vals, list) or not vals:
+            raise ConfigError(f"sample.{key}.values: expected a non-empty list")
+        out["values"] = [_value(key, v) for v in vals]
+        return out
+    for f in need | opt:
+        if f in spec:
+            out[f] = _num(f"sample.{key}.{f}", spec[f])
+    if dist in ("uniform", "loguniform") and not out["low"] < out["high"]:
+        raise ConfigError(f"sample.{key}: low must be below high (got {out['low']:g}, {out['high']:g})")
+    if dist == "loguniform" and out["low"] <= 0:
+        raise ConfigError(f"sample.{key}.low: {out['low']:g}; allowed: > 0 for loguniform")
+    if dist == "normal":
+        if out["std"] <= 0:
+            raise ConfigError(f"sample.{key}.std: {out['std']:g}; allowed: > 0")
+        if "low" in out and "high" in out and not out["low"] < out["high"]:
+            raise ConfigError(f"sample.{key}: low must be below high")
+    if key in STRUCTURAL or key in STRUCTURAL_NUMERIC:
+        raise ConfigError(f"sample.{key}: a structural key can only be swept by grid or choice")
+    # Support bounds must be physical too.
+    for f in ("low", "high"):
+        if f in out:
+            check_range(key, out[f])
+    return out
+
+
+def _value(key, v):
+    if key in STRUCTURAL:
+        return parse_value(key, v)
+    if isinstance(v, str):
+        return parse_value(key, v)
+    return _num(key, v)
+
+
+def load(path: str) -> SweepConfig:
+    try:
+        with open(path, "rb") as f:
+            raw_bytes = f.read()
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
+    try:
+        raw = tomllib.loads(raw_bytes.decode())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
+    return parse(raw, raw_bytes.decode(), os.path.splitext(os.path.basename(path))[0])
+
+
+def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig:
+    unknown = set(raw) - set(TOP_KEYS)
+    if unknown:
+        raise ConfigError(f"unknown top-level key {sorted(unknown)[0]!r}; allowed: {', '.join(TOP_KEYS)}")
+    if "scenario" not in raw:
+        raise ConfigError("scenario: missing; name a registered scenario (see 'ehss list')")
+    scenario = raw["scenario"]
+    spec = get_spec(str(scenario))
+    controllers = raw.get("controllers", [spec.controller])
+    if not isinstance(controllers, list) or not controllers:
+        raise ConfigError(f"controllers: expected a non-empty list; allowed: {', '.join(CONTROLLERS)}")
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise ConfigError(f"controllers: {c!r} is unknown; allowed: {', '.join(CONTROLLERS)}")
+    if len(set(controllers)) != len(controllers):
+        raise ConfigError("controllers: a controller is listed twice")
+    n = raw.get("n_samples", 1)
+    if isinstance(n, bool) or not isinstance(n, int) or n <= 0:
+        raise ConfigError(f"n_samples: {n!r}; allowed: a positive integer")
+    seed = raw.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed: {seed!r}; allowed: a non-negative integer")
+    tol = _num("tolerance", raw.get("tolerance", 0.005))
+    if tol <= 0:
+        raise ConfigError(f"tolerance: {tol:g}; allowed: > 0 (metres, on max_abs_error_ss)")
+    qs = raw.get("quantiles", [0.05, 0.5, 0.95])
+    if not isinstance(qs, list) or not qs:
+        raise ConfigError("quantiles: expected a non-empty list of numbers in [0, 1]")
+    qs = tuple(_num("quantiles", q) for q in qs)
+    if any(not 0 <= q <= 1 for q in qs):
+        raise ConfigError("quantiles: every quantile must lie in [0, 1]")
+    metric = raw.get("metric", "rms_error")
+    if metric not in METRIC_NAMES or metric in ("diverged", "diverged_time"):
+        raise ConfigError(f"metric: {metric!r}; allowed: {', '.join(METRIC_NAMES[:-2])}")
+    chunk = raw.get("chunk_size", 256)
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0:
+        raise ConfigError(f"chunk_size: {chunk!r}; allowed: a positive integer")
+
+    known = all_keys()
+
+    def check_key(section, key):
+        if key not in known:
+            raise ConfigError(f"{section}.{key}: unknown key; allowed: any 'ehss simulate --set' key, e.g. "
+                              "plant.dkl, disturbance.amplitude, controller.lam_max, reference.frequency, "
+                              "plant.u_max, sim.ts")
+        if key == "controller.kind":
+            raise ConfigError(f"{section}.controller.kind: list the laws under 'controllers' instead")
+
+    fixed = {}
+    for key, v in (raw.get("set") or {}).items():
+        check_key("set", key)
+        fixed[key] = _value(key, v)
+        check_range(key, fixed[key]) if key not in STRUCTURAL else None
+    grid = {}
+    for key, vals in (raw.get("grid") or {}).items():
+        check_key("grid", key)
+        if not isinstance(vals, list) or not vals:
+            raise ConfigError(f"grid.{key}: expected a non-empty list of values")
+        grid[key] = [_value(key, v) for v in vals]
+        if key not in STRUCTURAL:
+            check_range(key, grid[key])
+    sample = {}
+    for key, s in (raw.get("sample") or {}).items():
+        check_key("sample", key)
+        if key in grid:
+            raise ConfigError(f"sample.{key}: already swept by grid.{key}; use one of them")
+        if isinstance(s, dict) and s.get("dist") == "choice" and (key in STRUCTURAL or key in STRUCTURAL_NUMERIC):
+            sample[key] = _sample_spec(key, s)
+            continue
+        sample[key] = _sample_spec(key, s)
+        if sample[key]["dist"] == "choice" and key not in STRUCTURAL:
+            check_range(key, sample[key]["values"])
+    overlap = set(fixed) & (set(grid) | set(sample))
+    if overlap:
+        raise ConfigError(f"set.{sorted(overlap)[0]}: also swept; a key is either fixed or swept")
+    cfg = SweepConfig(str(raw.get("name", default_name)), str(scenario), tuple(controllers), n, seed, tol, qs,
+                      metric, chunk, fixed, sample, grid, text)
+    # Validate every structure the plan will build (ts vs t_final, key sets per law).
+    for point in grid_points(cfg):
+        for c in controllers:
+            probe = {**fixed, **point, "controller.kind": c}
+            for key, s in sample.items():
+                probe[key] = s["values"][0] if s["dist"] == "choice" else s.get("low", s.get("mean"))
+            validate(cfg.scenario, {k: v for k, v in probe.items() if k in known}, lenient_controller_keys=True)
+    return cfg
+
+
+def grid_points(cfg: SweepConfig) -> list[dict]:
+    keys = list(cfg.grid)
+    return [dict(zip(keys, combo)) for combo in itertools.product(*(cfg.grid[k] for k in keys))]

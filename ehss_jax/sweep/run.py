@@ -1,0 +1,171 @@
+"""Execute a plan: sharded compiled chunks, atomic chunk files, resume, merge.
+
+A chunk is one call of :func:`~ehss_jax.closed_loop.simulate_batch`, padded to
+the chunk size (a multiple of the local device count) so every chunk of a
+structure hits the same compiled program. Finished chunks are Parquet files
+in ``DIR/chunks``, each written atomically; a killed sweep loses at most the
+chunk in flight, and ``--resume`` skips what is on disk.
+"""
+
+from __future__ import annotations
+
+import glob
+import io
+import json
+import os
+import time
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .._io import atomic_write_bytes, atomic_write_text
+from ..metrics import METRIC_NAMES
+from ..scenarios import STRUCTURAL, ConfigError, set_leaves, split_overrides, structure
+from .plan import Chunk, Plan
+
+
+def chunk_path(out_dir: str, chunk: Chunk) -> str:
+    return os.path.join(out_dir, "chunks", f"{chunk.id}.parquet")
+
+
+def _table_bytes(table: pa.Table) -> bytes:
+    buf = io.BytesIO()
+    pq.write_table(table, buf)
+    return buf.getvalue()
+
+
+def swept_columns(plan: Plan) -> list[str]:
+    cols = plan.cfg.swept_keys
+    if plan.uses_random_disturbance():
+        cols = cols + ["disturbance.seed"]
+    return cols
+
+
+class Runner:
+    """Runs chunks on the local devices; compiled programs are reused across chunks."""
+
+    def __init__(self, plan: Plan, n_devices: int | None = None):
+        import jax
+
+        self.plan = plan
+        self.devices = jax.local_devices()[: n_devices or None]
+        pad = len(self.devices)
+        self.width = -(-plan.cfg.chunk_size // pad) * pad
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        self.sharding = NamedSharding(Mesh(np.array(self.devices), ("batch",)), PartitionSpec("batch"))
+
+    def batch_for(self, chunk: Chunk):
+        cfg, cols = self.plan.cfg, self.plan.columns
+        fixed_struct, numeric = split_overrides(cfg.fixed)
+        scn = structure(cfg.scenario, {**fixed_struct, **dict(chunk.structural), "controller.kind": chunk.controller})
+        # Pad with the last row so that a short final chunk reuses the compiled program.
+        rows = np.concatenate([chunk.rows, np.full(self.width - len(chunk.rows), chunk.rows[-1])])
+        for key in list(cfg.grid) + list(cfg.sample) + ["disturbance.seed"]:
+            if key in STRUCTURAL or key in dict(chunk.structural):
+                continue
+            numeric[key] = np.asarray(cols[key][rows], dtype=float if key != "disturbance.seed" else np.int64)
+        return set_leaves(scn, numeric, batch=self.width, skip_missing=True)
+
+    def run_chunk(self, chunk: Chunk) -> pa.Table:
+        import jax
+
+        from ..closed_loop import canonical, simulate_batch
+
+        batch = jax.device_put(canonical(self.batch_for(chunk)), self.sharding)
+        m = simulate_batch(batch)
+        n = len(chunk.rows)
+        data = {"sample_id": pa.array(self.plan.columns["sample_id"][chunk.rows], pa.int64()),
+                "controller": pa.array([chunk.controller] * n, pa.string())}
+        for key in swept_columns(self.plan):
+            v = self.plan.columns[key][chunk.rows]
+            data[key] = pa.array(v.tolist(), pa.string() if v.dtype == object else None)
+        for name in METRIC_NAMES:
+            v = np.asarray(getattr(m, name))[:n]
+            data[name] = pa.array(v.astype(bool) if name == "diverged" else v.astype(np.float64))
+        return pa.table(data)
+
+
+def _meta(plan: Plan) -> dict:
+    return {"fingerprint": plan.cfg.fingerprint(), "chunk_size": plan.cfg.chunk_size,
+            "n_chunks": len(plan.chunks), "rollouts": plan.rollouts}
+
+
+def prepare_dir(plan: Plan, out_dir: str, resume: bool, devices: list) -> None:
+    """Create ``out_dir`` (or check it matches the plan when resuming)."""
+    meta_path = os.path.join(out_dir, "plan.json")
+    if resume:
+        if not os.path.exists(meta_path):
+            raise ConfigError(f"--resume {out_dir}: no plan.json there; allowed: a folder an earlier sweep wrote")
+        with open(meta_path) as f:
+            old = json.load(f)
+        if old.get("fingerprint") != plan.cfg.fingerprint() or old.get("chunk_size") != plan.cfg.chunk_size:
+            raise ConfigError(f"--resume {out_dir}: its config differs from this one (other values, seed or "
+                              "chunk size); allowed: the same config and --chunk-size")
+    elif os.path.exists(meta_path):
+        raise ConfigError(f"--out {out_dir}: already holds a sweep; allowed: a new folder, or --resume")
+    os.makedirs(os.path.join(out_dir, "chunks"), exist_ok=True)
+    for tmp in glob.glob(os.path.join(out_dir, "chunks", ".tmp-*")):
+        os.unlink(tmp)  # debris of a chunk that was in flight when the sweep was killed
+    if not resume:
+        atomic_write_text(meta_path, json.dumps(_meta(plan), indent=1))
+        import jax
+
+        from .. import __version__
+
+        prov = (f"\n\n# --- provenance, added by ehss sweep ---\n[provenance]\nversion = \"{__version__}\"\n"
+                f"seed = {plan.cfg.seed}\nfingerprint = \"{plan.cfg.fingerprint()}\"\n"
+                f"devices = {json.dumps([str(d) for d in devices])}\n"
+                f"platform = \"{jax.default_backend()}\"\n")
+        atomic_write_text(os.path.join(out_dir, "config.toml"), plan.cfg.text.rstrip() + prov)
+
+
+def execute(plan: Plan, out_dir: str, runner: Runner, process_index: int = 0, process_count: int = 1,
+            progress: bool = True) -> int:
+    """Run this process's unfinished chunks. Returns how many were run."""
+    mine = [c for i, c in enumerate(plan.chunks) if i % process_count == process_index]
+    todo = [c for c in mine if not os.path.exists(chunk_path(out_dir, c))]
+    done_rollouts = sum(len(c.rows) for c in mine) - sum(len(c.rows) for c in todo)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(len(c.rows) for c in mine), initial=done_rollouts, unit="rollout",
+                   desc=f"sweep {plan.cfg.name}" + (f" [{process_index}/{process_count}]" if process_count > 1 else ""),
+                   dynamic_ncols=True, smoothing=0.1)
+    for c in todo:
+        table = runner.run_chunk(c)
+        atomic_write_bytes(chunk_path(out_dir, c), _table_bytes(table))
+        if bar is not None:
+            bar.update(len(c.rows))
+    if bar is not None:
+        bar.close()
+    return len(todo)
+
+
+def wait_for_chunks(plan: Plan, out_dir: str, timeout_s: float = 3600.0, poll_s: float = 0.5) -> None:
+    t0 = time.time()
+    while True:
+        missing = [c for c in plan.chunks if not os.path.exists(chunk_path(out_dir, c))]
+        if not missing:
+            return
+        if time.time() - t0 > timeout_s:
+            raise RuntimeError(f"{len(missing)} chunks still missing after {timeout_s:.0f} s (e.g. {missing[0].id})")
+        time.sleep(poll_s)
+
+
+def merge(plan: Plan, out_dir: str) -> pa.Table:
+    """Assemble every chunk into ``results.parquet`` (atomically), ordered by controller then sample."""
+    missing = [c.id for c in plan.chunks if not os.path.exists(chunk_path(out_dir, c))]
+    if missing:
+        raise ConfigError(f"--merge {out_dir}: {len(missing)} chunks are not finished (e.g. {missing[0]}); "
+                          "allowed: a sweep whose chunks are all done (run it with --resume first)")
+    tables = [pq.read_table(chunk_path(out_dir, c)) for c in plan.chunks]
+    table = pa.concat_tables(tables)
+    order = {c: i for i, c in enumerate(plan.cfg.controllers)}
+    ctrl_rank = np.array([order[c] for c in table.column("controller").to_pylist()])
+    idx = np.lexsort((table.column("sample_id").to_numpy(), ctrl_rank))
+    table = table.take(pa.array(idx))
+    atomic_write_bytes(os.path.join(out_dir, "results.parquet"), _table_bytes(table))
+    return table
