@@ -76,14 +76,27 @@ def cmd_sweep(args) -> int:
             os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
         elif "XLA_FLAGS" not in os.environ:
             os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        if args.coordinator is not None or args.distributed:
+            # Before anything touches the XLA backend (drawing samples does).
+            import jax
+
+            if args.coordinator is not None:
+                jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+            else:
+                jax.distributed.initialize()
         from . import config as C
         from .plan import make_plan
 
         cfg = C.load(cfg_path)
-        if args.chunk_size:
+        chunk_size = args.chunk_size
+        meta = os.path.join(out, "plan.json") if out else None
+        if chunk_size is None and resume and meta and os.path.exists(meta):
+            with open(meta) as f:
+                chunk_size = json.load(f).get("chunk_size")  # resume with the chunking it started with
+        if chunk_size:
             import dataclasses
 
-            cfg = dataclasses.replace(cfg, chunk_size=args.chunk_size)
+            cfg = dataclasses.replace(cfg, chunk_size=int(chunk_size))
         plan = make_plan(cfg)
         if out is None:
             out = os.path.join("runs", f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -94,10 +107,6 @@ def cmd_sweep(args) -> int:
 
     import jax
 
-    if args.coordinator is not None:
-        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-    elif args.distributed:
-        jax.distributed.initialize()
     from .run import Runner, execute, prepare_dir, wait_for_chunks
 
     runner = Runner(plan, args.devices)

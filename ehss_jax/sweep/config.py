@@ -31,7 +31,7 @@ from ..scenarios import (
 
 DISTRIBUTIONS = ("uniform", "normal", "loguniform", "choice")
 TOP_KEYS = ("name", "scenario", "controllers", "n_samples", "seed", "tolerance", "quantiles", "metric",
-            "chunk_size", "set", "sample", "grid")
+            "chunk_size", "set", "sample", "grid", "provenance")
 _DIST_FIELDS = {
     "uniform": ({"low", "high"}, set()),
     "normal": ({"mean", "std"}, {"low", "high"}),
@@ -138,6 +138,7 @@ def load(path: str) -> SweepConfig:
 
 
 def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig:
+    raw = {k: v for k, v in raw.items() if k != "provenance"}  # written by ehss sweep; informational
     unknown = set(raw) - set(TOP_KEYS)
     if unknown:
         raise ConfigError(f"unknown top-level key {sorted(unknown)[0]!r}; allowed: {', '.join(TOP_KEYS)}")

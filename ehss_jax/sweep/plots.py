@@ -20,7 +20,6 @@ def make_plots(cfg, table, out_dir: str) -> list[str]:
     m = cfg.metric
     ok = ~cols["diverged"].astype(bool)
     written = []
-    numeric_keys = [k for k in cfg.swept_keys if cols[k].dtype != object]
     for key in cfg.swept_keys:
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for ctrl in cfg.controllers:

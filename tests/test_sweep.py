@@ -1,0 +1,230 @@
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from ehss_jax.cli import main
+from ehss_jax.metrics import METRIC_NAMES
+
+SMALL = """
+name = "small"
+scenario = "fig4.6"
+controllers = ["bs_tv", "smcd"]
+n_samples = 3
+seed = 7
+tolerance = 0.004
+quantiles = [0.1, 0.5, 0.9]
+chunk_size = 4
+
+[set]
+"sim.ts" = 1e-4
+"sim.t_final" = 0.3
+
+[grid]
+"disturbance.amplitude" = [0.05, 0.1]
+
+[sample."plant.dkl"]
+dist = "uniform"
+low = -2500.0
+high = 2500.0
+"""
+
+
+def write(tmp_path, text, name="c.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+def table(d):
+    return pq.read_table(os.path.join(d, "results.parquet"))
+
+
+def run_sweep(tmp_path, text, out="out", extra=()):
+    cfg = write(tmp_path, text)
+    out = str(tmp_path / out)
+    assert main(["sweep", cfg, "--out", out, "--no-progress", *extra]) == 0
+    return out
+
+
+def cli(args, **kw):
+    return subprocess.run([sys.executable, "-m", "ehss_jax.cli", *args], capture_output=True, text=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("small")
+    return run_sweep(tmp, SMALL)
+
+
+def test_outputs_and_columns(small_run):
+    t = table(small_run)
+    assert t.column_names[:2] == ["sample_id", "controller"]
+    assert "plant.dkl" in t.column_names and "disturbance.amplitude" in t.column_names
+    assert t.column_names[-len(METRIC_NAMES):] == list(METRIC_NAMES)
+    assert t.num_rows == 2 * 2 * 3
+    for f in ("summary.json", "summary.md", "config.toml", "plots/histogram.png",
+              "plots/map_plant.dkl.png", "plots/map_disturbance.amplitude.png"):
+        assert os.path.exists(os.path.join(small_run, f)), f
+    cfg = open(os.path.join(small_run, "config.toml")).read()
+    assert "[provenance]" in cfg and "seed = 7" in cfg and "devices" in cfg
+    # Common random numbers: both laws and both grid points see the same dkl draws.
+    rows = t.to_pylist()
+    dkl = {(r["controller"], r["sample_id"]): r["plant.dkl"] for r in rows}
+    for j in range(3):
+        assert dkl[("bs_tv", j)] == dkl[("smcd", j)] == dkl[("bs_tv", 3 + j)]
+
+
+def test_rows_equal_simulate_json(small_run, capsys):
+    rows = table(small_run).to_pylist()
+    kind = {"bs_tv": "bs_tv", "smcd": "smcd"}
+    for r in (rows[0], rows[4], rows[-1]):
+        args = ["simulate", "fig4.6", "--json", "--set", "sim.ts=1e-4", "--set", "sim.t_final=0.3",
+                "--set", f"plant.dkl={r['plant.dkl']!r}", "--set", f"disturbance.amplitude={r['disturbance.amplitude']!r}",
+                "--set", f"controller.kind={kind[r['controller']]}"]
+        capsys.readouterr()
+        assert main(args) == 0
+        m = json.loads(capsys.readouterr().out)["metrics"]
+        for k in METRIC_NAMES:
+            if k == "diverged_time":
+                assert m[k] is None and np.isinf(r[k])
+            else:
+                assert m[k] == pytest.approx(r[k], rel=1e-12, abs=0), k
+
+
+def test_summary_statistics_against_numpy(small_run):
+    t = table(small_run).to_pylist()
+    s = json.load(open(os.path.join(small_run, "summary.json")))
+    for g in s["groups"]:
+        amp = g["point"]["disturbance.amplitude"]
+        sel = [r for r in t if r["controller"] == g["controller"] and r["disturbance.amplitude"] == amp]
+        for metric in ("rms_error", "iae", "max_abs_error_ss"):
+            v = np.array([r[metric] for r in sel])
+            st = g["metrics"][metric]
+            assert st["mean"] == pytest.approx(np.mean(v), rel=1e-12)
+            assert st["std"] == pytest.approx(np.std(v), rel=1e-12)
+            assert st["max"] == pytest.approx(np.max(v), rel=1e-12)
+            assert st["q0.9"] == pytest.approx(np.quantile(v, 0.9), rel=1e-12)
+        ok = np.array([r["max_abs_error_ss"] <= 0.004 for r in sel])
+        assert g["success_probability"] == pytest.approx(ok.mean())
+    for c in s["paired"]:
+        a = sorted((r for r in t if r["controller"] == c["a"]), key=lambda r: r["sample_id"])
+        b = sorted((r for r in t if r["controller"] == c["b"]), key=lambda r: r["sample_id"])
+        pts = [(x, y) for x, y in zip(a, b) if x["sample_id"] // 3 == c["grid_point"]]
+        assert c["fraction_a_beats_b"] == pytest.approx(np.mean([x["rms_error"] < y["rms_error"] for x, y in pts]))
+
+
+def test_determinism_by_seed(small_run, tmp_path):
+    again = run_sweep(tmp_path, SMALL, out="again", extra=["--chunk-size", "4"])
+    assert table(again).equals(table(small_run))
+    other = run_sweep(tmp_path, SMALL.replace("seed = 7", "seed = 8"), out="other")
+    assert not np.array_equal(table(other).column("plant.dkl").to_numpy(), table(small_run).column("plant.dkl").to_numpy())
+
+
+def test_diverged_rollouts_counted_and_excluded(tmp_path):
+    text = SMALL.replace('[sample."plant.dkl"]', '[sample."plant.stroke"]').replace(
+        "low = -2500.0\nhigh = 2500.0", "low = 0.02\nhigh = 0.6").replace("n_samples = 3", "n_samples = 8")
+    out = run_sweep(tmp_path, text)
+    t = table(out).to_pylist()
+    s = json.load(open(os.path.join(out, "summary.json")))
+    total_div = sum(g["diverged"] for g in s["groups"])
+    assert total_div == sum(r["diverged"] for r in t) > 0
+    for g in s["groups"]:
+        amp = g["point"]["disturbance.amplitude"]
+        sel = [r for r in t if r["controller"] == g["controller"] and r["disturbance.amplitude"] == amp
+               and not r["diverged"]]
+        assert g["diverged"] + len(sel) == g["rollouts"]
+        if sel:
+            assert g["metrics"]["rms_error"]["mean"] == pytest.approx(np.mean([r["rms_error"] for r in sel]))
+            assert all(np.isfinite(v) for v in g["metrics"]["iae"].values())
+
+
+BAD_CONFIGS = [
+    ('scenario = "fig4.6"\n[grid]\n"plant.nope" = [1.0]\n', "plant.nope"),
+    ('scenario = "fig4.6"\n[sample."plant.dkl"]\ndist = "cauchy"\nlow = 0.0\nhigh = 1.0\n', "dist"),
+    ('scenario = "fig4.6"\n[grid]\n"plant.dkl" = []\n', "grid.plant.dkl"),
+    ('scenario = "fig4.6"\nn_samples = 0\n', "n_samples"),
+    ('scenario = "fig4.6"\nn_samples = -3\n', "n_samples"),
+    ('scenario = "fig4.6"\n[sample."plant.dkl"]\ndist = "uniform"\nlow = "abc"\nhigh = 1.0\n', "low"),
+    ('scenario = "fig4.6"\n[grid]\n"plant.mt" = [70.0, -1.0]\n', "plant.mt"),
+    ('scenario = "fig4.99"\n', "unknown scenario"),
+    ('scenario = "fig4.6"\ncontrollers = ["pid"]\n', "controllers"),
+    ('scenario = "fig4.6"\nbogus = 1\n', "bogus"),
+    ('scenario = "fig4.6"\n[set]\n"sim.ts" = 20.0\n', "sim.ts"),
+    ('scenario = "fig4.6"\n[sample."plant.u_max"]\ndist = "loguniform"\nlow = 0.0\nhigh = 0.1\n', "low"),
+    ('scenario = "fig4.6"\n[grid\n', "TOML"),
+]
+
+
+@pytest.mark.parametrize("text,needle", BAD_CONFIGS, ids=[n for _, n in BAD_CONFIGS])
+def test_bad_config_refused_before_compute(tmp_path, text, needle):
+    cfg = write(tmp_path, text)
+    out = tmp_path / "out"
+    r = cli(["sweep", cfg, "--out", str(out)], cwd=tmp_path, timeout=120)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+    assert not out.exists() and not (tmp_path / "runs").exists()
+
+
+RESUME = SMALL.replace("n_samples = 3", "n_samples = 12").replace("chunk_size = 4", "chunk_size = 2")
+
+
+def test_kill_and_resume_equals_uninterrupted(tmp_path):
+    ref = run_sweep(tmp_path, RESUME, out="ref")
+    cfg = write(tmp_path, RESUME, "r.toml")
+    out = tmp_path / "killed"
+    for sig in (signal.SIGKILL, signal.SIGTERM, signal.SIGINT):
+        env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+        args = ["sweep", cfg, "--out", str(out), "--no-progress"]
+        if out.exists():
+            args.append("--resume")
+        p = subprocess.Popen([sys.executable, "-m", "ehss_jax.cli", *args], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        chunks = out / "chunks"
+        start = len(list(chunks.glob("*.parquet"))) if chunks.exists() else 0
+        t0 = time.time()
+        while time.time() - t0 < 120:
+            n = len(list(chunks.glob("*.parquet"))) if chunks.exists() else 0
+            if n > start or p.poll() is not None:
+                break
+            time.sleep(0.05)
+        p.send_signal(sig)
+        p.wait(timeout=60)
+    done = len(list((out / "chunks").glob("*.parquet")))
+    assert 0 < done < 24  # interrupted part-way
+    assert not (out / "results.parquet").exists()
+    assert main(["sweep", "--resume", str(out), "--no-progress"]) == 0
+    assert table(str(out)).equals(table(ref))
+
+
+def _free_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_two_processes_equal_single_process(tmp_path, small_run):
+    cfg = write(tmp_path, SMALL)
+    out = tmp_path / "dist"
+    addr = f"127.0.0.1:{_free_port()}"
+    # Same local device count as the reference run, so each chunk runs the same program.
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    procs = [subprocess.Popen([sys.executable, "-m", "ehss_jax.cli", "sweep", cfg, "--out", str(out),
+                               "--no-progress", "--coordinator", addr, "--num-processes", "2",
+                               "--process-id", str(i)], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err[-2000:]
+    assert table(str(out)).equals(table(small_run))
