@@ -190,7 +190,8 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig
     for key, v in (raw.get("set") or {}).items():
         check_key("set", key)
         fixed[key] = _value(key, v)
-        check_range(key, fixed[key]) if key not in STRUCTURAL else None
+        if key not in STRUCTURAL:
+            check_range(key, fixed[key])
     grid = {}
     for key, vals in (raw.get("grid") or {}).items():
         check_key("grid", key)
@@ -204,9 +205,6 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig
         check_key("sample", key)
         if key in grid:
             raise ConfigError(f"sample.{key}: already swept by grid.{key}; use one of them")
-        if isinstance(s, dict) and s.get("dist") == "choice" and (key in STRUCTURAL or key in STRUCTURAL_NUMERIC):
-            sample[key] = _sample_spec(key, s)
-            continue
         sample[key] = _sample_spec(key, s)
         if sample[key]["dist"] == "choice" and key not in STRUCTURAL:
             check_range(key, sample[key]["values"])
