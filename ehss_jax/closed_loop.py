@@ -21,7 +21,6 @@ import jax
 import jax.numpy as jnp
 
 from . import metrics as _metrics
-from ._numerics import safe_sqrt  # noqa: F401  (enables float64 on import)
 from .controllers import AbstractController
 from .disturbances import AbstractDisturbance
 from .plant import PlantParams, _f, project_pressure, saturate, vector_field
