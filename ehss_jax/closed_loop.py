@@ -5,8 +5,14 @@ At ``t_k = k Ts`` the controller reads the state and returns ``u_k``, held
 ``[t_k, t_k + Ts]``. A ``lax.scan`` runs over the periods; metrics accumulate
 in its carry, and a decimated trajectory is kept only when asked for.
 
-Compiled structure: the controller, reference and disturbance *types*, the
-solver, ``n_steps``, ``substeps`` and ``save_every``. Everything else is a
+Output feedback (thesis chapters 5, 6): with an ``observer`` the controller runs on
+its estimate; the observer sees only ``y = x3 + n_k`` (``sensor``), and its state is
+integrated together with the plant (and with any continuous controller state, the
+adaptive laws' estimates) as one ODE ``(x, z, c)`` over each interval.
+
+Compiled structure: the controller, reference, disturbance and observer *types*,
+whether a contact model is present, the solver, ``n_steps``, ``substeps`` and
+``save_every``. Everything else is a
 numeric leaf, so a batch of :class:`Scenario` with stacked leaves is one
 compiled, vmapped call, and new values never recompile.
 """
@@ -23,7 +29,8 @@ import jax.numpy as jnp
 from . import metrics as _metrics
 from .controllers import AbstractController
 from .disturbances import AbstractDisturbance
-from .plant import PlantParams, _f, project_pressure, saturate, vector_field
+from .observers import AbstractObserver, Sensor
+from .plant import Contact, PlantParams, _f, project_pressure, saturate, vector_field
 from .references import AbstractReference, derivatives
 from .solvers import DEFAULT_SOLVER, get_solver
 
@@ -38,7 +45,11 @@ class SimParams(eqx.Module):
 
 
 class Scenario(eqx.Module):
-    """Everything one rollout needs. ``t_final = n_steps * sim.ts``."""
+    """Everything one rollout needs. ``t_final = n_steps * sim.ts``.
+
+    ``observer`` (``None``: state feedback) and ``sensor`` go together; ``contact``
+    (``None``: the linear load of (4.1)) is the case-2 ground contact.
+    """
 
     plant: PlantParams
     controller: AbstractController
@@ -49,6 +60,9 @@ class Scenario(eqx.Module):
     n_steps: int = eqx.field(static=True, default=1_000_000)
     solver: str = eqx.field(static=True, default=DEFAULT_SOLVER)
     substeps: int = eqx.field(static=True, default=1)
+    observer: AbstractObserver | None = None
+    sensor: Sensor | None = None
+    contact: Contact | None = None
 
     @property
     def t_final(self):
@@ -57,20 +71,29 @@ class Scenario(eqx.Module):
 
 class Trajectory(NamedTuple):
     """Decimated samples: ``t`` [s], state ``x`` (x1, x2, x3), reference ``r`` [m] and
-    ``u`` [A], the current held over the period that ends at ``t``."""
+    ``u`` [A], the current held over the period that ends at ``t``; with an observer
+    ``x_hat``, its estimate of ``x``; with adaptation ``theta``, the estimates."""
 
     t: jnp.ndarray
     x: jnp.ndarray
     r: jnp.ndarray
     u: jnp.ndarray
+    x_hat: jnp.ndarray | None = None
+    theta: jnp.ndarray | None = None
 
 
 class _Carry(NamedTuple):
     k: jnp.ndarray
     x: jnp.ndarray
+    z: object      # observer state, () without one
     ctrl: object
     solver_state: object
     acc: _metrics.Accumulator
+
+
+def _thetas(ctrl, obs, c, z):
+    parts = [a for a in (ctrl.thetas(c), None if obs is None else obs.thetas(z)) if a is not None]
+    return jnp.concatenate(parts) if parts else None
 
 
 # Incremented each time the rollout is traced; tests read it to prove that a
@@ -94,34 +117,62 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int =
     TRACE_COUNT += 1
     p = scn.plant
     ctrl = scn.controller
+    obs = scn.observer
     ref = scn.reference
     dist = scn.disturbance.realize()
+    contact = scn.contact
+    cont = type(ctrl).continuous
     ts = scn.sim.ts
     t_final = scn.n_steps * ts
     t_ss = (1.0 - scn.sim.ss_fraction) * t_final
     band = scn.sim.settle_band
     solver = get_solver(scn.solver)
-    term = diffrax.ODETerm(lambda t, x, u: vector_field(t, x, u, dist(t), p))
     h = ts / scn.substeps
+
+    def vf(t, X, args):
+        u, noise = args
+        x, z, c = X
+        dx = vector_field(t, x, u, dist(t), p, contact)
+        if obs is None:
+            dz, xh = z, x
+        else:
+            dz, xh = obs.flow(t, z, x[2] + noise, u, x, p), obs.estimate(z)
+        dc = ctrl.flow(t, xh, c, derivatives(ref, t), u, p) if cont else c
+        return dx, dz, dc
+
+    term = diffrax.ODETerm(vf)
 
     def step(c: _Carry, _):
         t = c.k * ts
         rd = derivatives(ref, t)
-        u_cmd, ctrl_state = ctrl.step(t, c.x, c.ctrl, rd, p)
+        if obs is None:
+            noise, xh, z = jnp.zeros(()), c.x, c.z
+        else:
+            noise = scn.sensor.noise(c.k)
+            xh, z = obs.step(t, c.x[2] + noise, c.z, rd, p)
+        u_cmd, ctrl_state = ctrl.step(t, xh, c.ctrl, rd, p)
         u = saturate(u_cmd, p)
-        xn, sstate = c.x, c.solver_state
+        X, sstate = (c.x, z, ctrl_state if cont else ()), c.solver_state
         for i in range(scn.substeps):
-            xn, _, _, sstate, _ = solver.step(term, t + i * h, t + (i + 1) * h, xn, u, sstate, True)
+            X, _, _, sstate, _ = solver.step(term, t + i * h, t + (i + 1) * h, X, (u, noise), sstate, True)
+        xn, zn, cn = X
         xn = project_pressure(xn, p)
+        if obs is not None:
+            zn = obs.project(zn, p)
+        cn = ctrl.project(cn, p) if cont else ctrl_state
         acc = _metrics.update(
             c.acc, t, ts, c.x[2] - rd[0], u, jnp.abs(u_cmd) > p.u_max,
             jnp.abs(c.x[0]) / p.Pd, t_ss, band,
+            est_err=None if obs is None else c.x - xh,
+            theta=_thetas(ctrl, obs, ctrl_state, z),
         )
-        bad = ~jnp.all(jnp.isfinite(xn)) | (jnp.abs(xn[2]) > p.stroke)
+        new = (xn, zn, cn)
+        bad = ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(new)]))
+        bad = bad | (jnp.abs(xn[2]) > p.stroke)
         acc = _metrics.mark_diverged(acc, bad, t + ts)
         # A diverged rollout is frozen at its last finite state, so nothing downstream sees NaN.
-        x = jnp.where(acc.diverged, c.x, xn)
-        return _Carry(c.k + 1, x, ctrl_state, sstate, acc), None
+        xn, zn, cn = jax.tree.map(lambda a, b: jnp.where(acc.diverged, a, b), (c.x, z, ctrl_state), new)
+        return _Carry(c.k + 1, xn, zn, cn, sstate, acc), None
 
     def run(c, n):
         if n == 0:
@@ -129,30 +180,37 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int =
         return jax.lax.scan(step, c, None, length=n, unroll=min(unroll, n))[0]
 
     x0 = scn.x0
+    z0 = () if obs is None else obs.init(x0[2], p)
+    c0 = ctrl.init(p)
     carry = _Carry(
-        jnp.zeros((), jnp.int64), x0, ctrl.init(p),
-        solver.init(term, 0.0, h, x0, jnp.zeros(())), _metrics.init(),
+        jnp.zeros((), jnp.int64), x0, z0, c0,
+        solver.init(term, 0.0, h, (x0, z0, c0 if cont else ()), (jnp.zeros(()), jnp.zeros(()))),
+        _metrics.init(observer=obs is not None, adaptive=_thetas(ctrl, obs, c0, z0) is not None),
     )
     if save_every > 0:
         n_out, blk, rem = _block_sizes(scn.n_steps, save_every)
     else:
         n_out, blk, rem = _block_sizes(scn.n_steps, block)
 
+    def sample(c):
+        t = c.k * ts
+        xh = None if obs is None else obs.estimate(c.z)
+        return Trajectory(t, c.x, ref(t), c.acc.u_prev, xh, _thetas(ctrl, obs, c.ctrl, c.z))
+
     @jax.checkpoint
     def outer(c, _):
         c = run(c, blk)
         if save_every <= 0:
             return c, None
-        t = c.k * ts
-        return c, Trajectory(t, c.x, ref(t), c.acc.u_prev)
+        return c, sample(c)
 
+    first = sample(carry)
     carry, traj = jax.lax.scan(outer, carry, None, length=n_out)
     carry = run(carry, rem)
-    m = _metrics.finalize(carry.acc, ts, t_final)
+    m = _metrics.finalize(carry.acc, ts, t_final, _thetas(ctrl, obs, carry.ctrl, carry.z))
     if save_every <= 0:
         return m
-    first = Trajectory(jnp.zeros((1,)), x0[None], ref(0.0)[None], jnp.zeros((1,)))
-    traj = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, traj)
+    traj = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, traj)
     return m, traj
 
 

@@ -25,6 +25,10 @@ METRIC_NAMES = (
     "diverged",
     "diverged_time",
 )
+# Added when an observer runs, and when a law (or observer) adapts parameters.
+OBSERVER_METRIC_NAMES = ("est_rms_position", "est_rms_velocity", "est_rms_pressure")
+ADAPTIVE_METRIC_NAMES = ("theta_final", "theta_max_abs")
+ALL_METRIC_NAMES = METRIC_NAMES + OBSERVER_METRIC_NAMES + ADAPTIVE_METRIC_NAMES
 
 
 class Accumulator(eqx.Module):
@@ -37,6 +41,8 @@ class Accumulator(eqx.Module):
     t_last_out: jnp.ndarray  # end of the last sample period with |e| above the band
     diverged: jnp.ndarray
     t_diverged: jnp.ndarray
+    est2_ss: jnp.ndarray | None = None  # squared estimation errors (x1, x2, x3) in the window
+    theta_max: jnp.ndarray | None = None  # running max |theta_hat|
 
 
 _SUMS = ("e2_ss", "n_ss", "abs_e", "e2", "u2", "du", "sat", "n")
@@ -71,21 +77,32 @@ class Metrics(eqx.Module):
     settling_time: jnp.ndarray
     diverged: jnp.ndarray
     diverged_time: jnp.ndarray
+    est_rms_position: jnp.ndarray | None = None
+    est_rms_velocity: jnp.ndarray | None = None
+    est_rms_pressure: jnp.ndarray | None = None
+    theta_final: jnp.ndarray | None = None
+    theta_max_abs: jnp.ndarray | None = None
 
     def as_dict(self) -> dict:
-        return {name: getattr(self, name) for name in METRIC_NAMES}
+        """The metrics this rollout has, in ``ALL_METRIC_NAMES`` order."""
+        return {name: getattr(self, name) for name in ALL_METRIC_NAMES if getattr(self, name) is not None}
 
 
-def init() -> Accumulator:
+def init(observer: bool = False, adaptive: bool = False) -> Accumulator:
     z = jnp.zeros((), jnp.float64)
     return Accumulator(
         sums=jnp.zeros(len(_SUMS)), maxes=jnp.zeros(len(_MAXES)), u_prev=z, t_last_out=z,
         diverged=jnp.zeros((), bool), t_diverged=jnp.full((), jnp.inf),
+        est2_ss=jnp.zeros(3) if observer else None, theta_max=z if adaptive else None,
     )
 
 
-def update(acc: Accumulator, t, ts, e, u, saturated, pressure_ratio, t_ss, band) -> Accumulator:
-    """Fold the sample at ``t`` into ``acc``; a diverged rollout stops accumulating."""
+def update(acc: Accumulator, t, ts, e, u, saturated, pressure_ratio, t_ss, band,
+           est_err=None, theta=None) -> Accumulator:
+    """Fold the sample at ``t`` into ``acc``; a diverged rollout stops accumulating.
+
+    ``est_err`` is true minus estimated state (with an observer), ``theta`` the
+    current parameter estimates (with adaptation)."""
     live = ~acc.diverged
     w = jnp.where(live, 1.0, 0.0)
     in_ss = jnp.where(t >= t_ss, w, 0.0)
@@ -104,6 +121,8 @@ def update(acc: Accumulator, t, ts, e, u, saturated, pressure_ratio, t_ss, band)
         t_last_out=jnp.where(live & (ae > band), t + ts, acc.t_last_out),
         diverged=acc.diverged,
         t_diverged=acc.t_diverged,
+        est2_ss=None if est_err is None else acc.est2_ss + in_ss * est_err * est_err,
+        theta_max=None if theta is None else jnp.maximum(acc.theta_max, w * jnp.max(jnp.abs(theta))),
     )
 
 
@@ -117,7 +136,7 @@ def mark_diverged(acc: Accumulator, bad, t) -> Accumulator:
     )
 
 
-def finalize(acc: Accumulator, ts, t_final) -> Metrics:
+def finalize(acc: Accumulator, ts, t_final, theta_final=None) -> Metrics:
     S = {k: acc.sums[i] for k, i in _S.items()}
     M = {k: acc.maxes[i] for k, i in _M.items()}
     # A diverged run never settles, whatever its last in-band sample says.
@@ -135,4 +154,14 @@ def finalize(acc: Accumulator, ts, t_final) -> Metrics:
         settling_time=settling,
         diverged=acc.diverged,
         diverged_time=acc.t_diverged,
+        **_estimation(acc, S["n_ss"]),
+        theta_final=theta_final,
+        theta_max_abs=acc.theta_max,
     )
+
+
+def _estimation(acc: Accumulator, n_ss) -> dict:
+    if acc.est2_ss is None:
+        return {}
+    rms = jnp.sqrt(acc.est2_ss / jnp.maximum(n_ss, 1.0))
+    return {"est_rms_pressure": rms[0], "est_rms_velocity": rms[1], "est_rms_position": rms[2]}

@@ -69,8 +69,36 @@ def valve_flow_factor(u, x1, p: PlantParams) -> Array:
     return safe_sqrt(p.Pd - jnp.sign(u) * x1)
 
 
-def vector_field(t, x, u, d, p: PlantParams) -> Array:
-    """Right-hand side of (4.1): ``dx/dt`` for held current ``u`` and disturbance ``d``."""
+class Contact(eqx.Module):
+    """Nonlinear vibrator-ground contact of thesis case 2, (6.57)-(6.58) (MODEL.md 5.7).
+
+    The thesis gives no coefficients; these are ours. Stiffness
+    ``beta(x3) = kl + dkl + g1 x3^2`` [N/m] hardens with the rod position, and the
+    default ``g1 = 15000/0.09`` [N/m^3] doubles the nominal true stiffness at
+    ``|x3| = 0.3 m``. Damping ``b(x2) = b + Df`` with ``Df = F_max tanh(x2/v0)``
+    [kg/s], so ``|Df| <= F_max`` (6.58); the default ``F_max = 0.2 b = 118`` and
+    ``v0 = 0.05 m/s`` (a velocity-dependent friction of a fifth of the viscous
+    coefficient).
+    """
+
+    g1: Array = eqx.field(converter=_f, default=15000.0 / 0.09)  # [N/m^3]
+    F_max: Array = eqx.field(converter=_f, default=118.0)        # [kg/s]
+    v0: Array = eqx.field(converter=_f, default=0.05)            # [m/s]
+
+    def stiffness(self, x3, p: "PlantParams") -> Array:
+        """``beta(x3) = kl + dkl + g1 x3^2`` [N/m]."""
+        return p.beta + self.g1 * x3 * x3
+
+    def damping(self, x2, p: "PlantParams") -> Array:
+        """``b + F_max tanh(x2/v0)`` [kg/s]."""
+        return p.b + self.F_max * jnp.tanh(x2 / self.v0)
+
+
+def vector_field(t, x, u, d, p: PlantParams, contact: Contact | None = None) -> Array:
+    """Right-hand side of (4.1): ``dx/dt`` for held current ``u`` and disturbance ``d``.
+
+    With ``contact`` the stiffness and damping are the state-dependent ones of case 2.
+    """
     del t
     x1, x2, x3 = x[0], x[1], x[2]
     dx1 = (4.0 * p.B / p.Vt) * (
@@ -78,7 +106,10 @@ def vector_field(t, x, u, d, p: PlantParams) -> Array:
         - p.alpha * x1 / (1.0 + p.gamma * jnp.abs(u))
         - p.S * x2
     )
-    dx2 = (p.S * x1 - p.b * x2 - p.beta * x3) / p.mt
+    if contact is None:
+        dx2 = (p.S * x1 - p.b * x2 - p.beta * x3) / p.mt
+    else:
+        dx2 = (p.S * x1 - contact.damping(x2, p) * x2 - contact.stiffness(x3, p) * x3) / p.mt
     dx3 = x2 + d
     return jnp.stack([dx1, dx2, dx3])
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import abc
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -21,11 +21,30 @@ class AbstractController(eqx.Module):
     feedback) and ``ref = (r, r', r'', r''')`` at time ``t`` to the valve current
     ``u`` [A] held over the next sample period. ``params`` is the *nominal*
     model: a law may read ``kl`` but never ``dkl``.
+
+    A law with ``continuous = True`` (the adaptive ones) has a state that evolves in
+    continuous time: the closed loop integrates ``flow(t, y, state, ref, u, params)``
+    with the plant over each sample interval (``y`` and ``ref`` at the solver's stage
+    time, ``u`` held) and then applies ``project(state, params)``.
+    ``thetas(state)`` exposes parameter estimates to the metrics (``None``: none).
     """
+
+    continuous: ClassVar[bool] = False
 
     def init(self, params: PlantParams) -> Any:
         del params
         return ()
+
+    def flow(self, t, y, state, ref, u, params: PlantParams):
+        raise NotImplementedError
+
+    def project(self, state, params: PlantParams):
+        del params
+        return state
+
+    def thetas(self, state):
+        del state
+        return None
 
     @abc.abstractmethod
     def step(self, t, y, state, ref, params: PlantParams):
