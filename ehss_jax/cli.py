@@ -64,6 +64,8 @@ def _format_table(metrics: dict) -> str:
             s = str(v).lower()
         elif v is None:
             s = "-"
+        elif isinstance(v, list):
+            s = "[" + ", ".join(f"{a:.6g}" for a in v) + "]"
         else:
             s = f"{v:.6g}"
         lines.append(f"  {k:<20} {s}")
@@ -93,13 +95,13 @@ def cmd_simulate(args) -> int:
         metrics = simulate(scn)
     result = {}
     for k, v in metrics.as_dict().items():
-        v = v.item()
+        v = v.tolist()
         result[k] = v if k != "diverged" else bool(v)
     if want_traj:
-        traj = type(traj)(*(np.asarray(a) for a in traj))
+        traj = type(traj)(*(None if a is None else np.asarray(a) for a in traj))
         if args.save_trajectory:
             buf = io.BytesIO()
-            np.savez(buf, t=traj.t, x=traj.x, r=traj.r, u=traj.u)
+            np.savez(buf, **{k: v for k, v in traj._asdict().items() if v is not None})
             atomic_write_bytes(args.save_trajectory, buf.getvalue())
         if args.plot:
             from .plotting import plot_trajectory

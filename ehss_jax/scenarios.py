@@ -2,10 +2,11 @@
 ``--set KEY=VALUE`` override mapping shared by ``ehss simulate`` and ``ehss sweep``.
 
 Keys are ``section.param`` with sections ``plant``, ``controller``,
-``reference``, ``disturbance`` and ``sim``. Numeric keys set a leaf and may take
-an array (one value per rollout); *structural* keys change the compiled program
-(``controller.kind``, ``disturbance.kind``, ``sim.ts``, ``sim.t_final``,
-``sim.solver``, ``sim.substeps``) and take one value per compiled batch.
+``reference``, ``disturbance``, ``sim``, and with output feedback ``observer`` and
+``sensor`` (``contact`` for the case-2 ground contact). Numeric keys set a leaf and
+may take an array (one value per rollout); *structural* keys change the compiled
+program (``controller.kind``, ``disturbance.kind``, ``observer.kind``, ``sim.ts``,
+``sim.t_final``, ``sim.solver``, ``sim.substeps``) and take one value per compiled batch.
 All validation lives here, once, for the CLI and the sweep alike.
 """
 
@@ -24,11 +25,21 @@ from .closed_loop import Scenario, SimParams, broadcast
 from .controllers import (
     BacksteppingConstant,
     BacksteppingTimeVarying,
+    ContactAdaptive,
+    RobustAdaptive,
     SlidingModeClassical,
     SlidingModeDiscontinuous,
 )
 from .disturbances import ConstantDisturbance, RandomDisturbance, SineDisturbance
-from .plant import PlantParams
+from .metrics import ADAPTIVE_METRIC_NAMES, METRIC_NAMES, OBSERVER_METRIC_NAMES
+from .observers import (
+    AdaptiveHighGainObserver,
+    AdaptiveThesisObserver,
+    HighGainObserver,
+    Sensor,
+    ThesisObserver,
+)
+from .plant import Contact, PlantParams
 from .references import Chirp, Constant, Sine, SumOfSines
 from .solvers import DEFAULT_SOLVER, SOLVERS
 
@@ -42,6 +53,16 @@ CONTROLLERS = {
     "bs_tv": BacksteppingTimeVarying,
     "smc": SlidingModeClassical,
     "smcd": SlidingModeDiscontinuous,
+    "adaptive": RobustAdaptive,
+    "adaptive_contact": ContactAdaptive,
+}
+# "thesis" variants are oracles (they read the true state); the others are implementable.
+OBSERVERS = {
+    "none": None,
+    "thesis": ThesisObserver,
+    "high_gain": HighGainObserver,
+    "adaptive_thesis": AdaptiveThesisObserver,
+    "adaptive_high_gain": AdaptiveHighGainObserver,
 }
 DISTURBANCES = {"constant": ConstantDisturbance, "sine": SineDisturbance, "random": RandomDisturbance}
 REFERENCES = {"constant": Constant, "sine": Sine, "sum_of_sines": SumOfSines, "chirp": Chirp}
@@ -57,6 +78,8 @@ class ScenarioSpec:
     disturbance: Callable
     t_final: float = 10.0
     ts: float = 1e-5
+    observer: str = "none"
+    contact: bool = False
 
 
 def _ref(cls, **kw):
@@ -68,8 +91,10 @@ SINE_T = 1.0 / (2.0 * math.pi)  # 1 rad/s in Hz
 REGISTRY: dict[str, ScenarioSpec] = {}
 
 
-def _register(name, description, controller, reference, disturbance, t_final=10.0, **kw):
-    REGISTRY[name] = ScenarioSpec(name, description, controller, kw, reference, disturbance, t_final)
+def _register(name, description, controller, reference, disturbance, t_final=10.0, observer="none",
+              contact=False, **kw):
+    REGISTRY[name] = ScenarioSpec(name, description, controller, kw, reference, disturbance, t_final,
+                                  observer=observer, contact=contact)
 
 
 _d01 = _ref(ConstantDisturbance, amplitude=0.1)
@@ -103,6 +128,37 @@ for _fig, _refn, _dist, _rtxt, _dtxt, _variants in (
     for _v in _variants:
         _register(f"fig{_fig}-{_v}", f"{_SMC_LABEL[_v]}, r = {_rtxt}, d = {_dtxt}", _KIND[_v], _refn, _dist)
 
+# Chapters 5 and 6. Where the thesis's observer gain is an oracle (it reads the true
+# state), the plain name reproduces the figure and "-hg" runs the implementable
+# high-gain observer instead. Figures that show the same run twice (behaviour, then
+# errors) get one name each, so every figure number is runnable.
+_r01sin = _ref(Sine, amplitude=0.1, frequency=SINE_T)
+_REFS = {"0.2": (_r02, "r = 0.2 m"), "0.3": (_r03, "r = 0.3 m"), "sin": (_r01sin, "r = 0.1 sin t"),
+         "sum": (_rsum, "r = 0.05(sin t + sin 2t + sin 3t)")}
+_OBS_LABEL = {"thesis": "oracle backstepping observer (5.16)", "high_gain": "high-gain observer",
+              "adaptive_thesis": "oracle adaptive observer (6.37)",
+              "adaptive_high_gain": "implementable adaptive high-gain observer"}
+for _figs, _rk, _dist, _dtxt in ((("5.2",), "0.2", _d01, "0.1"),
+                                 (("5.3",), "0.2", _ref(SineDisturbance, amplitude=0.3), "0.3 sin t"),
+                                 (("5.4", "5.5"), "sin", _d01, "0.1"), (("5.6", "5.7"), "sum", _d01, "0.1")):
+    for _fig in _figs:
+        for _sfx, _obs in (("", "thesis"), ("-hg", "high_gain")):
+            _register(f"fig{_fig}{_sfx}", f"constant-gain backstepping on the {_OBS_LABEL[_obs]}, "
+                      f"{_REFS[_rk][1]}, d = {_dtxt}", "bs_const", _REFS[_rk][0], _dist, lam=20.0, observer=_obs)
+for _figs, _rk in ((("6.2", "6.3"), "0.3"), (("6.4", "6.5"), "sin"), (("6.6", "6.7"), "sum")):
+    for _fig in _figs:
+        _register(f"fig{_fig}", f"robust adaptive backstepping (5.6), {_REFS[_rk][1]}, d = 0.1",
+                  "adaptive", _REFS[_rk][0], _d01)
+for _figs, _rk in ((("6.9", "6.10"), "0.3"), (("6.11", "6.12", "6.13"), "sin"), (("6.14", "6.15", "6.16"), "sum")):
+    for _fig in _figs:
+        for _sfx, _obs in (("", "adaptive_thesis"), ("-hg", "adaptive_high_gain")):
+            _register(f"fig{_fig}{_sfx}", f"robust adaptive backstepping on the {_OBS_LABEL[_obs]}, "
+                      f"{_REFS[_rk][1]}, d = 0.1", "adaptive", _REFS[_rk][0], _d01, observer=_obs)
+for _figs, _rk in ((("6.18", "6.21a"), "0.3"), (("6.19", "6.21b"), "sin"), (("6.20", "6.21c"), "sum")):
+    for _fig in _figs:
+        _register(f"fig{_fig}", f"adaptive backstepping for nonlinear ground contact (5.7), {_REFS[_rk][1]}, "
+                  "d = 0.1", "adaptive_contact", _REFS[_rk][0], _d01, contact=True)
+
 
 # ---------------------------------------------------------------- overrides
 
@@ -131,9 +187,15 @@ _RANGES: dict[str, tuple] = {
     "disturbance.seed": (0.0, True, None, False),
     "sim.ts": _POS, "sim.t_final": _POS, "sim.ss_fraction": (0.0, False, 1.0, True),
     "sim.settle_band": _POS, "sim.substeps": (1.0, True, 100.0, True),
+    "controller.Gamma": _NONNEG, "controller.box": _POS, "controller.g1_bound": _NONNEG,
+    "controller.F_max": _NONNEG,
+    "observer.L1": _POS, "observer.d_max": _NONNEG, "observer.omega": _POS, "observer.gamma1": _NONNEG,
+    "observer.x_n": _POS, "observer.dkl_bound": _NONNEG,
+    "sensor.noise_std": _NONNEG, "sensor.seed": (0.0, True, None, False),
+    "contact.g1": _NONNEG, "contact.F_max": _NONNEG, "contact.v0": _POS,
 }
 STRUCTURAL = {"controller.kind": tuple(CONTROLLERS), "disturbance.kind": tuple(DISTURBANCES),
-              "sim.solver": tuple(SOLVERS)}
+              "observer.kind": tuple(OBSERVERS), "sim.solver": tuple(SOLVERS)}
 STRUCTURAL_NUMERIC = ("sim.ts", "sim.t_final", "sim.substeps")
 MAX_STEPS = 50_000_000
 
@@ -148,16 +210,28 @@ def _range_text(rng) -> str:
     return "a finite number " + " and ".join(parts) if parts else "a finite number"
 
 
-def known_keys(spec: ScenarioSpec, controller_kind: str | None = None, disturbance_kind: str | None = None):
+def _observer_kind(spec: ScenarioSpec, structural: Mapping[str, object]) -> str:
+    return str(structural.get("observer.kind", spec.observer))
+
+
+def _section_keys(section: str, module) -> set[str]:
+    return {f"{section}.{n}" for n in _numeric_fields(module)}
+
+
+def known_keys(spec: ScenarioSpec, controller_kind: str | None = None, disturbance_kind: str | None = None,
+               observer_kind: str | None = None):
     """Every key ``--set`` accepts for this scenario (with the given structure)."""
     ctrl = CONTROLLERS[controller_kind or spec.controller]
     dist = spec.disturbance() if disturbance_kind is None else _disturbance(disturbance_kind, 0.1)
-    keys = {f"plant.{n}" for n in _numeric_fields(PlantParams())}
-    keys |= {f"controller.{n}" for n in _numeric_fields(ctrl())}
-    keys |= {f"reference.{n}" for n in _numeric_fields(spec.reference())}
-    keys |= {f"disturbance.{n}" for n in _numeric_fields(dist)}
+    keys = _section_keys("plant", PlantParams()) | _section_keys("controller", ctrl())
+    keys |= _section_keys("reference", spec.reference()) | _section_keys("disturbance", dist)
     if isinstance(dist, RandomDisturbance):
         keys.add("disturbance.seed")
+    obs = OBSERVERS[observer_kind or spec.observer]
+    if obs is not None:
+        keys |= _section_keys("observer", obs()) | {"sensor.noise_std", "sensor.seed"}
+    if spec.contact:
+        keys |= _section_keys("contact", Contact())
     keys |= {"sim.ts", "sim.t_final", "sim.ss_fraction", "sim.settle_band", "sim.substeps"}
     keys |= set(STRUCTURAL)
     return keys
@@ -165,11 +239,18 @@ def known_keys(spec: ScenarioSpec, controller_kind: str | None = None, disturban
 
 def all_keys() -> set[str]:
     """Keys valid for at least one scenario and structure (what a sweep may name)."""
-    keys = set(STRUCTURAL)
+    keys = set(STRUCTURAL) | _section_keys("plant", PlantParams()) | _section_keys("contact", Contact())
+    keys |= {"sim.ts", "sim.t_final", "sim.ss_fraction", "sim.settle_band", "sim.substeps",
+             "disturbance.seed", "sensor.noise_std", "sensor.seed"}
+    for ctrl in CONTROLLERS.values():
+        keys |= _section_keys("controller", ctrl())
+    for kind in DISTURBANCES:
+        keys |= _section_keys("disturbance", _disturbance(kind, 0.1))
+    for obs in OBSERVERS.values():
+        if obs is not None:
+            keys |= _section_keys("observer", obs())
     for spec in REGISTRY.values():
-        for ck in CONTROLLERS:
-            for dk in DISTURBANCES:
-                keys |= known_keys(spec, ck, dk)
+        keys |= _section_keys("reference", spec.reference())
     return keys
 
 
@@ -237,7 +318,8 @@ def validate(name: str, overrides: Mapping[str, object], lenient_controller_keys
     spec = get_spec(name)
     ck = overrides.get("controller.kind", spec.controller)
     dk = overrides.get("disturbance.kind")
-    keys = all_keys() if lenient_controller_keys else known_keys(spec, ck, dk)
+    ok = _observer_kind(spec, overrides)
+    keys = all_keys() if lenient_controller_keys else known_keys(spec, ck, dk, ok)
     for key, value in overrides.items():
         if key not in keys:
             near = sorted(k for k in keys if k.split(".")[0] == key.split(".")[0])
@@ -277,6 +359,10 @@ def structure(name: str, structural: Mapping[str, object]) -> Scenario:
     ctrl = CONTROLLERS[ck](**kwargs)
     if hasattr(ctrl, "d_max"):
         ctrl = eqx.tree_at(lambda c: c.d_max, ctrl, jnp.abs(dist.amplitude))
+    obs_cls = OBSERVERS[_observer_kind(spec, structural)]
+    obs = None if obs_cls is None else obs_cls()
+    if hasattr(obs, "d_max"):
+        obs = eqx.tree_at(lambda o: o.d_max, obs, jnp.abs(dist.amplitude))
     ts = float(structural.get("sim.ts", spec.ts))
     tf = float(structural.get("sim.t_final", spec.t_final))
     return Scenario(
@@ -288,7 +374,21 @@ def structure(name: str, structural: Mapping[str, object]) -> Scenario:
         n_steps=int(round(tf / ts)),
         solver=str(structural.get("sim.solver", DEFAULT_SOLVER)),
         substeps=int(structural.get("sim.substeps", 1)),
+        observer=obs,
+        sensor=None if obs is None else Sensor(),
+        contact=Contact() if spec.contact else None,
     )
+
+
+def metric_names(scn: Scenario) -> tuple[str, ...]:
+    """The metrics a rollout of this structure reports (``ehss simulate --json`` keys)."""
+    names = METRIC_NAMES
+    if scn.observer is not None:
+        names += OBSERVER_METRIC_NAMES
+    if scn.controller.thetas(scn.controller.init(scn.plant)) is not None or (
+            scn.observer is not None and scn.observer.thetas(scn.observer.init(0.0, scn.plant)) is not None):
+        names += ADAPTIVE_METRIC_NAMES
+    return names
 
 
 def _getter(key: str):
@@ -300,27 +400,43 @@ def set_leaves(scn: Scenario, numeric: Mapping[str, object], batch: int | None =
                skip_missing: bool = False) -> Scenario:
     """Set numeric leaves; values are scalars, or arrays of length ``batch``.
 
-    ``controller.d_max`` follows ``disturbance.amplitude`` (as ``|amplitude|``)
-    unless it is set itself. ``disturbance.seed`` becomes the random
-    disturbance's key (``PRNGKey(seed)``). With ``skip_missing`` a key that this
-    controller lacks is ignored (a paired sweep over several laws).
+    ``controller.d_max`` and ``observer.d_max`` follow ``disturbance.amplitude`` (as
+    ``|amplitude|``), and ``controller.F_max`` follows ``contact.F_max``, unless set
+    themselves. ``disturbance.seed`` becomes the random disturbance's key
+    (``PRNGKey(seed)``) and, under output feedback, also seeds the sensor noise
+    (``fold_in(PRNGKey(seed), 1)``) unless ``sensor.seed`` is set. With
+    ``skip_missing`` a key that this structure lacks is ignored (a paired sweep over
+    several laws or observers).
     """
     if batch is not None:
         scn = broadcast(scn, batch)
     values = dict(numeric)
-    if "disturbance.amplitude" in values and "controller.d_max" not in values and hasattr(scn.controller, "d_max"):
-        values["controller.d_max"] = np.abs(np.asarray(values["disturbance.amplitude"], float))
+    for follower, leader in (("controller.d_max", "disturbance.amplitude"), ("observer.d_max", "disturbance.amplitude"),
+                             ("controller.F_max", "contact.F_max")):
+        section, param = follower.split(".")
+        if leader in values and follower not in values and hasattr(getattr(scn, section), param):
+            values[follower] = np.abs(np.asarray(values[leader], float))
+
+    def keys_from(value, salt=None):
+        seeds = jnp.atleast_1d(jnp.asarray(np.asarray(value).astype(np.uint32)))
+        keys = jax.vmap(jax.random.PRNGKey)(seeds)
+        if salt is not None:
+            keys = jax.vmap(lambda k: jax.random.fold_in(k, salt))(keys)
+        return keys if batch is not None else keys[0]
+
     for key, value in values.items():
         if key == "disturbance.seed":
-            if not isinstance(scn.disturbance, RandomDisturbance):
-                continue
-            seeds = np.asarray(value).astype(np.uint32)
-            keys = jax.vmap(jax.random.PRNGKey)(jnp.atleast_1d(seeds))
-            keys = keys if batch is not None else keys[0]
-            scn = eqx.tree_at(lambda s: s.disturbance.key, scn, keys)
+            if isinstance(scn.disturbance, RandomDisturbance):
+                scn = eqx.tree_at(lambda s: s.disturbance.key, scn, keys_from(value))
+            if scn.sensor is not None and "sensor.seed" not in values:
+                scn = eqx.tree_at(lambda s: s.sensor.key, scn, keys_from(value, 1))
+            continue
+        if key == "sensor.seed":
+            if scn.sensor is not None:
+                scn = eqx.tree_at(lambda s: s.sensor.key, scn, keys_from(value))
             continue
         section, param = key.split(".", 1)
-        if not hasattr(getattr(scn, section), param):
+        if getattr(scn, section) is None or not hasattr(getattr(scn, section), param):
             if skip_missing:
                 continue
             raise ConfigError(f"unknown key {key!r}")

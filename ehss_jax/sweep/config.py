@@ -16,7 +16,7 @@ import tomllib
 
 import numpy as np
 
-from ..metrics import METRIC_NAMES
+from ..metrics import ALL_METRIC_NAMES
 from ..scenarios import (
     CONTROLLERS,
     STRUCTURAL,
@@ -25,7 +25,9 @@ from ..scenarios import (
     all_keys,
     check_range,
     get_spec,
+    metric_names,
     parse_value,
+    structure,
     validate,
 )
 
@@ -170,8 +172,9 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig
     if any(not 0 <= q <= 1 for q in qs):
         raise ConfigError("quantiles: every quantile must lie in [0, 1]")
     metric = raw.get("metric", "rms_error")
-    if metric not in METRIC_NAMES or metric in ("diverged", "diverged_time"):
-        raise ConfigError(f"metric: {metric!r}; allowed: {', '.join(METRIC_NAMES[:-2])}")
+    allowed_metrics = [m for m in ALL_METRIC_NAMES if m not in ("diverged", "diverged_time", "theta_final")]
+    if metric not in allowed_metrics:
+        raise ConfigError(f"metric: {metric!r}; allowed: {', '.join(allowed_metrics)}")
     chunk = raw.get("chunk_size", 256)
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0:
         raise ConfigError(f"chunk_size: {chunk!r}; allowed: a positive integer")
@@ -220,6 +223,11 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig
             for key, s in sample.items():
                 probe[key] = s["values"][0] if s["dist"] == "choice" else s.get("low", s.get("mean"))
             validate(cfg.scenario, {k: v for k, v in probe.items() if k in known}, lenient_controller_keys=True)
+            has = metric_names(structure(cfg.scenario, {k: v for k, v in probe.items() if k in STRUCTURAL}))
+            if metric not in has:
+                raise ConfigError(f"metric: {metric!r} is not measured for controller {c} in scenario "
+                                  f"{cfg.scenario}{' at ' + str(point) if point else ''}; allowed there: "
+                                  f"{', '.join(m for m in has if m in allowed_metrics)}")
     return cfg
 
 

@@ -77,6 +77,14 @@ class Plan:
     def rollout_steps(self) -> int:
         return sum(len(c.rows) * self.n_steps[c.structural] for c in self.chunks)
 
+    def uses_sensor(self) -> bool:
+        """Whether some rollout runs an observer (and so draws sensor noise from the seed)."""
+        from ..scenarios import get_spec
+
+        kinds = set(np.asarray(self.columns.get("observer.kind", [])).tolist())
+        kinds.add(self.cfg.fixed.get("observer.kind", get_spec(self.cfg.scenario).observer))
+        return bool(kinds - {"none"})
+
     def uses_random_disturbance(self) -> bool:
         kinds = set(np.asarray(self.columns.get("disturbance.kind", [])).tolist())
         kinds.add(self.cfg.fixed.get("disturbance.kind", ""))

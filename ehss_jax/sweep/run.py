@@ -20,7 +20,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .._io import atomic_write_bytes, atomic_write_text
-from ..metrics import METRIC_NAMES
 from ..scenarios import STRUCTURAL, ConfigError, set_leaves, split_overrides, structure
 from .plan import Chunk, Plan
 
@@ -37,7 +36,7 @@ def _table_bytes(table: pa.Table) -> bytes:
 
 def swept_columns(plan: Plan) -> list[str]:
     cols = plan.cfg.swept_keys
-    if plan.uses_random_disturbance():
+    if plan.uses_random_disturbance() or plan.uses_sensor():
         cols = cols + ["disturbance.seed"]
     return cols
 
@@ -81,10 +80,23 @@ class Runner:
         for key in swept_columns(self.plan):
             v = self.plan.columns[key][chunk.rows]
             data[key] = pa.array(v.tolist(), pa.string() if v.dtype == object else None)
-        for name in METRIC_NAMES:
-            v = np.asarray(getattr(m, name))[:n]
-            data[name] = pa.array(v.astype(bool) if name == "diverged" else v.astype(np.float64))
+        for name, v in metric_columns(m, n).items():
+            data[name] = pa.array(v)
         return pa.table(data)
+
+
+def metric_columns(m, n: int) -> dict[str, np.ndarray]:
+    """One column per scalar metric; a vector metric (``theta_final``) becomes
+    ``theta_final_0``, ``theta_final_1``, ... Structures without a metric lack its column."""
+    out = {}
+    for name, v in m.as_dict().items():
+        v = np.asarray(v)[:n]
+        if v.ndim == 2:
+            for i in range(v.shape[1]):
+                out[f"{name}_{i}"] = v[:, i].astype(np.float64)
+        else:
+            out[name] = v.astype(bool) if name == "diverged" else v.astype(np.float64)
+    return out
 
 
 def _meta(plan: Plan) -> dict:
@@ -162,7 +174,8 @@ def merge(plan: Plan, out_dir: str) -> pa.Table:
         raise ConfigError(f"--merge {out_dir}: {len(missing)} chunks are not finished (e.g. {missing[0]}); "
                           "allowed: a sweep whose chunks are all done (run it with --resume first)")
     tables = [pq.read_table(chunk_path(out_dir, c)) for c in plan.chunks]
-    table = pa.concat_tables(tables)
+    # Structures differ in their metrics (an observer adds est_rms_*): missing cells are null.
+    table = pa.concat_tables(tables, promote_options="default")
     order = {c: i for i, c in enumerate(plan.cfg.controllers)}
     ctrl_rank = np.array([order[c] for c in table.column("controller").to_pylist()])
     idx = np.lexsort((table.column("sample_id").to_numpy(), ctrl_rank))

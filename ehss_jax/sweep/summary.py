@@ -11,12 +11,19 @@ import itertools
 
 import numpy as np
 
-from ..metrics import METRIC_NAMES
+from ..metrics import ALL_METRIC_NAMES, OBSERVER_METRIC_NAMES
 
-STAT_METRICS = [m for m in METRIC_NAMES if m not in ("diverged", "diverged_time")]
+_NOT_STATS = ("diverged", "diverged_time", "theta_final")
+
+
+def stat_metrics(columns) -> list[str]:
+    """The metric columns of a results table that get statistics, in a fixed order."""
+    names = [m for m in ALL_METRIC_NAMES if m in columns and m not in _NOT_STATS]
+    return names + sorted(c for c in columns if c.startswith("theta_final_"))
 
 
 def _stats(values: np.ndarray, quantiles) -> dict:
+    values = values[~np.isnan(values)]  # null: this structure has no such metric
     if values.size == 0:
         return {"mean": None, "std": None, "max": None, **{f"q{q:g}": None for q in quantiles}}
     out = {"mean": float(np.mean(values)), "std": float(np.std(values)), "max": float(np.max(values))}
@@ -25,8 +32,8 @@ def _stats(values: np.ndarray, quantiles) -> dict:
     return out
 
 
-def _point_label(cfg, row_values: dict) -> dict:
-    return {k: row_values[k] for k in cfg.grid}
+def _floats(a) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in a.tolist()], dtype=float)
 
 
 def summarize(cfg, table) -> dict:
@@ -36,6 +43,7 @@ def summarize(cfg, table) -> dict:
     n_grid = 1
     for v in cfg.grid.values():
         n_grid *= len(v)
+    stat_names = stat_metrics(cols)
     gp = cols["sample_id"] // cfg.n_samples
     groups = []
     for g in range(n_grid):
@@ -53,7 +61,7 @@ def summarize(cfg, table) -> dict:
                      "diverged": int(div.sum()),
                      "success_probability": float(np.mean((cols["max_abs_error_ss"][sel] <= cfg.tolerance) & ~div))
                      if sel.any() else None,
-                     "metrics": {m: _stats(cols[m][ok].astype(float), cfg.quantiles) for m in STAT_METRICS}}
+                     "metrics": {m: _stats(_floats(cols[m][ok]), cfg.quantiles) for m in stat_names}}
             groups.append(entry)
         # Paired: same sample_id, same grid point, two controllers.
     comparisons = []
@@ -64,7 +72,7 @@ def summarize(cfg, table) -> dict:
             if not sa.any():
                 continue
             ia, ib = np.argsort(cols["sample_id"][sa]), np.argsort(cols["sample_id"][sb])
-            ma, mb = cols[cfg.metric][sa][ia].astype(float), cols[cfg.metric][sb][ib].astype(float)
+            ma, mb = _floats(cols[cfg.metric][sa][ia]), _floats(cols[cfg.metric][sb][ib])
             da, db = cols["diverged"][sa][ia].astype(bool), cols["diverged"][sb][ib].astype(bool)
             beats = ~da & (db | (ma < mb))
             comparisons.append({"a": a, "b": b, "grid_point": int(g), "metric": cfg.metric,
@@ -100,4 +108,14 @@ def to_markdown(summary: dict) -> str:
         for c in summary["paired"]:
             point = ", ".join(f"{k}={v}" for k, v in points.get(c["grid_point"], {}).items()) or "-"
             lines.append(f"| {c['a']} | {c['b']} | {point} | {c['fraction_a_beats_b']:.3f} | {c['pairs']} |")
+    est = [n for n in OBSERVER_METRIC_NAMES if any(g["metrics"].get(n, {}).get("mean") is not None
+                                                   for g in summary["groups"])]
+    if est:
+        lines += ["", "## Estimation error (mean over non-diverged rollouts)", "",
+                  "| controller | grid point | " + " | ".join(f"`{n}`" for n in est) + " | `rms_error` |",
+                  "|---|---|" + "---|" * (len(est) + 1)]
+        for g in summary["groups"]:
+            point = ", ".join(f"{k}={v}" for k, v in g["point"].items()) or "-"
+            cells = [fmt(g["metrics"].get(n, {}).get("mean")) for n in est + ["rms_error"]]
+            lines.append(f"| {g['controller']} | {point} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
