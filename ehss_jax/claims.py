@@ -1,9 +1,10 @@
-"""Measure the thesis's Chapter 4 claims (MODEL.md section 8) and report them.
+"""Measure the thesis's claims of chapters 4-6 (MODEL.md section 8) and report them.
 
-``ehss claims [--out FILE.md] [--json]`` runs every Chapter 4 scenario at its
-registered settings (``Ts = 1e-5``) and prints a table: scenario, metric,
-value, what the thesis says, and whether the claim holds. The criteria are
-fixed here before the numbers are seen; nothing is tuned to agree.
+``ehss claims [--out FILE.md] [--json]`` runs every chapter 4, 5 and 6 scenario at
+its registered settings (``Ts = 1e-5``; figures that repeat a run are run once),
+plus a few parameter-error variants, and prints a table: scenario, metric, value,
+what the thesis says, and whether the claim holds. The criteria are fixed here
+before the numbers are seen; nothing is tuned to agree.
 """
 
 from __future__ import annotations
@@ -14,6 +15,14 @@ from .closed_loop import simulate
 from .scenarios import REGISTRY, build
 
 CHAPTER4 = [n for n in REGISTRY if n.startswith("fig4.")]
+CHAPTERS56 = [n for n in REGISTRY if n.startswith(("fig5.", "fig6."))]
+# Beyond the registered runs: large stiffness errors for the adaptive law, and the
+# implementable adaptive observer without the (unobservable) velocity disturbance.
+VARIANTS = {
+    "fig6.2 dkl=+10000": ("fig6.2", {"plant.dkl": 10000.0}),
+    "fig6.2 dkl=-10000": ("fig6.2", {"plant.dkl": -10000.0}),
+    "fig6.9-hg d=0": ("fig6.9-hg", {"disturbance.amplitude": 0.0}),
+}
 
 
 @dataclasses.dataclass
@@ -26,12 +35,94 @@ class Claim:
     criterion: str
 
 
-def run_all(names=CHAPTER4, overrides=None) -> dict[str, dict]:
-    out = {}
+def _same_run(name: str) -> tuple:
+    spec = REGISTRY[name]
+    return (spec.description, tuple(sorted(spec.controller_kwargs.items())), spec.t_final, spec.ts)
+
+
+def run_all(names=CHAPTER4 + CHAPTERS56, overrides=None, variants=VARIANTS) -> dict[str, dict]:
+    """Metrics per scenario name (and per variant label). Names whose registry entries
+    are identical (a figure of a run, then a figure of its errors) share one run."""
+    out, done = {}, {}
     for name in names:
-        m = simulate(build(name, overrides or {}))
-        out[name] = {k: float(v) for k, v in m.as_dict().items()}
+        key = _same_run(name)
+        if key not in done:
+            m = simulate(build(name, overrides or {}))
+            done[key] = {k: v.tolist() for k, v in m.as_dict().items()}
+        out[name] = done[key]
+    for label, (name, ov) in (variants or {}).items():
+        m = simulate(build(name, {**(overrides or {}), **ov}))
+        out[label] = {k: v.tolist() for k, v in m.as_dict().items()}
     return out
+
+
+_PD = 299e5  # Ps - Pr of Table 4.1 [Pa]
+_R_MAX = {"0.2": 0.2, "0.3": 0.3, "sin": 0.1, "sum": 0.05 * 2.5}  # max |r| of the references [m]
+
+
+def _ref_max(name: str) -> float:
+    d = REGISTRY[name.split(" ")[0]].description
+    return _R_MAX["0.2" if "0.2 m" in d else "0.3" if "0.3 m" in d else "sin" if "0.1 sin t" in d else "sum"]
+
+
+def _observer_claims(name: str, m: dict, c: list) -> None:
+    p, v, q = m["est_rms_position"], m["est_rms_velocity"], m["est_rms_pressure"]
+    c.append(Claim(name, "est_rms_position / velocity / pressure",
+                   f"{p * 1e3:.3g} mm / {v * 1e3:.3g} mm/s / {q / 1e5:.3g} bar",
+                   "observer estimates converge to a small neighbourhood of the true states",
+                   p < 1e-3 and v < 1e-2 and q < 0.05 * _PD,
+                   "RMS (last 30 %): position < 1 mm, velocity < 10 mm/s, pressure < 5 % of Pd"))
+    rp, rq = p / _ref_max(name), q / _PD
+    c.append(Claim(name, "relative est. error, pressure vs position", f"{rq:.2g} vs {rp:.2g}",
+                   "the pressure estimate has the largest error", rq > rp,
+                   "est_rms_pressure/Pd > est_rms_position/max|r|"))
+
+
+def _tracking_claim(name: str, m: dict, c: list, thesis: str) -> None:
+    v = m["max_abs_error_ss"]
+    c.append(Claim(name, "max_abs_error_ss", f"{v * 1e3:.3g} mm", thesis,
+                   v < 1e-2 and not m["diverged"], "max |e| (last 30 %) < 10 mm, not diverged"))
+
+
+def _adaptive_claim(name: str, m: dict, c: list, bound: float) -> None:
+    v, th = m["max_abs_error_ss"], m["theta_max_abs"]
+    c.append(Claim(name, "max_abs_error_ss / theta_max_abs", f"{v * 1e3:.3g} mm / {th:.4g}",
+                   "the adaptive law keeps the tracking error bounded under parameter error, with bounded "
+                   "estimates", v < 1e-2 and not m["diverged"] and th <= bound * (1 + 1e-9),
+                   f"max |e| (last 30 %) < 10 mm, not diverged, every estimate within its box (<= {bound:.4g})"))
+
+
+def evaluate56(r: dict[str, dict]) -> list[Claim]:
+    """Chapter 5 and 6 claims (observers, adaptive laws), from :func:`run_all` results."""
+    from .controllers import ContactAdaptive, RobustAdaptive
+    from .plant import PlantParams
+
+    p0 = PlantParams()
+    box56 = float(max(abs(RobustAdaptive().nominal(p0)) + RobustAdaptive().box_halfwidth(p0)))
+    box57 = float(max(abs(ContactAdaptive().nominal(p0)) + ContactAdaptive().box_halfwidth(p0)))
+    c: list[Claim] = []
+    for name in ("fig5.2", "fig5.2-hg", "fig5.3", "fig5.3-hg", "fig5.4", "fig5.4-hg", "fig5.6", "fig5.6-hg"):
+        _tracking_claim(name, r[name], c, "output feedback reaches the reference"
+                        + (" (small oscillations under 0.3 sin t)" if name.startswith("fig5.3") else ""))
+        _observer_claims(name, r[name], c)
+    for name in ("fig6.2", "fig6.4", "fig6.6", "fig6.2 dkl=+10000", "fig6.2 dkl=-10000"):
+        _adaptive_claim(name, r[name], c, box56)
+    for name in ("fig6.9", "fig6.9-hg", "fig6.11", "fig6.11-hg", "fig6.14", "fig6.14-hg", "fig6.9-hg d=0"):
+        m = r[name]
+        _tracking_claim(name, m, c, "adaptive output feedback tracks the reference")
+        _observer_claims(name, m, c)
+        est, true = m["theta_final"][-1], float(p0.dkl)
+        c.append(Claim(name, "theta_final (stiffness error estimate)", f"{est:.4g} N/m (true {true:g})",
+                       "the estimated parameters are fairly accurate", abs(est - true) < 0.2 * abs(true),
+                       "|estimate - dkl| < 20 % of dkl at t_final"))
+    for name in ("fig6.18", "fig6.19", "fig6.20"):
+        _adaptive_claim(name, r[name], c, box57)
+    names = [n for n in r if n in CHAPTERS56]
+    div = [n for n in names if r[n]["diverged"]]
+    c.append(Claim("all fig5.*, fig6.*", "diverged", f"{len(div)} of {len(names)}" + (f" ({', '.join(div)})" if div else ""),
+                   "(simulator requirement) every Chapter 5 and 6 scenario runs at Ts = 1e-5",
+                   not div, "no rollout diverged"))
+    return c
 
 
 def evaluate(r: dict[str, dict]) -> list[Claim]:
@@ -85,8 +176,8 @@ def evaluate(r: dict[str, dict]) -> list[Claim]:
         c.append(Claim(name, "max_abs_error_ss", mm(m["max_abs_error_ss"]),
                        "robust against the bounded disturbance 0.3 sin t",
                        m["max_abs_error_ss"] < 0.01 and not m["diverged"], "max |e| (last 30 %) < 10 mm"))
-    div = [n for n, m in r.items() if m["diverged"]]
-    c.append(Claim("all fig4.*", "diverged", f"{len(div)} of {len(r)}" + (f" ({', '.join(div)})" if div else ""),
+    div = [n for n in CHAPTER4 if r[n]["diverged"]]
+    c.append(Claim("all fig4.*", "diverged", f"{len(div)} of {len(CHAPTER4)}" + (f" ({', '.join(div)})" if div else ""),
                    "(simulator requirement) every Chapter 4 scenario runs at Ts = 1e-5",
                    not div, "no rollout diverged"))
     return c
@@ -105,10 +196,11 @@ def cmd_claims(args) -> int:
     from ._io import atomic_write_text, dumps
 
     results = run_all()
-    claims = evaluate(results)
-    md = to_markdown(claims)
+    claims, claims56 = evaluate(results), evaluate56(results)
+    md = "## Chapter 4\n\n" + to_markdown(claims) + "\n## Chapters 5 and 6\n\n" + to_markdown(claims56)
+    claims = claims + claims56
     if args.out:
-        atomic_write_text(args.out, "# Thesis claims, Chapter 4 (measured by `ehss claims`)\n\n" + md)
+        atomic_write_text(args.out, "# Thesis claims, chapters 4-6 (measured by `ehss claims`)\n\n" + md)
     if args.json:
         print(dumps({"metrics": results, "claims": [dataclasses.asdict(c) for c in claims]}))
     else:

@@ -63,7 +63,10 @@ class RobustAdaptive(_Adaptive):
     ``|r'''(t)|`` replaces ``sup |r'''|``: the bound (6.24) needs only ``|r'''(t)|``, so it
     is never weaker. Box: ``nominal +- box |nominal|`` per estimate (default ``box = 1``:
     each in ``[0, 2 nominal]``), which holds the true values for ``|dkl| < kl``.
-    ``Gamma = 20`` was chosen by the experiment in ``tests/test_adaptive.py``.
+    ``Gamma = 20`` by the experiment of ``benchmarks/adaptation_gain.py``: for ``Gamma``
+    from 0 to 2000 and ``dkl`` from -10000 to 10000 the steady-state error is the same
+    to 0.001 mm and no estimate approaches its true value (the robust terms, not the
+    estimates, do the work), so ``Gamma`` only sets how fast the estimates wander.
     """
 
     lam: jnp.ndarray = eqx.field(converter=_f, default=20.0)

@@ -63,10 +63,12 @@ def high_gain_gains(omega, p: PlantParams):
     """``(L1, L2, L3) = (3 w, 3 w^2, (mt/S) w^3)``: the binomial gains of ``(s + w)^3``
     scaled to the chain ``z1 -> z2 -> (S/mt) z3``.
 
-    Linearised about rest, the error ``(x3 - z1, x2 - z2, x1 - z3)`` then has the
-    characteristic polynomial ``s^3 + 3w s^2 + (3w^2 + wh^2) s + w^3`` (plus the small
-    damping and stiffness terms), ``wh`` the hydraulic natural frequency. Routh:
-    ``3w (3w^2 + wh^2) > w^3`` for every ``w > 0``, so it is stable at any bandwidth.
+    Linearised about rest (``u = 0``, leakage slope ``c = 4 B alpha/Vt``), the error
+    ``(x3 - z1, x2 - z2, x1 - z3)`` has the characteristic polynomial
+    ``s^3 + (L1 + b/mt + c) s^2 + (L1 (b/mt + c) + bc/mt + wh^2 + L2 + kl/mt) s
+    + (L1 (wh^2 + bc/mt) + (L2 + kl/mt) c + w^3)``, ``wh`` the hydraulic natural
+    frequency: about ``s^3 + 3w s^2 + (3w^2 + wh^2) s + w^3 + 3w wh^2``. Routh:
+    ``3w (3w^2 + wh^2) > w^3 + 3w wh^2`` for every ``w > 0``, so it is stable at any bandwidth.
     """
     return 3.0 * omega, 3.0 * omega**2, (p.mt / p.S) * omega**3
 
