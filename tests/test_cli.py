@@ -56,6 +56,12 @@ BAD = [
     (["simulate", "fig4.6", "--set", "nokey"], "KEY=VALUE"),
     (["simulate", "fig4.6", "--set", "plant.dkl=-20000"], "plant.dkl"),
     (["simulate", "fig4.6", "--bogus"], "unrecognized"),
+    (["simulate", "fig4.6", "--set", "observer.omega=500"], "unknown key"),
+    (["simulate", "fig5.2-hg", "--set", "observer.omega=-5"], "observer.omega"),
+    (["simulate", "fig5.2-hg", "--set", "sensor.noise_std=-1e-5"], "sensor.noise_std"),
+    (["simulate", "fig5.2-hg", "--set", "observer.kind=kalman"], "allowed"),
+    (["simulate", "fig5.2", "--set", "observer.omega=500"], "unknown key"),
+    (["simulate", "fig6.18", "--set", "contact.v0=0"], "contact.v0"),
 ]
 
 
@@ -84,3 +90,38 @@ def test_plot_and_trajectory_written(tmp_path):
 
     data = np.load(traj)
     assert data["x"].shape[1] == 3 and data["t"][-1] == pytest.approx(0.3)
+
+
+def test_observer_and_adaptive_metrics_in_json(capsys):
+    from ehss_jax.metrics import ADAPTIVE_METRIC_NAMES, OBSERVER_METRIC_NAMES
+
+    base = ["--json", "--set", "sim.ts=1e-4", "--set", "sim.t_final=0.2"]
+    assert main(["simulate", "fig5.2-hg", *base, "--set", "sensor.noise_std=1e-5"]) == 0
+    m = json.loads(capsys.readouterr().out)["metrics"]
+    assert tuple(m) == METRIC_NAMES + OBSERVER_METRIC_NAMES
+    assert main(["simulate", "fig6.9-hg", *base]) == 0
+    m = json.loads(capsys.readouterr().out)["metrics"]
+    assert tuple(m) == METRIC_NAMES + OBSERVER_METRIC_NAMES + ADAPTIVE_METRIC_NAMES
+    assert isinstance(m["theta_final"], list) and len(m["theta_final"]) == 5  # 4 of the law, 1 of the observer
+    assert m["theta_max_abs"] >= max(abs(v) for v in m["theta_final"])
+    # An observer can be put on any law: here on the chapter 4 time-varying law.
+    assert main(["simulate", "fig4.6", *base, "--set", "observer.kind=high_gain"]) == 0
+    assert tuple(json.loads(capsys.readouterr().out)["metrics"]) == METRIC_NAMES + OBSERVER_METRIC_NAMES
+
+
+def test_list_names_chapter_5_and_6_figures():
+    for fig in [f"fig5.{i}" for i in range(2, 8)] + [f"fig6.{i}" for i in (2, 3, 4, 5, 6, 7)] + \
+               [f"fig6.{i}" for i in range(9, 17)] + ["fig6.18", "fig6.19", "fig6.20", "fig6.21a", "fig6.21c"]:
+        assert fig in REGISTRY, fig
+    assert REGISTRY["fig5.2"].observer == "thesis" and REGISTRY["fig5.2-hg"].observer == "high_gain"
+
+
+def test_observer_plot_shows_estimates(tmp_path):
+    import numpy as np
+
+    plot, traj = tmp_path / "p.png", tmp_path / "t.npz"
+    assert main(["simulate", "fig6.9-hg", "--set", "sim.ts=1e-4", "--set", "sim.t_final=0.2",
+                 "--plot", str(plot), "--save-trajectory", str(traj)]) == 0
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    data = np.load(traj)
+    assert data["x_hat"].shape == data["x"].shape and data["theta"].shape[1] == 5

@@ -160,6 +160,9 @@ BAD_CONFIGS = [
     ('scenario = "fig4.6"\n[set]\n"sim.ts" = 20.0\n', "sim.ts"),
     ('scenario = "fig4.6"\n[sample."plant.u_max"]\ndist = "loguniform"\nlow = 0.0\nhigh = 0.1\n', "low"),
     ('scenario = "fig4.6"\n[grid\n', "TOML"),
+    ('scenario = "fig4.6"\nmetric = "est_rms_position"\n', "est_rms_position"),
+    ('scenario = "fig5.2-hg"\ncontrollers = ["bs_const"]\n[grid]\n"observer.kind" = ["none", "kalman"]\n', "observer.kind"),
+    ('scenario = "fig5.2-hg"\ncontrollers = ["bs_const"]\n[grid]\n"sensor.noise_std" = [-1.0]\n', "sensor.noise_std"),
 ]
 
 
@@ -228,3 +231,60 @@ def test_two_processes_equal_single_process(tmp_path, small_run):
         _, err = p.communicate(timeout=300)
         assert p.returncode == 0, err[-2000:]
     assert table(str(out)).equals(table(small_run))
+
+
+MIXED = """
+name = "mixed"
+scenario = "fig5.2-hg"
+controllers = ["bs_const", "adaptive"]
+n_samples = 2
+seed = 1
+chunk_size = 4
+
+[set]
+"sim.ts" = 1e-4
+"sim.t_final" = 0.2
+"sensor.noise_std" = 1e-5
+
+[grid]
+"observer.kind" = ["none", "high_gain"]
+"""
+
+
+def test_observer_metrics_through_a_sweep(tmp_path):
+    """Structures with and without an observer, with and without adaptation, in one
+    sweep: their metric columns merge (null where a structure lacks one), the summary
+    has statistics where they exist, and rows equal ``ehss simulate``."""
+    out = run_sweep(tmp_path, MIXED)
+    rows = table(out).to_pylist()
+    assert len(rows) == 2 * 2 * 2
+    for r in rows:
+        has_obs = r["observer.kind"] == "high_gain"
+        assert (r["est_rms_position"] is not None) == has_obs
+        assert (r["theta_final_0"] is not None) == (r["controller"] == "adaptive")
+        assert "theta_final_4" not in r  # the high-gain observer does not adapt
+    s = json.load(open(os.path.join(out, "summary.json")))
+    for g in s["groups"]:
+        est = g["metrics"]["est_rms_position"]["mean"]
+        assert (est is not None) == (g["point"]["observer.kind"] == "high_gain")
+    assert "Estimation error" in open(os.path.join(out, "summary.md")).read()
+    r = next(r for r in rows if r["observer.kind"] == "high_gain" and r["controller"] == "adaptive")
+    from ehss_jax.closed_loop import simulate
+    from ehss_jax.scenarios import build, set_leaves
+
+    seed = r["disturbance.seed"]
+    scn = build("fig5.2-hg", {"sim.ts": 1e-4, "sim.t_final": 0.2, "sensor.noise_std": 1e-5,
+                              "controller.kind": "adaptive"})
+    m = simulate(set_leaves(scn, {"disturbance.seed": seed})).as_dict()
+    assert m["est_rms_position"] == pytest.approx(r["est_rms_position"], rel=1e-12)
+    assert [r[f"theta_final_{i}"] for i in range(4)] == pytest.approx(list(np.asarray(m["theta_final"])), rel=1e-12)
+
+
+def test_shipped_observer_sweep_config_loads():
+    from ehss_jax.sweep.config import load
+    from ehss_jax.sweep.plan import make_plan
+
+    cfg = load(os.path.join(os.path.dirname(__file__), "..", "sweeps", "observer-noise-bandwidth.toml"))
+    plan = make_plan(cfg)
+    assert cfg.metric == "est_rms_position" and plan.uses_sensor()
+    assert plan.rollouts == 7 * 4 * cfg.n_samples

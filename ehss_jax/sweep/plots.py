@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 
+import matplotlib.colors
 import numpy as np
 
 from ..plotting import pyplot, save_figure
@@ -58,7 +59,11 @@ def make_plots(cfg, table, out_dir: str) -> list[str]:
                     sel = ok & (cols["controller"] == ctrl) & (cols[kx] == xv) & (cols[ky] == yv)
                     if sel.any():
                         Z[i, j] = np.mean(cols[m][sel].astype(float))
-            im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
+            fin = Z[np.isfinite(Z)]
+            # Colour on a log scale when the map spans decades (noise against bandwidth does).
+            log = fin.size and fin.min() > 0 and fin.max() > 100 * fin.min()
+            norm = matplotlib.colors.LogNorm(fin.min(), fin.max()) if log else None
+            im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis", norm=norm)
             ax.set_xticks(range(len(xs)), [f"{v:g}" if not isinstance(v, str) else v for v in xs], rotation=45)
             ax.set_yticks(range(len(ys)), [f"{v:g}" if not isinstance(v, str) else v for v in ys])
             ax.set_xlabel(kx)

@@ -101,6 +101,19 @@ def to_markdown(summary: dict) -> str:
         lines.append(f"| {g['controller']} | {point} | {g['rollouts']} | {g['diverged']} | "
                      f"{fmt(g['success_probability'])} | {fmt(s['mean'])} | {fmt(s['std'])} | "
                      + " | ".join(fmt(s[f"q{q:g}"]) for q in qs) + f" | {fmt(s['max'])} |")
+    grid = summary["grid"]
+    if len(grid) == 2:
+        kx, ky = list(grid)
+        for ctrl in summary["controllers"]:
+            cell = {(g["point"][kx], g["point"][ky]): g["metrics"][m]["mean"]
+                    for g in summary["groups"] if g["controller"] == ctrl}
+            lines += ["", f"## Mean `{m}`, {ctrl}: `{kx}` (rows) x `{ky}` (columns)", "",
+                      f"| {kx} \\ {ky} | " + " | ".join(f"{v:g}" if not isinstance(v, str) else v
+                                                          for v in grid[ky]) + " |",
+                      "|---|" + "---|" * len(grid[ky])]
+            for xv in grid[kx]:
+                lines.append(f"| {xv:g} | " if not isinstance(xv, str) else f"| {xv} | ")
+                lines[-1] += " | ".join(fmt(cell.get((xv, yv))) for yv in grid[ky]) + " |"
     if summary["paired"]:
         lines += ["", f"## Paired comparison on `{m}` (same samples)", "",
                   "| A | B | grid point | fraction A beats B | pairs |", "|---|---|---|---|---|"]
