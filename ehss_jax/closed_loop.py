@@ -129,16 +129,26 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int =
     solver = get_solver(scn.solver)
     h = ts / scn.substeps
 
+    # The ODE state holds only the parts that exist: exactly ``x`` in state feedback,
+    # so chapter 4 compiles to the program it always did.
+    def pack(x, z, c):
+        X = {"x": x}
+        if obs is not None:
+            X["z"] = z
+        if cont:
+            X["c"] = c
+        return X
+
     def vf(t, X, args):
         u, noise = args
-        x, z, c = X
-        dx = vector_field(t, x, u, dist(t), p, contact)
-        if obs is None:
-            dz, xh = z, x
-        else:
-            dz, xh = obs.flow(t, z, x[2] + noise, u, x, p), obs.estimate(z)
-        dc = ctrl.flow(t, xh, c, derivatives(ref, t), u, p) if cont else c
-        return dx, dz, dc
+        x = X["x"]
+        dX = {"x": vector_field(t, x, u, dist(t), p, contact)}
+        xh = x
+        if obs is not None:
+            dX["z"], xh = obs.flow(t, X["z"], x[2] + noise, u, x, p), obs.estimate(X["z"])
+        if cont:
+            dX["c"] = ctrl.flow(t, xh, X["c"], derivatives(ref, t), u, p)
+        return dX
 
     term = diffrax.ODETerm(vf)
 
@@ -152,14 +162,12 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int =
             xh, z = obs.step(t, c.x[2] + noise, c.z, rd, p)
         u_cmd, ctrl_state = ctrl.step(t, xh, c.ctrl, rd, p)
         u = saturate(u_cmd, p)
-        X, sstate = (c.x, z, ctrl_state if cont else ()), c.solver_state
+        X, sstate = pack(c.x, z, ctrl_state), c.solver_state
         for i in range(scn.substeps):
             X, _, _, sstate, _ = solver.step(term, t + i * h, t + (i + 1) * h, X, (u, noise), sstate, True)
-        xn, zn, cn = X
-        xn = project_pressure(xn, p)
-        if obs is not None:
-            zn = obs.project(zn, p)
-        cn = ctrl.project(cn, p) if cont else ctrl_state
+        xn = project_pressure(X["x"], p)
+        zn = obs.project(X["z"], p) if obs is not None else z
+        cn = ctrl.project(X["c"], p) if cont else ctrl_state
         acc = _metrics.update(
             c.acc, t, ts, c.x[2] - rd[0], u, jnp.abs(u_cmd) > p.u_max,
             jnp.abs(c.x[0]) / p.Pd, t_ss, band,
@@ -184,7 +192,7 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int =
     c0 = ctrl.init(p)
     carry = _Carry(
         jnp.zeros((), jnp.int64), x0, z0, c0,
-        solver.init(term, 0.0, h, (x0, z0, c0 if cont else ()), (jnp.zeros(()), jnp.zeros(()))),
+        solver.init(term, 0.0, h, pack(x0, z0, c0), (jnp.zeros(()), jnp.zeros(()))),
         _metrics.init(observer=obs is not None, adaptive=_thetas(ctrl, obs, c0, z0) is not None),
     )
     if save_every > 0:
