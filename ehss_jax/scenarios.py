@@ -154,10 +154,11 @@ for _figs, _rk in ((("6.9", "6.10"), "0.3"), (("6.11", "6.12", "6.13"), "sin"), 
         for _sfx, _obs in (("", "adaptive_thesis"), ("-hg", "adaptive_high_gain")):
             _register(f"fig{_fig}{_sfx}", f"robust adaptive backstepping on the {_OBS_LABEL[_obs]}, "
                       f"{_REFS[_rk][1]}, d = 0.1", "adaptive", _REFS[_rk][0], _d01, observer=_obs)
-for _figs, _rk in ((("6.18", "6.21a"), "0.3"), (("6.19", "6.21b"), "sin"), (("6.20", "6.21c"), "sum")):
-    for _fig in _figs:
-        _register(f"fig{_fig}", f"adaptive backstepping for nonlinear ground contact (5.7), {_REFS[_rk][1]}, "
-                  "d = 0.1", "adaptive_contact", _REFS[_rk][0], _d01, contact=True)
+# Fig. 6.21 (a)-(c) shows the three references of 6.18-6.20 again.
+for _fig, _rk in (("6.18", "0.3"), ("6.19", "sin"), ("6.20", "sum"), ("6.21a", "0.3"), ("6.21b", "sin"),
+                  ("6.21c", "sum")):
+    _register(f"fig{_fig}", f"adaptive backstepping for nonlinear ground contact (5.7), {_REFS[_rk][1]}, "
+              "d = 0.1", "adaptive_contact", _REFS[_rk][0], _d01, contact=True)
 
 
 # ---------------------------------------------------------------- overrides
