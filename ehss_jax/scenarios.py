@@ -322,6 +322,9 @@ def validate(name: str, overrides: Mapping[str, object], lenient_controller_keys
     ok = _observer_kind(spec, overrides)
     keys = all_keys() if lenient_controller_keys else known_keys(spec, ck, dk, ok)
     for key, value in overrides.items():
+        if key not in keys and key.split(".")[0] in ("observer", "sensor") and ok == "none" and not lenient_controller_keys:
+            raise ConfigError(f"{key}: scenario {name} runs no observer; allowed: set observer.kind first "
+                              f"({', '.join(k for k in OBSERVERS if k != 'none')})")
         if key not in keys:
             near = sorted(k for k in keys if k.split(".")[0] == key.split(".")[0])
             raise ConfigError(

@@ -56,7 +56,7 @@ BAD = [
     (["simulate", "fig4.6", "--set", "nokey"], "KEY=VALUE"),
     (["simulate", "fig4.6", "--set", "plant.dkl=-20000"], "plant.dkl"),
     (["simulate", "fig4.6", "--bogus"], "unrecognized"),
-    (["simulate", "fig4.6", "--set", "observer.omega=500"], "unknown key"),
+    (["simulate", "fig4.6", "--set", "observer.omega=500"], "runs no observer"),
     (["simulate", "fig5.2-hg", "--set", "observer.omega=-5"], "observer.omega"),
     (["simulate", "fig5.2-hg", "--set", "sensor.noise_std=-1e-5"], "sensor.noise_std"),
     (["simulate", "fig5.2-hg", "--set", "observer.kind=kalman"], "allowed"),

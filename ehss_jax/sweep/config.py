@@ -25,6 +25,7 @@ from ..scenarios import (
     all_keys,
     check_range,
     get_spec,
+    known_keys,
     metric_names,
     parse_value,
     structure,
@@ -216,18 +217,30 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig
         raise ConfigError(f"set.{sorted(overlap)[0]}: also swept; a key is either fixed or swept")
     cfg = SweepConfig(str(raw.get("name", default_name)), str(scenario), tuple(controllers), n, seed, tol, qs,
                       metric, chunk, fixed, sample, grid, text)
-    # Validate every structure the plan will build (ts vs t_final, key sets per law).
+    # Validate every structure the plan will build (ts vs t_final, key sets per law). A key or
+    # metric that only some structures have (an observer's, in a grid over observer.kind) is
+    # fine; one that no structure has would be silently ignored, so it is refused.
+    spec = get_spec(cfg.scenario)
+    struct_choices = [{k: v} for k, s in sample.items() if k in STRUCTURAL for v in s["values"]] or [{}]
+    have_keys, measured = set(), set()
     for point in grid_points(cfg):
         for c in controllers:
-            probe = {**fixed, **point, "controller.kind": c}
-            for key, s in sample.items():
-                probe[key] = s["values"][0] if s["dist"] == "choice" else s.get("low", s.get("mean"))
-            validate(cfg.scenario, {k: v for k, v in probe.items() if k in known}, lenient_controller_keys=True)
-            has = metric_names(structure(cfg.scenario, {k: v for k, v in probe.items() if k in STRUCTURAL}))
-            if metric not in has:
-                raise ConfigError(f"metric: {metric!r} is not measured for controller {c} in scenario "
-                                  f"{cfg.scenario}{' at ' + str(point) if point else ''}; allowed there: "
-                                  f"{', '.join(m for m in has if m in allowed_metrics)}")
+            for choice in struct_choices:
+                probe = {**fixed, **point, "controller.kind": c}
+                for key, s in sample.items():
+                    probe[key] = s["values"][0] if s["dist"] == "choice" else s.get("low", s.get("mean"))
+                probe.update(choice)
+                validate(cfg.scenario, {k: v for k, v in probe.items() if k in known}, lenient_controller_keys=True)
+                st = {k: v for k, v in probe.items() if k in STRUCTURAL}
+                have_keys |= known_keys(spec, c, st.get("disturbance.kind"), st.get("observer.kind"))
+                measured |= set(metric_names(structure(cfg.scenario, st)))
+    for key in list(fixed) + list(grid) + list(sample):
+        if key.split(".")[0] in ("observer", "sensor", "contact") and key not in have_keys:
+            raise ConfigError(f"{key}: no rollout of scenario {cfg.scenario} has it (no observer or contact "
+                              "model there); allowed: set or grid observer.kind first, or pick a scenario that has it")
+    if metric not in measured:
+        raise ConfigError(f"metric: {metric!r} is not measured by any rollout of scenario {cfg.scenario}; "
+                          f"allowed there: {', '.join(m for m in allowed_metrics if m in measured)}")
     return cfg
 
 
