@@ -109,3 +109,21 @@ def test_adaptive_observer_estimate_is_projected():
                                          "sim.t_final": 3.0}), save_every=50)
     est = np.asarray(tr.theta)[:, -1]
     assert est.max() <= 6250.0 and float(m.theta_final[-1]) == pytest.approx(6250.0)
+
+
+def test_contact_law_dominates_the_constant_gain_law_on_the_linear_plant():
+    """With nominal estimates (kl, 0) and F_max = 0 the case-2 law (6.83)-(6.84) bounds each
+    term of the constant-gain law's f1 separately (triangle inequality over the known part
+    of e3'), so it pushes the same way, at least as hard."""
+    from ehss_jax.controllers import BacksteppingConstant
+
+    law, ref_law = ContactAdaptive(F_max=0.0), BacksteppingConstant()
+    state = law.init(P)
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        y = jnp.array([rng.uniform(-2e7, 2e7), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)])
+        ref = jnp.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(-1, 1), rng.uniform(-3, 3)])
+        u, _ = law.step(0.0, y, state, ref, P)
+        u0, _ = ref_law.step(0.0, y, (), ref, P)
+        assert np.sign(float(u)) == np.sign(float(u0))
+        assert abs(float(u)) >= abs(float(u0)) * (1 - 1e-12)

@@ -21,3 +21,24 @@ def test_grad_of_metric_wrt_gain_matches_central_differences():
     fd = (float(f(35.0 + h)) - float(f(35.0 - h))) / (2 * h)
     assert np.isfinite(g) and g != 0.0
     assert abs(g - fd) <= 0.02 * abs(fd), (g, fd)
+
+
+def test_grad_through_output_feedback_matches_central_differences():
+    """Gradients flow through the observer integrated with the plant: d(ise)/d(omega) and
+    d(est_rms_position)/d(omega) of the high-gain observer, with sensor noise, against
+    central differences."""
+    scn = build("fig5.4-hg", {"sim.ts": "1e-4", "sim.t_final": "0.3", "controller.phi": "1000",
+                              "sensor.noise_std": "1e-5", "sensor.seed": "3"})
+
+    def loss(omega, which):
+        s = eqx.tree_at(lambda s: s.observer.omega, scn, omega)
+        m = rollout(s, block=100)
+        return m.ise if which == "ise" else m.est_rms_position
+
+    for which in ("ise", "est"):
+        f = jax.jit(lambda w: loss(w, which))
+        g = float(jax.jit(jax.grad(lambda w: loss(w, which)))(800.0))
+        h = 0.5
+        fd = (float(f(800.0 + h)) - float(f(800.0 - h))) / (2 * h)
+        assert np.isfinite(g) and g != 0.0
+        assert abs(g - fd) <= 0.02 * abs(fd), (which, g, fd)
