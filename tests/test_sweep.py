@@ -281,11 +281,17 @@ def test_observer_metrics_through_a_sweep(tmp_path):
     assert [r[f"theta_final_{i}"] for i in range(4)] == pytest.approx(list(np.asarray(m["theta_final"])), rel=1e-12)
 
 
-def test_shipped_observer_sweep_config_loads():
+SWEEPS = os.path.join(os.path.dirname(__file__), "..", "sweeps")
+
+
+@pytest.mark.parametrize("name", sorted(f for f in os.listdir(SWEEPS) if f.endswith(".toml")))
+def test_shipped_sweep_configs_load_and_plan(name):
     from ehss_jax.sweep.config import load
     from ehss_jax.sweep.plan import make_plan
 
-    cfg = load(os.path.join(os.path.dirname(__file__), "..", "sweeps", "observer-noise-bandwidth.toml"))
+    cfg = load(os.path.join(SWEEPS, name))
     plan = make_plan(cfg)
-    assert cfg.metric == "est_rms_position" and plan.uses_sensor()
-    assert plan.rollouts == 7 * 4 * cfg.n_samples
+    assert plan.rollouts > 0 and cfg.name == name[:-5]
+    if name == "observer-noise-bandwidth.toml":
+        assert cfg.metric == "est_rms_position" and plan.uses_sensor()
+        assert plan.rollouts == 7 * 4 * cfg.n_samples
