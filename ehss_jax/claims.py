@@ -57,12 +57,16 @@ def run_all(names=CHAPTER4 + CHAPTERS56, overrides=None, variants=VARIANTS) -> d
 
 
 _PD = 299e5  # Ps - Pr of Table 4.1 [Pa]
-_R_MAX = {"0.2": 0.2, "0.3": 0.3, "sin": 0.1, "sum": 0.05 * 2.5}  # max |r| of the references [m]
 
 
 def _ref_max(name: str) -> float:
-    d = REGISTRY[name.split(" ")[0]].description
-    return _R_MAX["0.2" if "0.2 m" in d else "0.3" if "0.3 m" in d else "sin" if "0.1 sin t" in d else "sum"]
+    """max |r(t)| over the scenario's horizon [m]."""
+    import jax
+    import numpy as np
+
+    spec = REGISTRY[name.split(" ")[0]]
+    t = np.linspace(0.0, spec.t_final, 20001)
+    return float(np.max(np.abs(np.asarray(jax.vmap(spec.reference())(t)))))
 
 
 def _observer_claims(name: str, m: dict, c: list) -> None:

@@ -1,6 +1,5 @@
 """Adaptive laws (MODEL.md 5.6, 5.7), the contact plant and the adaptive observer."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np

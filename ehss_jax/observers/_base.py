@@ -36,6 +36,11 @@ def copy_model(z, u, p: PlantParams, stiffness):
     return jnp.stack([dz1, dz2, dz3])
 
 
+def u_sup(u, p: PlantParams):
+    """``sup |u|`` of (5.16)/(6.37): the valve limit, or ``|u|`` when there is none."""
+    return jnp.where(jnp.isfinite(p.u_max), p.u_max, jnp.abs(u))
+
+
 class AbstractObserver(eqx.Module):
     """A continuous-time observer, integrated with the plant over each sample interval.
 

@@ -13,8 +13,8 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from ..plant import PlantParams, _f, valve_flow_factor
-from ._base import AbstractObserver, copy_model
-from .backstepping import _u_sup, high_gain_gains
+from ._base import AbstractObserver, copy_model, u_sup
+from .backstepping import high_gain_gains
 
 
 class _AdaptiveObserver(AbstractObserver):
@@ -65,7 +65,7 @@ class AdaptiveThesisObserver(_AdaptiveObserver):
         g = valve_flow_factor(u, x1, p) - valve_flow_factor(u, z[2], p)
         L3 = (h + jnp.abs(P) + a1 * self.d_max + (a2 / p.mt) * jnp.abs(th)
               + (4.0 * a3 * p.alpha * p.B / p.Vt) * jnp.abs(c3)
-              + (4.0 * a3 * p.B * p.k / p.Vt) * jnp.abs(g) * _u_sup(u, p)) / a3
+              + (4.0 * a3 * p.B * p.k / p.Vt) * jnp.abs(g) * u_sup(u, p)) / a3
         innov = y - z[0]
         dz = copy_model(z[:3], u, p, p.kl + th) + jnp.stack([L1 * innov, 0.0, L3 * innov])
         dth = self.gamma1 * (x3 * c2 + a2 * x3 * h) / p.mt

@@ -8,12 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from ..plant import PlantParams, _f, valve_flow_factor
-from ._base import AbstractObserver, copy_model
-
-
-def _u_sup(u, p: PlantParams):
-    """``sup |u|`` of (5.16)/(6.37): the valve limit, or ``|u|`` when there is none."""
-    return jnp.where(jnp.isfinite(p.u_max), p.u_max, jnp.abs(u))
+from ._base import AbstractObserver, copy_model, u_sup
 
 
 class ThesisObserver(AbstractObserver):
@@ -52,7 +47,7 @@ class ThesisObserver(AbstractObserver):
         f7 = -((1.0 - p.b / p.mt) / p.mt) * x3
         L3 = (p.mt / p.S) * (
             a1 * e1 + a2 * e2 + a3 * e3
-            + self.d_max * jnp.abs(c2) + p.dkl * jnp.abs(f7) + jnp.abs(f6) + jnp.abs(g) * _u_sup(u, p)
+            + self.d_max * jnp.abs(c2) + p.dkl * jnp.abs(f7) + jnp.abs(f6) + jnp.abs(g) * u_sup(u, p)
         )
         innov = y - z[0]
         dz = copy_model(z, u, p, p.kl)

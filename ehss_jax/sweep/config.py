@@ -14,8 +14,6 @@ import math
 import os
 import tomllib
 
-import numpy as np
-
 from ..metrics import ALL_METRIC_NAMES
 from ..scenarios import (
     CONTROLLERS,
