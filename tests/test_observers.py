@@ -140,3 +140,16 @@ def test_no_retrace_when_observer_values_change():
     m2 = simulate(s2)
     assert closed_loop.TRACE_COUNT == n
     assert float(m2.est_rms_position) != float(simulate(s1).est_rms_position)
+
+
+def test_unstable_observer_discretisation_is_flagged_not_crashed():
+    """omega = 1e6 rad/s is far outside RK4's stability region at Ts = 1e-4: the observer
+    state blows up, the rollout is flagged with its time, and a batch beside a healthy
+    rollout keeps every metric finite."""
+    scn = structure("fig5.2-hg", {"sim.ts": 1e-4, "sim.t_final": 0.5})
+    m = simulate_batch(set_leaves(scn, {"observer.omega": np.array([1e6, 1000.0])}, batch=2))
+    assert list(np.asarray(m.diverged)) == [True, False]
+    assert 0 < float(m.diverged_time[0]) < 0.5 and np.isinf(float(m.diverged_time[1]))
+    for k, v in m.as_dict().items():
+        if k not in ("diverged", "diverged_time"):
+            assert np.all(np.isfinite(np.asarray(v))), k
