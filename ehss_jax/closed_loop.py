@@ -96,6 +96,18 @@ def _thetas(ctrl, obs, c, z):
     return jnp.concatenate(parts) if parts else None
 
 
+def metric_names(scn: Scenario) -> tuple[str, ...]:
+    """The metrics a rollout of this structure reports (``ehss simulate --json`` keys)."""
+    names = _metrics.METRIC_NAMES
+    if scn.observer is not None:
+        names += _metrics.OBSERVER_METRIC_NAMES
+    c0 = scn.controller.init(scn.plant)
+    z0 = () if scn.observer is None else scn.observer.init(scn.x0[2], scn.plant)
+    if _thetas(scn.controller, scn.observer, c0, z0) is not None:
+        names += _metrics.ADAPTIVE_METRIC_NAMES
+    return names
+
+
 # Incremented each time the rollout is traced; tests read it to prove that a
 # second call with new values does not recompile.
 TRACE_COUNT = 0

@@ -13,6 +13,7 @@ All validation lives here, once, for the CLI and the sweep alike.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Mapping
 
@@ -31,7 +32,6 @@ from .controllers import (
     SlidingModeDiscontinuous,
 )
 from .disturbances import ConstantDisturbance, RandomDisturbance, SineDisturbance
-from .metrics import ADAPTIVE_METRIC_NAMES, METRIC_NAMES, OBSERVER_METRIC_NAMES
 from .observers import (
     AdaptiveHighGainObserver,
     AdaptiveThesisObserver,
@@ -238,8 +238,10 @@ def known_keys(spec: ScenarioSpec, controller_kind: str | None = None, disturban
     return keys
 
 
-def all_keys() -> set[str]:
-    """Keys valid for at least one scenario and structure (what a sweep may name)."""
+@functools.cache
+def all_keys() -> frozenset[str]:
+    """Keys valid for at least one scenario and structure (what a sweep may name).
+    Fixed by the registry, so computed once."""
     keys = set(STRUCTURAL) | _section_keys("plant", PlantParams()) | _section_keys("contact", Contact())
     keys |= {"sim.ts", "sim.t_final", "sim.ss_fraction", "sim.settle_band", "sim.substeps",
              "disturbance.seed", "sensor.noise_std", "sensor.seed"}
@@ -252,7 +254,7 @@ def all_keys() -> set[str]:
             keys |= _section_keys("observer", obs())
     for spec in REGISTRY.values():
         keys |= _section_keys("reference", spec.reference())
-    return keys
+    return frozenset(keys)
 
 
 def parse_value(key: str, raw):
@@ -382,17 +384,6 @@ def structure(name: str, structural: Mapping[str, object]) -> Scenario:
         sensor=None if obs is None else Sensor(),
         contact=Contact() if spec.contact else None,
     )
-
-
-def metric_names(scn: Scenario) -> tuple[str, ...]:
-    """The metrics a rollout of this structure reports (``ehss simulate --json`` keys)."""
-    names = METRIC_NAMES
-    if scn.observer is not None:
-        names += OBSERVER_METRIC_NAMES
-    if scn.controller.thetas(scn.controller.init(scn.plant)) is not None or (
-            scn.observer is not None and scn.observer.thetas(scn.observer.init(0.0, scn.plant)) is not None):
-        names += ADAPTIVE_METRIC_NAMES
-    return names
 
 
 def _getter(key: str):

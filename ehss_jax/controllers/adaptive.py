@@ -14,14 +14,14 @@ adapts every estimate in units of its own box.
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
 
 from .._numerics import sgn
 from ..plant import PlantParams, _f
-from ._base import AbstractController, error_coordinates
+from ._base import AbstractController, ErrorCoordinates, error_coordinates
 
 
 def _gains_51(lam):
@@ -92,11 +92,11 @@ class RobustAdaptive(_Adaptive):
     def _h(self, y, ref, p):
         c = error_coordinates(y, ref, p, self.eps)
         a1, a2, a3 = _gains_51(self.lam)
-        return c, a1, a2, a3, a1 * c.e1 + a2 * c.e2 + a3 * c.e3
+        xi = jnp.stack([y[2], y[1], y[0]])
+        return c, a1, a2, a3, a1 * c.e1 + a2 * c.e2 + a3 * c.e3, xi
 
     def step(self, t, y, state, ref, params: PlantParams):
-        c, a1, a2, a3, h = self._h(y, ref, params)
-        xi = jnp.stack([y[2], y[1], y[0]])
+        c, a1, a2, a3, h, xi = self._h(y, ref, params)
         g = self.lam * c.e1 + (1.0 + a1) * c.e2 + a2 * c.e3
         robust = (jnp.abs(g) + jnp.abs(a1 - a3 * state[3]) * self.d_max
                   + a3 * (jnp.abs(state[:3] @ xi) + jnp.abs(ref[3])))
@@ -104,10 +104,23 @@ class RobustAdaptive(_Adaptive):
         return v / (a3 * c.A * c.m_min), state
 
     def flow(self, t, y, state, ref, u, params: PlantParams):
-        _, _, _, a3, h = self._h(y, ref, params)
-        xi = jnp.stack([y[2], y[1], y[0]])
+        _, _, _, a3, h, xi = self._h(y, ref, params)
         rate = jnp.concatenate([a3 * h * xi, (a3 * jnp.abs(h) * self.d_max)[None]])
         return self.Gamma * self.box_halfwidth(params) ** 2 * rate
+
+
+class _ContactTerms(NamedTuple):
+    c: ErrorCoordinates
+    phi: jnp.ndarray       # (1, x3^2)
+    beta_hat: jnp.ndarray  # theta_hat^T phi [N/m]
+    e3: jnp.ndarray
+    a1: jnp.ndarray
+    a2: jnp.ndarray
+    a3: jnp.ndarray
+    h: jnp.ndarray
+    A1: jnp.ndarray        # a3 b/mt^2 (6.74)
+    A2: jnp.ndarray        # a3/mt
+    F1: jnp.ndarray        # F_max/mt^2, bound of Delta F1 (6.60)
 
 
 class ContactAdaptive(_Adaptive):
@@ -156,7 +169,7 @@ class ContactAdaptive(_Adaptive):
         w = jnp.stack([self.box * p.kl, self.g1_bound])
         return jnp.concatenate([w, w / p.mt])
 
-    def _terms(self, y, state, ref, p):
+    def _terms(self, y, state, ref, p) -> "_ContactTerms":
         x1, x2, x3 = y[0], y[1], y[2]
         phi = jnp.stack([jnp.ones_like(x3), x3 * x3])
         beta_hat = state[:2] @ phi
@@ -164,31 +177,28 @@ class ContactAdaptive(_Adaptive):
         e3 = (p.S * x1 - p.b * x2 - beta_hat * x3) / p.mt - ref[2]
         a1, a2, a3 = _gains_51(self.lam)
         h = a1 * c.e1 + a2 * c.e2 + a3 * e3
-        return c, phi, beta_hat, e3, a1, a2, a3, h
+        return _ContactTerms(c, phi, beta_hat, e3, a1, a2, a3, h,
+                             A1=a3 * p.b / p.mt**2, A2=a3 / p.mt, F1=self.F_max / p.mt**2)
 
     def step(self, t, y, state, ref, params: PlantParams):
         p = params
         x1, x2, x3 = y[0], y[1], y[2]
-        c, phi, beta_hat, e3, a1, a2, a3, h = self._terms(y, state, ref, p)
-        g = ((c.e2 + self.lam * c.e1) + a1 * c.e2 + a2 * e3
-             + a3 * ((p.b**2 / p.mt**2 - 4.0 * p.B * p.S**2 / (p.mt * p.Vt)) * x2 - (p.b * p.S / p.mt**2) * x1))
-        A1, A2 = a3 * p.b / p.mt**2, a3 / p.mt
-        F1 = self.F_max / p.mt**2
+        k = self._terms(y, state, ref, p)
+        g = ((k.c.e2 + self.lam * k.c.e1) + k.a1 * k.c.e2 + k.a2 * k.e3
+             + k.a3 * ((p.b**2 / p.mt**2 - 4.0 * p.B * p.S**2 / (p.mt * p.Vt)) * x2 - (p.b * p.S / p.mt**2) * x1))
         F2 = (2.0 * p.b * self.F_max + self.F_max**2) / p.mt**2
         F3 = p.S * self.F_max / p.mt**2
-        ab = jnp.abs(beta_hat)
-        Phi = A1 * ab * jnp.abs(x3) + A2 * ab * jnp.abs(x2) + a3 * F1 * ab * jnp.abs(x3) + a3 * jnp.abs(ref[3])
-        robust = (jnp.abs(g) + jnp.abs(a1 - a3 * (state[2:] @ phi)) * self.d_max + Phi
-                  + a3 * F3 * jnp.abs(x1) + a3 * F2 * jnp.abs(x2) + a3 * jnp.abs(c.leak))
-        v = -self.ko * h - sgn(h, self.phi) * robust
-        return v / (a3 * c.A * c.m_min), state
+        ab = jnp.abs(k.beta_hat)
+        Phi = (k.A1 * ab * jnp.abs(x3) + k.A2 * ab * jnp.abs(x2) + k.a3 * k.F1 * ab * jnp.abs(x3)
+               + k.a3 * jnp.abs(ref[3]))
+        robust = (jnp.abs(g) + jnp.abs(k.a1 - k.a3 * (state[2:] @ k.phi)) * self.d_max + Phi
+                  + k.a3 * F3 * jnp.abs(x1) + k.a3 * F2 * jnp.abs(x2) + k.a3 * jnp.abs(k.c.leak))
+        v = -self.ko * k.h - sgn(k.h, self.phi) * robust
+        return v / (k.a3 * k.c.A * k.c.m_min), state
 
     def flow(self, t, y, state, ref, u, params: PlantParams):
-        p = params
         x2, x3 = y[1], y[2]
-        _, phi, _, _, _, _, a3, h = self._terms(y, state, ref, p)
-        A1, A2 = a3 * p.b / p.mt**2, a3 / p.mt
-        F1 = self.F_max / p.mt**2
-        dth = (A1 * h * x3 - A2 * h * x2 + a3 * F1 * jnp.abs(h) * jnp.abs(x3)) * phi
-        dthd = a3 * jnp.abs(h) * self.d_max * phi
-        return self.Gamma * self.box_halfwidth(p) ** 2 * jnp.concatenate([dth, dthd])
+        k = self._terms(y, state, ref, params)
+        dth = (k.A1 * k.h * x3 - k.A2 * k.h * x2 + k.a3 * k.F1 * jnp.abs(k.h) * jnp.abs(x3)) * k.phi
+        dthd = k.a3 * jnp.abs(k.h) * self.d_max * k.phi
+        return self.Gamma * self.box_halfwidth(params) ** 2 * jnp.concatenate([dth, dthd])

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from ..plant import PlantParams, _f, valve_flow_factor
 from ._base import AbstractObserver, copy_model, u_sup
-from .backstepping import high_gain_gains
+from .backstepping import high_gain_flow, high_gain_gains
 
 
 class _AdaptiveObserver(AbstractObserver):
@@ -101,9 +101,9 @@ class AdaptiveHighGainObserver(_AdaptiveObserver):
         del x_true
         p = params
         th = z[3]
-        L1, L2, L3 = high_gain_gains(self.omega, p)
+        L3 = high_gain_gains(self.omega, p)[2]
         innov = y - z[0]
-        dz = copy_model(z[:3], u, p, p.kl + th) + jnp.stack([L1, L2, L3]) * innov
+        dz = high_gain_flow(z[:3], y, u, p, self.omega, p.kl + th)
         au = jnp.abs(u)
         c = (4.0 * p.B / p.Vt) * (p.k * au / (2.0 * valve_flow_factor(u, z[2], p))
                                   + p.alpha / (1.0 + p.gamma * au))

@@ -68,6 +68,11 @@ def high_gain_gains(omega, p: PlantParams):
     return 3.0 * omega, 3.0 * omega**2, (p.mt / p.S) * omega**3
 
 
+def high_gain_flow(z, y, u, p: PlantParams, omega, stiffness):
+    """``copy(z, u; stiffness) + (L1, L2, L3)(y - z1)`` with the gains of :func:`high_gain_gains`."""
+    return copy_model(z, u, p, stiffness) + jnp.stack(high_gain_gains(omega, p)) * (y - z[0])
+
+
 class HighGainObserver(AbstractObserver):
     """IMPLEMENTABLE: observer (5.6) with constant gains from the output innovation only.
 
@@ -83,6 +88,4 @@ class HighGainObserver(AbstractObserver):
 
     def flow(self, t, z, y, u, x_true, params: PlantParams):
         del x_true
-        L1, L2, L3 = high_gain_gains(self.omega, params)
-        innov = y - z[0]
-        return copy_model(z, u, params, params.kl) + jnp.stack([L1, L2, L3]) * innov
+        return high_gain_flow(z, y, u, params, self.omega, params.kl)

@@ -14,6 +14,7 @@ import math
 import os
 import tomllib
 
+from ..closed_loop import metric_names
 from ..metrics import ALL_METRIC_NAMES
 from ..scenarios import (
     CONTROLLERS,
@@ -24,7 +25,6 @@ from ..scenarios import (
     check_range,
     get_spec,
     known_keys,
-    metric_names,
     parse_value,
     structure,
     validate,
@@ -220,7 +220,7 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig
     # fine; one that no structure has would be silently ignored, so it is refused.
     spec = get_spec(cfg.scenario)
     struct_choices = [{k: v} for k, s in sample.items() if k in STRUCTURAL for v in s["values"]] or [{}]
-    have_keys, measured = set(), set()
+    have_keys, measured, seen = set(), set(), set()
     for point in grid_points(cfg):
         for c in controllers:
             for choice in struct_choices:
@@ -230,8 +230,11 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig
                 probe.update(choice)
                 validate(cfg.scenario, {k: v for k, v in probe.items() if k in known}, lenient_controller_keys=True)
                 st = {k: v for k, v in probe.items() if k in STRUCTURAL}
-                have_keys |= known_keys(spec, c, st.get("disturbance.kind"), st.get("observer.kind"))
-                measured |= set(metric_names(structure(cfg.scenario, st)))
+                # Keys and metrics depend on the structure only; a numeric grid repeats it.
+                if tuple(sorted(st.items())) not in seen:
+                    seen.add(tuple(sorted(st.items())))
+                    have_keys |= known_keys(spec, c, st.get("disturbance.kind"), st.get("observer.kind"))
+                    measured |= set(metric_names(structure(cfg.scenario, st)))
     for key in list(fixed) + list(grid) + list(sample):
         if key.split(".")[0] in ("observer", "sensor", "contact") and key not in have_keys:
             raise ConfigError(f"{key}: no rollout of scenario {cfg.scenario} has it (no observer or contact "
