@@ -4,10 +4,12 @@ Case: ``fig4.10`` (time-varying backstepping, 5 Hz sine) at ``Ts = 1e-5`` over
 1 s (1e5 periods), 512 rollouts with ``plant.dkl`` over [-2500, 2500] and
 ``disturbance.amplitude`` over [0, 0.1], sharded over every local device.
 
-Three figures from one run:
+Four figures from one run:
 - ``api``: :func:`ehss_jax.closed_loop.simulate_batch` (diffrax solver step in a scan);
 - ``fused``: the yardstick, a hand-written fixed-step RK4 closed loop in one
   ``lax.scan`` with the same controller, guards and metrics, without diffrax;
+- ``oracle``: a plain fused RK4 kernel of the same law with a single ISE accumulator
+  (no metrics, guard or blocks), the speed limit of this loop on the machine;
 - ``python_loop``: what a user would write first, a NumPy time loop over the
   batch (timed on a few hundred periods and scaled).
 
@@ -68,35 +70,73 @@ def shard(tree):
     return jax.device_put(canonical(tree), sh)
 
 
-def fused_rollout(s):
-    """Hand-written RK4 sampled loop: same law, guards and metrics as the API."""
-    p, ctrl, ref, dist = s.plant, s.controller, s.reference, s.disturbance
-    ts = s.sim.ts
-    t_final = s.n_steps * ts
-    t_ss = (1.0 - s.sim.ss_fraction) * t_final
+def _rk4_period(s, dist):
+    p, ts = s.plant, s.sim.ts
 
     def f(t, x, u):
         return vector_field(t, x, u, dist(t), p)
 
-    def step(c, _):
-        k, x, acc = c
-        t = k * ts
-        rd = ref.derivatives(t)
-        u_cmd, _ = ctrl.step(t, x, (), rd, p)
-        u = saturate(u_cmd, p)
+    def advance(t, x, u):
         k1 = f(t, x, u)
         k2 = f(t + 0.5 * ts, x + 0.5 * ts * k1, u)
         k3 = f(t + 0.5 * ts, x + 0.5 * ts * k2, u)
         k4 = f(t + ts, x + ts * k3, u)
-        xn = project_pressure(x + (ts / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4), p)
-        acc = M.update(acc, t, ts, x[2] - rd[0], u, jnp.abs(u_cmd) > p.u_max, jnp.abs(x[0]) / p.Pd,
-                       t_ss, s.sim.settle_band)
-        bad = ~jnp.all(jnp.isfinite(xn)) | (jnp.abs(xn[2]) > p.stroke)
-        acc = M.mark_diverged(acc, bad, t + ts)
-        return (k + 1, jnp.where(acc.diverged, x, xn), acc), None
+        return project_pressure(x + (ts / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4), p)
 
-    c, _ = jax.lax.scan(step, (jnp.zeros((), jnp.int64), s.x0, M.init()), None, length=s.n_steps)
-    return M.finalize(c[2], ts, t_final)
+    return advance
+
+
+def fused_rollout(s, block=1000):
+    """Hand-written RK4 sampled loop without diffrax: the same law, guard and twelve
+    metrics as the API, reduced per block of periods the same way."""
+    p, ctrl, ref = s.plant, s.controller, s.reference
+    ts = s.sim.ts
+    t_final = s.n_steps * ts
+    t_ss = (1.0 - s.sim.ss_fraction) * t_final
+    advance = _rk4_period(s, s.disturbance.realize())
+
+    def step(c, k):
+        x, cause = c
+        t = k * ts
+        rd = ref.derivatives(t)
+        u_cmd, _ = ctrl.step(t, x, (), rd, p)
+        u = saturate(u_cmd, p)
+        xn = advance(t, x, u)
+        new = jnp.where(~jnp.all(jnp.isfinite(xn)), M.NONFINITE,
+                        jnp.where(jnp.abs(xn[2]) > p.stroke, M.STROKE, M.ALIVE))
+        live = cause == M.ALIVE
+        cause = jnp.where(live, new, cause)
+        row = M.Sample(x[2] - rd[0], u, jnp.abs(u_cmd) > p.u_max, jnp.abs(x[0]) / p.Pd, live)
+        return (jnp.where(cause == M.ALIVE, xn, x), cause), row
+
+    def outer(ca, k0):
+        c, acc = ca
+        c, rows = jax.lax.scan(step, c, k0 + jnp.arange(block))
+        return (c, M.reduce_block(acc, rows, k0, ts, t_ss, s.sim.settle_band)), None
+
+    n_blocks = s.n_steps // block
+    (c, acc), _ = jax.lax.scan(outer, ((s.x0, jnp.asarray(M.ALIVE, jnp.int32)), M.init()),
+                               jnp.arange(n_blocks) * block)
+    return M.finalize(acc, c[1], ts, t_final)
+
+
+def oracle_rollout(s):
+    """The yardstick of issue 8: a plain fused RK4 kernel of the same law with a single
+    ISE accumulator, no metrics, guards or blocks. Returns the ISE [m^2 s]."""
+    p, ctrl, ref = s.plant, s.controller, s.reference
+    ts = s.sim.ts
+    advance = _rk4_period(s, s.disturbance.realize())
+
+    def step(c, _):
+        k, x, ise = c
+        t = k * ts
+        rd = ref.derivatives(t)
+        u = saturate(ctrl.step(t, x, (), rd, p)[0], p)
+        e = x[2] - rd[0]
+        return (k + 1, advance(t, x, u), ise + e * e), None
+
+    c, _ = jax.lax.scan(step, (jnp.zeros((), jnp.int64), s.x0, jnp.zeros(())), None, length=s.n_steps)
+    return c[2] * ts
 
 
 def python_loop_rate(n, ts, steps):
@@ -166,6 +206,10 @@ def main(a):
     compile_api, api_s = timed(simulate_batch, batch, a.repeats)
     fused = eqx.filter_jit(jax.vmap(fused_rollout))
     compile_fused, fused_s = timed(fused, batch, a.repeats)
+    oracle = eqx.filter_jit(jax.vmap(oracle_rollout))
+    compile_oracle, oracle_s = timed(oracle, batch, a.repeats)
+    ise_rel = float(np.max(np.abs(np.asarray(oracle(batch)) - np.asarray(simulate_batch(batch).ise))
+                           / np.asarray(oracle(batch))))
     # Both paths compute the same loop; the pure-sign law amplifies rounding-order
     # differences over 1e5 periods, so they agree to a fraction of a percent, not bitwise.
     m_api, m_fused = simulate_batch(batch), fused(batch)
@@ -175,10 +219,14 @@ def main(a):
     out = {
         "api_rollout_steps_per_s": work / api_s,
         "fused_rollout_steps_per_s": work / fused_s,
+        "oracle_rollout_steps_per_s": work / oracle_s,
         "python_loop_steps_per_s": py,
         "compile_s": compile_api,
         "fused_compile_s": compile_fused,
+        "oracle_compile_s": compile_oracle,
         "api_over_fused": fused_s / api_s,
+        "api_over_oracle": oracle_s / api_s,
+        "api_vs_oracle_max_rel_diff_ise": ise_rel,
         "api_vs_fused_max_rel_diff_rms_error": max_rel_diff,
         "devices": len(jax.devices()),
         "batch": a.batch,

@@ -25,6 +25,7 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
 
 from . import metrics as _metrics
 from .controllers import AbstractController
@@ -33,6 +34,12 @@ from .observers import AbstractObserver, Sensor
 from .plant import Contact, PlantParams, _f, project_pressure, saturate, vector_field
 from .references import AbstractReference, derivatives
 from .solvers import DEFAULT_SOLVER, get_solver
+
+
+# Periods per block. The block's samples (a few columns x block x rollouts) should
+# stay in cache: on the 2-core CPU, 100 ran 1.7x faster than 5000 and 1.1x faster
+# than 1000 (benchmarks/throughput.py --block).
+DEFAULT_BLOCK = 100
 
 
 class SimParams(eqx.Module):
@@ -82,13 +89,38 @@ class Trajectory(NamedTuple):
     theta: jnp.ndarray | None = None
 
 
+class _Layout(NamedTuple):
+    """Where each part sits in the flat ODE state ``X = (x, z, c)``: the plant state
+    (3), the observer's state (``nz``) and a continuous controller state (``nc``).
+    One flat vector keeps the carry and the solver's stage arithmetic to one leaf."""
+
+    nz: int
+    nc: int
+    unravel_c: object  # flat -> the controller's state pytree
+
+    def split(self, X):
+        x, z, c = X[:3], X[3:3 + self.nz], X[3 + self.nz:]
+        return x, (z if self.nz else ()), (self.unravel_c(c) if self.nc else None)
+
+
+def _layout(scn: Scenario) -> _Layout:
+    nz = 0 if scn.observer is None else scn.observer.state_size
+    if type(scn.controller).continuous:
+        flat, unravel = ravel_pytree(scn.controller.init(scn.plant))
+        return _Layout(nz, flat.size, unravel)
+    return _Layout(nz, 0, None)
+
+
+def _pack(x, z, c):
+    parts = [x] + ([z] if len(z) else []) + ([ravel_pytree(c)[0]] if c is not None else [])
+    return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
+
+
 class _Carry(NamedTuple):
-    k: jnp.ndarray
-    x: jnp.ndarray
-    z: object      # observer state, () without one
-    ctrl: object
+    X: jnp.ndarray      # flat ODE state (x, z, c), see _Layout
+    cd: object          # a discrete controller state (() for every law today)
     solver_state: object
-    acc: _metrics.Accumulator
+    cause: jnp.ndarray  # int32 divergence code, metrics.ALIVE while the rollout lives
 
 
 def _thetas(ctrl, obs, c, z):
@@ -108,9 +140,92 @@ def metric_names(scn: Scenario) -> tuple[str, ...]:
     return names
 
 
-# Incremented each time the rollout is traced; tests read it to prove that a
-# second call with new values does not recompile.
-TRACE_COUNT = 0
+# ------------------------------------------------------------------ stages
+# Each stage is a pure function of the scenario and a few arrays; ``rollout`` is
+# their composition inside a scan over the sample periods.
+
+
+def measure(scn: Scenario, k, x):
+    """``y_k = x3 + n_k``: the position measurement and its noise ``n_k`` [m]
+    (noise only with a sensor, i.e. under output feedback)."""
+    if scn.sensor is None:
+        return x[2], jnp.zeros(())
+    n = scn.sensor.noise(k)
+    return x[2] + n, n
+
+
+def control(scn: Scenario, lay: _Layout, t, y, X, cd, rd):
+    """The observer's and the law's discrete steps at ``t_k``.
+
+    Returns ``(u_cmd, u, x_hat, X, cd)``: the commanded and the applied (saturated)
+    current [A], the state estimate the law used, and the ODE state with the
+    observer's and the law's states as their steps left them."""
+    x, z, c = lay.split(X)
+    obs, ctrl, p = scn.observer, scn.controller, scn.plant
+    xh = x
+    if obs is not None:
+        xh, z = obs.step(t, y, z, rd, p)
+    u_cmd, state = ctrl.step(t, xh, cd if c is None else c, rd, p)
+    if c is None:
+        cd = state
+    else:
+        c = state
+    return u_cmd, saturate(u_cmd, p), xh, _pack(x, z, c), cd
+
+
+def integrate(scn: Scenario, lay: _Layout, solver, term, t, X, u, noise, solver_state):
+    """Integrate ``X`` over ``[t, t + Ts]`` with ``u`` and the measurement held
+    (``substeps`` solver steps), then project: ``|x1| <= Pd`` and each estimate into
+    its box."""
+    h = scn.sim.ts / scn.substeps
+    for i in range(scn.substeps):
+        X, _, _, solver_state, _ = solver.step(term, t + i * h, t + (i + 1) * h, X, (u, noise),
+                                               solver_state, True)
+    x, z, c = lay.split(X)
+    x = project_pressure(x, scn.plant)
+    if scn.observer is not None:
+        z = scn.observer.project(z, scn.plant)
+    if c is not None:
+        c = scn.controller.project(c, scn.plant)
+    return _pack(x, z, c), solver_state
+
+
+def guard(scn: Scenario, X_before, X_after, cause):
+    """Divergence: a non-finite state (observer and estimates included) or
+    ``|x3| > stroke``. The first cause is kept, and a diverged rollout is frozen at
+    its last finite state, so nothing downstream sees a NaN."""
+    new = jnp.where(~jnp.all(jnp.isfinite(X_after)), _metrics.NONFINITE,
+                    jnp.where(jnp.abs(X_after[2]) > scn.plant.stroke, _metrics.STROKE, _metrics.ALIVE))
+    cause = jnp.where(cause == _metrics.ALIVE, new, cause)
+    return jnp.where(cause == _metrics.ALIVE, X_after, X_before), cause
+
+
+def record(scn: Scenario, lay: _Layout, x, xh, rd, u_cmd, u, X, cd, live) -> _metrics.Sample:
+    """The period's :class:`~ehss_jax.metrics.Sample`: error, current, saturation,
+    pressure ratio, liveness, and the estimation errors and estimate magnitude where
+    those exist."""
+    p = scn.plant
+    _, z, c = lay.split(X)
+    theta = _thetas(scn.controller, scn.observer, cd if c is None else c, z)
+    return _metrics.Sample(
+        x[2] - rd[0], u, jnp.abs(u_cmd) > p.u_max, jnp.abs(x[0]) / p.Pd, live,
+        None if scn.observer is None else x - xh, None if theta is None else jnp.max(jnp.abs(theta)))
+
+
+def _vector_field(scn: Scenario, lay: _Layout, dist):
+    p, ctrl, obs, ref = scn.plant, scn.controller, scn.observer, scn.reference
+
+    def vf(t, X, args):
+        u, noise = args
+        x, z, c = lay.split(X)
+        dx = vector_field(t, x, u, dist(t), p, scn.contact)
+        xh, dz = x, ()
+        if obs is not None:
+            dz, xh = obs.flow(t, z, x[2] + noise, u, x, p), obs.estimate(z)
+        dc = None if c is None else ctrl.flow(t, xh, c, derivatives(ref, t), u, p)
+        return _pack(dx, dz, dc)
+
+    return diffrax.ODETerm(vf)
 
 
 def _block_sizes(n_steps: int, block: int):
@@ -118,116 +233,69 @@ def _block_sizes(n_steps: int, block: int):
     return n_steps // block, block, n_steps % block
 
 
-def rollout(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int = 1):
+def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1):
     """Simulate one scenario. Returns ``Metrics`` (and a ``Trajectory`` every
     ``save_every`` periods when ``save_every > 0``).
 
-    The scan is nested in blocks of ``block`` periods with ``jax.checkpoint`` on
-    each block, so reverse-mode gradients store one carry per block, not per period.
+    An outer scan runs over blocks of ``block`` periods (``save_every`` when a
+    trajectory is kept), each an inner scan of the stages measure, control,
+    integrate, guard and record that emits one sample row per period; the block's
+    rows are then reduced into the metrics at once. ``jax.checkpoint`` on each block
+    keeps reverse-mode memory at one carry per block, not per period.
     """
-    global TRACE_COUNT
-    TRACE_COUNT += 1
-    p = scn.plant
-    ctrl = scn.controller
-    obs = scn.observer
-    ref = scn.reference
-    dist = scn.disturbance.realize()
-    contact = scn.contact
-    cont = type(ctrl).continuous
+    p, ctrl, obs, ref = scn.plant, scn.controller, scn.observer, scn.reference
+    lay = _layout(scn)
     ts = scn.sim.ts
     t_final = scn.n_steps * ts
     t_ss = (1.0 - scn.sim.ss_fraction) * t_final
     band = scn.sim.settle_band
     solver = get_solver(scn.solver)
-    h = ts / scn.substeps
+    term = _vector_field(scn, lay, scn.disturbance.realize())
 
-    # The ODE state holds only the parts that exist: exactly ``x`` in state feedback,
-    # so chapter 4 compiles to the program it always did.
-    def pack(x, z, c):
-        X = {"x": x}
-        if obs is not None:
-            X["z"] = z
-        if cont:
-            X["c"] = c
-        return X
-
-    def vf(t, X, args):
-        u, noise = args
-        x = X["x"]
-        dX = {"x": vector_field(t, x, u, dist(t), p, contact)}
-        xh = x
-        if obs is not None:
-            dX["z"], xh = obs.flow(t, X["z"], x[2] + noise, u, x, p), obs.estimate(X["z"])
-        if cont:
-            dX["c"] = ctrl.flow(t, xh, X["c"], derivatives(ref, t), u, p)
-        return dX
-
-    term = diffrax.ODETerm(vf)
-
-    def step(c: _Carry, _):
-        t = c.k * ts
+    def period(c: _Carry, k):
+        t = k * ts
         rd = derivatives(ref, t)
-        if obs is None:
-            noise, xh, z = jnp.zeros(()), c.x, c.z
-        else:
-            noise = scn.sensor.noise(c.k)
-            xh, z = obs.step(t, c.x[2] + noise, c.z, rd, p)
-        u_cmd, ctrl_state = ctrl.step(t, xh, c.ctrl, rd, p)
-        u = saturate(u_cmd, p)
-        X, sstate = pack(c.x, z, ctrl_state), c.solver_state
-        for i in range(scn.substeps):
-            X, _, _, sstate, _ = solver.step(term, t + i * h, t + (i + 1) * h, X, (u, noise), sstate, True)
-        xn = project_pressure(X["x"], p)
-        zn = obs.project(X["z"], p) if obs is not None else z
-        cn = ctrl.project(X["c"], p) if cont else ctrl_state
-        acc = _metrics.update(
-            c.acc, t, ts, c.x[2] - rd[0], u, jnp.abs(u_cmd) > p.u_max,
-            jnp.abs(c.x[0]) / p.Pd, t_ss, band,
-            est_err=None if obs is None else c.x - xh,
-            theta=_thetas(ctrl, obs, ctrl_state, z),
-        )
-        new = (xn, zn, cn)
-        bad = ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(new)]))
-        bad = bad | (jnp.abs(xn[2]) > p.stroke)
-        acc = _metrics.mark_diverged(acc, bad, t + ts)
-        # A diverged rollout is frozen at its last finite state, so nothing downstream sees NaN.
-        xn, zn, cn = jax.tree.map(lambda a, b: jnp.where(acc.diverged, a, b), (c.x, z, ctrl_state), new)
-        return _Carry(c.k + 1, xn, zn, cn, sstate, acc), None
+        x = c.X[:3]
+        y, noise = measure(scn, k, x)
+        u_cmd, u, xh, X, cd = control(scn, lay, t, y, c.X, c.cd, rd)
+        Xn, sstate = integrate(scn, lay, solver, term, t, X, u, noise, c.solver_state)
+        Xn, cause = guard(scn, X, Xn, c.cause)
+        row = record(scn, lay, x, xh, rd, u_cmd, u, X, cd, c.cause == _metrics.ALIVE)
+        return _Carry(Xn, cd, sstate, cause), row
 
-    def run(c, n):
-        if n == 0:
-            return c
-        return jax.lax.scan(step, c, None, length=n, unroll=min(unroll, n))[0]
+    def run(c, acc, k0, n):
+        ks = k0 + jnp.arange(n, dtype=jnp.int64)
+        c, rows = jax.lax.scan(period, c, ks, unroll=min(unroll, n))
+        return c, _metrics.reduce_block(acc, rows, k0, ts, t_ss, band)
 
     x0 = scn.x0
     z0 = () if obs is None else obs.init(x0[2], p)
     c0 = ctrl.init(p)
-    carry = _Carry(
-        jnp.zeros((), jnp.int64), x0, z0, c0,
-        solver.init(term, 0.0, h, pack(x0, z0, c0), (jnp.zeros(()), jnp.zeros(()))),
-        _metrics.init(observer=obs is not None, adaptive=_thetas(ctrl, obs, c0, z0) is not None),
-    )
-    if save_every > 0:
-        n_out, blk, rem = _block_sizes(scn.n_steps, save_every)
-    else:
-        n_out, blk, rem = _block_sizes(scn.n_steps, block)
+    X0 = _pack(x0, z0, c0 if lay.nc else None)
+    carry = _Carry(X0, () if lay.nc else c0, solver.init(term, 0.0, ts / scn.substeps, X0, (jnp.zeros(()),) * 2),
+                   jnp.asarray(_metrics.ALIVE, jnp.int32))
+    acc = _metrics.init(observer=obs is not None, adaptive=_thetas(ctrl, obs, c0, z0) is not None)
+    n_out, blk, rem = _block_sizes(scn.n_steps, save_every if save_every > 0 else block)
 
-    def sample(c):
-        t = c.k * ts
-        xh = None if obs is None else obs.estimate(c.z)
-        return Trajectory(t, c.x, ref(t), c.acc.u_prev, xh, _thetas(ctrl, obs, c.ctrl, c.z))
+    def thetas_of(c):
+        _, z, cc = lay.split(c.X)
+        return _thetas(ctrl, obs, c.cd if cc is None else cc, z)
+
+    def sample(c, acc, k):
+        t = k * ts
+        x, z, _ = lay.split(c.X)
+        return Trajectory(t, x, ref(t), acc.u_prev, None if obs is None else obs.estimate(z), thetas_of(c))
 
     @jax.checkpoint
-    def outer(c, _):
-        c = run(c, blk)
-        if save_every <= 0:
-            return c, None
-        return c, sample(c)
+    def outer(ca, k0):
+        c, acc = run(*ca, k0, blk)
+        return (c, acc), (sample(c, acc, k0 + blk) if save_every > 0 else None)
 
-    first = sample(carry)
-    carry, traj = jax.lax.scan(outer, carry, None, length=n_out)
-    carry = run(carry, rem)
-    m = _metrics.finalize(carry.acc, ts, t_final, _thetas(ctrl, obs, carry.ctrl, carry.z))
+    first = sample(carry, acc, jnp.zeros((), jnp.int64))
+    (carry, acc), traj = jax.lax.scan(outer, (carry, acc), jnp.arange(n_out, dtype=jnp.int64) * blk)
+    if rem:
+        carry, acc = run(carry, acc, jnp.asarray(n_out * blk, jnp.int64), rem)
+    m = _metrics.finalize(acc, carry.cause, ts, t_final, thetas_of(carry))
     if save_every <= 0:
         return m
     traj = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, traj)
@@ -256,14 +324,14 @@ def _single(scn, save_every, block, unroll):
     return rollout(scn, save_every, block, unroll)
 
 
-def simulate_batch(scenarios: Scenario, save_every: int = 0, block: int = 1000, unroll: int = 1):
+def simulate_batch(scenarios: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1):
     """Batch API: a :class:`Scenario` whose leaves carry a leading batch axis in,
     batched ``Metrics`` (and ``Trajectory``) out. One compiled program per
     structure; shard the leaves over devices and the computation follows."""
     return _batch(canonical(scenarios), save_every, block, unroll)
 
 
-def simulate(scn: Scenario, save_every: int = 0, block: int = 1000, unroll: int = 1):
+def simulate(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1):
     """One rollout, compiled: ``Metrics`` (and ``Trajectory`` if ``save_every > 0``)."""
     return _single(canonical(scn), save_every, block, unroll)
 

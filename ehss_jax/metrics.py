@@ -1,14 +1,22 @@
-"""Per-rollout metrics accumulated online in the scan carry (MODEL.md section 7).
+"""Per-rollout metrics (MODEL.md section 7), reduced once per block of sample periods.
 
-Every quantity is a running sum, max or time, so memory does not grow with
-the horizon. Samples are taken at the sampling instants ``t_k = k Ts`` with
-the state ``x_k`` and the applied (saturated) current ``u_k``; integrals are
-rectangle sums ``sum(.) Ts``.
+The loop's record stage emits one :class:`Sample` per period (the tracking error,
+the applied current, whether the command saturated, the pressure ratio, whether the
+rollout was still live, and the estimation errors and the largest estimate
+magnitude where those exist). :func:`reduce_block` folds a block's
+rows into the :class:`Accumulator` with vectorised sums and maxima: updating a dozen
+running sums every period costs 2-3x the loop on CPU (ARCHITECTURE.md).
+
+Samples are taken at ``t_k = k Ts`` with the state ``x_k`` and the applied
+(saturated) current ``u_k``; integrals are rectangle sums ``sum(.) Ts``.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 METRIC_NAMES = (
@@ -24,23 +32,40 @@ METRIC_NAMES = (
     "settling_time",
     "diverged",
     "diverged_time",
+    "diverged_cause",
 )
 # Added when an observer runs, and when a law (or observer) adapts parameters.
 OBSERVER_METRIC_NAMES = ("est_rms_position", "est_rms_velocity", "est_rms_pressure")
 ADAPTIVE_METRIC_NAMES = ("theta_final", "theta_max_abs")
 ALL_METRIC_NAMES = METRIC_NAMES + OBSERVER_METRIC_NAMES + ADAPTIVE_METRIC_NAMES
 
+# ``diverged_cause`` codes: the guard's verdict, kept in the loop carry.
+ALIVE, NONFINITE, STROKE = 0, 1, 2
+CAUSES = {ALIVE: "none", NONFINITE: "non-finite state", STROKE: "beyond the stroke"}
+
+
+
+class Sample(NamedTuple):
+    """What the loop's record stage emits per period (a block of them, stacked, is
+    what :func:`reduce_block` reads). Separate arrays, not one stacked row: a strided
+    column read of a stacked block costs more than the loop body on CPU."""
+
+    e: jnp.ndarray          # tracking error x3 - r [m]
+    u: jnp.ndarray          # applied current [A]
+    saturated: jnp.ndarray  # |u_cmd| > u_max
+    pressure_ratio: jnp.ndarray  # |x1| / Pd
+    live: jnp.ndarray       # not diverged before this period
+    est_err: jnp.ndarray | None = None  # true minus estimated state (x1, x2, x3)
+    theta_abs: jnp.ndarray | None = None  # largest estimate magnitude
+
 
 class Accumulator(eqx.Module):
-    """Running sums, maxima and times, packed in few arrays so that the scan
-    carry stays small (one fused update per period instead of one per field)."""
+    """Sums, maxima and times over the periods reduced so far."""
 
     sums: jnp.ndarray   # _SUMS
     maxes: jnp.ndarray  # _MAXES
-    u_prev: jnp.ndarray
-    t_last_out: jnp.ndarray  # end of the last sample period with |e| above the band
-    diverged: jnp.ndarray
-    t_diverged: jnp.ndarray
+    u_prev: jnp.ndarray  # the last live applied current [A]
+    t_last_out: jnp.ndarray  # end of the last live sample period with |e| above the band [s]
     est2_ss: jnp.ndarray | None = None  # squared estimation errors (x1, x2, x3) in the window
     theta_max: jnp.ndarray | None = None  # running max |theta_hat|
 
@@ -60,8 +85,9 @@ class Metrics(eqx.Module):
     ``chattering = sum |u_{k+1} - u_k| / T`` [A/s]; ``saturation_fraction``: share
     of samples whose commanded current exceeded ``u_max``; ``max_pressure_ratio =
     max |x1|/Pd``; ``settling_time`` [s]: the time after which ``|e|`` stays within
-    ``settle_band`` (``t_final`` if it is outside at the end); ``diverged`` and
-    ``diverged_time`` [s] (``inf`` when not diverged). A diverged rollout's other
+    ``settle_band`` (``t_final`` if it is outside at the end); ``diverged``,
+    ``diverged_time`` [s] (``inf`` when not diverged) and ``diverged_cause`` (0 none,
+    1 a non-finite state, 2 travel beyond the stroke). A diverged rollout's other
     metrics cover only the time before divergence.
     """
 
@@ -77,6 +103,7 @@ class Metrics(eqx.Module):
     settling_time: jnp.ndarray
     diverged: jnp.ndarray
     diverged_time: jnp.ndarray
+    diverged_cause: jnp.ndarray
     est_rms_position: jnp.ndarray | None = None
     est_rms_velocity: jnp.ndarray | None = None
     est_rms_pressure: jnp.ndarray | None = None
@@ -92,55 +119,85 @@ def init(observer: bool = False, adaptive: bool = False) -> Accumulator:
     z = jnp.zeros((), jnp.float64)
     return Accumulator(
         sums=jnp.zeros(len(_SUMS)), maxes=jnp.zeros(len(_MAXES)), u_prev=z, t_last_out=z,
-        diverged=jnp.zeros((), bool), t_diverged=jnp.full((), jnp.inf),
         est2_ss=jnp.zeros(3) if observer else None, theta_max=z if adaptive else None,
     )
 
 
-def update(acc: Accumulator, t, ts, e, u, saturated, pressure_ratio, t_ss, band,
-           est_err=None, theta=None) -> Accumulator:
-    """Fold the sample at ``t`` into ``acc``; a diverged rollout stops accumulating.
+@jax.custom_jvp
+def _sums_and_maxes(S: tuple, M: tuple):
+    """Sums of the arrays ``S`` and maxima of the (non-negative) arrays ``M`` along
+    axis 0, as one variadic reduction: one pass over the block. A reduction per metric
+    costs about as much as the loop itself on CPU."""
+    ns = len(S)
 
-    ``est_err`` is true minus estimated state (with an observer), ``theta`` the
-    current parameter estimates (with adaptation)."""
-    live = ~acc.diverged
-    w = jnp.where(live, 1.0, 0.0)
-    in_ss = jnp.where(t >= t_ss, w, 0.0)
-    ae = jnp.abs(e)
-    first = acc.sums[_S["n"]] == 0
-    du = jnp.where(first, 0.0, jnp.abs(u - acc.u_prev))
-    e2 = e * e
-    sums = acc.sums + jnp.stack(
-        [in_ss * e2, in_ss, w * ae, w * e2, w * u * u, w * du, w * saturated, w]
-    )
-    maxes = jnp.maximum(acc.maxes, jnp.stack([in_ss * ae, w * jnp.abs(u), w * pressure_ratio]))
-    return Accumulator(
-        sums=sums,
-        maxes=maxes,
-        u_prev=jnp.where(live, u, acc.u_prev),
-        t_last_out=jnp.where(live & (ae > band), t + ts, acc.t_last_out),
-        diverged=acc.diverged,
-        t_diverged=acc.t_diverged,
-        est2_ss=None if est_err is None else acc.est2_ss + in_ss * est_err * est_err,
-        theta_max=None if theta is None else jnp.maximum(acc.theta_max, w * jnp.max(jnp.abs(theta))),
-    )
+    def combine(a, b):
+        return (tuple(a[i] + b[i] for i in range(ns))
+                + tuple(jnp.maximum(a[i], b[i]) for i in range(ns, len(a))))
+
+    zero = jnp.zeros((), jnp.float64)
+    red = jax.lax.reduce(S + M, (zero,) * (ns + len(M)), combine, (0,))
+    return red[:ns], red[ns:]
 
 
-def mark_diverged(acc: Accumulator, bad, t) -> Accumulator:
-    """Flag divergence at the first ``t`` where ``bad`` holds."""
-    newly = bad & ~acc.diverged
-    return eqx.tree_at(
-        lambda a: (a.diverged, a.t_diverged),
-        acc,
-        (acc.diverged | bad, jnp.where(newly, t, acc.t_diverged)),
-    )
+@_sums_and_maxes.defjvp
+def _sums_and_maxes_jvp(primals, tangents):
+    # jax cannot differentiate a variadic reduce: a sum's tangent is the sum of the
+    # tangents, a maximum's the tangent at its argmax (both linear, so reverse mode works).
+    (S, M), (dS, dM) = primals, tangents
+    out = _sums_and_maxes(S, M)
+    ds = tuple(jnp.sum(d, axis=0) for d in dS)
+    dm = tuple(jnp.take(d, jnp.argmax(a, axis=0), axis=0) for a, d in zip(M, dM))
+    return out, (ds, dm)
 
 
-def finalize(acc: Accumulator, ts, t_final, theta_final=None) -> Metrics:
+def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator:
+    """Fold a block of per-period samples ``s`` (periods ``k0 .. k0 + n - 1``) into ``acc``.
+
+    ``live`` is a prefix of ones (a diverged rollout stays diverged), so the last live
+    current is the one before the first zero, and only live periods count."""
+    k = k0 + jnp.arange(s.e.shape[0])
+    t = k * ts
+    # Masks select with ``where``, never multiply: a state that grew huge before it
+    # went non-finite has an infinite square, and 0 * inf is NaN.
+    live = s.live
+    in_ss = live & (t >= t_ss)
+    e, u = s.e, s.u
+    ae, e2 = jnp.abs(e), e * e
+    u_before = jnp.concatenate([acc.u_prev[None], u[:-1]])
+    du = jnp.abs(u - u_before)
+    is_last = live & ~jnp.concatenate([live[1:], jnp.zeros(1, bool)])
+    zero = jnp.zeros((), e.dtype)
+
+    def on(mask, v):
+        return jnp.where(mask, v, zero)
+
+    sum_terms = [on(in_ss, e2), on(in_ss, 1.0), on(live, ae), on(live, e2), on(live, u * u),
+                 on(live & (k > 0), du), on(live & s.saturated, 1.0), on(live, 1.0), on(is_last, u)]
+    if acc.est2_ss is not None:
+        sum_terms += [on(in_ss, s.est_err[:, i] ** 2) for i in range(3)]
+    max_terms = [on(in_ss, ae), on(live, jnp.abs(u)), on(live, s.pressure_ratio), on(live & (ae > band), t + ts)]
+    if acc.theta_max is not None:
+        max_terms.append(on(live, s.theta_abs))
+    sm, mx = _sums_and_maxes(tuple(sum_terms), tuple(max_terms))
+    sums = acc.sums + jnp.stack(sm[:8])
+    u_prev = jnp.where(sm[7] > 0, sm[8], acc.u_prev)  # sm[7]: live periods in the block
+    est2 = None if acc.est2_ss is None else acc.est2_ss + jnp.stack(sm[9:12])
+    maxes = jnp.maximum(acc.maxes, jnp.stack(mx[:3]))
+    t_last_out = jnp.maximum(acc.t_last_out, mx[3])
+    theta_max = None if acc.theta_max is None else jnp.maximum(acc.theta_max, mx[4])
+    return Accumulator(sums, maxes, u_prev, t_last_out, est2, theta_max)
+
+
+def finalize(acc: Accumulator, cause, ts, t_final, theta_final=None) -> Metrics:
+    """``Metrics`` from the accumulator and the guard's ``cause`` code.
+
+    A diverged rollout counted every period up to and including the one that
+    diverged, so it diverged at ``n Ts``, ``n`` the live periods."""
     S = {k: acc.sums[i] for k, i in _S.items()}
     M = {k: acc.maxes[i] for k, i in _M.items()}
+    diverged = cause != ALIVE
     # A diverged run never settles, whatever its last in-band sample says.
-    settling = jnp.where(acc.diverged, t_final, acc.t_last_out)
+    settling = jnp.where(diverged, t_final, acc.t_last_out)
     return Metrics(
         rms_error=jnp.sqrt(S["e2_ss"] / jnp.maximum(S["n_ss"], 1.0)),
         max_abs_error_ss=M["e_ss"],
@@ -152,8 +209,9 @@ def finalize(acc: Accumulator, ts, t_final, theta_final=None) -> Metrics:
         saturation_fraction=S["sat"] / jnp.maximum(S["n"], 1.0),
         max_pressure_ratio=M["p"],
         settling_time=settling,
-        diverged=acc.diverged,
-        diverged_time=acc.t_diverged,
+        diverged=diverged,
+        diverged_time=jnp.where(diverged, S["n"] * ts, jnp.inf),
+        diverged_cause=jnp.asarray(cause, jnp.int32),
         **_estimation(acc, S["n_ss"]),
         theta_final=theta_final,
         theta_max_abs=acc.theta_max,

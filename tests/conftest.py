@@ -1,3 +1,4 @@
+import pytest
 import os
 
 # Two host devices so the sharded paths run in CI as they do on a multi-core box.
@@ -6,3 +7,35 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+class TraceCounter:
+    """Fresh compiled entry points around ``closed_loop.rollout`` that count how often
+    it is traced: a value change that retraces shows up as a second trace."""
+
+    def __init__(self):
+        import equinox as eqx
+        import jax
+
+        from ehss_jax import closed_loop
+
+        self.n = 0
+
+        def roll(s):
+            self.n += 1
+            return closed_loop.rollout(s)
+
+        self._batch = eqx.filter_jit(jax.vmap(roll))
+        self._single = eqx.filter_jit(roll)
+        self._canonical = closed_loop.canonical
+
+    def batch(self, scenarios):
+        return self._batch(self._canonical(scenarios))
+
+    def single(self, scn):
+        return self._single(self._canonical(scn))
+
+
+@pytest.fixture
+def trace_counter():
+    return TraceCounter()

@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ehss_jax import closed_loop
 from ehss_jax.closed_loop import broadcast, simulate, simulate_batch, stack
 from ehss_jax.plant import project_pressure, saturate, vector_field
 from ehss_jax.scenarios import build
@@ -28,18 +27,20 @@ def test_batch_equals_loop_of_single_runs():
             np.testing.assert_allclose(v[i], one[k], rtol=1e-12, atol=0)
 
 
-def test_no_retrace_with_new_values():
+def test_no_retrace_with_new_values(trace_counter):
     base = build("fig4.6", SHORT)
     b1 = eqx.tree_at(lambda s: s.plant.dkl, broadcast(base, 4), jnp.array([0.0, 1.0, 2.0, 3.0]))
-    jax.block_until_ready(simulate_batch(b1))
-    n = closed_loop.TRACE_COUNT
+    m1 = trace_counter.batch(b1)
+    assert trace_counter.n == 1
+    # New values, one of them weakly typed (jnp.full of a Python float): no new trace.
     b2 = eqx.tree_at(lambda s: (s.plant.dkl, s.controller.lam_max), b1,
                      (jnp.array([-5.0, 1e3, 2e3, 0.0]), jnp.full(4, 30.0)))
-    m2 = simulate_batch(b2)
-    jax.block_until_ready(m2)
-    assert closed_loop.TRACE_COUNT == n
-    assert not np.allclose(np.asarray(m2.rms_error), np.asarray(simulate_batch(b1).rms_error))
-    assert closed_loop.TRACE_COUNT == n
+    m2 = trace_counter.batch(b2)
+    assert trace_counter.n == 1
+    assert not np.allclose(np.asarray(m2.rms_error), np.asarray(m1.rms_error))
+    # A new structure does trace: the counter can fail.
+    trace_counter.batch(broadcast(build("fig4.6", {**SHORT, "sim.t_final": "0.4"}), 4))
+    assert trace_counter.n == 2
 
 
 def test_metrics_converge_as_ts_halves():

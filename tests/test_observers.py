@@ -6,7 +6,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ehss_jax import closed_loop
 from ehss_jax.closed_loop import simulate, simulate_batch, stack
 from ehss_jax.observers import (
     AdaptiveHighGainObserver,
@@ -131,15 +130,15 @@ def test_sensor_noise_is_reproducible_from_its_seed():
     assert run(7) != run(8)
 
 
-def test_no_retrace_when_observer_values_change():
+def test_no_retrace_when_observer_values_change(trace_counter):
     s1 = build("fig6.9-hg", {"sim.ts": 1e-4, "sim.t_final": 0.05})
-    jax.block_until_ready(simulate(s1).rms_error)
-    n = closed_loop.TRACE_COUNT
+    m1 = trace_counter.single(s1)
+    assert trace_counter.n == 1
     s2 = eqx.tree_at(lambda s: (s.observer.omega, s.sensor.noise_std, s.controller.Gamma), s1,
                      (jnp.asarray(500.0), jnp.asarray(1e-5), jnp.asarray(3.0)))
-    m2 = simulate(s2)
-    assert closed_loop.TRACE_COUNT == n
-    assert float(m2.est_rms_position) != float(simulate(s1).est_rms_position)
+    m2 = trace_counter.single(s2)
+    assert trace_counter.n == 1
+    assert float(m2.est_rms_position) != float(m1.est_rms_position)
 
 
 def test_unstable_observer_discretisation_is_flagged_not_crashed():

@@ -1,0 +1,124 @@
+"""Cost of a gradient through the closed loop, forward mode against reverse mode.
+
+Case (issue 8): ``fig4.16-tv`` (time-varying backstepping, r = 0.3 m) at ``Ts = 1e-4``
+over 2 s (2e4 periods), a batch of 64 rollouts over ``plant.dkl`` in [-2500, 2500],
+sharded over every local device, two gains ``(lam_max, eps1)``, boundary layer
+``phi = 1000``. The objective is the batch mean of ``ise + control_effort``.
+
+Reported: rollout-steps/s of the forward pass and of ``value_and_grad`` in each
+mode (``reverse`` at two block sizes), each mode's cost in forward passes, the
+gradients' agreement across modes, and the compiled program's temporary memory at
+the 2 s horizon and at twice it (memory independent of the horizon shows as equal
+figures).
+
+    python benchmarks/gradient.py [--devices N] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def _args():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--devices", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--t-final", type=float, default=2.0)
+    p.add_argument("--ts", type=float, default=1e-4)
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--json", action="store_true")
+    return p.parse_args()
+
+
+ARGS = _args() if __name__ == "__main__" else None
+if ARGS is not None and "XLA_FLAGS" not in os.environ:
+    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ARGS.devices}"
+
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
+
+from ehss_jax.closed_loop import canonical, rollout  # noqa: E402
+from ehss_jax.gradients import value_and_grad  # noqa: E402
+from ehss_jax.scenarios import set_leaves, split_overrides, structure  # noqa: E402
+
+
+def make_batch(n, ts, t_final):
+    structural, _ = split_overrides({"sim.ts": ts, "sim.t_final": t_final})
+    b = set_leaves(structure("fig4.16-tv", structural),
+                   {"plant.dkl": np.linspace(-2500.0, 2500.0, n), "controller.phi": 1000.0}, batch=n)
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    return jax.device_put(canonical(b), NamedSharding(mesh, PartitionSpec("batch")))
+
+
+def objective(block):
+    def f(gains, batch):
+        b = eqx.tree_at(lambda s: (s.controller.lam_max, s.controller.eps1), batch,
+                        (jnp.broadcast_to(gains[0], batch.plant.dkl.shape),
+                         jnp.broadcast_to(gains[1], batch.plant.dkl.shape)))
+        m = jax.vmap(lambda s: rollout(s, block=block))(b)
+        return jnp.mean(m.ise + m.control_effort)
+    return f
+
+
+def timed(fn, *args, repeats=2):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return out, first - best, best
+
+
+def temp_bytes(fn, *args):
+    ma = fn.lower(*args).compile().memory_analysis()
+    return int(getattr(ma, "temp_size_in_bytes", -1)) if ma is not None else -1
+
+
+def main(a):
+    gains = jnp.array([35.0, 0.9])
+    batch = make_batch(a.batch, a.ts, a.t_final)
+    batch2 = make_batch(a.batch, a.ts, 2 * a.t_final)
+    work = a.batch * int(round(a.t_final / a.ts))
+    variants = {"forward_pass": (jax.jit(objective(100)), None)}
+    for name, mode, block in (("forward", "forward", 100), ("reverse_block100", "reverse", 100),
+                              ("reverse_block1000", "reverse", 1000)):
+        variants[name] = (jax.jit(value_and_grad(objective(block), mode)), mode)
+    rates, compile_s, grads, mem = {}, {}, {}, {}
+    for name, (fn, _) in variants.items():
+        out, c, best = timed(fn, gains, batch, repeats=a.repeats)
+        rates[name], compile_s[name] = work / best, c
+        if name != "forward_pass":
+            grads[name] = np.asarray(out[1]).tolist()
+        mem[name] = {"horizon_s": temp_bytes(fn, gains, batch), "twice_horizon_s": temp_bytes(fn, gains, batch2)}
+    fwd = rates.pop("forward_pass")
+    best_mode = max(rates, key=rates.get)
+    g = np.array(list(grads.values()))
+    out = {
+        "forward_rollout_steps_per_s": fwd,
+        "grad_rollout_steps_per_s": rates,
+        "grad_cost_in_forward_passes": {k: fwd / v for k, v in rates.items()},
+        "best_mode": best_mode,
+        "best_cost_in_forward_passes": fwd / rates[best_mode],
+        "grad_modes_max_rel_diff": float(np.max(np.abs(g - g[0]) / np.abs(g[0]))),
+        "gradients": grads,
+        "temp_bytes": mem,
+        "compile_s": compile_s,
+        "devices": len(jax.devices()), "batch": a.batch, "n_steps": int(round(a.t_final / a.ts)),
+        "platform": jax.devices()[0].platform,
+    }
+    print(json.dumps(out) if a.json else json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(ARGS))
