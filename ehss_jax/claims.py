@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 
 from .closed_loop import simulate
+from .plant import PlantParams
 from .scenarios import REGISTRY, build
 
 CHAPTER4 = [n for n in REGISTRY if n.startswith("fig4.")]
@@ -56,7 +57,7 @@ def run_all(names=CHAPTER4 + CHAPTERS56, overrides=None, variants=VARIANTS) -> d
     return out
 
 
-_PD = 299e5  # Ps - Pr of Table 4.1 [Pa]
+_PD = float(PlantParams().Pd)  # Ps - Pr of Table 4.1 [Pa]
 
 
 def _ref_max(name: str) -> float:

@@ -71,6 +71,14 @@ class Scenario(eqx.Module):
     sensor: Sensor | None = None
     contact: Contact | None = None
 
+    def __check_init__(self):
+        if (self.observer is None) != (self.sensor is None):
+            raise ValueError("Scenario: an observer and a sensor go together (both or neither)")
+        if self.n_steps < 1:
+            raise ValueError(f"Scenario: n_steps = {self.n_steps}; allowed: at least 1 sample period")
+        if self.substeps < 1:
+            raise ValueError(f"Scenario: substeps = {self.substeps}; allowed: at least 1 solver step per period")
+
     @property
     def t_final(self):
         return self.n_steps * self.sim.ts

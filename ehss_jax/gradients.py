@@ -10,8 +10,8 @@ with respect to 2-6 gains. Two ways, both exact up to rounding:
   ``block`` periods, so the backward pass stores one carry per block plus the
   residuals of one block: memory grows with ``n_steps / block + block``.
 
-``benchmarks/gradient.py`` measures both on this machine; :data:`AUTO_FORWARD_MAX`
-records where forward mode stopped winning there, and ``"auto"`` uses it.
+``benchmarks/gradient.py`` measures both; :data:`AUTO_FORWARD_MAX` records the
+largest parameter count for which forward mode won there, and ``"auto"`` uses it.
 """
 
 from __future__ import annotations
@@ -23,10 +23,11 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 MODES = ("forward", "reverse", "auto")
-# Forward mode costs about one tangent pass per parameter and reverse mode a
-# recompute plus a backward pass whatever their number; on the 2-core CPU
-# (benchmarks/gradient.py) forward mode was cheaper up to this many parameters.
-AUTO_FORWARD_MAX = 4
+# Forward mode costs a tangent pass per parameter, reverse mode a recompute plus a
+# backward pass whatever their number. On the 2-core CPU (benchmarks/gradient.py, two
+# gains) reverse mode with 100-period blocks cost 4.0 forward passes and forward mode
+# 6.4, so "auto" picks forward mode for no count of parameters there.
+AUTO_FORWARD_MAX = 0
 
 
 def resolve_mode(mode: str, n_params: int) -> str:

@@ -52,9 +52,30 @@ class PlantParams(eqx.Module):
         """True load stiffness ``kl + dkl`` [N/m]."""
         return self.kl + self.dkl
 
+    # The groups of (4.1) that every law and observer reads, written once.
+    @property
+    def hydraulic_gain(self) -> Array:
+        """``4 B / Vt`` [Pa/m^3]: pressure rate per unit net flow."""
+        return 4.0 * self.B / self.Vt
+
+    @property
+    def hydraulic_stiffness(self) -> Array:
+        """``4 B S^2 / Vt`` [N/m]: the oil column's spring."""
+        return self.hydraulic_gain * self.S**2
+
+    @property
+    def valve_force_gain(self) -> Array:
+        """``4 B S k / Vt`` [N/(s A sqrt(Pa))]: force rate per unit ``u m(u, x1)``."""
+        return self.hydraulic_gain * self.S * self.k
+
+    @property
+    def leak_force_gain(self) -> Array:
+        """``4 B S alpha / Vt`` [N/(s Pa)]: force rate lost to leakage per unit ``x1``."""
+        return self.hydraulic_gain * self.S * self.alpha
+
     def natural_frequency(self) -> Array:
         """Hydraulic natural frequency ``sqrt(4 B S^2 / (Vt mt))`` [rad/s]."""
-        return jnp.sqrt(4.0 * self.B * self.S**2 / (self.Vt * self.mt))
+        return jnp.sqrt(self.hydraulic_stiffness / self.mt)
 
     def max_force(self) -> Array:
         """Largest piston force ``S * Pd`` [N]."""
@@ -101,7 +122,7 @@ def vector_field(t, x, u, d, p: PlantParams, contact: Contact | None = None) -> 
     """
     del t
     x1, x2, x3 = x[0], x[1], x[2]
-    dx1 = (4.0 * p.B / p.Vt) * (
+    dx1 = p.hydraulic_gain * (
         p.k * u * valve_flow_factor(u, x1, p)
         - p.alpha * x1 / (1.0 + p.gamma * jnp.abs(u))
         - p.S * x2

@@ -97,68 +97,74 @@ def _register(name, description, controller, reference, disturbance, t_final=10.
                                   observer=observer, contact=contact)
 
 
-_d01 = _ref(ConstantDisturbance, amplitude=0.1)
-_r02 = _ref(Constant, amplitude=0.2)
-_r03 = _ref(Constant, amplitude=0.3)
-_rsin = _ref(Sine, amplitude=0.05, frequency=SINE_T)
-_rsum = _ref(SumOfSines, amplitude=0.05)
+def _register_thesis_figures():
+    """Register figures 4.2-6.21 (MODEL.md section 8). A function, so that its loop
+    variables stay out of the module."""
+    d01 = _ref(ConstantDisturbance, amplitude=0.1)
+    r02 = _ref(Constant, amplitude=0.2)
+    r03 = _ref(Constant, amplitude=0.3)
+    rsin = _ref(Sine, amplitude=0.05, frequency=SINE_T)
+    rsum = _ref(SumOfSines, amplitude=0.05)
 
-_register("fig4.2", "constant-gain backstepping (lam 20), r = 0.2 m, d = 0.1", "bs_const", _r02, _d01, lam=20.0)
-_register("fig4.3", "constant-gain backstepping, r = 0.2 m, d = 0.1 sin t", "bs_const", _r02,
-          _ref(SineDisturbance, amplitude=0.1), lam=20.0)
-_register("fig4.4", "constant-gain backstepping, r = 0.05 sin t, d = 0.1", "bs_const", _rsin, _d01, lam=20.0)
-_register("fig4.5", "constant-gain backstepping, r = 0.05(sin t + sin 2t + sin 3t), d = 0.1", "bs_const",
-          _rsum, _d01, lam=20.0)
-_register("fig4.6", "time-varying backstepping, r = 0.2 m, d = 0.1", "bs_tv", _r02, _d01)
-_register("fig4.7", "time-varying backstepping, r = 0.3 m, d = 0.1", "bs_tv", _r03, _d01)
-_register("fig4.8", "time-varying backstepping, r = 0.05 sin t, d = 0.1", "bs_tv", _rsin, _d01)
-_register("fig4.9", "time-varying backstepping, r = 0.05(sin t + sin 2t + sin 3t), d = 0.1", "bs_tv", _rsum, _d01)
-for _fig, _f_hz in (("4.10", 5.0), ("4.11", 10.0), ("4.12", 15.0), ("4.13", 17.0)):
-    _register(f"fig{_fig}", f"time-varying backstepping (eps1 3), r = 0.05 sin(2 pi {_f_hz:g} t), d = 0.1, 2 s",
-              "bs_tv", _ref(Sine, amplitude=0.05, frequency=_f_hz), _d01, t_final=2.0, eps1=3.0)
-_SMC_LABEL = {"smc": "classical-surface SMC", "smcd": "discontinuous-surface SMC",
-              "tv": "time-varying backstepping (lam_max 35, eps1 0.9)"}
-_KIND = {"smc": "smc", "smcd": "smcd", "tv": "bs_tv"}
-for _fig, _refn, _dist, _rtxt, _dtxt, _variants in (
-    ("4.14", _r02, _d01, "0.2 m", "0.1", ("smc", "smcd")),
-    ("4.15", _r02, _d01, "0.2 m", "0.1", ("tv", "smc", "smcd")),
-    ("4.16", _r03, _d01, "0.3 m", "0.1", ("tv", "smc", "smcd")),
-    ("4.17", _r03, _ref(SineDisturbance, amplitude=0.3), "0.3 m", "0.3 sin t", ("tv", "smc", "smcd")),
-):
-    for _v in _variants:
-        _register(f"fig{_fig}-{_v}", f"{_SMC_LABEL[_v]}, r = {_rtxt}, d = {_dtxt}", _KIND[_v], _refn, _dist)
+    _register("fig4.2", "constant-gain backstepping (lam 20), r = 0.2 m, d = 0.1", "bs_const", r02, d01, lam=20.0)
+    _register("fig4.3", "constant-gain backstepping, r = 0.2 m, d = 0.1 sin t", "bs_const", r02,
+              _ref(SineDisturbance, amplitude=0.1), lam=20.0)
+    _register("fig4.4", "constant-gain backstepping, r = 0.05 sin t, d = 0.1", "bs_const", rsin, d01, lam=20.0)
+    _register("fig4.5", "constant-gain backstepping, r = 0.05(sin t + sin 2t + sin 3t), d = 0.1", "bs_const",
+              rsum, d01, lam=20.0)
+    _register("fig4.6", "time-varying backstepping, r = 0.2 m, d = 0.1", "bs_tv", r02, d01)
+    _register("fig4.7", "time-varying backstepping, r = 0.3 m, d = 0.1", "bs_tv", r03, d01)
+    _register("fig4.8", "time-varying backstepping, r = 0.05 sin t, d = 0.1", "bs_tv", rsin, d01)
+    _register("fig4.9", "time-varying backstepping, r = 0.05(sin t + sin 2t + sin 3t), d = 0.1", "bs_tv", rsum, d01)
+    for fig, f_hz in (("4.10", 5.0), ("4.11", 10.0), ("4.12", 15.0), ("4.13", 17.0)):
+        _register(f"fig{fig}", f"time-varying backstepping (eps1 3), r = 0.05 sin(2 pi {f_hz:g} t), d = 0.1, 2 s",
+                  "bs_tv", _ref(Sine, amplitude=0.05, frequency=f_hz), d01, t_final=2.0, eps1=3.0)
+    SMC_LABEL = {"smc": "classical-surface SMC", "smcd": "discontinuous-surface SMC",
+                  "tv": "time-varying backstepping (lam_max 35, eps1 0.9)"}
+    KIND = {"smc": "smc", "smcd": "smcd", "tv": "bs_tv"}
+    for fig, refn, dist, rtxt, dtxt, variants in (
+        ("4.14", r02, d01, "0.2 m", "0.1", ("smc", "smcd")),
+        ("4.15", r02, d01, "0.2 m", "0.1", ("tv", "smc", "smcd")),
+        ("4.16", r03, d01, "0.3 m", "0.1", ("tv", "smc", "smcd")),
+        ("4.17", r03, _ref(SineDisturbance, amplitude=0.3), "0.3 m", "0.3 sin t", ("tv", "smc", "smcd")),
+    ):
+        for v in variants:
+            _register(f"fig{fig}-{v}", f"{SMC_LABEL[v]}, r = {rtxt}, d = {dtxt}", KIND[v], refn, dist)
 
-# Chapters 5 and 6. Where the thesis's observer gain is an oracle (it reads the true
-# state), the plain name reproduces the figure and "-hg" runs the implementable
-# high-gain observer instead. Figures that show the same run twice (behaviour, then
-# errors) get one name each, so every figure number is runnable.
-_r01sin = _ref(Sine, amplitude=0.1, frequency=SINE_T)
-_REFS = {"0.2": (_r02, "r = 0.2 m"), "0.3": (_r03, "r = 0.3 m"), "sin": (_r01sin, "r = 0.1 sin t"),
-         "sum": (_rsum, "r = 0.05(sin t + sin 2t + sin 3t)")}
-_OBS_LABEL = {"thesis": "oracle backstepping observer (5.16)", "high_gain": "high-gain observer",
-              "adaptive_thesis": "oracle adaptive observer (6.37)",
-              "adaptive_high_gain": "implementable adaptive high-gain observer"}
-for _figs, _rk, _dist, _dtxt in ((("5.2",), "0.2", _d01, "0.1"),
-                                 (("5.3",), "0.2", _ref(SineDisturbance, amplitude=0.3), "0.3 sin t"),
-                                 (("5.4", "5.5"), "sin", _d01, "0.1"), (("5.6", "5.7"), "sum", _d01, "0.1")):
-    for _fig in _figs:
-        for _sfx, _obs in (("", "thesis"), ("-hg", "high_gain")):
-            _register(f"fig{_fig}{_sfx}", f"constant-gain backstepping on the {_OBS_LABEL[_obs]}, "
-                      f"{_REFS[_rk][1]}, d = {_dtxt}", "bs_const", _REFS[_rk][0], _dist, lam=20.0, observer=_obs)
-for _figs, _rk in ((("6.2", "6.3"), "0.3"), (("6.4", "6.5"), "sin"), (("6.6", "6.7"), "sum")):
-    for _fig in _figs:
-        _register(f"fig{_fig}", f"robust adaptive backstepping (5.6), {_REFS[_rk][1]}, d = 0.1",
-                  "adaptive", _REFS[_rk][0], _d01)
-for _figs, _rk in ((("6.9", "6.10"), "0.3"), (("6.11", "6.12", "6.13"), "sin"), (("6.14", "6.15", "6.16"), "sum")):
-    for _fig in _figs:
-        for _sfx, _obs in (("", "adaptive_thesis"), ("-hg", "adaptive_high_gain")):
-            _register(f"fig{_fig}{_sfx}", f"robust adaptive backstepping on the {_OBS_LABEL[_obs]}, "
-                      f"{_REFS[_rk][1]}, d = 0.1", "adaptive", _REFS[_rk][0], _d01, observer=_obs)
-# Fig. 6.21 (a)-(c) shows the three references of 6.18-6.20 again.
-for _fig, _rk in (("6.18", "0.3"), ("6.19", "sin"), ("6.20", "sum"), ("6.21a", "0.3"), ("6.21b", "sin"),
-                  ("6.21c", "sum")):
-    _register(f"fig{_fig}", f"adaptive backstepping for nonlinear ground contact (5.7), {_REFS[_rk][1]}, "
-              "d = 0.1", "adaptive_contact", _REFS[_rk][0], _d01, contact=True)
+    # Chapters 5 and 6. Where the thesis's observer gain is an oracle (it reads the true
+    # state), the plain name reproduces the figure and "-hg" runs the implementable
+    # high-gain observer instead. Figures that show the same run twice (behaviour, then
+    # errors) get one name each, so every figure number is runnable.
+    r01sin = _ref(Sine, amplitude=0.1, frequency=SINE_T)
+    REFS = {"0.2": (r02, "r = 0.2 m"), "0.3": (r03, "r = 0.3 m"), "sin": (r01sin, "r = 0.1 sin t"),
+             "sum": (rsum, "r = 0.05(sin t + sin 2t + sin 3t)")}
+    OBS_LABEL = {"thesis": "oracle backstepping observer (5.16)", "high_gain": "high-gain observer",
+                  "adaptive_thesis": "oracle adaptive observer (6.37)",
+                  "adaptive_high_gain": "implementable adaptive high-gain observer"}
+    for figs, rk, dist, dtxt in ((("5.2",), "0.2", d01, "0.1"),
+                                     (("5.3",), "0.2", _ref(SineDisturbance, amplitude=0.3), "0.3 sin t"),
+                                     (("5.4", "5.5"), "sin", d01, "0.1"), (("5.6", "5.7"), "sum", d01, "0.1")):
+        for fig in figs:
+            for sfx, obs in (("", "thesis"), ("-hg", "high_gain")):
+                _register(f"fig{fig}{sfx}", f"constant-gain backstepping on the {OBS_LABEL[obs]}, "
+                          f"{REFS[rk][1]}, d = {dtxt}", "bs_const", REFS[rk][0], dist, lam=20.0, observer=obs)
+    for figs, rk in ((("6.2", "6.3"), "0.3"), (("6.4", "6.5"), "sin"), (("6.6", "6.7"), "sum")):
+        for fig in figs:
+            _register(f"fig{fig}", f"robust adaptive backstepping (5.6), {REFS[rk][1]}, d = 0.1",
+                      "adaptive", REFS[rk][0], d01)
+    for figs, rk in ((("6.9", "6.10"), "0.3"), (("6.11", "6.12", "6.13"), "sin"), (("6.14", "6.15", "6.16"), "sum")):
+        for fig in figs:
+            for sfx, obs in (("", "adaptive_thesis"), ("-hg", "adaptive_high_gain")):
+                _register(f"fig{fig}{sfx}", f"robust adaptive backstepping on the {OBS_LABEL[obs]}, "
+                          f"{REFS[rk][1]}, d = 0.1", "adaptive", REFS[rk][0], d01, observer=obs)
+    # Fig. 6.21 (a)-(c) shows the three references of 6.18-6.20 again.
+    for fig, rk in (("6.18", "0.3"), ("6.19", "sin"), ("6.20", "sum"), ("6.21a", "0.3"), ("6.21b", "sin"),
+                      ("6.21c", "sum")):
+        _register(f"fig{fig}", f"adaptive backstepping for nonlinear ground contact (5.7), {REFS[rk][1]}, "
+                  "d = 0.1", "adaptive_contact", REFS[rk][0], d01, contact=True)
+
+
+_register_thesis_figures()
 
 
 # ---------------------------------------------------------------- overrides
@@ -342,12 +348,13 @@ def validate(name: str, overrides: Mapping[str, object], lenient_controller_keys
         raise ConfigError(f"sim.ts: {ts:g} exceeds sim.t_final = {tf:g}; allowed: 0 < sim.ts <= sim.t_final")
     if round(tf / ts) > MAX_STEPS:
         raise ConfigError(f"sim.t_final/sim.ts: {tf / ts:.3g} sample periods; allowed: at most {MAX_STEPS:g}")
-    ps = np.asarray(overrides.get("plant.Ps", 300e5), float)
-    pr = np.asarray(overrides.get("plant.Pr", 1e5), float)
+    nominal = PlantParams()
+    ps = np.asarray(overrides.get("plant.Ps", float(nominal.Ps)), float)
+    pr = np.asarray(overrides.get("plant.Pr", float(nominal.Pr)), float)
     if np.any(ps <= pr):
         raise ConfigError("plant.Ps: must exceed plant.Pr (the supply difference Ps - Pr must be positive)")
     dkl = np.asarray(overrides.get("plant.dkl", 0.0), float)
-    kl = np.asarray(overrides.get("plant.kl", 12500.0), float)
+    kl = np.asarray(overrides.get("plant.kl", float(nominal.kl)), float)
     if np.any(kl + dkl <= 0):
         raise ConfigError("plant.dkl: kl + dkl must be positive (the true stiffness); allowed: dkl > -kl")
 
@@ -362,13 +369,15 @@ def structure(name: str, structural: Mapping[str, object]) -> Scenario:
         dist = _disturbance(structural["disturbance.kind"], base_dist.amplitude)
     else:
         dist = base_dist
-    ctrl = CONTROLLERS[ck](**kwargs)
-    if hasattr(ctrl, "d_max"):
-        ctrl = eqx.tree_at(lambda c: c.d_max, ctrl, jnp.abs(dist.amplitude))
+    # A law's (and an oracle observer's) disturbance bound defaults to the true amplitude.
+    ctrl_cls = CONTROLLERS[ck]
+    if "d_max" in _numeric_fields(ctrl_cls):
+        kwargs = {**kwargs, "d_max": jnp.abs(dist.amplitude)}
+    ctrl = ctrl_cls(**kwargs)
     obs_cls = OBSERVERS[_observer_kind(spec, structural)]
-    obs = None if obs_cls is None else obs_cls()
-    if hasattr(obs, "d_max"):
-        obs = eqx.tree_at(lambda o: o.d_max, obs, jnp.abs(dist.amplitude))
+    obs = None
+    if obs_cls is not None:
+        obs = obs_cls(**({"d_max": jnp.abs(dist.amplitude)} if "d_max" in _numeric_fields(obs_cls) else {}))
     ts = float(structural.get("sim.ts", spec.ts))
     tf = float(structural.get("sim.t_final", spec.t_final))
     return Scenario(

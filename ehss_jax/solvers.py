@@ -13,8 +13,7 @@ from typing import ClassVar
 import diffrax
 import jax
 import numpy as np
-from diffrax._local_interpolation import ThirdOrderHermitePolynomialInterpolation
-from diffrax._solver.runge_kutta import AbstractERK, ButcherTableau
+from diffrax import AbstractERK, ButcherTableau, ThirdOrderHermitePolynomialInterpolation
 
 _rk4_tableau = ButcherTableau(
     a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),

@@ -43,15 +43,22 @@ def test_no_retrace_with_new_values(trace_counter):
     assert trace_counter.n == 2
 
 
-def test_metrics_converge_as_ts_halves():
+def test_metrics_converge_as_ts_halves_at_the_observed_order():
+    """Successive differences fall by 2^p as Ts halves. Fit p from the first two ratios
+    and check that it predicts the third difference (Richardson), that p is at least
+    about one (zero-order-hold sampling is first order), and the finest change is small."""
     vals = []
-    for ts in ("4e-5", "2e-5", "1e-5"):
-        m = simulate(build("fig4.10", {"sim.ts": ts, "sim.t_final": "1.0"}))
-        vals.append(np.array([float(m.rms_error), float(m.iae), float(m.control_effort)]))
-    d1 = np.abs(vals[1] - vals[0])
-    d2 = np.abs(vals[2] - vals[1])
-    assert np.all(d2 < d1), (d1, d2)
-    assert np.all(np.abs(vals[2] - vals[1]) / np.abs(vals[2]) < 0.05)
+    for ts in ("8e-5", "4e-5", "2e-5", "1e-5"):
+        m = simulate(build("fig4.10", {"sim.ts": ts, "sim.t_final": "1.0", "controller.phi": "1000"}))
+        vals.append(np.array([float(m.rms_error), float(m.iae)]))
+    vals = np.array(vals)
+    d = np.abs(np.diff(vals, axis=0))
+    order = np.log2(d[:-1] / d[1:])
+    p = order.mean(axis=0)
+    assert np.all(p > 0.8), order
+    predicted = d[1] / 2.0**p
+    assert np.all(np.abs(np.log2(d[2] / predicted)) < 0.5), (d, p)
+    assert np.all(np.abs(vals[-1] - vals[-2]) / np.abs(vals[-1]) < 0.01)
 
 
 def test_closed_loop_matches_hand_written_loop():

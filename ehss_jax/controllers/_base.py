@@ -8,7 +8,7 @@ from typing import Any, ClassVar, NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._numerics import safe_sqrt
+from .._numerics import safe_sqrt, sgn
 from ..plant import PlantParams
 
 
@@ -73,18 +73,17 @@ def error_coordinates(y, ref, p: PlantParams, eps) -> ErrorCoordinates:
     """
     x1, x2, x3 = y[0], y[1], y[2]
     r, r1, r2, r3 = ref[0], ref[1], ref[2], ref[3]
-    mtVt = p.mt * p.Vt
     e1 = x3 - r
     e2 = x2 - r1
     e3 = (p.S * x1 - p.b * x2 - p.kl * x3) / p.mt - r2
     F0 = (
-        -(4.0 * p.B * p.S**2 / mtVt) * x2
+        -(p.hydraulic_stiffness / p.mt) * x2
         - (p.b / p.mt) * (e3 + r2)
         - (p.kl / p.mt) * x2
         - r3
     )
-    leak = (4.0 * p.B * p.S * p.alpha / mtVt) * x1
-    A = 4.0 * p.B * p.S * p.k / mtVt
+    leak = (p.leak_force_gain / p.mt) * x1
+    A = p.valve_force_gain / p.mt
     m_min = safe_sqrt(jnp.maximum(p.Pd - jnp.abs(x1), eps * p.Pd))
     return ErrorCoordinates(e1, e2, e3, F0, leak, A, m_min)
 
@@ -95,6 +94,19 @@ def valve_denominator(num, x1, p: PlantParams, eps):
     The denominator is positive, so ``sign(u) = sign(num)``, which resolves the
     two cases of the thesis's SMC laws.
     """
-    return (4.0 * p.B * p.S * p.k / p.Vt) * safe_sqrt(
+    return p.valve_force_gain * safe_sqrt(
         jnp.maximum(p.Pd - jnp.sign(num) * x1, eps * p.Pd)
     )
+
+
+def constant_gains(lam):
+    """``a1 = 3/2 + lam, a2 = 1 + 1/lam^3 + 1/(2 lam), a3 = 1/lam^4`` of (4.12) = (6.71)."""
+    return 1.5 + lam, 1.0 + 1.0 / lam**3 + 1.0 / (2.0 * lam), 1.0 / lam**4
+
+
+def robust_current(h, bound, ko, phi, a3, c: ErrorCoordinates):
+    """The robust tail every backstepping law ends with: ``v = -ko h - sgn(h) bound``
+    ((4.7), (4.32), (6.7), (6.84), erratum 1: with ``sgn(h)``) and the current
+    ``u = v / (a3 A m_min)`` [A] ((4.6), erratum 2: ``a3`` in the denominator)."""
+    v = -ko * h - sgn(h, phi) * bound
+    return v / (a3 * c.A * c.m_min)

@@ -14,23 +14,29 @@ adapts every estimate in units of its own box.
 
 from __future__ import annotations
 
+import abc
 from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._numerics import sgn
 from ..plant import PlantParams, _f
-from ._base import AbstractController, ErrorCoordinates, error_coordinates
+from ._base import AbstractController, ErrorCoordinates, constant_gains, error_coordinates, robust_current
 
 
-def _gains_51(lam):
-    """``a1, a2, a3`` of (4.12) = (6.71)."""
-    return 1.5 + lam, 1.0 + 1.0 / lam**3 + 1.0 / (2.0 * lam), 1.0 / lam**4
+class AbstractAdaptive(AbstractController):
+    """A law whose state is its parameter estimates, evolving in continuous time
+    (``flow``) and clipped after each interval into the box ``nominal +- box_halfwidth``."""
 
-
-class _Adaptive(AbstractController):
     continuous: ClassVar[bool] = True
+
+    @abc.abstractmethod
+    def nominal(self, p: PlantParams):
+        """The initial estimates, from the nominal model."""
+
+    @abc.abstractmethod
+    def box_halfwidth(self, p: PlantParams):
+        """Half-widths of the projection box around :meth:`nominal`."""
 
     def init(self, params: PlantParams):
         return self.nominal(params)
@@ -43,7 +49,7 @@ class _Adaptive(AbstractController):
         return state
 
 
-class RobustAdaptive(_Adaptive):
+class RobustAdaptive(AbstractAdaptive):
     """Robust adaptive backstepping, thesis case 1, (6.1)-(6.7).
 
     State ``theta_hat = (theta1, theta2, theta3, theta_d)`` for ``e3' = theta^T xi - theta_d d
@@ -78,11 +84,10 @@ class RobustAdaptive(_Adaptive):
     eps: jnp.ndarray = eqx.field(converter=_f, default=1e-3)
 
     def nominal(self, p: PlantParams):
-        mtVt = p.mt * p.Vt
         return jnp.stack([
             p.b * p.kl / p.mt**2,
-            -p.kl / p.mt + p.b**2 / p.mt**2 - 4.0 * p.B * p.S**2 / mtVt,
-            -p.b * p.S / p.mt**2 - 4.0 * p.B * p.S * p.alpha / mtVt,
+            -p.kl / p.mt + p.b**2 / p.mt**2 - p.hydraulic_stiffness / p.mt,
+            -p.b * p.S / p.mt**2 - p.leak_force_gain / p.mt,
             p.kl / p.mt,
         ])
 
@@ -91,7 +96,7 @@ class RobustAdaptive(_Adaptive):
 
     def _h(self, y, ref, p):
         c = error_coordinates(y, ref, p, self.eps)
-        a1, a2, a3 = _gains_51(self.lam)
+        a1, a2, a3 = constant_gains(self.lam)
         xi = jnp.stack([y[2], y[1], y[0]])
         return c, a1, a2, a3, a1 * c.e1 + a2 * c.e2 + a3 * c.e3, xi
 
@@ -100,8 +105,7 @@ class RobustAdaptive(_Adaptive):
         g = self.lam * c.e1 + (1.0 + a1) * c.e2 + a2 * c.e3
         robust = (jnp.abs(g) + jnp.abs(a1 - a3 * state[3]) * self.d_max
                   + a3 * (jnp.abs(state[:3] @ xi) + jnp.abs(ref[3])))
-        v = -self.ko * h - sgn(h, self.phi) * robust
-        return v / (a3 * c.A * c.m_min), state
+        return robust_current(h, robust, self.ko, self.phi, a3, c), state
 
     def flow(self, t, y, state, ref, u, params: PlantParams):
         _, _, _, a3, h, xi = self._h(y, ref, params)
@@ -123,7 +127,7 @@ class _ContactTerms(NamedTuple):
     F1: jnp.ndarray        # F_max/mt^2, bound of Delta F1 (6.60)
 
 
-class ContactAdaptive(_Adaptive):
+class ContactAdaptive(AbstractAdaptive):
     """Adaptive backstepping for the nonlinear ground contact, thesis case 2, (6.57)-(6.84).
 
     Stiffness ``beta = theta^T phi(x3)``, ``phi = (1, x3^2)`` (our contact model, see
@@ -175,7 +179,7 @@ class ContactAdaptive(_Adaptive):
         beta_hat = state[:2] @ phi
         c = error_coordinates(y, ref, p, self.eps)
         e3 = (p.S * x1 - p.b * x2 - beta_hat * x3) / p.mt - ref[2]
-        a1, a2, a3 = _gains_51(self.lam)
+        a1, a2, a3 = constant_gains(self.lam)
         h = a1 * c.e1 + a2 * c.e2 + a3 * e3
         return _ContactTerms(c, phi, beta_hat, e3, a1, a2, a3, h,
                              A1=a3 * p.b / p.mt**2, A2=a3 / p.mt, F1=self.F_max / p.mt**2)
@@ -185,7 +189,7 @@ class ContactAdaptive(_Adaptive):
         x1, x2, x3 = y[0], y[1], y[2]
         k = self._terms(y, state, ref, p)
         g = ((k.c.e2 + self.lam * k.c.e1) + k.a1 * k.c.e2 + k.a2 * k.e3
-             + k.a3 * ((p.b**2 / p.mt**2 - 4.0 * p.B * p.S**2 / (p.mt * p.Vt)) * x2 - (p.b * p.S / p.mt**2) * x1))
+             + k.a3 * ((p.b**2 / p.mt**2 - p.hydraulic_stiffness / p.mt) * x2 - (p.b * p.S / p.mt**2) * x1))
         F2 = (2.0 * p.b * self.F_max + self.F_max**2) / p.mt**2
         F3 = p.S * self.F_max / p.mt**2
         ab = jnp.abs(k.beta_hat)
@@ -193,8 +197,7 @@ class ContactAdaptive(_Adaptive):
                + k.a3 * jnp.abs(ref[3]))
         robust = (jnp.abs(g) + jnp.abs(k.a1 - k.a3 * (state[2:] @ k.phi)) * self.d_max + Phi
                   + k.a3 * F3 * jnp.abs(x1) + k.a3 * F2 * jnp.abs(x2) + k.a3 * jnp.abs(k.c.leak))
-        v = -self.ko * k.h - sgn(k.h, self.phi) * robust
-        return v / (k.a3 * k.c.A * k.c.m_min), state
+        return robust_current(k.h, robust, self.ko, self.phi, k.a3, k.c), state
 
     def flow(self, t, y, state, ref, u, params: PlantParams):
         x2, x3 = y[1], y[2]

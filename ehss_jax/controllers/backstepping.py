@@ -5,9 +5,8 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._numerics import sgn
 from ..plant import PlantParams, _f
-from ._base import AbstractController, error_coordinates
+from ._base import AbstractController, constant_gains, error_coordinates, robust_current
 
 
 class BacksteppingConstant(AbstractController):
@@ -34,17 +33,13 @@ class BacksteppingConstant(AbstractController):
     def step(self, t, y, state, ref, params: PlantParams):
         c = error_coordinates(y, ref, params, self.eps)
         lam = self.lam
-        a1 = 1.5 + lam
-        a2 = 1.0 + 1.0 / lam**3 + 1.0 / (2.0 * lam)
-        a3 = 1.0 / lam**4
+        a1, a2, a3 = constant_gains(lam)
         h = a1 * c.e1 + a2 * c.e2 + a3 * c.e3
         f1 = (c.e2 + lam * c.e1) + a1 * c.e2 + a2 * c.e3 + a3 * c.F0
         c1 = a1 - a3 * params.kl / params.mt
         f2 = a3 * c.leak
-        v = -self.ko * h - sgn(h, self.phi) * (
-            jnp.abs(f1) + self.d_max * jnp.abs(c1) + jnp.abs(f2)
-        )
-        return v / (a3 * c.A * c.m_min), state
+        bound = jnp.abs(f1) + self.d_max * jnp.abs(c1) + jnp.abs(f2)
+        return robust_current(h, bound, self.ko, self.phi, a3, c), state
 
 
 def time_varying_gain(t, lam_max, eps1):
@@ -88,7 +83,5 @@ class BacksteppingTimeVarying(AbstractController):
         f3 = (c.e2 + lam * c.e1) + a1 * c.e2 + a2 * c.e3 + a3 * c.F0 + da1 * c.e1 + da2 * c.e2
         c2 = a1 - a3 * params.kl / params.mt
         f4 = a3 * c.leak
-        v = -self.ko * h - sgn(h, self.phi) * (
-            jnp.abs(f3) + self.d_max * jnp.abs(c2) + jnp.abs(f4)
-        )
-        return v / (a3 * c.A * c.m_min), state
+        bound = jnp.abs(f3) + self.d_max * jnp.abs(c2) + jnp.abs(f4)
+        return robust_current(h, bound, self.ko, self.phi, a3, c), state

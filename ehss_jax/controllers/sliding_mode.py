@@ -42,7 +42,7 @@ class SlidingModeClassical(AbstractController):
         num = (
             -self.W * sgn(sigma, self.phi)
             - (C2 / p.mt) * force
-            + (4.0 * p.B * p.S**2 / p.Vt - C3) * x2
+            + (p.hydraulic_stiffness - C3) * x2
             + p.mt * (r3 + 2.0 * ls * r2 + ls**2 * r1)
         )
         return num / valve_denominator(num, x1, p, self.eps), state
@@ -78,8 +78,8 @@ class SlidingModeDiscontinuous(AbstractController):
         sigma = p.S * x1 + (p.mt * self.W3 - p.b) * x2 - p.kl * x3 + p.mt * self.W1 * sgn(s1, self.phi1)
         num = (
             -self.W * sgn(sigma, self.phi)
-            + (4.0 * p.B * p.S * p.alpha / p.Vt + p.b * p.S / p.mt - p.S * self.W3) * x1
-            + (4.0 * p.B * p.S**2 / p.Vt - p.b**2 / p.mt + p.kl + p.b * self.W3) * x2
+            + (p.leak_force_gain + p.b * p.S / p.mt - p.S * self.W3) * x1
+            + (p.hydraulic_stiffness - p.b**2 / p.mt + p.kl + p.b * self.W3) * x2
             + (p.kl * self.W3 - p.b * p.kl / p.mt) * x3
         )
         return num / valve_denominator(num, x1, p, self.eps), state

@@ -30,7 +30,7 @@ def copy_model(z, u, p: PlantParams, stiffness):
     z1, z2, z3 = z[0], z[1], z[2]
     dz1 = z2
     dz2 = (p.S * z3 - p.b * z2 - stiffness * z1) / p.mt
-    dz3 = (4.0 * p.B / p.Vt) * (
+    dz3 = p.hydraulic_gain * (
         p.k * u * valve_flow_factor(u, z3, p) - p.alpha * z3 / (1.0 + p.gamma * jnp.abs(u)) - p.S * z2
     )
     return jnp.stack([dz1, dz2, dz3])

@@ -17,8 +17,12 @@ from ._base import AbstractObserver, copy_model, u_sup
 from .backstepping import high_gain_flow, high_gain_gains
 
 
-class _AdaptiveObserver(AbstractObserver):
+class AbstractAdaptiveObserver(AbstractObserver):
+    """An observer that also estimates the stiffness error: ``z[3]`` [N/m], projected
+    onto ``|dkl_hat| <= dkl_bound``."""
+
     state_size: ClassVar[int] = 4
+    dkl_bound: eqx.AbstractVar[jnp.ndarray]
 
     def project(self, z, params: PlantParams):
         z = super().project(z, params)
@@ -28,7 +32,7 @@ class _AdaptiveObserver(AbstractObserver):
         return z[3:4]
 
 
-class AdaptiveThesisObserver(_AdaptiveObserver):
+class AdaptiveThesisObserver(AbstractAdaptiveObserver):
     """ORACLE: (6.28) with ``L2 = theta_hat/mt`` and ``L3`` of (6.37), for reproducing 6.9-6.16.
 
     With the true errors ``c = (x3 - z1, x2 - z2, x1 - z3)``:
@@ -72,7 +76,7 @@ class AdaptiveThesisObserver(_AdaptiveObserver):
         return jnp.concatenate([dz, dth[None]])
 
 
-class AdaptiveHighGainObserver(_AdaptiveObserver):
+class AdaptiveHighGainObserver(AbstractAdaptiveObserver):
     """IMPLEMENTABLE: the high-gain observer of 5.5 plus a gradient estimate of the
     stiffness error driven by the output innovation ``e_y = y - z1``.
 
@@ -105,7 +109,7 @@ class AdaptiveHighGainObserver(_AdaptiveObserver):
         innov = y - z[0]
         dz = high_gain_flow(z[:3], y, u, p, self.omega, p.kl + th)
         au = jnp.abs(u)
-        c = (4.0 * p.B / p.Vt) * (p.k * au / (2.0 * valve_flow_factor(u, z[2], p))
+        c = p.hydraulic_gain * (p.k * au / (2.0 * valve_flow_factor(u, z[2], p))
                                   + p.alpha / (1.0 + p.gamma * au))
         dth = -self.gamma1 * (p.S * L3 / c) * innov * z[0] / (z[0] ** 2 + self.x_n**2)
         return jnp.concatenate([dz, dth[None]])

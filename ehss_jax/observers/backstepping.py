@@ -41,9 +41,9 @@ class ThesisObserver(AbstractObserver):
         a1 = 1.0 + p.kl / p.mt + L2
         a2 = 1.0 - p.b / p.mt
         a3 = p.S / p.mt
-        g = (4.0 * p.B * p.k * u / p.Vt) * (valve_flow_factor(u, x1, p) - valve_flow_factor(u, z[2], p))
+        g = (p.hydraulic_gain * p.k * u) * (valve_flow_factor(u, x1, p) - valve_flow_factor(u, z[2], p))
         c2 = 1.0 - p.kl / p.mt - L2
-        f6 = -(4.0 * p.alpha * p.S * p.B * p.k / (p.mt * p.Vt)) * e3
+        f6 = -(p.leak_force_gain * p.k / p.mt) * e3
         f7 = -((1.0 - p.b / p.mt) / p.mt) * x3
         L3 = (p.mt / p.S) * (
             a1 * e1 + a2 * e2 + a3 * e3
