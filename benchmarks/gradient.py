@@ -29,7 +29,7 @@ def _args():
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--t-final", type=float, default=2.0)
     p.add_argument("--ts", type=float, default=1e-4)
-    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json", action="store_true")
     return p.parse_args()
 
@@ -67,18 +67,6 @@ def objective(block):
     return f
 
 
-def timed(fn, *args, repeats=2):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return out, first - best, best
-
-
 def temp_bytes(fn, *args):
     ma = fn.lower(*args).compile().memory_analysis()
     return int(getattr(ma, "temp_size_in_bytes", -1)) if ma is not None else -1
@@ -93,13 +81,22 @@ def main(a):
     for name, mode, block in (("forward", "forward", 100), ("reverse_block100", "reverse", 100),
                               ("reverse_block1000", "reverse", 1000)):
         variants[name] = (jax.jit(value_and_grad(objective(block), mode)), mode)
-    rates, compile_s, grads, mem = {}, {}, {}, {}
+    rates, compile_s, grads, mem, best = {}, {}, {}, {}, {}
     for name, (fn, _) in variants.items():
-        out, c, best = timed(fn, gains, batch, repeats=a.repeats)
-        rates[name], compile_s[name] = work / best, c
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(gains, batch))
+        compile_s[name] = time.perf_counter() - t0
         if name != "forward_pass":
             grads[name] = np.asarray(out[1]).tolist()
         mem[name] = {"horizon_s": temp_bytes(fn, gains, batch), "twice_horizon_s": temp_bytes(fn, gains, batch2)}
+    # Interleaved repeats, best of each: the machine's speed drifts between runs, and a
+    # ratio is only meaningful between figures taken side by side.
+    for _ in range(a.repeats):
+        for name, (fn, _) in variants.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(gains, batch))
+            best[name] = min(best.get(name, float("inf")), time.perf_counter() - t0)
+    rates = {k: work / v for k, v in best.items()}
     fwd = rates.pop("forward_pass")
     best_mode = max(rates, key=rates.get)
     g = np.array(list(grads.values()))

@@ -86,7 +86,7 @@ def _rk4_period(s, dist):
     return advance
 
 
-def fused_rollout(s, block=1000):
+def fused_rollout(s, block=100):
     """Hand-written RK4 sampled loop without diffrax: the same law, guard and twelve
     metrics as the API, reduced per block of periods the same way."""
     p, ctrl, ref = s.plant, s.controller, s.reference

@@ -25,9 +25,9 @@ from jax.flatten_util import ravel_pytree
 MODES = ("forward", "reverse", "auto")
 # Forward mode costs a tangent pass per parameter, reverse mode a recompute plus a
 # backward pass whatever their number. On the 2-core CPU (benchmarks/gradient.py, two
-# gains) reverse mode with 100-period blocks cost 4.0 forward passes and forward mode
-# 6.4, so "auto" picks forward mode for no count of parameters there.
-AUTO_FORWARD_MAX = 0
+# gains, interleaved best of 5) forward mode cost 5.1 forward passes and reverse mode
+# with 100-period blocks 5.6, so forward mode wins up to two parameters.
+AUTO_FORWARD_MAX = 2
 
 
 def resolve_mode(mode: str, n_params: int) -> str:

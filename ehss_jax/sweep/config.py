@@ -171,7 +171,7 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig
     if any(not 0 <= q <= 1 for q in qs):
         raise ConfigError("quantiles: every quantile must lie in [0, 1]")
     metric = raw.get("metric", "rms_error")
-    allowed_metrics = [m for m in ALL_METRIC_NAMES if m not in ("diverged", "diverged_time", "theta_final")]
+    allowed_metrics = [m for m in ALL_METRIC_NAMES if m not in ("diverged", "diverged_time", "diverged_cause", "theta_final")]
     if metric not in allowed_metrics:
         raise ConfigError(f"metric: {metric!r}; allowed: {', '.join(allowed_metrics)}")
     chunk = raw.get("chunk_size", 256)

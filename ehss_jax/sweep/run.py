@@ -95,7 +95,8 @@ def metric_columns(m, n: int) -> dict[str, np.ndarray]:
             for i in range(v.shape[1]):
                 out[f"{name}_{i}"] = v[:, i].astype(np.float64)
         else:
-            out[name] = v.astype(bool) if name == "diverged" else v.astype(np.float64)
+            out[name] = (v.astype(bool) if name == "diverged" else v.astype(np.int32) if name == "diverged_cause"
+                         else v.astype(np.float64))
     return out
 
 

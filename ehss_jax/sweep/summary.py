@@ -13,7 +13,7 @@ import numpy as np
 
 from ..metrics import ALL_METRIC_NAMES, OBSERVER_METRIC_NAMES
 
-_NOT_STATS = ("diverged", "diverged_time", "theta_final")
+_NOT_STATS = ("diverged", "diverged_time", "diverged_cause", "theta_final")
 
 
 def stat_metrics(columns) -> list[str]:
