@@ -16,45 +16,36 @@ figures).
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
 import sys
 import time
 
+from _common import parse_args, shard
 
-def _args():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--devices", type=int, default=os.cpu_count() or 1)
+
+def _options(p):
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--t-final", type=float, default=2.0)
     p.add_argument("--ts", type=float, default=1e-4)
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--json", action="store_true")
-    return p.parse_args()
 
 
-ARGS = _args() if __name__ == "__main__" else None
-if ARGS is not None and "XLA_FLAGS" not in os.environ:
-    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ARGS.devices}"
+ARGS = parse_args(__doc__, _options) if __name__ == "__main__" else None
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
-from ehss_jax.closed_loop import canonical, rollout  # noqa: E402
+from ehss_jax.closed_loop import rollout  # noqa: E402
 from ehss_jax.gradients import value_and_grad  # noqa: E402
 from ehss_jax.scenarios import set_leaves, split_overrides, structure  # noqa: E402
 
 
 def make_batch(n, ts, t_final):
     structural, _ = split_overrides({"sim.ts": ts, "sim.t_final": t_final})
-    b = set_leaves(structure("fig4.16-tv", structural),
-                   {"plant.dkl": np.linspace(-2500.0, 2500.0, n), "controller.phi": 1000.0}, batch=n)
-    mesh = Mesh(np.array(jax.devices()), ("batch",))
-    return jax.device_put(canonical(b), NamedSharding(mesh, PartitionSpec("batch")))
+    return shard(set_leaves(structure("fig4.16-tv", structural),
+                            {"plant.dkl": np.linspace(-2500.0, 2500.0, n), "controller.phi": 1000.0}, batch=n))
 
 
 def objective(block):
@@ -77,25 +68,26 @@ def main(a):
     batch = make_batch(a.batch, a.ts, a.t_final)
     batch2 = make_batch(a.batch, a.ts, 2 * a.t_final)
     work = a.batch * int(round(a.t_final / a.ts))
-    variants = {"forward_pass": (jax.jit(objective(100)), None)}
-    for name, mode, block in (("forward", "forward", 100), ("reverse_block100", "reverse", 100),
-                              ("reverse_block1000", "reverse", 1000)):
-        variants[name] = (jax.jit(value_and_grad(objective(block), mode)), mode)
-    rates, compile_s, grads, mem, best = {}, {}, {}, {}, {}
-    for name, (fn, _) in variants.items():
+    variants = {"forward_pass": jax.jit(objective(100)),
+                "forward": jax.jit(value_and_grad(objective(100), "forward")),
+                "reverse_block100": jax.jit(value_and_grad(objective(100), "reverse")),
+                "reverse_block1000": jax.jit(value_and_grad(objective(1000), "reverse"))}
+    first, compile_s, grads, mem, best = {}, {}, {}, {}, {}
+    for name, fn in variants.items():
         t0 = time.perf_counter()
         out = jax.block_until_ready(fn(gains, batch))
-        compile_s[name] = time.perf_counter() - t0
+        first[name] = time.perf_counter() - t0
         if name != "forward_pass":
             grads[name] = np.asarray(out[1]).tolist()
         mem[name] = {"horizon_s": temp_bytes(fn, gains, batch), "twice_horizon_s": temp_bytes(fn, gains, batch2)}
     # Interleaved repeats, best of each: the machine's speed drifts between runs, and a
     # ratio is only meaningful between figures taken side by side.
     for _ in range(a.repeats):
-        for name, (fn, _) in variants.items():
+        for name, fn in variants.items():
             t0 = time.perf_counter()
             jax.block_until_ready(fn(gains, batch))
             best[name] = min(best.get(name, float("inf")), time.perf_counter() - t0)
+    compile_s = {k: first[k] - best[k] for k in variants}
     rates = {k: work / v for k, v in best.items()}
     fwd = rates.pop("forward_pass")
     best_mode = max(rates, key=rates.get)

@@ -20,38 +20,33 @@ Compile time is reported apart and excluded from the rates.
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
 import sys
 import time
 
 
-def _args():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--devices", type=int, default=os.cpu_count() or 1,
-                   help="CPU host devices to shard over (default: one per core)")
+from _common import parse_args, shard
+
+
+def _options(p):
     p.add_argument("--batch", type=int, default=512)
     p.add_argument("--t-final", type=float, default=1.0)
     p.add_argument("--ts", type=float, default=1e-5)
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--python-steps", type=int, default=300)
-    p.add_argument("--json", action="store_true")
-    return p.parse_args()
+    p.add_argument("--block", type=int, default=None,
+                   help="periods per metrics block for the API and fused paths (default: the API's)")
 
 
-ARGS = _args() if __name__ == "__main__" else None
-if ARGS is not None and "XLA_FLAGS" not in os.environ:
-    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={ARGS.devices}"
+ARGS = parse_args(__doc__, _options) if __name__ == "__main__" else None
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 from ehss_jax import metrics as M  # noqa: E402
-from ehss_jax.closed_loop import canonical, simulate_batch  # noqa: E402
+from ehss_jax.closed_loop import DEFAULT_BLOCK, simulate_batch  # noqa: E402
 from ehss_jax.plant import project_pressure, saturate, vector_field  # noqa: E402
 from ehss_jax.scenarios import build, set_leaves, split_overrides, structure  # noqa: E402
 
@@ -61,13 +56,6 @@ def make_batch(n, ts, t_final):
     base = structure("fig4.10", structural)
     return set_leaves(base, {"plant.dkl": np.linspace(-2500.0, 2500.0, n),
                              "disturbance.amplitude": np.linspace(0.0, 0.1, n)}, batch=n)
-
-
-def shard(tree):
-    devices = jax.devices()
-    mesh = Mesh(np.array(devices), ("batch",))
-    sh = NamedSharding(mesh, PartitionSpec("batch"))
-    return jax.device_put(canonical(tree), sh)
 
 
 def _rk4_period(s, dist):
@@ -86,7 +74,7 @@ def _rk4_period(s, dist):
     return advance
 
 
-def fused_rollout(s, block=100):
+def fused_rollout(s, block=DEFAULT_BLOCK):
     """Hand-written RK4 sampled loop without diffrax: the same law, guard and twelve
     metrics as the API, reduced per block of periods the same way."""
     p, ctrl, ref = s.plant, s.controller, s.reference
@@ -114,6 +102,7 @@ def fused_rollout(s, block=100):
         c, rows = jax.lax.scan(step, c, k0 + jnp.arange(block))
         return (c, M.reduce_block(acc, rows, k0, ts, t_ss, s.sim.settle_band)), None
 
+    assert s.n_steps % block == 0, "the yardstick runs whole blocks only"
     n_blocks = s.n_steps // block
     (c, acc), _ = jax.lax.scan(outer, ((s.x0, jnp.asarray(M.ALIVE, jnp.int32)), M.init()),
                                jnp.arange(n_blocks) * block)
@@ -203,16 +192,17 @@ def main(a):
     batch = shard(make_batch(a.batch, a.ts, a.t_final))
     n_steps = int(round(a.t_final / a.ts))
     work = a.batch * n_steps
-    compile_api, api_s = timed(simulate_batch, batch, a.repeats)
-    fused = eqx.filter_jit(jax.vmap(fused_rollout))
+    block = a.block or DEFAULT_BLOCK
+    api = eqx.filter_jit(lambda b: simulate_batch(b, block=block))
+    compile_api, api_s = timed(api, batch, a.repeats)
+    fused = eqx.filter_jit(jax.vmap(lambda s: fused_rollout(s, block)))
     compile_fused, fused_s = timed(fused, batch, a.repeats)
     oracle = eqx.filter_jit(jax.vmap(oracle_rollout))
     compile_oracle, oracle_s = timed(oracle, batch, a.repeats)
-    ise_rel = float(np.max(np.abs(np.asarray(oracle(batch)) - np.asarray(simulate_batch(batch).ise))
-                           / np.asarray(oracle(batch))))
-    # Both paths compute the same loop; the pure-sign law amplifies rounding-order
+    # The three paths compute the same loop; the pure-sign law amplifies rounding-order
     # differences over 1e5 periods, so they agree to a fraction of a percent, not bitwise.
-    m_api, m_fused = simulate_batch(batch), fused(batch)
+    m_api, m_fused, ise_oracle = api(batch), fused(batch), np.asarray(oracle(batch))
+    ise_rel = float(np.max(np.abs(ise_oracle - np.asarray(m_api.ise)) / ise_oracle))
     ra, rf = np.asarray(m_api.rms_error), np.asarray(m_fused.rms_error)
     max_rel_diff = float(np.max(np.abs(ra - rf) / np.abs(rf)))
     py = python_loop_rate(a.batch, a.ts, a.python_steps)
@@ -230,6 +220,7 @@ def main(a):
         "api_vs_fused_max_rel_diff_rms_error": max_rel_diff,
         "devices": len(jax.devices()),
         "batch": a.batch,
+        "block": block,
         "n_steps": n_steps,
         "platform": jax.devices()[0].platform,
     }

@@ -37,8 +37,8 @@ from .solvers import DEFAULT_SOLVER, get_solver
 
 
 # Periods per block. The block's samples (a few columns x block x rollouts) should
-# stay in cache: on the 2-core CPU, 100 ran 1.7x faster than 5000 and 1.1x faster
-# than 1000 (benchmarks/throughput.py --block).
+# stay in cache: on the 2-core CPU, 100 ran 1.2x faster than 1000 and 1.6x faster
+# than 5000 (benchmarks/throughput.py --t-final 0.5 --block N).
 DEFAULT_BLOCK = 100
 
 
@@ -110,6 +110,15 @@ class _Layout(NamedTuple):
         x, z, c = X[:3], X[3:3 + self.nz], X[3 + self.nz:]
         return x, (z if self.nz else ()), (self.unravel_c(c) if self.nc else None)
 
+    def law_state(self, X, cd):
+        """The law's state: its continuous part in ``X``, or else the discrete ``cd``."""
+        c = self.split(X)[2]
+        return cd if c is None else c
+
+    def thetas(self, scn: "Scenario", X, cd):
+        """Every parameter estimate (the law's, then the observer's), or ``None``."""
+        return _thetas(scn.controller, scn.observer, self.law_state(X, cd), self.split(X)[1])
+
 
 def _layout(scn: Scenario) -> _Layout:
     nz = 0 if scn.observer is None else scn.observer.state_size
@@ -173,7 +182,7 @@ def control(scn: Scenario, lay: _Layout, t, y, X, cd, rd):
     xh = x
     if obs is not None:
         xh, z = obs.step(t, y, z, rd, p)
-    u_cmd, state = ctrl.step(t, xh, cd if c is None else c, rd, p)
+    u_cmd, state = ctrl.step(t, xh, lay.law_state(X, cd), rd, p)
     if c is None:
         cd = state
     else:
@@ -213,8 +222,7 @@ def record(scn: Scenario, lay: _Layout, x, xh, rd, u_cmd, u, X, cd, live) -> _me
     pressure ratio, liveness, and the estimation errors and estimate magnitude where
     those exist."""
     p = scn.plant
-    _, z, c = lay.split(X)
-    theta = _thetas(scn.controller, scn.observer, cd if c is None else c, z)
+    theta = lay.thetas(scn, X, cd)
     return _metrics.Sample(
         x[2] - rd[0], u, jnp.abs(u_cmd) > p.u_max, jnp.abs(x[0]) / p.Pd, live,
         None if scn.observer is None else x - xh, None if theta is None else jnp.max(jnp.abs(theta)))
@@ -285,14 +293,10 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
     acc = _metrics.init(observer=obs is not None, adaptive=_thetas(ctrl, obs, c0, z0) is not None)
     n_out, blk, rem = _block_sizes(scn.n_steps, save_every if save_every > 0 else block)
 
-    def thetas_of(c):
-        _, z, cc = lay.split(c.X)
-        return _thetas(ctrl, obs, c.cd if cc is None else cc, z)
-
     def sample(c, acc, k):
         t = k * ts
         x, z, _ = lay.split(c.X)
-        return Trajectory(t, x, ref(t), acc.u_prev, None if obs is None else obs.estimate(z), thetas_of(c))
+        return Trajectory(t, x, ref(t), acc.u_prev, None if obs is None else obs.estimate(z), lay.thetas(scn, c.X, c.cd))
 
     @jax.checkpoint
     def outer(ca, k0):
@@ -303,7 +307,7 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
     (carry, acc), traj = jax.lax.scan(outer, (carry, acc), jnp.arange(n_out, dtype=jnp.int64) * blk)
     if rem:
         carry, acc = run(carry, acc, jnp.asarray(n_out * blk, jnp.int64), rem)
-    m = _metrics.finalize(acc, carry.cause, ts, t_final, thetas_of(carry))
+    m = _metrics.finalize(acc, carry.cause, ts, t_final, lay.thetas(scn, carry.X, carry.cd))
     if save_every <= 0:
         return m
     traj = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, traj)

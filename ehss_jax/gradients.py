@@ -55,12 +55,9 @@ def value_and_grad(f: Callable, mode: str = "auto", has_aux: bool = False) -> Ca
             out = f(unravel(v), *args)
             return out if has_aux else (out, None)
 
-        def one(tangent):
-            val, dval, aux = jax.jvp(f_flat, (flat,), (tangent,), has_aux=True)
-            return val, dval, aux
-
         basis = jnp.eye(flat.size, dtype=flat.dtype)
-        val, grads, aux = jax.vmap(one, out_axes=(None, 0, None))(basis)
+        val, grads, aux = jax.vmap(lambda v: jax.jvp(f_flat, (flat,), (v,), has_aux=True),
+                                   out_axes=(None, 0, None))(basis)
         g = unravel(grads)
         return ((val, aux), g) if has_aux else (val, g)
 

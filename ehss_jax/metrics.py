@@ -171,20 +171,23 @@ def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator
     def on(mask, v):
         return jnp.where(mask, v, zero)
 
+    # The _SUMS, then the last live current and the squared estimation errors.
     sum_terms = [on(in_ss, e2), on(in_ss, 1.0), on(live, ae), on(live, e2), on(live, u * u),
                  on(live & (k > 0), du), on(live & s.saturated, 1.0), on(live, 1.0), on(is_last, u)]
     if acc.est2_ss is not None:
         sum_terms += [on(in_ss, s.est_err[:, i] ** 2) for i in range(3)]
+    # The _MAXES, then the end of the last period out of the band and the largest estimate.
     max_terms = [on(in_ss, ae), on(live, jnp.abs(u)), on(live, s.pressure_ratio), on(live & (ae > band), t + ts)]
     if acc.theta_max is not None:
         max_terms.append(on(live, s.theta_abs))
     sm, mx = _sums_and_maxes(tuple(sum_terms), tuple(max_terms))
-    sums = acc.sums + jnp.stack(sm[:8])
-    u_prev = jnp.where(sm[7] > 0, sm[8], acc.u_prev)  # sm[7]: live periods in the block
-    est2 = None if acc.est2_ss is None else acc.est2_ss + jnp.stack(sm[9:12])
-    maxes = jnp.maximum(acc.maxes, jnp.stack(mx[:3]))
-    t_last_out = jnp.maximum(acc.t_last_out, mx[3])
-    theta_max = None if acc.theta_max is None else jnp.maximum(acc.theta_max, mx[4])
+    ns, nm = len(_SUMS), len(_MAXES)
+    sums = acc.sums + jnp.stack(sm[:ns])
+    u_prev = jnp.where(sm[_S["n"]] > 0, sm[ns], acc.u_prev)
+    est2 = None if acc.est2_ss is None else acc.est2_ss + jnp.stack(sm[ns + 1:ns + 4])
+    maxes = jnp.maximum(acc.maxes, jnp.stack(mx[:nm]))
+    t_last_out = jnp.maximum(acc.t_last_out, mx[nm])
+    theta_max = None if acc.theta_max is None else jnp.maximum(acc.theta_max, mx[nm + 1])
     return Accumulator(sums, maxes, u_prev, t_last_out, est2, theta_max)
 
 

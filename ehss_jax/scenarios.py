@@ -119,9 +119,9 @@ def _register_thesis_figures():
     for fig, f_hz in (("4.10", 5.0), ("4.11", 10.0), ("4.12", 15.0), ("4.13", 17.0)):
         _register(f"fig{fig}", f"time-varying backstepping (eps1 3), r = 0.05 sin(2 pi {f_hz:g} t), d = 0.1, 2 s",
                   "bs_tv", _ref(Sine, amplitude=0.05, frequency=f_hz), d01, t_final=2.0, eps1=3.0)
-    SMC_LABEL = {"smc": "classical-surface SMC", "smcd": "discontinuous-surface SMC",
+    smc_label = {"smc": "classical-surface SMC", "smcd": "discontinuous-surface SMC",
                   "tv": "time-varying backstepping (lam_max 35, eps1 0.9)"}
-    KIND = {"smc": "smc", "smcd": "smcd", "tv": "bs_tv"}
+    kind = {"smc": "smc", "smcd": "smcd", "tv": "bs_tv"}
     for fig, refn, dist, rtxt, dtxt, variants in (
         ("4.14", r02, d01, "0.2 m", "0.1", ("smc", "smcd")),
         ("4.15", r02, d01, "0.2 m", "0.1", ("tv", "smc", "smcd")),
@@ -129,16 +129,16 @@ def _register_thesis_figures():
         ("4.17", r03, _ref(SineDisturbance, amplitude=0.3), "0.3 m", "0.3 sin t", ("tv", "smc", "smcd")),
     ):
         for v in variants:
-            _register(f"fig{fig}-{v}", f"{SMC_LABEL[v]}, r = {rtxt}, d = {dtxt}", KIND[v], refn, dist)
+            _register(f"fig{fig}-{v}", f"{smc_label[v]}, r = {rtxt}, d = {dtxt}", kind[v], refn, dist)
 
     # Chapters 5 and 6. Where the thesis's observer gain is an oracle (it reads the true
     # state), the plain name reproduces the figure and "-hg" runs the implementable
     # high-gain observer instead. Figures that show the same run twice (behaviour, then
     # errors) get one name each, so every figure number is runnable.
     r01sin = _ref(Sine, amplitude=0.1, frequency=SINE_T)
-    REFS = {"0.2": (r02, "r = 0.2 m"), "0.3": (r03, "r = 0.3 m"), "sin": (r01sin, "r = 0.1 sin t"),
+    refs = {"0.2": (r02, "r = 0.2 m"), "0.3": (r03, "r = 0.3 m"), "sin": (r01sin, "r = 0.1 sin t"),
              "sum": (rsum, "r = 0.05(sin t + sin 2t + sin 3t)")}
-    OBS_LABEL = {"thesis": "oracle backstepping observer (5.16)", "high_gain": "high-gain observer",
+    obs_label = {"thesis": "oracle backstepping observer (5.16)", "high_gain": "high-gain observer",
                   "adaptive_thesis": "oracle adaptive observer (6.37)",
                   "adaptive_high_gain": "implementable adaptive high-gain observer"}
     for figs, rk, dist, dtxt in ((("5.2",), "0.2", d01, "0.1"),
@@ -146,22 +146,22 @@ def _register_thesis_figures():
                                      (("5.4", "5.5"), "sin", d01, "0.1"), (("5.6", "5.7"), "sum", d01, "0.1")):
         for fig in figs:
             for sfx, obs in (("", "thesis"), ("-hg", "high_gain")):
-                _register(f"fig{fig}{sfx}", f"constant-gain backstepping on the {OBS_LABEL[obs]}, "
-                          f"{REFS[rk][1]}, d = {dtxt}", "bs_const", REFS[rk][0], dist, lam=20.0, observer=obs)
+                _register(f"fig{fig}{sfx}", f"constant-gain backstepping on the {obs_label[obs]}, "
+                          f"{refs[rk][1]}, d = {dtxt}", "bs_const", refs[rk][0], dist, lam=20.0, observer=obs)
     for figs, rk in ((("6.2", "6.3"), "0.3"), (("6.4", "6.5"), "sin"), (("6.6", "6.7"), "sum")):
         for fig in figs:
-            _register(f"fig{fig}", f"robust adaptive backstepping (5.6), {REFS[rk][1]}, d = 0.1",
-                      "adaptive", REFS[rk][0], d01)
+            _register(f"fig{fig}", f"robust adaptive backstepping (5.6), {refs[rk][1]}, d = 0.1",
+                      "adaptive", refs[rk][0], d01)
     for figs, rk in ((("6.9", "6.10"), "0.3"), (("6.11", "6.12", "6.13"), "sin"), (("6.14", "6.15", "6.16"), "sum")):
         for fig in figs:
             for sfx, obs in (("", "adaptive_thesis"), ("-hg", "adaptive_high_gain")):
-                _register(f"fig{fig}{sfx}", f"robust adaptive backstepping on the {OBS_LABEL[obs]}, "
-                          f"{REFS[rk][1]}, d = 0.1", "adaptive", REFS[rk][0], d01, observer=obs)
+                _register(f"fig{fig}{sfx}", f"robust adaptive backstepping on the {obs_label[obs]}, "
+                          f"{refs[rk][1]}, d = 0.1", "adaptive", refs[rk][0], d01, observer=obs)
     # Fig. 6.21 (a)-(c) shows the three references of 6.18-6.20 again.
     for fig, rk in (("6.18", "0.3"), ("6.19", "sin"), ("6.20", "sum"), ("6.21a", "0.3"), ("6.21b", "sin"),
                       ("6.21c", "sum")):
-        _register(f"fig{fig}", f"adaptive backstepping for nonlinear ground contact (5.7), {REFS[rk][1]}, "
-                  "d = 0.1", "adaptive_contact", REFS[rk][0], d01, contact=True)
+        _register(f"fig{fig}", f"adaptive backstepping for nonlinear ground contact (5.7), {refs[rk][1]}, "
+                  "d = 0.1", "adaptive_contact", refs[rk][0], d01, contact=True)
 
 
 _register_thesis_figures()

@@ -1,0 +1,34 @@
+"""What the benchmarks share: the CPU host-device count, set before jax is imported,
+and sharding a batch of scenarios over every local device."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def parse_args(doc: str, add_arguments) -> argparse.Namespace:
+    """Parse ``--devices``, ``--repeats``, ``--json`` and the script's own options
+    (``add_arguments(parser)``), then split the CPU into ``--devices`` host devices.
+    Call it before the first ``import jax``: XLA reads the flag once, at start."""
+    p = argparse.ArgumentParser(description=doc.splitlines()[0])
+    p.add_argument("--devices", type=int, default=os.cpu_count() or 1,
+                   help="CPU host devices to shard over (default: one per core)")
+    p.add_argument("--json", action="store_true")
+    add_arguments(p)
+    a = p.parse_args()
+    if "XLA_FLAGS" not in os.environ:
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={a.devices}"
+    return a
+
+
+def shard(tree):
+    """``tree`` (canonicalised) with its leading axis split over every local device."""
+    import jax
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from ehss_jax.closed_loop import canonical
+
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    return jax.device_put(canonical(tree), NamedSharding(mesh, PartitionSpec("batch")))
