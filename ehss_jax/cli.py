@@ -139,6 +139,9 @@ def main(argv=None) -> int:
         add_sweep = None
     if add_sweep is not None:
         add_sweep(sub)
+        from .tune.cli import add_parser as add_tune
+
+        add_tune(sub)
     args = parser.parse_args(argv)
     return args.func(args)
 

@@ -458,3 +458,26 @@ def build(name: str, overrides: Mapping[str, object] | None = None) -> Scenario:
     structural, numeric = split_overrides(overrides)
     numeric.pop("sim.t_final", None)
     return set_leaves(structure(name, structural), numeric)
+
+
+def read_set_file(path: str) -> dict:
+    """The ``[set]`` table of a TOML file (a tuner's ``gains.toml``), values unparsed.
+
+    Other tables (``[tuned]``: where the gains came from) are informational."""
+    import tomllib
+
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.loads(f.read().decode())
+    except OSError as e:
+        raise ConfigError(f"--set-file {path}: cannot read ({e.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"--set-file {path}: not valid TOML ({str(e).splitlines()[0]})") from None
+    table = raw.get("set")
+    if not isinstance(table, dict) or not table:
+        raise ConfigError(f"--set-file {path}: no [set] table of KEY = VALUE; allowed: a file such as an "
+                          "'ehss tune' run's gains.toml")
+    for key, value in table.items():
+        if isinstance(value, (dict, list)):
+            raise ConfigError(f"--set-file {path}: set.{key} is a {type(value).__name__}; allowed: a number or a name")
+    return dict(table)

@@ -57,6 +57,15 @@ def _resolve(args):
             raise ConfigError("sweep: give CONFIG.toml (or --resume DIR / --merge DIR)")
     if args.chunk_size is not None and args.chunk_size <= 0:
         raise ConfigError(f"--chunk-size: {args.chunk_size}; allowed: a positive integer")
+    return cfg, out, resume
+
+
+def _resolve_devices(args) -> None:
+    """Check ``--devices`` and the multi-process flags, set the host device count and
+    start ``jax.distributed``: before anything touches the XLA backend (drawing
+    samples does). Shared by ``ehss sweep`` and ``ehss tune``."""
+    from ..scenarios import ConfigError
+
     if args.devices is not None and args.devices <= 0:
         raise ConfigError(f"--devices: {args.devices}; allowed: a positive integer")
     multi = [args.coordinator, args.num_processes, args.process_id]
@@ -64,7 +73,16 @@ def _resolve(args):
         raise ConfigError("--coordinator, --num-processes and --process-id go together")
     if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:
         raise ConfigError(f"--process-id: {args.process_id}; allowed: 0 .. {args.num_processes - 1}")
-    return cfg, out, resume
+    if "XLA_FLAGS" not in os.environ:
+        n = args.devices or os.cpu_count() or 1
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
+    if args.coordinator is not None or args.distributed:
+        import jax
+
+        if args.coordinator is not None:
+            jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+        else:
+            jax.distributed.initialize()
 
 
 def cmd_sweep(args) -> int:
@@ -72,18 +90,7 @@ def cmd_sweep(args) -> int:
 
     try:
         cfg_path, out, resume = _resolve(args)
-        if args.devices and "XLA_FLAGS" not in os.environ:
-            os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
-        elif "XLA_FLAGS" not in os.environ:
-            os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
-        if args.coordinator is not None or args.distributed:
-            # Before anything touches the XLA backend (drawing samples does).
-            import jax
-
-            if args.coordinator is not None:
-                jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-            else:
-                jax.distributed.initialize()
+        _resolve_devices(args)
         from . import config as C
         from .plan import make_plan
 

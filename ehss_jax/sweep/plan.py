@@ -26,12 +26,15 @@ def _stream(seed: int, key: str):
     return jax.random.fold_in(jax.random.PRNGKey(seed), zlib.crc32(key.encode()) & 0x7FFFFFFF)
 
 
-def draw(cfg: SweepConfig) -> dict[str, np.ndarray]:
-    """``n_samples`` draws per sampled key, plus a per-sample disturbance seed."""
+def draw(cfg: SweepConfig, stream: str = "") -> dict[str, np.ndarray]:
+    """``n_samples`` draws per sampled key, plus a per-sample disturbance seed.
+
+    ``stream`` names an independent set of draws from the same seed (the tuner's
+    held-out draws are ``stream="test/"``); the default is the sweep's."""
     n = cfg.n_samples
     out = {}
     for key, s in cfg.sample.items():
-        k = _stream(cfg.seed, key)
+        k = _stream(cfg.seed, stream + key)
         if s["dist"] == "uniform":
             v = jax.random.uniform(k, (n,), jnp.float64, s["low"], s["high"])
         elif s["dist"] == "loguniform":
@@ -45,7 +48,7 @@ def draw(cfg: SweepConfig) -> dict[str, np.ndarray]:
             vals = s["values"]
             v = np.array([vals[i] for i in idx], dtype=object if isinstance(vals[0], str) else float)
         out[key] = np.asarray(v)
-    seeds = jax.random.randint(_stream(cfg.seed, "disturbance.seed"), (n,), 0, 2**31 - 1)
+    seeds = jax.random.randint(_stream(cfg.seed, stream + "disturbance.seed"), (n,), 0, 2**31 - 1)
     out["disturbance.seed"] = np.asarray(seeds, dtype=np.int64)
     return out
 

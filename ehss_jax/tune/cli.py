@@ -1,0 +1,112 @@
+"""``ehss tune``: robust gradient-based gain tuning from a TOML config."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+
+def add_parser(sub):
+    p = sub.add_parser("tune", help="tune a law's gains by gradients over Monte Carlo draws (TOML config)")
+    p.add_argument("config", nargs="?", help="CONFIG.toml (optional with --resume DIR)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/<config-name>-<timestamp>)")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
+    p.add_argument("--set-file", metavar="FILE.toml", help="a [set] table (e.g. gains.toml) under the config's [set]")
+    p.add_argument("--devices", type=int, metavar="N", help="local devices to shard the draws over (CPU: host devices)")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and an estimated time; run nothing")
+    p.add_argument("--no-progress", action="store_true")
+    g = p.add_argument_group("multi-process (jax.distributed)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="coordinator address of process 0")
+    g.add_argument("--num-processes", type=int, metavar="N")
+    g.add_argument("--process-id", type=int, metavar="I")
+    g.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() with cluster auto-detection (SLURM, ...)")
+    p.set_defaults(func=cmd_tune)
+
+
+def _fail(msg):
+    print(f"ehss: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def cmd_tune(args) -> int:
+    from ..scenarios import ConfigError
+    from ..sweep.cli import _resolve_devices
+
+    try:
+        out, cfg_path = args.out, args.config
+        if args.resume is not None:
+            if out and os.path.abspath(out) != os.path.abspath(args.resume):
+                raise ConfigError("--resume DIR and --out DIR name different folders; give one")
+            out = args.resume
+            cfg_path = cfg_path or os.path.join(out, "config.toml")
+        if cfg_path is None:
+            raise ConfigError("tune: give CONFIG.toml (or --resume DIR)")
+        _resolve_devices(args)
+        from .config import load
+
+        cfg = load(cfg_path, args.set_file)
+        if out is None:
+            out = os.path.join("runs", f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        if args.resume is None and os.path.exists(os.path.join(out, "config.toml")):
+            raise ConfigError(f"--out {out}: already holds a tuning run; allowed: a new folder, or --resume {out}")
+    except ConfigError as e:
+        return _fail(str(e))
+
+    import jax
+
+    from .run import tune
+
+    if args.dry_run:
+        return _dry_run(cfg, args.devices)
+    if jax.process_count() > 1 and jax.process_index() != 0:
+        # The tuner is one optimisation: every process runs it (the batch is sharded over
+        # the global devices by jit); only process 0 writes.
+        pass
+    print(f"tune {cfg.name}: {cfg.controller} on {cfg.scenario}, {len(cfg.params)} gains, {cfg.steps} steps "
+          f"x {cfg.n_train} draws -> {out}", file=sys.stderr)
+    try:
+        result = tune(cfg, out, resume=args.resume is not None, n_devices=args.devices,
+                      progress=not args.no_progress)
+    except ConfigError as e:
+        return _fail(str(e))
+    o = result["objective"]
+    print(f"held-out objective {o['test_initial']:.5g} -> {o['test_final']:.5g} (baseline "
+          f"{result['baseline']['method']}: {result['baseline']['test_final'] if result['baseline']['test_final'] is not None else '-'}); "
+          f"{result['wall_s']:.1f} s: {out}/tune.md", file=sys.stderr)
+    return 0
+
+
+def _dry_run(cfg, n_devices) -> int:
+    """The plan, and an estimate from one timed gradient step on a short horizon."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from .problem import TRAIN
+    from .run import Tuner
+
+    spec_tf = cfg.t_final()
+    ts = float(cfg.fixed.get("sim.ts", __import__("ehss_jax.scenarios", fromlist=["get_spec"]).get_spec(cfg.scenario).ts))
+    h_cal = min(spec_tf, 2000 * ts)
+    tuner = Tuner(dataclasses.replace(cfg, curriculum=()), n_devices)
+    b, real, _ = tuner.problem.batch(TRAIN, h_cal)
+    st = tuner.opt.init(tuner.u0)
+    phis = tuner.phis(0)
+    t0 = time.perf_counter()
+    jax.block_until_ready(tuner.step_fn(tuner.u0, st, b, real, phis))
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(tuner.step_fn(tuner.u0, st, b, real, phis))
+    t_step = (time.perf_counter() - t0) * spec_tf / h_cal
+    info = {"controller": cfg.controller, "scenario": cfg.scenario, "params": cfg.keys,
+            "gradient_mode": tuner.problem.mode, "steps": cfg.steps, "n_train": cfg.n_train, "n_test": cfg.n_test,
+            "sample_periods": int(round(spec_tf / ts)), "training_rollouts": cfg.steps * cfg.n_train,
+            "baseline": cfg.baseline, "devices": len(tuner.devices),
+            "calibration_s_per_step": t_step, "calibration_compile_s": t_compile,
+            "estimated_s": cfg.steps * t_step * 1.3 + 4 * t_compile}
+    print(json.dumps(info, indent=1))
+    return 0

@@ -1,0 +1,93 @@
+"""Robust objectives over a batch of rollouts: ``sum_i weight_i * reduce_i(metric_i)``.
+
+Each reduction reads the metric of every rollout and a ``valid`` mask (alive, finite
+and not padding) and ignores the rest. Masked entries enter through ``where``
+only, never a product, so that a diverged rollout's inf or NaN reaches neither the
+value nor its derivative (``0 * inf`` is NaN).
+
+- ``mean``: the mean over valid rollouts;
+- ``max``: the largest (a subgradient: the worst rollout's);
+- ``quantile(q)``: linear interpolation between order statistics, as
+  ``numpy.quantile``'s default;
+- ``cvar(alpha)``: the mean of the worst ``alpha`` fraction, ``(1 / (alpha n))
+  sum_j w_j x_(j)`` over the values sorted from the worst, ``w_j = clip(alpha n - j,
+  0, 1)``: the top-k mean when ``alpha n`` is whole, the Rockafellar-Uryasev value
+  (``VaR + mean((x - VaR)+) / alpha`` of the empirical distribution) in general.
+
+With no valid rollout every reduction is ``+inf``, and the tuner skips the step.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def _count(valid):
+    return jnp.sum(valid.astype(jnp.float64))
+
+
+def mean(x, valid):
+    n = _count(valid)
+    return jnp.where(n > 0, jnp.sum(jnp.where(valid, x, 0.0)) / jnp.maximum(n, 1.0), jnp.inf)
+
+
+def maximum(x, valid):
+    return jnp.where(_count(valid) > 0, jnp.max(jnp.where(valid, x, -jnp.inf)), jnp.inf)
+
+
+def quantile(x, valid, q):
+    n = _count(valid)
+    srt = jnp.sort(jnp.where(valid, x, jnp.inf))  # invalid ones last
+    pos = q * jnp.maximum(n - 1.0, 0.0)
+    lo = jnp.floor(pos)
+    frac = pos - lo
+    lo_i = lo.astype(jnp.int32)
+    hi_i = jnp.minimum(lo_i + 1, jnp.maximum(n - 1.0, 0.0).astype(jnp.int32))
+    a, b = srt[lo_i], srt[hi_i]  # both valid: hi <= n - 1
+    return jnp.where(n > 0, a + frac * (b - a), jnp.inf)
+
+
+def cvar(x, valid, alpha):
+    n = _count(valid)
+    srt = -jnp.sort(jnp.where(valid, -x, jnp.inf))  # the worst first, invalid ones last
+    j = jnp.arange(x.shape[0], dtype=jnp.float64)
+    w = jnp.clip(alpha * n - j, 0.0, 1.0)
+    total = jnp.sum(jnp.where(w > 0, w * srt, 0.0))
+    return jnp.where(n > 0, total / jnp.maximum(alpha * n, 1e-300), jnp.inf)
+
+
+def reduce(term, x, valid):
+    if term.reduce == "mean":
+        return mean(x, valid)
+    if term.reduce == "max":
+        return maximum(x, valid)
+    if term.reduce == "quantile":
+        return quantile(x, valid, term.level)
+    return cvar(x, valid, term.level)
+
+
+def term_values(metrics, terms):
+    """The terms' metrics, one row per term: ``(T, n)``."""
+    return jnp.stack([getattr(metrics, t.metric) for t in terms])
+
+
+def from_values(terms, X, diverged, real):
+    """``(J, term values, valid mask)`` from the terms' metrics ``X`` (``(T, n)``).
+
+    Valid rollouts are real (not padding), not diverged, and finite in every term."""
+    valid = real & ~diverged & jnp.all(jnp.isfinite(X), axis=0)
+    values = jnp.stack([reduce(t, X[i], valid) for i, t in enumerate(terms)])
+    w = jnp.asarray([t.weight for t in terms], jnp.float64)
+    return jnp.sum(w * values), values, valid
+
+
+def evaluate(terms, metrics, real):
+    """``(J, term values, valid mask)`` for a batch of ``Metrics``."""
+    return from_values(terms, term_values(metrics, terms), metrics.diverged, real)
+
+
+def per_sample_score(terms, metrics):
+    """``sum_i weight_i * metric_i`` per rollout (``inf`` if diverged): the paired
+    comparison's score, the per-rollout analogue of the objective."""
+    s = sum(t.weight * getattr(metrics, t.metric) for t in terms)
+    return jnp.where(metrics.diverged | ~jnp.isfinite(s), jnp.inf, s)

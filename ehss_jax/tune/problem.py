@@ -1,0 +1,193 @@
+"""The tuning problem: fixed draws, the normalised parameter box, and the compiled
+objective, its gradient and its many-candidate evaluation.
+
+The optimiser works in ``u in [0, 1]^P``: ``z = z_lo + u (z_hi - z_lo)`` with
+``z = log(value)`` on a log scale and ``z = value`` on a linear one. A learning
+rate is then a fraction of the box for every gain alike (``W`` spans 1e6-1e8,
+``eps1`` 0.1-10), and the projection onto the bounds is a clip of ``u``.
+
+The training draws are fixed (sample average approximation) and shared by every
+step; the held-out draws come from another stream of the same seed. Both batches
+are padded to a multiple of the device count; padding rollouts carry
+``real = False`` and count nowhere.
+"""
+
+from __future__ import annotations
+
+import types
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import gradients
+from ..closed_loop import canonical, rollout
+from ..scenarios import STRUCTURAL, STRUCTURAL_NUMERIC, _getter, set_leaves, split_overrides, structure
+from ..sweep.plan import draw
+from . import objective as O
+from .config import TuneConfig
+
+TRAIN, TEST = "train/", "test/"
+
+
+class Box:
+    """The map between the normalised box ``u`` and parameter values."""
+
+    def __init__(self, cfg: TuneConfig):
+        self.log = np.array([p.scale == "log" for p in cfg.params])
+        lo = np.array([p.low for p in cfg.params], float)
+        hi = np.array([p.high for p in cfg.params], float)
+        self.z_lo = np.where(self.log, np.log(lo), lo)
+        self.z_hi = np.where(self.log, np.log(hi), hi)
+        self.lo, self.hi = lo, hi
+
+    def encode(self, values):
+        v = np.asarray(values, float)
+        z = np.where(self.log, np.log(np.where(self.log, v, 1.0)), v)
+        return np.clip((z - self.z_lo) / (self.z_hi - self.z_lo), 0.0, 1.0)
+
+    def decode(self, u):
+        z = self.z_lo + u * (self.z_hi - self.z_lo)
+        v = jnp.where(self.log, jnp.exp(z), z)
+        # exp(log(x)) need not be x to the last bit: keep the bounds exact.
+        return jnp.clip(v, self.lo, self.hi)
+
+
+def draws(cfg: TuneConfig, stream: str, n: int) -> dict[str, np.ndarray]:
+    spec = types.SimpleNamespace(n_samples=n, sample=cfg.sample, seed=cfg.seed)
+    return draw(spec, stream)
+
+
+class Problem:
+    """Batches and compiled functions of one tuning config on the given devices."""
+
+    def __init__(self, cfg: TuneConfig, devices: list):
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        self.cfg = cfg
+        self.box = Box(cfg)
+        self.devices = devices
+        self.sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+        self.mode = gradients.resolve_mode(cfg.gradient, len(cfg.params))
+        self.terms = cfg.objective
+        self._batches = {}
+
+    def width(self, n: int) -> int:
+        d = len(self.devices)
+        return -(-n // d) * d
+
+    def batch(self, stream: str, horizon: float | None = None):
+        """``(scenario batch, real mask, draws)`` for the train or test draws at a horizon [s]."""
+        cfg = self.cfg
+        horizon = cfg.t_final() if horizon is None else horizon
+        key = (stream, round(horizon, 12))
+        if key in self._batches:
+            return self._batches[key]
+        n = cfg.n_train if stream == TRAIN else cfg.n_test
+        w = self.width(n)
+        fixed_struct, numeric = split_overrides(cfg.fixed)
+        struct = {**fixed_struct, "sim.t_final": horizon, "controller.kind": cfg.controller}
+        scn = structure(cfg.scenario, struct)
+        d = draws(cfg, stream, n)
+        rows = np.concatenate([np.arange(n), np.full(w - n, n - 1)])
+        values = {k: v for k, v in numeric.items()}
+        for k, v in d.items():
+            if k in STRUCTURAL or k in STRUCTURAL_NUMERIC:
+                continue
+            values[k] = np.asarray(v[rows], dtype=np.int64 if k == "disturbance.seed" else float)
+        init = {p.key: p.init for p in cfg.params}
+        b = set_leaves(scn, {**values, **init}, batch=w)
+        real = np.arange(w) < n
+        out = (jax.device_put(canonical(b), self.sharding), jax.device_put(jnp.asarray(real), self.sharding), d)
+        self._batches[key] = out
+        return out
+
+    # ------------------------------------------------------------ pure pieces
+
+    def _apply(self, batch, V, phis):
+        """Set the tuned values ``V`` (``(P,)`` or one row per rollout) and boundary layers."""
+        w = jax.tree.leaves(batch.sim.ts)[0].shape[0]
+        for i, key in enumerate(self.cfg.keys):
+            batch = eqx.tree_at(_getter(key), batch, jnp.broadcast_to(V[..., i], (w,)))
+        for key, phi in (phis or {}).items():
+            batch = eqx.tree_at(_getter(key), batch, jnp.broadcast_to(phi, (w,)))
+        return batch
+
+    def metrics(self, V, batch, phis=None):
+        return jax.vmap(rollout)(self._apply(batch, V, phis))
+
+    def value_and_grad(self, u, batch, real, phis):
+        """``(J, term values, valid, dJ/du, rollouts used)`` of the surrogate at ``u``.
+
+        By the chain rule ``dJ/du = sum_i c_i``, with ``c_i = (dJ/dX_i)(dX_i/du)`` the
+        contribution of rollout ``i`` (``X_i``: its terms' metrics). A rollout whose
+        contribution is not finite (diverged, or a tangent that blew up in a loop too
+        sharp for the sample period) is left out of the sum, never multiplied by zero:
+        ``0 * inf`` is NaN. Forward mode gets ``dX_i/du`` from one tangent per gain;
+        reverse mode differentiates with respect to a per-rollout copy of the gains,
+        whose gradient rows are the ``c_i``."""
+        terms = self.terms
+        if self.mode == "forward":
+            def X_of(u_):
+                m = self.metrics(self.box.decode(u_), batch, phis)
+                return O.term_values(m, terms), m.diverged
+
+            basis = jnp.eye(u.shape[0], dtype=u.dtype)
+            X, dX, diverged = jax.vmap(lambda e: jax.jvp(X_of, (u,), (e,), has_aux=True),
+                                       out_axes=(None, 0, None))(basis)
+
+            def J_of_X(X_):
+                J, vals, valid = O.from_values(terms, X_, diverged, real)
+                return J, (vals, valid)
+
+            (J, (vals, valid)), dJdX = jax.value_and_grad(J_of_X, has_aux=True)(X)
+            C = jnp.einsum("tn,ptn->np", dJdX, dX)
+        else:
+            v, dv_du = jax.jvp(self.box.decode, (u,), (jnp.ones_like(u),))  # decode is diagonal
+
+            def J_of_rows(V):
+                J, vals, valid = O.evaluate(terms, self.metrics(V, batch, phis), real)
+                return J, (vals, valid)
+
+            (J, (vals, valid)), gV = jax.value_and_grad(J_of_rows, has_aux=True)(
+                jnp.broadcast_to(v, (real.shape[0], v.shape[0])))
+            C = gV * dv_du
+        used = valid & jnp.all(jnp.isfinite(C), axis=1)
+        # A tangent that grew exponentially (the sampled loop's sensitivity, not the
+        # objective's slope) shows as a contribution orders of magnitude above the rest:
+        # left out, and counted, like a non-finite one.
+        norms = jnp.sqrt(jnp.sum(jnp.where(used[:, None], C, 0.0) ** 2, axis=1))
+        used &= norms <= self.cfg.grad_outlier * O.quantile(norms, used, 0.5)
+        g = jnp.sum(jnp.where(used[:, None], C, 0.0), axis=0)
+        # No valid rollout or no finite contribution: no gradient, and the step is skipped.
+        g = jnp.where(jnp.isfinite(J) & jnp.any(used), g, jnp.nan)
+        return J, vals, valid, g, used
+
+    def objective_many(self, U, batch, real, phis=None):
+        """``J`` of each candidate row of ``U`` (``(C, P)``), with its per-rollout ``Metrics``."""
+
+        def one(u):
+            m = self.metrics(self.box.decode(u), batch, phis)
+            return O.evaluate(self.terms, m, real)[0], m
+
+        return jax.vmap(one)(U)
+
+
+def make_train_step(problem: Problem, opt):
+    """One projected optimiser step, compiled; returns the new ``u`` and optimiser
+    state and the objective, terms, valid count and gradient at the old ``u``."""
+    import optax
+
+    @eqx.filter_jit
+    def step(u, opt_state, batch, real, phis):
+        J, vals, valid, g, used = problem.value_and_grad(u, batch, real, phis)
+        updates, opt_state = opt.update(g, opt_state, u)
+        u_new = optax.projections.projection_box(optax.apply_updates(u, updates), 0.0, 1.0)
+        return u_new, opt_state, J, vals, jnp.sum(valid), jnp.sum(used), g
+
+    return step
+
+
+def make_objective_many(problem: Problem):
+    return eqx.filter_jit(problem.objective_many)

@@ -1,0 +1,187 @@
+"""A tuning run's files: ``tune.json``, ``history.parquet``, ``heldout.parquet``,
+``gains.toml``, ``tune.md`` and ``plots/``, each written atomically."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+
+import numpy as np
+
+from .._io import atomic_write_bytes, atomic_write_text, dumps
+from .config import TuneConfig
+from .problem import TEST
+
+LABELS = ("initial", "tuned", "baseline")
+
+
+def _parquet(table) -> bytes:
+    import pyarrow.parquet as pq
+
+    buf = io.BytesIO()
+    pq.write_table(table, buf)
+    return buf.getvalue()
+
+
+def history_table(cfg: TuneConfig, history: list):
+    import pyarrow as pa
+
+    cols = {}
+    for row in history:
+        for k, v in row.items():
+            if k == "grad":
+                for i, key in enumerate(cfg.keys):
+                    cols.setdefault(f"grad:{key}", []).append(v[i])
+            else:
+                cols.setdefault(k, [])
+    for k in cols:
+        if not k.startswith("grad:"):
+            cols[k] = [row.get(k) for row in history]
+    for i, t in enumerate(cfg.objective):
+        if f"term_{i}" in cols:
+            cols[f"term:{t.label}"] = cols.pop(f"term_{i}")
+    return pa.table(cols)
+
+
+def heldout_table(cfg: TuneConfig, tuner, m, n_rows: int):
+    """Per held-out draw: the sampled values, then every metric per gain set."""
+    import jax
+    import pyarrow as pa
+
+    from ..sweep.run import metric_columns
+
+    d = tuner.problem.batch(TEST)[2]
+    data = {"sample_id": pa.array(np.arange(cfg.n_test), pa.int64())}
+    for k, v in d.items():
+        data[k] = pa.array(np.asarray(v).tolist())
+    for i in range(n_rows):
+        one = jax.tree.map(lambda a: a[i], m)
+        for name, v in metric_columns(one, cfg.n_test).items():
+            data[f"{LABELS[i]}:{name}"] = pa.array(v)
+    return pa.table(data)
+
+
+def gains_toml(cfg: TuneConfig, result: dict) -> str:
+    o = result["objective"]
+    lines = [f"# ehss tune {cfg.name}: {cfg.controller} on {cfg.scenario}, "
+             f"held-out objective {o['test_initial']:.6g} -> {o['test_final']:.6g}",
+             "[tuned]", f"controller = {json.dumps(cfg.controller)}", f"scenario = {json.dumps(cfg.scenario)}",
+             f"fingerprint = {json.dumps(cfg.fingerprint())}", "", "[set]"]
+    for key, p in result["params"].items():
+        lines.append(f"{json.dumps(key)} = {p['final']!r}")
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(v, digits=4):
+    if v is None:
+        return "-"
+    if isinstance(v, (int, np.integer)):
+        return str(v)
+    return f"{v:.{digits}g}"
+
+
+def to_markdown(cfg: TuneConfig, result: dict) -> str:
+    o, b, gc = result["objective"], result["baseline"], result["gradient_check"]
+    terms = " + ".join(result["objective"]["terms"])
+    L = [f"# Tuning `{cfg.name}`: {cfg.controller} on {cfg.scenario}", "",
+         f"Objective (minimised): {terms}. Training draws: {cfg.n_train}, held-out draws: {cfg.n_test} "
+         f"(another stream of seed {cfg.seed}). {cfg.steps} {cfg.optimizer} steps, learning rate "
+         f"{cfg.learning_rate:g} of the normalised box, {result['gradient_mode']}-mode gradients, "
+         f"{result['rollouts']} training rollouts, {result['wall_s']:.1f} s.", ""]
+    if cfg.phi_train:
+        pt = ", ".join(f"`{k}` {s:g} -> {e:g}" for k, (s, e) in cfg.phi_train.items())
+        dep = ", ".join(f"`{k}` = {v:g}" for k, v in result["phi_deployed"].items())
+        L += [f"Trained on boundary layers {pt}; every number below is the law as deployed ({dep}; 0 is the "
+              "pure sign).", ""]
+    L += ["## Gains", "", "| key | initial | tuned | baseline | bounds | scale |", "|---|---|---|---|---|---|"]
+    for key, p in result["params"].items():
+        bp = (b["params"] or {}).get(key)
+        L.append(f"| `{key}` | {_fmt(p['initial'])} | {_fmt(p['final'])} | {_fmt(bp)} | "
+                 f"[{p['low']:g}, {p['high']:g}] | {p['scale']} |")
+    L += ["", "## Objective", "", "| | initial | tuned | baseline |", "|---|---|---|---|",
+          f"| training draws, deployed law | {_fmt(o['train_initial'])} | {_fmt(o['train_final'])} | "
+          f"{_fmt(b['train_final'])} |",
+          f"| held-out draws, deployed law | {_fmt(o['test_initial'])} | {_fmt(o['test_final'])} | "
+          f"{_fmt(b['test_final'])} |", ""]
+    if cfg.phi_train:
+        L += [f"Training surrogate at the last step (phi_train): {_fmt(o['train_surrogate_final'])}.", ""]
+    L += [f"Tuned beats initial on {100 * result['paired_win_fraction']:.1f} % of the held-out draws "
+          "(paired on the per-draw weighted metric sum; a diverged rollout loses its pair).", "",
+          f"Baseline: {b['method']}" + (f", population {b['population']} x {b['generations']} generations, "
+                                        f"{b['rollouts']} rollouts" if b['method'] != "none" else "") + ".", "",
+          f"Gradient check (central differences, step {gc['fd_step']:g} of the box): relative error "
+          f"{_fmt(gc['rel_error_first'], 2)} at the first step, {_fmt(gc['rel_error_last'], 2)} at the last.",
+          f"Masked (diverged) training rollouts over all steps: {result['masked_rollouts']}; "
+          f"steps skipped for a non-finite gradient: {result['skipped_steps']}.", "",
+          "## Held-out metrics (median / p95 over non-diverged rollouts)", "",
+          "| metric | initial | tuned |", "|---|---|---|"]
+    ti, tf = result["test_metrics"]["initial"], result["test_metrics"]["final"]
+    for name in ti:
+        if name == "diverged":
+            L.append(f"| diverged | {ti[name]} | {tf[name]} |")
+            continue
+        L.append(f"| {name} | {_fmt(ti[name]['median'])} / {_fmt(ti[name]['p95'])} | "
+                 f"{_fmt(tf[name]['median'])} / {_fmt(tf[name]['p95'])} |")
+    return "\n".join(L) + "\n"
+
+
+def _save_fig(fig, path):
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] + 1 for r in history]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    a1.plot(steps, [r["objective"] for r in history], "-", label="surrogate (phi_train), training draws"
+            if cfg.phi_train else "training draws")
+    pts = [(r["step"] + 1, r["train_deployed_after"]) for r in history if "train_deployed_after" in r]
+    a1.plot(*zip(*pts), "o", label="deployed law, training draws")
+    a1.set_xlabel("gradient step")
+    a1.set_ylabel("objective")
+    a1.set_title("gradient tuner")
+    a1.legend(fontsize=8)
+    rpts = [(r["rollouts"], r["train_deployed_after"]) for r in history if "train_deployed_after" in r]
+    a2.plot([0] + [p[0] for p in rpts], [result["objective"]["train_initial"]] + [p[1] for p in rpts], "o-",
+            label=f"gradient ({result['gradient_mode']} mode)")
+    if curve:
+        a2.plot([0] + [c["rollouts"] for c in curve], [result["objective"]["train_initial"]]
+                + [c["best_train"] for c in curve], "s-", label=f"{result['baseline']['method']} (best so far)")
+    a2.set_xlabel("training rollouts spent")
+    a2.set_ylabel("objective, deployed law, training draws")
+    a2.set_title("objective reached per rollout spent")
+    a2.legend(fontsize=8)
+    fig.suptitle(f"{cfg.name}: {cfg.controller} on {cfg.scenario}")
+    _save_fig(fig, os.path.join(out, "plots", "convergence.png"))
+    plt.close(fig)
+
+    P = len(cfg.params)
+    fig, axes = plt.subplots(1, P, figsize=(4.5 * P, 3.6), squeeze=False)
+    for ax, p in zip(axes[0], cfg.params):
+        ax.plot(steps, [r[f"param:{p.key}"] for r in history], "-")
+        ax.axhline(p.low, color="grey", lw=0.8, ls="--")
+        ax.axhline(p.high, color="grey", lw=0.8, ls="--")
+        if p.scale == "log":
+            ax.set_yscale("log")
+        ax.set_xlabel("gradient step")
+        ax.set_title(p.key)
+    fig.suptitle(f"{cfg.name}: parameters per step (bounds dashed)")
+    fig.tight_layout()
+    _save_fig(fig, os.path.join(out, "plots", "params.png"))
+    plt.close(fig)
+
+
+def write_outputs(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, tuner, m, us) -> None:
+    atomic_write_bytes(os.path.join(out, "history.parquet"), _parquet(history_table(cfg, history)))
+    atomic_write_bytes(os.path.join(out, "heldout.parquet"), _parquet(heldout_table(cfg, tuner, m, len(us))))
+    atomic_write_text(os.path.join(out, "gains.toml"), gains_toml(cfg, result))
+    atomic_write_text(os.path.join(out, "tune.md"), to_markdown(cfg, result))
+    plots(cfg, out, result, history, curve)
+    atomic_write_text(os.path.join(out, "tune.json"), dumps(result, indent=1))

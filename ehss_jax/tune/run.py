@@ -1,0 +1,306 @@
+"""Run a tuning config: projected optax steps on the surrogate, checks, a
+gradient-free baseline on the same rollout budget, held-out evaluation, outputs.
+
+Phases, in order:
+
+1. the gradient steps, each on the fixed training draws with the step's boundary
+   layers ``phi_train`` and horizon; every ``checkpoint_every`` steps the
+   parameters, the optimiser state and the history go to ``checkpoint.npz``
+   (atomically), and the deployed law's training objective is measured for the
+   convergence plot;
+2. central finite differences of the surrogate at the first and the last step's
+   ``u``, against the gradient that step followed;
+3. the baseline (CMA-ES from evosax, or random search) on the deployed law, with
+   as many training rollouts as the gradient steps spent;
+4. the held-out draws: initial, tuned and baseline gains, the law as deployed.
+
+Every phase is deterministic, so ``--resume`` from a checkpoint reaches the gains
+of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._io import atomic_write_bytes, atomic_write_text, dumps
+from ..scenarios import ConfigError, _getter
+from . import objective as O
+from .config import TuneConfig
+from .problem import TEST, TRAIN, Problem, make_objective_many, make_train_step
+
+CHECKPOINT = "checkpoint.npz"
+
+
+def build_optimizer(cfg: TuneConfig):
+    import optax
+
+    inner = optax.chain(optax.clip_by_global_norm(cfg.clip), getattr(optax, cfg.optimizer)(cfg.learning_rate))
+    # A non-finite gradient (a surrogate too sharp for the sample period) skips the
+    # step instead of poisoning the moments; the count is reported per step.
+    return optax.apply_if_finite(inner, max_consecutive_errors=cfg.steps + 1)
+
+
+# ------------------------------------------------------------------ checkpoints
+
+def _save_checkpoint(out: str, cfg: TuneConfig, state: dict) -> None:
+    leaves = jax.tree.leaves(state["opt_state"])
+    arrays = {"u": np.asarray(state["u"])}
+    arrays.update({f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)})
+    meta = {k: v for k, v in state.items() if k not in ("u", "opt_state")}
+    meta["fingerprint"] = cfg.fingerprint()
+    arrays["meta"] = np.frombuffer(dumps(meta).encode(), dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(os.path.join(out, CHECKPOINT), buf.getvalue())
+
+
+def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> dict | None:
+    path = os.path.join(out, CHECKPOINT)
+    if not os.path.exists(path):
+        return None
+    with np.load(path) as z:
+        meta = json.loads(bytes(z["meta"]).decode())
+        if meta.get("fingerprint") != cfg.fingerprint():
+            raise ConfigError(f"--resume {out}: its checkpoint is of another config; allowed: the same config")
+        treedef = jax.tree.structure(opt_state_like)
+        leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(treedef.num_leaves)]
+        state = dict(meta, u=jnp.asarray(z["u"]), opt_state=jax.tree.unflatten(treedef, leaves))
+    state.pop("fingerprint")
+    return state
+
+
+def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:
+    cfg_path = os.path.join(out, "config.toml")
+    if resume:
+        if not os.path.exists(cfg_path):
+            raise ConfigError(f"--resume {out}: no config.toml there; allowed: a folder an earlier 'ehss tune' wrote")
+        return
+    if os.path.exists(cfg_path):
+        raise ConfigError(f"--out {out}: already holds a tuning run; allowed: a new folder, or --resume")
+    from .. import __version__
+
+    prov = (f"\n\n# --- provenance, added by ehss tune ---\n[provenance]\nversion = \"{__version__}\"\n"
+            f"seed = {cfg.seed}\nfingerprint = \"{cfg.fingerprint()}\"\n"
+            f"devices = {json.dumps([str(d) for d in devices])}\nplatform = \"{jax.default_backend()}\"\n")
+    if cfg.set_file:
+        prov += "\n[provenance.set_file]\n" + "".join(f"{json.dumps(k)} = {json.dumps(v)}\n"
+                                                      for k, v in cfg.set_file.items())
+    atomic_write_text(cfg_path, cfg.text.rstrip() + prov)
+
+
+# ------------------------------------------------------------------ the run
+
+class Tuner:
+    def __init__(self, cfg: TuneConfig, n_devices: int | None = None):
+        self.cfg = cfg
+        self.devices = jax.local_devices()[: n_devices or None]
+        self.problem = Problem(cfg, self.devices)
+        self.opt = build_optimizer(cfg)
+        self.step_fn = make_train_step(self.problem, self.opt)
+        self.many = make_objective_many(self.problem)
+        self.u0 = jnp.asarray(self.problem.box.encode([p.init for p in cfg.params]))
+
+    def values(self, u) -> list[float]:
+        return np.asarray(self.problem.box.decode(jnp.asarray(u))).tolist()
+
+    def phis(self, step: int):
+        return {k: jnp.asarray(v, jnp.float64) for k, v in self.cfg.phi_at(step).items()}
+
+    def deployed_train(self, u) -> float:
+        b, real, _ = self.problem.batch(TRAIN)
+        J, _ = self.many(jnp.asarray(u)[None], b, real)
+        return float(J[0])
+
+    def gradient_check(self, u, g, step: int) -> float:
+        """Relative error ``|g - g_fd| / |g_fd|`` of the gradient a step followed,
+        against central differences of the same surrogate (boundary layers, horizon)."""
+        cfg, P = self.cfg, len(self.cfg.params)
+        b, real, _ = self.problem.batch(TRAIN, cfg.horizon_at(step))
+        h = cfg.fd_step
+        E = np.eye(P)
+        # One-sided near a bound: the box is where the objective is defined.
+        up = np.minimum(np.asarray(u)[None] + h * E, 1.0)
+        dn = np.maximum(np.asarray(u)[None] - h * E, 0.0)
+        J, _ = self.many(jnp.asarray(np.concatenate([up, dn])), b, real, self.phis(step))
+        J = np.asarray(J)
+        g_fd = (J[:P] - J[P:]) / (up - dn).diagonal()
+        g = np.asarray(g)
+        if not (np.all(np.isfinite(g_fd)) and np.all(np.isfinite(g))):
+            return math.inf
+        return _norm(g - g_fd) / max(_norm(g_fd), 1e-300)
+
+    def run_steps(self, out: str, progress: bool = True, state: dict | None = None) -> dict:
+        cfg = self.cfg
+        if state is None:
+            state = {"step": 0, "u": self.u0, "opt_state": self.opt.init(self.u0), "history": [],
+                     "wall_s": 0.0, "train_initial": self.deployed_train(self.u0), "rollouts": 0}
+        t_start = time.perf_counter() - state["wall_s"]
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.steps, initial=state["step"], unit="step", desc=f"tune {cfg.name}",
+                       dynamic_ncols=True)
+        u, opt_state = state["u"], state["opt_state"]
+        for k in range(state["step"], cfg.steps):
+            b, real, _ = self.problem.batch(TRAIN, cfg.horizon_at(k))
+            phis = self.phis(k)
+            u_new, opt_state, J, vals, n_valid, n_used, g = self.step_fn(u, opt_state, b, real, phis)
+            g = np.asarray(g)
+            row = {"step": k, "objective": float(J), **{f"term_{i}": float(v) for i, v in enumerate(vals)},
+                   "grad_norm": _norm(g),
+                   "skipped": bool(not np.all(np.isfinite(g))), "n_masked": int(cfg.n_train - int(n_valid)),
+                   "n_grad_dropped": int(int(n_valid) - int(n_used)),
+                   "horizon": cfg.horizon_at(k),
+                   **{f"param:{key}": v for key, v in zip(cfg.keys, self.values(u))},
+                   **{f"phi_train:{key}": float(v) for key, v in phis.items()},
+                   "grad": g.tolist()}
+            if k == 0:
+                state["fd_first"] = self.gradient_check(u, g, 0)
+            if k == cfg.steps - 1:
+                state["fd_last"] = self.gradient_check(u, g, k)
+            u = u_new
+            state["rollouts"] += cfg.n_train
+            row["rollouts"] = state["rollouts"]
+            last = k + 1 == cfg.steps
+            if (k + 1) % cfg.checkpoint_every == 0 or last:
+                row["train_deployed_after"] = self.deployed_train(u)
+            row["wall_s"] = time.perf_counter() - t_start
+            state["history"].append(row)
+            if bar is not None:
+                bar.set_postfix_str(f"J={row['objective']:.4g} |g|={row['grad_norm']:.3g}")
+                bar.update(1)
+            if (k + 1) % cfg.checkpoint_every == 0 or last:
+                state.update(step=k + 1, u=u, opt_state=opt_state, wall_s=row["wall_s"])
+                _save_checkpoint(out, cfg, state)
+        if bar is not None:
+            bar.close()
+        state.update(step=cfg.steps, u=u, opt_state=opt_state)
+        return state
+
+    def baseline(self, budget: int) -> dict:
+        """The gradient-free baseline on the deployed law and the training draws, with
+        ``budget`` rollouts: generations of one population each, a vmapped batch."""
+        cfg, P = self.cfg, len(self.cfg.params)
+        if cfg.baseline == "none":
+            return {"method": "none", "rollouts": 0, "u": None, "curve": []}
+        b, real, _ = self.problem.batch(TRAIN)
+        pop = 4 + int(3 * math.log(P))  # CMA-ES's default population size
+        gens = max(1, budget // (pop * cfg.n_train))
+        key = jax.random.PRNGKey(cfg.seed)
+        best_u, best_J, curve = np.asarray(self.u0), math.inf, []
+        if cfg.baseline == "cmaes":
+            from evosax.algorithms import CMA_ES
+
+            es = CMA_ES(population_size=pop, solution=jnp.zeros(P))
+            params = es.default_params.replace(std_init=0.25)  # a quarter of the box
+            key, k0 = jax.random.split(key)
+            es_state = es.init(k0, self.u0, params)
+        spent = 0
+        for _ in range(gens):
+            key, ka, kt = jax.random.split(key, 3)
+            if cfg.baseline == "cmaes":
+                x, es_state = es.ask(ka, es_state, params)
+            else:
+                x = jax.random.uniform(ka, (pop, P), jnp.float64)
+            x = jnp.clip(x, 0.0, 1.0)  # repair onto the box, the bounds the tuner has too
+            J, _ = self.many(x, b, real)
+            J = np.asarray(J)
+            fit = np.where(np.isfinite(J), J, 1e300)
+            if cfg.baseline == "cmaes":
+                es_state, _ = es.tell(kt, x, jnp.asarray(fit), es_state, params)
+            spent += pop * cfg.n_train
+            i = int(np.argmin(fit))
+            if fit[i] < best_J:
+                best_J, best_u = float(fit[i]), np.asarray(x[i])
+            curve.append({"rollouts": spent, "best_train": best_J})
+        return {"method": cfg.baseline, "rollouts": spent, "u": best_u, "train_final": best_J, "curve": curve,
+                "population": pop, "generations": gens}
+
+    def held_out(self, us: list) -> tuple[np.ndarray, dict]:
+        """Objective and per-rollout metrics of each ``u`` on the held-out draws, deployed."""
+        b, real, d = self.problem.batch(TEST)
+        J, m = self.many(jnp.asarray(np.stack(us)), b, real)
+        n = self.cfg.n_test
+        m = jax.tree.map(lambda a: np.asarray(a)[:, :n], m)
+        return np.asarray(J), m
+
+
+def _norm(g) -> float:
+    """Euclidean norm without overflow (contributions reach 1e200), inf if not finite."""
+    g = np.asarray(g, float)
+    if not np.all(np.isfinite(g)):
+        return math.inf
+    s = np.max(np.abs(g)) if g.size else 0.0
+    return float(s * np.linalg.norm(g / s)) if s > 0 else 0.0
+
+
+def _stats(m, i: int) -> dict:
+    """Median and p95 of every scalar metric over the non-diverged rollouts, with the diverged count."""
+    out = {}
+    div = np.asarray(m.diverged[i], bool)
+    for name, v in m.as_dict().items():
+        v = np.asarray(v[i])
+        if v.ndim != 1 or name in ("diverged", "diverged_time", "diverged_cause"):
+            continue
+        ok = ~div & np.isfinite(v)
+        out[name] = ({"median": float(np.median(v[ok])), "p95": float(np.quantile(v[ok], 0.95))}
+                     if ok.any() else {"median": None, "p95": None})
+    out["diverged"] = int(div.sum())
+    return out
+
+
+def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None = None,
+         progress: bool = True) -> dict:
+    """Run (or resume) a tuning config into ``out``; returns ``tune.json``'s content."""
+    tuner = Tuner(cfg, n_devices)
+    prepare_dir(cfg, out, resume, tuner.devices)
+    state = _load_checkpoint(out, cfg, tuner.opt.init(tuner.u0)) if resume else None
+    state = tuner.run_steps(out, progress, state)
+    u_final = np.asarray(state["u"])
+    t0 = time.perf_counter()
+    base = tuner.baseline(state["rollouts"])
+    us = [np.asarray(tuner.u0), u_final] + ([base["u"]] if base["u"] is not None else [])
+    J_test, m = tuner.held_out(us)
+    score = np.asarray(O.per_sample_score(cfg.objective, m))
+    # A diverged rollout loses its pair; both diverged is no win.
+    wins = score[1] < score[0]
+    cfg_vals = {"initial": tuner.values(tuner.u0), "final": tuner.values(u_final)}
+    result = {
+        "name": cfg.name, "scenario": cfg.scenario, "controller": cfg.controller,
+        "params": {p.key: {"initial": cfg_vals["initial"][i], "final": cfg_vals["final"][i], "low": p.low,
+                           "high": p.high, "scale": p.scale} for i, p in enumerate(cfg.params)},
+        "objective": {"terms": [t.label + (f" x {t.weight:g}" if t.weight != 1 else "") for t in cfg.objective],
+                      "train_initial": state["train_initial"], "train_final": tuner.deployed_train(u_final),
+                      "train_surrogate_final": state["history"][-1]["objective"],
+                      "test_initial": float(J_test[0]), "test_final": float(J_test[1])},
+        "test_metrics": {"initial": _stats(m, 0), "final": _stats(m, 1)},
+        "paired_win_fraction": float(wins.mean()),
+        "gradient_check": {"rel_error_first": state["fd_first"], "rel_error_last": state["fd_last"],
+                           "fd_step": cfg.fd_step},
+        "gradient_mode": tuner.problem.mode,
+        "baseline": {"method": base["method"], "rollouts": base["rollouts"],
+                     "train_final": base.get("train_final"),
+                     "test_final": float(J_test[2]) if base["u"] is not None else None,
+                     "params": dict(zip(cfg.keys, tuner.values(base["u"]))) if base["u"] is not None else None,
+                     "population": base.get("population"), "generations": base.get("generations")},
+        "masked_rollouts": int(sum(r["n_masked"] for r in state["history"])),
+        "skipped_steps": int(sum(r["skipped"] for r in state["history"])),
+        "rollouts": state["rollouts"], "steps": cfg.steps,
+        "n_train": cfg.n_train, "n_test": cfg.n_test,
+        "phi_deployed": {k: float(_getter(k)(tuner.problem.batch(TEST)[0])[0]) for k in cfg.phi_train},
+        "wall_s": state["wall_s"] + (time.perf_counter() - t0),
+        "devices": len(tuner.devices),
+    }
+    from .report import write_outputs
+
+    write_outputs(cfg, out, result, state["history"], base["curve"], tuner, m, us)
+    return result
