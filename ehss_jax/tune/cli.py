@@ -72,6 +72,8 @@ def cmd_tune(args) -> int:
                       progress=not args.no_progress)
     except ConfigError as e:
         return _fail(str(e))
+    for w in result["warnings"]:
+        print(f"ehss: warning: {w}", file=sys.stderr)
     o = result["objective"]
     print(f"held-out objective {o['test_initial']:.5g} -> {o['test_final']:.5g} (baseline "
           f"{result['baseline']['method']}: {result['baseline']['test_final'] if result['baseline']['test_final'] is not None else '-'}); "

@@ -34,13 +34,14 @@ from ..sweep.config import _num, _sample_spec, _value
 
 TOP_KEYS = ("name", "scenario", "controller", "seed", "set", "set_file", "sample", "n_train", "n_test", "tune",
             "provenance")
-TUNE_KEYS = ("steps", "optimizer", "learning_rate", "clip", "gradient", "phi_train", "curriculum",
+TUNE_KEYS = ("steps", "optimizer", "learning_rate", "schedule", "clip", "gradient", "phi_train", "curriculum",
              "checkpoint_every", "baseline", "fd_step", "grad_outlier", "params", "objective")
 # optax optimisers that take a learning rate as their first argument.
 OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb")
 REDUCES = ("mean", "max", "quantile", "cvar")
 BASELINES = ("cmaes", "random", "none")
 GRADIENTS = ("forward", "reverse", "auto")
+SCHEDULES = ("constant", "cosine")
 # Metrics with no useful gradient: settling_time is a last-crossing time (piecewise
 # constant in the gains); the divergence flags are masks, not objectives.
 NO_GRADIENT = ("settling_time", "diverged", "diverged_time", "diverged_cause", "theta_final")
@@ -88,6 +89,7 @@ class TuneConfig:
     steps: int
     optimizer: str
     learning_rate: float
+    schedule: str  # "cosine": decays to 0 over the steps, so the last iterates settle
     clip: float
     gradient: str
     phi_train: dict  # key -> (start, end); empty: train on the deployed law
@@ -225,6 +227,7 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
     lr = _num("tune.learning_rate", tune.get("learning_rate", 0.05))
     if lr <= 0:
         raise ConfigError(f"tune.learning_rate: {lr:g}; allowed: > 0 (in units of the normalised box)")
+    schedule = _choice("tune.schedule", tune.get("schedule", "cosine"), SCHEDULES)
     clip = _num("tune.clip", tune.get("clip", 1.0))
     if clip <= 0:
         raise ConfigError(f"tune.clip: {clip:g}; allowed: > 0 (largest gradient norm)")
@@ -361,5 +364,5 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
         terms.append(Term(metric, red, level, w))
 
     return TuneConfig(str(raw.get("name", default_name)), spec.name, controller, seed, fixed, sample, n_train,
-                      n_test, steps, optimizer, lr, clip, gradient, phi_train, curriculum, ckpt, baseline, fd_step,
+                      n_test, steps, optimizer, lr, schedule, clip, gradient, phi_train, curriculum, ckpt, baseline, fd_step,
                       outlier, tuple(params), tuple(terms), text, dict(from_file))

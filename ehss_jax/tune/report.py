@@ -13,7 +13,7 @@ from .._io import atomic_write_bytes, atomic_write_text, dumps
 from .config import TuneConfig
 from .problem import TEST
 
-LABELS = ("initial", "tuned", "baseline")
+LABELS = ("initial", "tuned", "last", "baseline")
 
 
 def _parquet(table) -> bytes:
@@ -99,11 +99,14 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
         bp = (b["params"] or {}).get(key)
         L.append(f"| `{key}` | {_fmt(p['initial'])} | {_fmt(p['final'])} | {_fmt(bp)} | "
                  f"[{p['low']:g}, {p['high']:g}] | {p['scale']} |")
-    L += ["", "## Objective", "", "| | initial | tuned | baseline |", "|---|---|---|---|",
+    li = result["last_iterate"]
+    L += ["", f"Tuned: the gains after step {result['selected_step']}, the best of the checkpoints on the training "
+          "draws with the law as deployed; the last iterate is its own column.", "",
+          "## Objective", "", "| | initial | tuned | last iterate | baseline |", "|---|---|---|---|---|",
           f"| training draws, deployed law | {_fmt(o['train_initial'])} | {_fmt(o['train_final'])} | "
-          f"{_fmt(b['train_final'])} |",
+          f"{_fmt(li['train'])} | {_fmt(b['train_final'])} |",
           f"| held-out draws, deployed law | {_fmt(o['test_initial'])} | {_fmt(o['test_final'])} | "
-          f"{_fmt(b['test_final'])} |", ""]
+          f"{_fmt(li['test'])} | {_fmt(b['test_final'])} |", ""]
     if cfg.phi_train:
         L += [f"Training surrogate at the last step (phi_train): {_fmt(o['train_surrogate_final'])}.", ""]
     L += [f"Tuned beats initial on {100 * result['paired_win_fraction']:.1f} % of the held-out draws "
@@ -112,8 +115,11 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
                                         f"{b['rollouts']} rollouts" if b['method'] != "none" else "") + ".", "",
           f"Gradient check (central differences, step {gc['fd_step']:g} of the box): relative error "
           f"{_fmt(gc['rel_error_first'], 2)} at the first step, {_fmt(gc['rel_error_last'], 2)} at the last.",
-          f"Masked (diverged) training rollouts over all steps: {result['masked_rollouts']}; "
-          f"steps skipped for a non-finite gradient: {result['skipped_steps']}.", "",
+          f"Training rollouts left out over all steps: {result['masked_rollouts']} diverged, "
+          f"{result['gradient_dropped_rollouts']} more from the gradient only (a tangent that was not finite or "
+          f"over {cfg.grad_outlier:g} x the median rollout's); steps skipped for want of a finite gradient: "
+          f"{result['skipped_steps']}.", "",
+          *(["## Warnings", "", *[f"- {w}" for w in result["warnings"]], ""] if result["warnings"] else []),
           "## Held-out metrics (median / p95 over non-diverged rollouts)", "",
           "| metric | initial | tuned |", "|---|---|---|"]
     ti, tf = result["test_metrics"]["initial"], result["test_metrics"]["final"]
@@ -145,6 +151,7 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
     pts = [(r["step"] + 1, r["train_deployed_after"]) for r in history if "train_deployed_after" in r]
     a1.plot(*zip(*pts), "o", label="deployed law, training draws")
     a1.set_xlabel("gradient step")
+    a1.set_yscale("log")
     a1.set_ylabel("objective")
     a1.set_title("gradient tuner")
     a1.legend(fontsize=8)
@@ -155,6 +162,7 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
         a2.plot([0] + [c["rollouts"] for c in curve], [result["objective"]["train_initial"]]
                 + [c["best_train"] for c in curve], "s-", label=f"{result['baseline']['method']} (best so far)")
     a2.set_xlabel("training rollouts spent")
+    a2.set_yscale("log")
     a2.set_ylabel("objective, deployed law, training draws")
     a2.set_title("objective reached per rollout spent")
     a2.legend(fontsize=8)

@@ -42,7 +42,9 @@ CHECKPOINT = "checkpoint.npz"
 def build_optimizer(cfg: TuneConfig):
     import optax
 
-    inner = optax.chain(optax.clip_by_global_norm(cfg.clip), getattr(optax, cfg.optimizer)(cfg.learning_rate))
+    lr = (optax.cosine_decay_schedule(cfg.learning_rate, cfg.steps) if cfg.schedule == "cosine"
+          else cfg.learning_rate)
+    inner = optax.chain(optax.clip_by_global_norm(cfg.clip), getattr(optax, cfg.optimizer)(lr))
     # A non-finite gradient (a surrogate too sharp for the sample period) skips the
     # step instead of poisoning the moments; the count is reported per step.
     return optax.apply_if_finite(inner, max_consecutive_errors=cfg.steps + 1)
@@ -142,6 +144,7 @@ class Tuner:
         if state is None:
             state = {"step": 0, "u": self.u0, "opt_state": self.opt.init(self.u0), "history": [],
                      "wall_s": 0.0, "train_initial": self.deployed_train(self.u0), "rollouts": 0}
+            state.update(best_J=state["train_initial"], best_u=np.asarray(self.u0).tolist(), best_step=0)
         t_start = time.perf_counter() - state["wall_s"]
         bar = None
         if progress:
@@ -172,7 +175,11 @@ class Tuner:
             row["rollouts"] = state["rollouts"]
             last = k + 1 == cfg.steps
             if (k + 1) % cfg.checkpoint_every == 0 or last:
-                row["train_deployed_after"] = self.deployed_train(u)
+                row["train_deployed_after"] = Jd = self.deployed_train(u)
+                # The deployed law's objective is not the surrogate's: keep the best
+                # gains seen on the training draws (never the held-out ones).
+                if Jd < state["best_J"]:
+                    state.update(best_J=Jd, best_u=np.asarray(u).tolist(), best_step=k + 1)
             row["wall_s"] = time.perf_counter() - t_start
             state["history"].append(row)
             if bar is not None:
@@ -258,6 +265,32 @@ def _stats(m, i: int) -> dict:
     return out
 
 
+def warnings(cfg: TuneConfig, r: dict) -> list[str]:
+    """What a user must know before trusting the tuned gains, one line each."""
+    w = []
+    gc = r["gradient_check"]
+    for when in ("first", "last"):
+        e = gc[f"rel_error_{when}"]
+        if not e < 0.1:
+            w.append(f"the gradient at the {when} step disagrees with central differences (relative error "
+                     f"{'not finite' if not math.isfinite(e) else f'{e:.2g}'})")
+    if r["skipped_steps"]:
+        w.append(f"{r['skipped_steps']} of {cfg.steps} steps were skipped: no finite gradient")
+    if r["steps_on_few_rollouts"]:
+        w.append(f"{r['steps_on_few_rollouts']} of {cfg.steps} steps took their gradient from under half the "
+                 "training rollouts (the rest diverged or their tangents blew up)")
+    o = r["objective"]
+    if not o["test_final"] < o["test_initial"]:
+        w.append("tuning did not improve the held-out objective")
+    b = r["baseline"]
+    if b["test_final"] is not None and b["test_final"] < o["test_final"]:
+        w.append(f"the gradient-free baseline ({b['method']}) beat the gradient tuner on the held-out draws")
+    for key, p in r["params"].items():
+        if np.isclose(p["final"], p["low"]) or np.isclose(p["final"], p["high"]):
+            w.append(f"{key} ended on a bound ({p['final']:.4g}): widen [low, high] to see beyond it")
+    return w
+
+
 def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None = None,
          progress: bool = True) -> dict:
     """Run (or resume) a tuning config into ``out``; returns ``tune.json``'s content."""
@@ -265,10 +298,10 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
     prepare_dir(cfg, out, resume, tuner.devices)
     state = _load_checkpoint(out, cfg, tuner.opt.init(tuner.u0)) if resume else None
     state = tuner.run_steps(out, progress, state)
-    u_final = np.asarray(state["u"])
+    u_final, u_last = np.asarray(state["best_u"]), np.asarray(state["u"])
     t0 = time.perf_counter()
     base = tuner.baseline(state["rollouts"])
-    us = [np.asarray(tuner.u0), u_final] + ([base["u"]] if base["u"] is not None else [])
+    us = [np.asarray(tuner.u0), u_final, u_last] + ([base["u"]] if base["u"] is not None else [])
     J_test, m = tuner.held_out(us)
     score = np.asarray(O.per_sample_score(cfg.objective, m))
     # A diverged rollout loses its pair; both diverged is no win.
@@ -279,9 +312,12 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "params": {p.key: {"initial": cfg_vals["initial"][i], "final": cfg_vals["final"][i], "low": p.low,
                            "high": p.high, "scale": p.scale} for i, p in enumerate(cfg.params)},
         "objective": {"terms": [t.label + (f" x {t.weight:g}" if t.weight != 1 else "") for t in cfg.objective],
-                      "train_initial": state["train_initial"], "train_final": tuner.deployed_train(u_final),
+                      "train_initial": state["train_initial"], "train_final": state["best_J"],
                       "train_surrogate_final": state["history"][-1]["objective"],
                       "test_initial": float(J_test[0]), "test_final": float(J_test[1])},
+        "selected_step": state["best_step"],
+        "last_iterate": {"params": dict(zip(cfg.keys, tuner.values(u_last))),
+                         "train": state["history"][-1].get("train_deployed_after"), "test": float(J_test[2])},
         "test_metrics": {"initial": _stats(m, 0), "final": _stats(m, 1)},
         "paired_win_fraction": float(wins.mean()),
         "gradient_check": {"rel_error_first": state["fd_first"], "rel_error_last": state["fd_last"],
@@ -289,10 +325,13 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "gradient_mode": tuner.problem.mode,
         "baseline": {"method": base["method"], "rollouts": base["rollouts"],
                      "train_final": base.get("train_final"),
-                     "test_final": float(J_test[2]) if base["u"] is not None else None,
+                     "test_final": float(J_test[3]) if base["u"] is not None else None,
                      "params": dict(zip(cfg.keys, tuner.values(base["u"]))) if base["u"] is not None else None,
                      "population": base.get("population"), "generations": base.get("generations")},
         "masked_rollouts": int(sum(r["n_masked"] for r in state["history"])),
+        "gradient_dropped_rollouts": int(sum(r["n_grad_dropped"] for r in state["history"])),
+        "steps_on_few_rollouts": int(sum(r["n_grad_dropped"] + r["n_masked"] > cfg.n_train / 2
+                                         for r in state["history"])),
         "skipped_steps": int(sum(r["skipped"] for r in state["history"])),
         "rollouts": state["rollouts"], "steps": cfg.steps,
         "n_train": cfg.n_train, "n_test": cfg.n_test,
@@ -300,6 +339,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "wall_s": state["wall_s"] + (time.perf_counter() - t0),
         "devices": len(tuner.devices),
     }
+    result["warnings"] = warnings(cfg, result)
     from .report import write_outputs
 
     write_outputs(cfg, out, result, state["history"], base["curve"], tuner, m, us)
