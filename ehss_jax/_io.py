@@ -43,3 +43,21 @@ def jsonable(value):
 
 def dumps(value, **kw) -> str:
     return json.dumps(jsonable(value), allow_nan=False, **kw)
+
+
+def toml_value(v) -> str:
+    """A number or string as a TOML value (``inf`` and ``nan`` spelled TOML's way)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        f = float(v)
+        if math.isnan(f):
+            return "nan"
+        if math.isinf(f):
+            return "inf" if f > 0 else "-inf"
+        return repr(v)
+    return json.dumps(str(v))
+
+
+def toml_table(name: str, values: dict) -> str:
+    return f"[{name}]\n" + "".join(f"{json.dumps(k)} = {toml_value(v)}\n" for k, v in values.items())

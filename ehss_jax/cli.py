@@ -77,6 +77,10 @@ def cmd_simulate(args) -> int:
 
     try:
         overrides = _parse_sets(args.set)
+        if args.set_file:
+            from .scenarios import read_set_file
+
+            overrides = {**read_set_file(args.set_file), **overrides}  # explicit --set wins
         _check_out_path(args.plot, ".png", "--plot")
         _check_out_path(args.save_trajectory, ".npz", "--save-trajectory")
         scn = build(args.name, overrides)
@@ -125,6 +129,8 @@ def main(argv=None) -> int:
     p = sub.add_parser("simulate", help="run one scenario")
     p.add_argument("name")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter")
+    p.add_argument("--set-file", metavar="FILE.toml",
+                   help="a [set] table of overrides (e.g. an 'ehss tune' run's gains.toml); --set wins")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", metavar="FILE.png")
     p.add_argument("--save-trajectory", metavar="FILE.npz")

@@ -236,7 +236,8 @@ def known_keys(spec: ScenarioSpec, controller_kind: str | None = None, disturban
         keys.add("disturbance.seed")
     obs = OBSERVERS[observer_kind or spec.observer]
     if obs is not None:
-        keys |= _section_keys("observer", obs()) | {"sensor.noise_std", "sensor.seed"}
+        # disturbance.seed also seeds the sensor noise (set_leaves), as in a sweep's rows.
+        keys |= _section_keys("observer", obs()) | {"sensor.noise_std", "sensor.seed", "disturbance.seed"}
     if spec.contact:
         keys |= _section_keys("contact", Contact())
     keys |= {"sim.ts", "sim.t_final", "sim.ss_fraction", "sim.settle_band", "sim.substeps"}

@@ -15,6 +15,8 @@ def add_parser(sub):
     p.add_argument("--resume", nargs="?", const=True, metavar="DIR",
                    help="skip finished chunks of the sweep in DIR (or in --out)")
     p.add_argument("--merge", metavar="DIR", help="only assemble results, summary and plots of DIR")
+    p.add_argument("--set-file", metavar="FILE.toml",
+                   help="a [set] table (e.g. an 'ehss tune' run's gains.toml) under the config's [set]")
     p.add_argument("--chunk-size", type=int, metavar="N", help="rollouts per compiled call (overrides config)")
     p.add_argument("--devices", type=int, metavar="N", help="local devices to shard over (CPU: host devices)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and an estimated time; run nothing")
@@ -94,7 +96,7 @@ def cmd_sweep(args) -> int:
         from . import config as C
         from .plan import make_plan
 
-        cfg = C.load(cfg_path)
+        cfg = C.load(cfg_path, args.set_file)
         chunk_size = args.chunk_size
         meta = os.path.join(out, "plan.json") if out else None
         if chunk_size is None and resume and meta and os.path.exists(meta):

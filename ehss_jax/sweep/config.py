@@ -26,13 +26,14 @@ from ..scenarios import (
     get_spec,
     known_keys,
     parse_value,
+    read_set_file,
     structure,
     validate,
 )
 
 DISTRIBUTIONS = ("uniform", "normal", "loguniform", "choice")
 TOP_KEYS = ("name", "scenario", "controllers", "n_samples", "seed", "tolerance", "quantiles", "metric",
-            "chunk_size", "set", "sample", "grid", "provenance")
+            "chunk_size", "set", "set_file", "sample", "grid", "provenance")
 _DIST_FIELDS = {
     "uniform": ({"low", "high"}, set()),
     "normal": ({"mean", "std"}, {"low", "high"}),
@@ -56,6 +57,7 @@ class SweepConfig:
     sample: dict
     grid: dict
     text: str
+    set_file: dict = dataclasses.field(default_factory=dict)  # the values a set file contributed
 
     @property
     def swept_keys(self) -> list[str]:
@@ -64,7 +66,7 @@ class SweepConfig:
     def fingerprint(self) -> str:
         """Hash of everything that determines the results (not the chunk size)."""
         d = dataclasses.asdict(self)
-        for k in ("text", "name", "chunk_size"):
+        for k in ("text", "name", "chunk_size", "set_file"):
             d.pop(k)
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -125,7 +127,33 @@ def _value(key, v):
     return _num(key, v)
 
 
-def load(path: str) -> SweepConfig:
+def merged_set(raw: dict, base_dir: str, set_file: str | None) -> tuple[dict, dict]:
+    """(``[set]`` over a set file's values, the set file's values): explicit keys win.
+
+    ``set_file`` in the config is relative to the config's folder; ``--set-file`` to
+    the working folder. A run's own ``config.toml`` carries the values it used in
+    ``[provenance.set_file]``, so that a resume needs no file."""
+    explicit = raw.get("set") or {}
+    if not isinstance(explicit, dict):
+        raise ConfigError("set: expected a table of KEY = VALUE")
+    prov = (raw.get("provenance") or {}).get("set_file")
+    if isinstance(prov, dict):
+        return {**prov, **explicit}, dict(prov)
+    paths = []
+    if raw.get("set_file") is not None:
+        p = raw["set_file"]
+        if not isinstance(p, str):
+            raise ConfigError(f"set_file: {p!r}; allowed: a path to a TOML file with a [set] table")
+        paths.append(p if os.path.isabs(p) else os.path.join(base_dir, p))
+    if set_file:
+        paths.append(set_file)
+    from_file = {}
+    for p in paths:
+        from_file.update(read_set_file(p))
+    return {**from_file, **explicit}, from_file
+
+
+def load(path: str, set_file: str | None = None) -> SweepConfig:
     try:
         with open(path, "rb") as f:
             raw_bytes = f.read()
@@ -135,11 +163,14 @@ def load(path: str) -> SweepConfig:
         raw = tomllib.loads(raw_bytes.decode())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
-    return parse(raw, raw_bytes.decode(), os.path.splitext(os.path.basename(path))[0])
+    return parse(raw, raw_bytes.decode(), os.path.splitext(os.path.basename(path))[0],
+                 os.path.dirname(os.path.abspath(path)), set_file)
 
 
-def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig:
-    raw = {k: v for k, v in raw.items() if k != "provenance"}  # written by ehss sweep; informational
+def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str = ".",
+          set_file: str | None = None) -> SweepConfig:
+    setv, from_file = merged_set(raw, base_dir, set_file)
+    raw = {k: v for k, v in raw.items() if k not in ("provenance", "set_file")}  # provenance: informational
     unknown = set(raw) - set(TOP_KEYS)
     if unknown:
         raise ConfigError(f"unknown top-level key {sorted(unknown)[0]!r}; allowed: {', '.join(TOP_KEYS)}")
@@ -189,7 +220,10 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig
             raise ConfigError(f"{section}.controller.kind: list the laws under 'controllers' instead")
 
     fixed = {}
-    for key, v in (raw.get("set") or {}).items():
+    explicit = raw.get("set") or {}
+    for key, v in setv.items():
+        if key not in explicit and (key in (raw.get("grid") or {}) or key in (raw.get("sample") or {})):
+            continue  # a swept key wins over a set file's value
         check_key("set", key)
         fixed[key] = _value(key, v)
         if key not in STRUCTURAL:
@@ -214,7 +248,7 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep") -> SweepConfig
     if overlap:
         raise ConfigError(f"set.{sorted(overlap)[0]}: also swept; a key is either fixed or swept")
     cfg = SweepConfig(str(raw.get("name", default_name)), str(scenario), tuple(controllers), n, seed, tol, qs,
-                      metric, chunk, fixed, sample, grid, text)
+                      metric, chunk, fixed, sample, grid, text, dict(from_file))
     # Validate every structure the plan will build (ts vs t_final, key sets per law). A key or
     # metric that only some structures have (an observer's, in a grid over observer.kind) is
     # fine; one that no structure has would be silently ignored, so it is refused.

@@ -19,7 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .._io import atomic_write_bytes, atomic_write_text
+from .._io import atomic_write_bytes, atomic_write_text, toml_table
 from ..scenarios import STRUCTURAL, ConfigError, set_leaves, split_overrides, structure
 from .plan import Chunk, Plan
 
@@ -131,6 +131,8 @@ def prepare_dir(plan: Plan, out_dir: str, resume: bool, devices: list) -> None:
                 f"seed = {plan.cfg.seed}\nfingerprint = \"{plan.cfg.fingerprint()}\"\n"
                 f"devices = {json.dumps([str(d) for d in devices])}\n"
                 f"platform = \"{jax.default_backend()}\"\n")
+        if plan.cfg.set_file:
+            prov += "\n" + toml_table("provenance.set_file", plan.cfg.set_file)
         atomic_write_text(os.path.join(out_dir, "config.toml"), plan.cfg.text.rstrip() + prov)
 
 

@@ -26,11 +26,10 @@ from ..scenarios import (
     get_spec,
     known_keys,
     parse_value,
-    read_set_file,
     structure,
     validate,
 )
-from ..sweep.config import _num, _sample_spec, _value
+from ..sweep.config import _num, _sample_spec, _value, merged_set
 
 TOP_KEYS = ("name", "scenario", "controller", "seed", "set", "set_file", "sample", "n_train", "n_test", "tune",
             "provenance")
@@ -153,32 +152,6 @@ def load(path: str, set_file: str | None = None) -> TuneConfig:
         raise ConfigError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
     return parse(raw, text, os.path.splitext(os.path.basename(path))[0], os.path.dirname(os.path.abspath(path)),
                  set_file)
-
-
-def merged_set(raw: dict, base_dir: str, set_file: str | None) -> tuple[dict, dict]:
-    """(``[set]`` over a set file's values, the set file's values): explicit keys win.
-
-    ``set_file`` in the config is relative to the config's folder; ``--set-file`` to
-    the working folder. A run's own ``config.toml`` carries the values it used in
-    ``[provenance.set_file]``, so that a resume needs no file."""
-    explicit = raw.get("set") or {}
-    if not isinstance(explicit, dict):
-        raise ConfigError("set: expected a table of KEY = VALUE")
-    prov = (raw.get("provenance") or {}).get("set_file")
-    if isinstance(prov, dict):
-        return {**prov, **explicit}, dict(prov)
-    paths = []
-    if raw.get("set_file") is not None:
-        p = raw["set_file"]
-        if not isinstance(p, str):
-            raise ConfigError(f"set_file: {p!r}; allowed: a path to a TOML file with a [set] table")
-        paths.append(p if os.path.isabs(p) else os.path.join(base_dir, p))
-    if set_file:
-        paths.append(set_file)
-    from_file = {}
-    for p in paths:
-        from_file.update(read_set_file(p))
-    return {**from_file, **explicit}, from_file
 
 
 def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str = ".",

@@ -47,11 +47,14 @@ class Box:
         z = np.where(self.log, np.log(np.where(self.log, v, 1.0)), v)
         return np.clip((z - self.z_lo) / (self.z_hi - self.z_lo), 0.0, 1.0)
 
-    def decode(self, u):
+    def decode(self, u, xp=jnp):
+        """Values of ``u``; ``xp=np`` on the host. The host values are the ones reported,
+        written to ``gains.toml`` and evaluated: under the pure sign a last-bit change of a
+        gain changes a rollout's metrics in the third digit."""
         z = self.z_lo + u * (self.z_hi - self.z_lo)
-        v = jnp.where(self.log, jnp.exp(z), z)
+        v = xp.where(self.log, xp.exp(z), z)
         # exp(log(x)) need not be x to the last bit: keep the bounds exact.
-        return jnp.clip(v, self.lo, self.hi)
+        return xp.clip(v, self.lo, self.hi)
 
 
 def draws(cfg: TuneConfig, stream: str, n: int) -> dict[str, np.ndarray]:
@@ -68,7 +71,11 @@ class Problem:
         self.cfg = cfg
         self.box = Box(cfg)
         self.devices = devices
-        self.sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+        mesh = Mesh(np.array(devices), ("batch",))
+        self.sharding = NamedSharding(mesh, PartitionSpec("batch"))
+        # The gains and the optimiser state live on every device. Placed so from the start:
+        # an uncommitted first u would compile the step a second time for the sharded ones.
+        self.replicated = NamedSharding(mesh, PartitionSpec())
         self.mode = gradients.resolve_mode(cfg.gradient, len(cfg.params))
         self.terms = cfg.objective
         self._batches = {}
@@ -164,14 +171,14 @@ class Problem:
         g = jnp.where(jnp.isfinite(J) & jnp.any(used), g, jnp.nan)
         return J, vals, valid, g, used
 
-    def objective_many(self, U, batch, real, phis=None):
-        """``J`` of each candidate row of ``U`` (``(C, P)``), with its per-rollout ``Metrics``."""
+    def objective_many(self, V, batch, real, phis=None):
+        """``J`` of each candidate row of values ``V`` (``(C, P)``), with its per-rollout ``Metrics``."""
 
-        def one(u):
-            m = self.metrics(self.box.decode(u), batch, phis)
+        def one(v):
+            m = self.metrics(v, batch, phis)
             return O.evaluate(self.terms, m, real)[0], m
 
-        return jax.vmap(one)(U)
+        return jax.vmap(one)(V)
 
 
 def make_train_step(problem: Problem, opt):

@@ -9,7 +9,7 @@ import os
 
 import numpy as np
 
-from .._io import atomic_write_bytes, atomic_write_text, dumps
+from .._io import atomic_write_bytes, atomic_write_text, dumps, toml_value
 from .config import TuneConfig
 from .problem import TEST
 
@@ -69,7 +69,7 @@ def gains_toml(cfg: TuneConfig, result: dict) -> str:
              "[tuned]", f"controller = {json.dumps(cfg.controller)}", f"scenario = {json.dumps(cfg.scenario)}",
              f"fingerprint = {json.dumps(cfg.fingerprint())}", "", "[set]"]
     for key, p in result["params"].items():
-        lines.append(f"{json.dumps(key)} = {p['final']!r}")
+        lines.append(f"{json.dumps(key)} = {toml_value(p['final'])}")
     return "\n".join(lines) + "\n"
 
 

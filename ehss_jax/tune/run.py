@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._io import atomic_write_bytes, atomic_write_text, dumps
+from .._io import atomic_write_bytes, atomic_write_text, toml_table, dumps
 from ..scenarios import ConfigError, _getter
 from . import objective as O
 from .config import TuneConfig
@@ -93,8 +93,7 @@ def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:
             f"seed = {cfg.seed}\nfingerprint = \"{cfg.fingerprint()}\"\n"
             f"devices = {json.dumps([str(d) for d in devices])}\nplatform = \"{jax.default_backend()}\"\n")
     if cfg.set_file:
-        prov += "\n[provenance.set_file]\n" + "".join(f"{json.dumps(k)} = {json.dumps(v)}\n"
-                                                      for k, v in cfg.set_file.items())
+        prov += "\n" + toml_table("provenance.set_file", cfg.set_file)
     atomic_write_text(cfg_path, cfg.text.rstrip() + prov)
 
 
@@ -108,17 +107,29 @@ class Tuner:
         self.opt = build_optimizer(cfg)
         self.step_fn = make_train_step(self.problem, self.opt)
         self.many = make_objective_many(self.problem)
-        self.u0 = jnp.asarray(self.problem.box.encode([p.init for p in cfg.params]))
+        self.u0 = self.place(jnp.asarray(self.problem.box.encode([p.init for p in cfg.params])))
 
-    def values(self, u) -> list[float]:
-        return np.asarray(self.problem.box.decode(jnp.asarray(u))).tolist()
+    def place(self, tree):
+        return jax.device_put(tree, self.problem.replicated)
+
+    def values(self, u) -> np.ndarray:
+        """The gains at ``u``, computed on the host (see ``Box.decode``)."""
+        return self.problem.box.decode(np.asarray(u, float), np)
+
+    def evaluate(self, us, batch, real, phis=None, exact_initial=False):
+        """``(J, Metrics)`` of each ``u`` (rows); ``exact_initial`` evaluates the first
+        row at the configured initial values themselves, not at their round trip."""
+        V = np.stack([self.values(u) for u in us])
+        if exact_initial:
+            V[0] = [p.init for p in self.cfg.params]
+        return self.many(jnp.asarray(V), batch, real, phis)
 
     def phis(self, step: int):
         return {k: jnp.asarray(v, jnp.float64) for k, v in self.cfg.phi_at(step).items()}
 
     def deployed_train(self, u) -> float:
         b, real, _ = self.problem.batch(TRAIN)
-        J, _ = self.many(jnp.asarray(u)[None], b, real)
+        J, _ = self.evaluate([u], b, real, exact_initial=np.array_equal(np.asarray(u), np.asarray(self.u0)))
         return float(J[0])
 
     def gradient_check(self, u, g, step: int) -> float:
@@ -131,7 +142,7 @@ class Tuner:
         # One-sided near a bound: the box is where the objective is defined.
         up = np.minimum(np.asarray(u)[None] + h * E, 1.0)
         dn = np.maximum(np.asarray(u)[None] - h * E, 0.0)
-        J, _ = self.many(jnp.asarray(np.concatenate([up, dn])), b, real, self.phis(step))
+        J, _ = self.evaluate(np.concatenate([up, dn]), b, real, self.phis(step))
         J = np.asarray(J)
         g_fd = (J[:P] - J[P:]) / (up - dn).diagonal()
         g = np.asarray(g)
@@ -142,7 +153,7 @@ class Tuner:
     def run_steps(self, out: str, progress: bool = True, state: dict | None = None) -> dict:
         cfg = self.cfg
         if state is None:
-            state = {"step": 0, "u": self.u0, "opt_state": self.opt.init(self.u0), "history": [],
+            state = {"step": 0, "u": self.u0, "opt_state": self.place(self.opt.init(self.u0)), "history": [],
                      "wall_s": 0.0, "train_initial": self.deployed_train(self.u0), "rollouts": 0}
             state.update(best_J=state["train_initial"], best_u=np.asarray(self.u0).tolist(), best_step=0)
         t_start = time.perf_counter() - state["wall_s"]
@@ -152,7 +163,7 @@ class Tuner:
 
             bar = tqdm(total=cfg.steps, initial=state["step"], unit="step", desc=f"tune {cfg.name}",
                        dynamic_ncols=True)
-        u, opt_state = state["u"], state["opt_state"]
+        u, opt_state = self.place(state["u"]), self.place(state["opt_state"])
         for k in range(state["step"], cfg.steps):
             b, real, _ = self.problem.batch(TRAIN, cfg.horizon_at(k))
             phis = self.phis(k)
@@ -163,7 +174,7 @@ class Tuner:
                    "skipped": bool(not np.all(np.isfinite(g))), "n_masked": int(cfg.n_train - int(n_valid)),
                    "n_grad_dropped": int(int(n_valid) - int(n_used)),
                    "horizon": cfg.horizon_at(k),
-                   **{f"param:{key}": v for key, v in zip(cfg.keys, self.values(u))},
+                   **{f"param:{key}": float(v) for key, v in zip(cfg.keys, self.values(u))},
                    **{f"phi_train:{key}": float(v) for key, v in phis.items()},
                    "grad": g.tolist()}
             if k == 0:
@@ -219,7 +230,7 @@ class Tuner:
             else:
                 x = jax.random.uniform(ka, (pop, P), jnp.float64)
             x = jnp.clip(x, 0.0, 1.0)  # repair onto the box, the bounds the tuner has too
-            J, _ = self.many(x, b, real)
+            J, _ = self.evaluate(np.asarray(x), b, real)
             J = np.asarray(J)
             fit = np.where(np.isfinite(J), J, 1e300)
             if cfg.baseline == "cmaes":
@@ -235,10 +246,15 @@ class Tuner:
     def held_out(self, us: list) -> tuple[np.ndarray, dict]:
         """Objective and per-rollout metrics of each ``u`` on the held-out draws, deployed."""
         b, real, d = self.problem.batch(TEST)
-        J, m = self.many(jnp.asarray(np.stack(us)), b, real)
+        # One gain set per call, the program ``deployed_train`` uses: a batch of
+        # candidates compiles to other arithmetic, and under the pure sign the loop
+        # turns last-bit differences into percent ones. So these numbers are the ones
+        # ``ehss simulate --set-file gains.toml`` gives, to the bit.
         n = self.cfg.n_test
-        m = jax.tree.map(lambda a: np.asarray(a)[:, :n], m)
-        return np.asarray(J), m
+        out = [self.evaluate([u], b, real, exact_initial=(i == 0)) for i, u in enumerate(us)]
+        J = np.array([float(o[0][0]) for o in out])
+        m = jax.tree.map(lambda *a: np.concatenate([np.asarray(x)[:, :n] for x in a]), *[o[1] for o in out])
+        return J, m
 
 
 def _norm(g) -> float:
@@ -306,7 +322,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
     score = np.asarray(O.per_sample_score(cfg.objective, m))
     # A diverged rollout loses its pair; both diverged is no win.
     wins = score[1] < score[0]
-    cfg_vals = {"initial": tuner.values(tuner.u0), "final": tuner.values(u_final)}
+    cfg_vals = {"initial": [p.init for p in cfg.params], "final": tuner.values(u_final).tolist()}
     result = {
         "name": cfg.name, "scenario": cfg.scenario, "controller": cfg.controller,
         "params": {p.key: {"initial": cfg_vals["initial"][i], "final": cfg_vals["final"][i], "low": p.low,
@@ -316,7 +332,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
                       "train_surrogate_final": state["history"][-1]["objective"],
                       "test_initial": float(J_test[0]), "test_final": float(J_test[1])},
         "selected_step": state["best_step"],
-        "last_iterate": {"params": dict(zip(cfg.keys, tuner.values(u_last))),
+        "last_iterate": {"params": dict(zip(cfg.keys, tuner.values(u_last).tolist())),
                          "train": state["history"][-1].get("train_deployed_after"), "test": float(J_test[2])},
         "test_metrics": {"initial": _stats(m, 0), "final": _stats(m, 1)},
         "paired_win_fraction": float(wins.mean()),
@@ -326,7 +342,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "baseline": {"method": base["method"], "rollouts": base["rollouts"],
                      "train_final": base.get("train_final"),
                      "test_final": float(J_test[3]) if base["u"] is not None else None,
-                     "params": dict(zip(cfg.keys, tuner.values(base["u"]))) if base["u"] is not None else None,
+                     "params": dict(zip(cfg.keys, tuner.values(base["u"]).tolist())) if base["u"] is not None else None,
                      "population": base.get("population"), "generations": base.get("generations")},
         "masked_rollouts": int(sum(r["n_masked"] for r in state["history"])),
         "gradient_dropped_rollouts": int(sum(r["n_grad_dropped"] for r in state["history"])),

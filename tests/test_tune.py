@@ -1,0 +1,363 @@
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from ehss_jax.cli import main
+from ehss_jax.tune import objective as O
+from ehss_jax.tune.config import parse
+from ehss_jax.tune.problem import TEST, TRAIN
+from ehss_jax.tune.run import Tuner, tune
+
+# A small tuning problem: the time-varying law on the 5 Hz sine, a random disturbance
+# (so each draw has its own disturbance seed), 0.2 s at a 10 kHz loop.
+SMALL = """
+name = "small"
+scenario = "fig4.10"
+controller = "bs_tv"
+seed = 3
+n_train = 6
+n_test = 5
+
+[set]
+"sim.ts" = 1e-4
+"sim.t_final" = 0.2
+"disturbance.kind" = "random"
+
+[sample."plant.dkl"]
+dist = "uniform"
+low = -2500.0
+high = 2500.0
+
+[sample."disturbance.amplitude"]
+dist = "uniform"
+low = 0.0
+high = 0.2
+
+[tune]
+steps = 6
+learning_rate = 0.05
+gradient = "{mode}"
+phi_train = [1e6, 2e5]
+checkpoint_every = 2
+baseline = "{baseline}"
+
+[tune.params."controller.lam_max"]
+low = 5.0
+high = 200.0
+
+[tune.params."controller.eps1"]
+low = 0.1
+high = 10.0
+scale = "{scale}"
+
+[[tune.objective]]
+metric = "rms_error"
+reduce = "mean"
+
+[[tune.objective]]
+metric = "max_abs_error_ss"
+reduce = "cvar"
+alpha = 0.5
+weight = 0.5
+"""
+
+
+def small(mode="forward", baseline="cmaes", scale="log", **replace):
+    text = SMALL.format(mode=mode, baseline=baseline, scale=scale)
+    cfg = parse(tomllib.loads(text), text, "small")
+    return dataclasses.replace(cfg, **replace) if replace else cfg
+
+
+# ------------------------------------------------------------------ reductions
+
+
+def test_reductions_match_numpy_and_ignore_masked_entries():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=23)
+    valid = rng.random(23) > 0.3
+    # What a masked entry holds must not matter, inf and NaN included.
+    x_bad = np.where(valid, x, np.where(rng.random(23) > 0.5, np.inf, np.nan))
+    xv = x[valid]
+    assert np.isclose(O.mean(x_bad, valid), xv.mean())
+    assert np.isclose(O.maximum(x_bad, valid), xv.max())
+    for q in (0.0, 0.1, 0.5, 0.93, 1.0):
+        assert np.isclose(O.quantile(x_bad, valid, q), np.quantile(xv, q))
+    for alpha in (0.05, 0.2, 1 / 3, 0.5, 1.0):
+        # Rockafellar-Uryasev: min over t of t + mean((x - t)+) / alpha; the minimum sits
+        # at an order statistic, so a search over the values is exact.
+        ru = min(t + np.mean(np.maximum(xv - t, 0.0)) / alpha for t in xv)
+        assert np.isclose(O.cvar(x_bad, valid, alpha), ru), alpha
+    k = 4  # alpha n whole: the mean of the k worst
+    assert np.isclose(O.cvar(x_bad, valid, k / valid.sum()), np.sort(xv)[-k:].mean())
+    none = np.zeros(23, bool)
+    for f in (O.mean, O.maximum):
+        assert f(x, none) == np.inf
+    assert O.cvar(x, none, 0.2) == np.inf and O.quantile(x, none, 0.5) == np.inf
+
+
+def test_masked_entries_do_not_reach_the_gradient():
+    x = jnp.array([1.0, 2.0, jnp.inf, 4.0])
+    valid = jnp.array([True, True, False, True])
+    for f in (lambda v: O.mean(v, valid), lambda v: O.cvar(v, valid, 0.5), lambda v: O.quantile(v, valid, 0.7)):
+        g = jax.grad(f)(x)
+        assert np.all(np.isfinite(g)) and g[2] == 0.0
+
+
+# ------------------------------------------------------------------ gradients
+
+
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_gradient_matches_central_differences(mode):
+    cfg = small(mode, scale="linear")  # one log and one linear parameter
+    tu = Tuner(cfg)
+    b, real, _ = tu.problem.batch(TRAIN)
+    phis = tu.phis(0)
+    u = jnp.asarray([0.4, 0.3])
+    J, _, valid, g, used = jax.jit(tu.problem.value_and_grad)(u, b, real, phis)
+    assert int(used.sum()) == cfg.n_train
+    h = 1e-5
+    E = np.eye(2)
+    Jm, _ = tu.evaluate(np.concatenate([u + h * E, u - h * E]), b, real, phis)
+    g_fd = (np.asarray(Jm[:2]) - np.asarray(Jm[2:])) / (2 * h)
+    assert np.allclose(g, g_fd, rtol=1e-4, atol=1e-9 * np.abs(g_fd).max()), (g, g_fd)
+    J0, _ = tu.evaluate([u], b, real, phis)
+    assert np.isclose(J, J0[0], rtol=1e-12)
+
+
+def test_forward_and_reverse_agree_and_values_do_not_retrace():
+    grads = {}
+    for mode in ("forward", "reverse"):
+        tu = Tuner(small(mode))
+        traces = []
+        real_metrics = tu.problem.metrics
+        tu.problem.metrics = lambda *a, **k: (traces.append(1), real_metrics(*a, **k))[1]
+        b, real, _ = tu.problem.batch(TRAIN)
+        st = tu.place(tu.opt.init(tu.u0))
+        out = tu.step_fn(tu.u0, st, b, real, tu.phis(0))
+        grads[mode] = np.asarray(out[-1])
+        n = len(traces)
+        # New gains, optimiser state and boundary layer: the same compiled step.
+        tu.step_fn(out[0], out[1], b, real, tu.phis(3))
+        assert len(traces) == n
+    assert np.allclose(grads["forward"], grads["reverse"], rtol=1e-8)
+
+
+# ------------------------------------------------------------------ the whole run
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("tune") / "run")
+    cfg = small()
+    result = tune(cfg, out, progress=False)
+    return cfg, out, result
+
+
+def test_run_writes_every_output(small_run):
+    cfg, out, r = small_run
+    for f in ("tune.json", "history.parquet", "heldout.parquet", "tune.md", "gains.toml", "config.toml",
+              "plots/convergence.png", "plots/params.png", "checkpoint.npz"):
+        assert os.path.exists(os.path.join(out, f)), f
+    j = json.load(open(os.path.join(out, "tune.json")))
+    assert set(j["params"]) == set(cfg.keys)
+    for k in ("train_initial", "train_final", "test_initial", "test_final"):
+        assert np.isfinite(j["objective"][k])
+    assert set(j["gradient_check"]) >= {"rel_error_first", "rel_error_last"}
+    assert j["baseline"]["method"] == "cmaes" and 0 < j["baseline"]["rollouts"] <= j["rollouts"]
+    assert j["rollouts"] == cfg.steps * cfg.n_train and j["steps"] == cfg.steps
+    assert set(j["test_metrics"]["final"]["rms_error"]) == {"median", "p95"}
+    # The gradient at the first step agrees with central differences on this smooth surrogate.
+    assert j["gradient_check"]["rel_error_first"] < 1e-3
+    h = pq.read_table(os.path.join(out, "history.parquet")).to_pydict()
+    assert h["step"] == list(range(cfg.steps))
+    assert all(f"param:{k}" in h for k in cfg.keys) and "phi_train:controller.phi" in h
+    # phi_train shrinks geometrically from start to end.
+    assert np.isclose(h["phi_train:controller.phi"][0], 1e6) and np.isclose(h["phi_train:controller.phi"][-1], 2e5)
+    gains = tomllib.load(open(os.path.join(out, "gains.toml"), "rb"))["set"]
+    assert {k: j["params"][k]["final"] for k in cfg.keys} == gains
+    # Bounds hold at every step.
+    for p in cfg.params:
+        v = np.asarray(h[f"param:{p.key}"])
+        assert np.all((v >= p.low) & (v <= p.high))
+    prov = tomllib.load(open(os.path.join(out, "config.toml"), "rb"))["provenance"]
+    assert prov["fingerprint"] == cfg.fingerprint()
+
+
+def test_held_out_numbers_equal_simulate_with_the_gains_file(small_run, capsys):
+    cfg, out, r = small_run
+    ho = pq.read_table(os.path.join(out, "heldout.parquet")).to_pydict()
+    for i in (0, cfg.n_test - 1):
+        sets = [f"{k}={v if isinstance(v, str) else repr(v)}" for k, v in cfg.fixed.items()]
+        sets += [f"{k}={ho[k][i]!r}" for k in ("plant.dkl", "disturbance.amplitude", "disturbance.seed")]
+        capsys.readouterr()
+        assert main(["simulate", cfg.scenario, "--set-file", os.path.join(out, "gains.toml"), "--json",
+                     *sum((["--set", s] for s in sets), [])]) == 0
+        m = json.loads(capsys.readouterr().out)["metrics"]
+        for name in ("rms_error", "max_abs_error_ss", "iae"):
+            assert np.isclose(m[name], ho[f"tuned:{name}"][i], rtol=1e-10), name
+    # And the held-out objective is the objective of those per-draw metrics.
+    x = np.asarray(ho["tuned:rms_error"])
+    y = np.asarray(ho["tuned:max_abs_error_ss"])
+    w = np.clip(0.5 * cfg.n_test - np.arange(cfg.n_test), 0, 1)
+    cv = np.sum(w * np.sort(y)[::-1]) / (0.5 * cfg.n_test)
+    assert np.isclose(r["objective"]["test_final"], x.mean() + 0.5 * cv, rtol=1e-10)
+
+
+def test_one_and_two_devices_give_the_same_gains(small_run, tmp_path):
+    assert len(jax.local_devices()) >= 2  # conftest forces two host devices
+    cfg, out, r = small_run
+    r2 = tune(dataclasses.replace(cfg, baseline="none"), str(tmp_path / "d2"), n_devices=2, progress=False)
+    r1 = tune(dataclasses.replace(cfg, baseline="none"), str(tmp_path / "d1"), n_devices=1, progress=False)
+    assert r2["devices"] == 2 and r1["devices"] == 1
+    for k in cfg.keys:
+        assert np.isclose(r1["params"][k]["final"], r2["params"][k]["final"], rtol=1e-9)
+        assert np.isclose(r1["params"][k]["final"], r["params"][k]["final"], rtol=1e-9)
+
+
+def test_known_optimum_observer_bandwidth():
+    """The best high-gain observer bandwidth against 10 um of sensor noise is interior;
+    a brute-force grid, computed independently, locates it, and the tuner must land there."""
+    text = """
+name = "omega"
+scenario = "fig5.4-hg"
+controller = "bs_const"
+seed = 5
+n_train = 6
+n_test = 4
+[set]
+"sim.ts" = 1e-4
+"sim.t_final" = 1.0
+"sensor.noise_std" = 1e-5
+[sample."plant.dkl"]
+dist = "uniform"
+low = -2500.0
+high = 2500.0
+[tune]
+steps = 40
+learning_rate = 0.04
+checkpoint_every = 2
+baseline = "none"
+[tune.params."observer.omega"]
+low = 100.0
+high = 10000.0
+init = 200.0
+[[tune.objective]]
+metric = "est_rms_position"
+"""
+    cfg = parse(tomllib.loads(text), text)
+    tu = Tuner(cfg)
+    b, real, _ = tu.problem.batch(TRAIN)
+    grid = np.linspace(0.0, 1.0, 81)[:, None]
+    J, _ = tu.evaluate(grid, b, real)
+    J = np.asarray(J)
+    i = int(np.argmin(J))
+    assert 0 < i < len(grid) - 1  # interior
+    omega_best = float(tu.values(grid[i])[0])
+    assert 500 < omega_best < 4000
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        r = tune(cfg, os.path.join(d, "o"), progress=False)
+    omega = r["params"]["observer.omega"]["final"]
+    assert abs(np.log(omega / omega_best)) < 0.25, (omega, omega_best)
+    assert r["objective"]["train_final"] <= 1.02 * J[i]
+
+
+def test_resume_after_kill_gives_the_same_gains(tmp_path):
+    text = SMALL.format(mode="forward", baseline="cmaes", scale="log").replace("steps = 6", "steps = 40")
+    text = text.replace('"sim.t_final" = 0.2', '"sim.t_final" = 0.5')
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    out = str(tmp_path / "killed")
+    cmd = [sys.executable, "-m", "ehss_jax.cli", "tune", str(p), "--out", out, "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = os.path.join(out, "checkpoint.npz")
+    t0 = time.time()
+    while not os.path.exists(ckpt) and proc.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    with np.load(ckpt) as z:
+        step = json.loads(bytes(z["meta"]).decode())["step"]
+    assert 0 < step < 40  # killed inside the gradient loop
+    assert not os.path.exists(os.path.join(out, "tune.json"))
+    done = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "tune", "--resume", out, "--no-progress"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    ref = str(tmp_path / "ref")
+    assert subprocess.run(cmd[:5] + ["--out", ref, "--no-progress"], capture_output=True).returncode == 0
+    a = tomllib.load(open(os.path.join(out, "gains.toml"), "rb"))["set"]
+    b = tomllib.load(open(os.path.join(ref, "gains.toml"), "rb"))["set"]
+    assert a == b
+    ha = pq.read_table(os.path.join(out, "history.parquet")).to_pydict()
+    hb = pq.read_table(os.path.join(ref, "history.parquet")).to_pydict()
+    assert ha["objective"] == hb["objective"]
+
+
+# ------------------------------------------------------------------ refusals
+
+BAD = [
+    ('[tune.params."plant.dkl"]\nlow = 1.0\nhigh = 2.0', "tune.params.plant.dkl"),
+    ('[tune.params."controller.nope"]\nlow = 1.0\nhigh = 2.0', "tune.params.controller.nope"),
+    ('[tune.params."controller.lam_max"]\nlow = 5.0\nhigh = 5.0', "low must be below high"),
+    ('[tune.params."controller.lam_max"]\nlow = 0.0\nhigh = 50.0', "allowed: > 0 on a log scale"),
+    ('[tune.params."controller.lam_max"]\nlow = "a"\nhigh = 50.0', "tune.params.controller.lam_max.low"),
+]
+
+
+def _bad_config(extra_params="", **tune):
+    t = {"steps": 3, "optimizer": '"adam"', **tune}
+    lines = ["[tune]"] + [f"{k} = {v}" for k, v in t.items()]
+    params = extra_params or '[tune.params."controller.lam_max"]\nlow = 5.0\nhigh = 50.0'
+    obj = '[[tune.objective]]\nmetric = "rms_error"'
+    head = 'scenario = "fig4.10"\ncontroller = "bs_tv"\nn_train = 2\n[set]\n"sim.ts" = 1e-4\n"sim.t_final" = 0.1\n'
+    return head + "\n".join(lines) + "\n" + params + "\n" + obj + "\n"
+
+
+@pytest.mark.parametrize("text,needle", [
+    *[(_bad_config(p), n) for p, n in BAD],
+    (_bad_config(optimizer='"adamz"'), "tune.optimizer"),
+    (_bad_config(steps=0), "tune.steps"),
+    (_bad_config(gradient='"sideways"'), "tune.gradient"),
+    (_bad_config().replace("n_train = 2", "n_train = 0"), "n_train"),
+    (_bad_config().replace('metric = "rms_error"', 'metric = "rms_eror"'), "metric"),
+    (_bad_config().replace('metric = "rms_error"', 'metric = "settling_time"'), "has no gradient"),
+    (_bad_config().replace('metric = "rms_error"', 'metric = "rms_error"\nreduce = "median"'), "reduce"),
+    (_bad_config().replace('metric = "rms_error"', 'metric = "rms_error"\nreduce = "cvar"\nalpha = 0.0'), "alpha"),
+    (_bad_config().replace('metric = "rms_error"', 'metric = "rms_error"\nreduce = "cvar"\nalpha = 1.5'), "alpha"),
+    (_bad_config(phi_train="[0.0, 1.0]"), "tune.phi_train"),
+    (_bad_config(curriculum="[0.05, 0.07]"), "tune.curriculum"),
+])
+def test_bad_configs_are_refused(tmp_path, capsys, text, needle):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    out = tmp_path / "out"
+    rc = main(["tune", str(p), "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_set_file_in_a_sweep_config_and_explicit_keys_win(tmp_path):
+    from ehss_jax.sweep.config import load
+
+    (tmp_path / "gains.toml").write_text('[set]\n"controller.lam_max" = 50.0\n"controller.eps1" = 2.0\n')
+    (tmp_path / "s.toml").write_text('scenario = "fig4.10"\nset_file = "gains.toml"\n'
+                                     '[set]\n"controller.eps1" = 3.0\n')
+    cfg = load(str(tmp_path / "s.toml"))
+    assert cfg.fixed["controller.lam_max"] == 50.0 and cfg.fixed["controller.eps1"] == 3.0
+    other = tmp_path / "other.toml"
+    other.write_text('[set]\n"controller.lam_max" = 70.0\n')
+    assert load(str(tmp_path / "s.toml"), str(other)).fixed["controller.lam_max"] == 70.0
