@@ -305,6 +305,19 @@ def test_resume_after_kill_gives_the_same_gains(tmp_path):
     assert ha["objective"] == hb["objective"]
 
 
+SWEEPS = os.path.join(os.path.dirname(__file__), "..", "sweeps")
+
+
+@pytest.mark.parametrize("name", sorted(f for f in os.listdir(SWEEPS) if f.startswith("tune-")))
+def test_shipped_tuning_configs_load(name):
+    from ehss_jax.tune.config import load
+
+    cfg = load(os.path.join(SWEEPS, name))
+    assert cfg.name == name[:-5] and cfg.params and cfg.objective
+    for p in cfg.params:
+        assert p.low <= p.init <= p.high
+
+
 # ------------------------------------------------------------------ refusals
 
 BAD = [

@@ -14,6 +14,7 @@ def add_parser(sub):
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/<config-name>-<timestamp>)")
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     p.add_argument("--set-file", metavar="FILE.toml", help="a [set] table (e.g. gains.toml) under the config's [set]")
+    p.add_argument("--gains", metavar="FILE.toml", help="also write the tuned gains.toml to FILE.toml")
     p.add_argument("--devices", type=int, metavar="N", help="local devices to shard the draws over (CPU: host devices)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and an estimated time; run nothing")
     p.add_argument("--no-progress", action="store_true")
@@ -44,6 +45,9 @@ def cmd_tune(args) -> int:
             cfg_path = cfg_path or os.path.join(out, "config.toml")
         if cfg_path is None:
             raise ConfigError("tune: give CONFIG.toml (or --resume DIR)")
+        from ..cli import _check_out_path
+
+        _check_out_path(args.gains, ".toml", "--gains")
         _resolve_devices(args)
         from .config import load
 
@@ -72,6 +76,11 @@ def cmd_tune(args) -> int:
                       progress=not args.no_progress)
     except ConfigError as e:
         return _fail(str(e))
+    if args.gains:
+        from .._io import atomic_write_text
+
+        with open(os.path.join(out, "gains.toml")) as f:
+            atomic_write_text(args.gains, f.read())
     for w in result["warnings"]:
         print(f"ehss: warning: {w}", file=sys.stderr)
     o = result["objective"]
