@@ -374,3 +374,29 @@ def test_set_file_in_a_sweep_config_and_explicit_keys_win(tmp_path):
     other = tmp_path / "other.toml"
     other.write_text('[set]\n"controller.lam_max" = 70.0\n')
     assert load(str(tmp_path / "s.toml"), str(other)).fixed["controller.lam_max"] == 70.0
+
+
+def test_two_processes_tune_to_the_gains_of_one(small_run, tmp_path):
+    """``jax.distributed`` on localhost: one optimisation over both processes' devices
+    (one each), process 0 writing, the same gains as a single process."""
+    import socket
+
+    cfg, out_ref, r_ref = small_run
+    p = tmp_path / "c.toml"
+    p.write_text(SMALL.format(mode="forward", baseline="cmaes", scale="log"))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    out = tmp_path / "dist"
+    procs = [subprocess.Popen([sys.executable, "-m", "ehss_jax.cli", "tune", str(p), "--out", str(out),
+                               "--no-progress", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                               "--process-id", str(i)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for i in range(2)]
+    for pr in procs:
+        _, err = pr.communicate(timeout=600)
+        assert pr.returncode == 0, err[-2000:]
+    j = json.load(open(out / "tune.json"))
+    assert j["devices"] == 2
+    for k in cfg.keys:
+        assert np.isclose(j["params"][k]["final"], r_ref["params"][k]["final"], rtol=1e-9)

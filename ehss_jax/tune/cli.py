@@ -54,7 +54,8 @@ def cmd_tune(args) -> int:
         cfg = load(cfg_path, args.set_file)
         if out is None:
             out = os.path.join("runs", f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-        if args.resume is None and os.path.exists(os.path.join(out, "config.toml")):
+        first = args.process_id in (None, 0)  # under jax.distributed, process 0 owns the folder
+        if first and args.resume is None and os.path.exists(os.path.join(out, "config.toml")):
             raise ConfigError(f"--out {out}: already holds a tuning run; allowed: a new folder, or --resume {out}")
     except ConfigError as e:
         return _fail(str(e))
@@ -65,10 +66,13 @@ def cmd_tune(args) -> int:
 
     if args.dry_run:
         return _dry_run(cfg, args.devices)
-    if jax.process_count() > 1 and jax.process_index() != 0:
-        # The tuner is one optimisation: every process runs it (the batch is sharded over
-        # the global devices by jit); only process 0 writes.
-        pass
+    if jax.process_index() != 0:
+        # One optimisation over every process's devices; process 0 reports and writes.
+        try:
+            tune(cfg, out, resume=args.resume is not None, progress=False)
+        except ConfigError as e:
+            return _fail(str(e))
+        return 0
     print(f"tune {cfg.name}: {cfg.controller} on {cfg.scenario}, {len(cfg.params)} gains, {cfg.steps} steps "
           f"x {cfg.n_train} draws -> {out}", file=sys.stderr)
     try:
@@ -83,10 +87,10 @@ def cmd_tune(args) -> int:
             atomic_write_text(args.gains, f.read())
     for w in result["warnings"]:
         print(f"ehss: warning: {w}", file=sys.stderr)
-    o = result["objective"]
-    print(f"held-out objective {o['test_initial']:.5g} -> {o['test_final']:.5g} (baseline "
-          f"{result['baseline']['method']}: {result['baseline']['test_final'] if result['baseline']['test_final'] is not None else '-'}); "
-          f"{result['wall_s']:.1f} s: {out}/tune.md", file=sys.stderr)
+    o, b = result["objective"], result["baseline"]
+    base = "" if b["test_final"] is None else f"; {b['method']} baseline {b['test_final']:.5g}"
+    print(f"held-out objective {o['test_initial']:.5g} -> {o['test_final']:.5g}{base}; {result['wall_s']:.1f} s: "
+          f"{out}/tune.md", file=sys.stderr)
     return 0
 
 

@@ -80,6 +80,19 @@ class Problem:
         self.terms = cfg.objective
         self._batches = {}
 
+    def put(self, tree, sharding):
+        """Place host values. Under ``jax.distributed`` the mesh spans every process's
+        devices; each process holds the same values (the draws are deterministic) and
+        contributes the shards its devices own."""
+        if jax.process_count() == 1:
+            return jax.device_put(tree, sharding)
+
+        def one(x):
+            x = np.asarray(x)
+            return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+        return jax.tree.map(one, tree)
+
     def width(self, n: int) -> int:
         d = len(self.devices)
         return -(-n // d) * d
@@ -106,7 +119,7 @@ class Problem:
         init = {p.key: p.init for p in cfg.params}
         b = set_leaves(scn, {**values, **init}, batch=w)
         real = np.arange(w) < n
-        out = (jax.device_put(canonical(b), self.sharding), jax.device_put(jnp.asarray(real), self.sharding), d)
+        out = (self.put(canonical(b), self.sharding), self.put(jnp.asarray(real), self.sharding), d)
         self._batches[key] = out
         return out
 
@@ -178,7 +191,10 @@ class Problem:
             m = self.metrics(v, batch, phis)
             return O.evaluate(self.terms, m, real)[0], m
 
-        return jax.vmap(one)(V)
+        J, m = jax.vmap(one)(V)
+        # Per-rollout metrics gathered onto every device: the host reads them whole,
+        # in every process of a distributed run.
+        return J, jax.lax.with_sharding_constraint(m, self.replicated)
 
 
 def make_train_step(problem: Problem, opt):

@@ -102,7 +102,10 @@ def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:
 class Tuner:
     def __init__(self, cfg: TuneConfig, n_devices: int | None = None):
         self.cfg = cfg
-        self.devices = jax.local_devices()[: n_devices or None]
+        # One optimisation: under jax.distributed every process runs it on one mesh of
+        # all devices, and process 0 writes.
+        self.devices = jax.devices() if jax.process_count() > 1 else jax.local_devices()[: n_devices or None]
+        self.writer = jax.process_index() == 0
         self.problem = Problem(cfg, self.devices)
         self.opt = build_optimizer(cfg)
         self.step_fn = make_train_step(self.problem, self.opt)
@@ -110,7 +113,7 @@ class Tuner:
         self.u0 = self.place(jnp.asarray(self.problem.box.encode([p.init for p in cfg.params])))
 
     def place(self, tree):
-        return jax.device_put(tree, self.problem.replicated)
+        return self.problem.put(tree, self.problem.replicated)
 
     def values(self, u) -> np.ndarray:
         """The gains at ``u``, computed on the host (see ``Box.decode``)."""
@@ -158,7 +161,7 @@ class Tuner:
             state.update(best_J=state["train_initial"], best_u=np.asarray(self.u0).tolist(), best_step=0)
         t_start = time.perf_counter() - state["wall_s"]
         bar = None
-        if progress:
+        if progress and self.writer:
             from tqdm import tqdm
 
             bar = tqdm(total=cfg.steps, initial=state["step"], unit="step", desc=f"tune {cfg.name}",
@@ -198,7 +201,8 @@ class Tuner:
                 bar.update(1)
             if (k + 1) % cfg.checkpoint_every == 0 or last:
                 state.update(step=k + 1, u=u, opt_state=opt_state, wall_s=row["wall_s"])
-                _save_checkpoint(out, cfg, state)
+                if self.writer:
+                    _save_checkpoint(out, cfg, state)
         if bar is not None:
             bar.close()
         state.update(step=cfg.steps, u=u, opt_state=opt_state)
@@ -221,7 +225,7 @@ class Tuner:
             es = CMA_ES(population_size=pop, solution=jnp.zeros(P))
             params = es.default_params.replace(std_init=0.25)  # a quarter of the box
             key, k0 = jax.random.split(key)
-            es_state = es.init(k0, self.u0, params)
+            es_state = es.init(k0, jnp.asarray(np.asarray(self.u0)), params)
         spent = 0
         for _ in range(gens):
             key, ka, kt = jax.random.split(key, 3)
@@ -311,7 +315,8 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
          progress: bool = True) -> dict:
     """Run (or resume) a tuning config into ``out``; returns ``tune.json``'s content."""
     tuner = Tuner(cfg, n_devices)
-    prepare_dir(cfg, out, resume, tuner.devices)
+    if tuner.writer:
+        prepare_dir(cfg, out, resume, tuner.devices)
     state = _load_checkpoint(out, cfg, tuner.opt.init(tuner.u0)) if resume else None
     state = tuner.run_steps(out, progress, state)
     u_final, u_last = np.asarray(state["best_u"]), np.asarray(state["u"])
@@ -358,5 +363,6 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
     result["warnings"] = warnings(cfg, result)
     from .report import write_outputs
 
-    write_outputs(cfg, out, result, state["history"], base["curve"], tuner, m, us)
+    if tuner.writer:
+        write_outputs(cfg, out, result, state["history"], base["curve"], tuner, m, us)
     return result
