@@ -163,7 +163,11 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
                 + [c["best_train"] for c in curve], "s-", label=f"{result['baseline']['method']} (best so far)")
     a2.set_xlabel("training rollouts spent")
     a2.set_yscale("log")
-    a2.set_ylabel("objective, deployed law, training draws")
+    sel = result["selected_step"]
+    if sel:
+        a2.plot([sel * cfg.n_train], [result["objective"]["train_final"]], "*", ms=14, color="C2",
+                label=f"tuned (step {sel})")
+    a2.set_ylabel("objective (deployed, training draws)")
     a2.set_title("objective reached per rollout spent")
     a2.legend(fontsize=8)
     fig.suptitle(f"{cfg.name}: {cfg.controller} on {cfg.scenario}")
@@ -171,8 +175,12 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
     plt.close(fig)
 
     P = len(cfg.params)
-    fig, axes = plt.subplots(1, P, figsize=(4.5 * P, 3.6), squeeze=False)
-    for ax, p in zip(axes[0], cfg.params):
+    cols = min(P, 2)
+    rows = -(-P // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 3.4 * rows), squeeze=False)
+    for ax in axes.ravel()[P:]:
+        ax.set_visible(False)
+    for ax, p in zip(axes.ravel(), cfg.params):
         ax.plot(steps, [r[f"param:{p.key}"] for r in history], "-")
         ax.axhline(p.low, color="grey", lw=0.8, ls="--")
         ax.axhline(p.high, color="grey", lw=0.8, ls="--")
