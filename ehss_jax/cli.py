@@ -146,8 +146,10 @@ def main(argv=None) -> int:
     if add_sweep is not None:
         add_sweep(sub)
         from .tune.cli import add_parser as add_tune
+        from .bench.cli import add_parser as add_bench
 
         add_tune(sub)
+        add_bench(sub)
     args = parser.parse_args(argv)
     return args.func(args)
 

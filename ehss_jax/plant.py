@@ -22,7 +22,9 @@ class PlantParams(eqx.Module):
     """Physical constants, all numeric leaves (Table 4.1, SI units).
 
     ``dkl`` is the true stiffness error, unknown to every controller: the plant
-    uses ``beta = kl + dkl`` while controllers use ``kl``. ``u_max`` is the valve
+    uses ``beta = kl + dkl`` while controllers use ``kl``. ``db`` and ``dmt`` are the
+    same for the damping and the mass (``b + db``, ``mt + dmt`` in the plant, ``b``
+    and ``mt`` in every law and observer). ``u_max`` is the valve
     saturation [A] (``inf`` means none); ``stroke`` [m] is the position beyond
     which a rollout counts as diverged.
     """
@@ -41,6 +43,8 @@ class PlantParams(eqx.Module):
     mt: Array = eqx.field(converter=_f, default=70.0)          # moving mass [kg]
     u_max: Array = eqx.field(converter=_f, default=0.05)       # valve saturation [A]
     stroke: Array = eqx.field(converter=_f, default=1.0)       # divergence limit on |x3| [m]
+    db: Array = eqx.field(converter=_f, default=0.0)           # damping error [kg/s]
+    dmt: Array = eqx.field(converter=_f, default=0.0)          # mass error [kg]
 
     @property
     def Pd(self) -> Array:
@@ -51,6 +55,16 @@ class PlantParams(eqx.Module):
     def beta(self) -> Array:
         """True load stiffness ``kl + dkl`` [N/m]."""
         return self.kl + self.dkl
+
+    @property
+    def b_true(self) -> Array:
+        """True viscous damping ``b + db`` [kg/s]."""
+        return self.b + self.db
+
+    @property
+    def mt_true(self) -> Array:
+        """True moving mass ``mt + dmt`` [kg]."""
+        return self.mt + self.dmt
 
     # The groups of (4.1) that every law and observer reads, written once.
     @property
@@ -112,7 +126,7 @@ class Contact(eqx.Module):
 
     def damping(self, x2, p: "PlantParams") -> Array:
         """``b + F_max tanh(x2/v0)`` [kg/s]."""
-        return p.b + self.F_max * jnp.tanh(x2 / self.v0)
+        return p.b_true + self.F_max * jnp.tanh(x2 / self.v0)
 
 
 def vector_field(t, x, u, d, p: PlantParams, contact: Contact | None = None) -> Array:
@@ -128,9 +142,9 @@ def vector_field(t, x, u, d, p: PlantParams, contact: Contact | None = None) -> 
         - p.S * x2
     )
     if contact is None:
-        dx2 = (p.S * x1 - p.b * x2 - p.beta * x3) / p.mt
+        dx2 = (p.S * x1 - p.b_true * x2 - p.beta * x3) / p.mt_true
     else:
-        dx2 = (p.S * x1 - contact.damping(x2, p) * x2 - contact.stiffness(x3, p) * x3) / p.mt
+        dx2 = (p.S * x1 - contact.damping(x2, p) * x2 - contact.stiffness(x3, p) * x3) / p.mt_true
     dx3 = x2 + d
     return jnp.stack([dx1, dx2, dx3])
 

@@ -181,7 +181,7 @@ _REAL = (None, False, None, False)
 _RANGES: dict[str, tuple] = {
     "plant.B": _POS, "plant.Vt": _POS, "plant.gamma": _NONNEG, "plant.alpha": _NONNEG,
     "plant.k": _POS, "plant.Ps": _POS, "plant.Pr": _NONNEG, "plant.S": _POS, "plant.b": _NONNEG,
-    "plant.kl": _POS, "plant.dkl": _REAL, "plant.mt": _POS, "plant.u_max": _POS, "plant.stroke": _POS,
+    "plant.kl": _POS, "plant.dkl": _REAL, "plant.db": _REAL, "plant.dmt": _REAL, "plant.mt": _POS, "plant.u_max": _POS, "plant.stroke": _POS,
     "controller.lam": _POS, "controller.lam_max": _POS, "controller.eps1": _POS,
     "controller.ko": _NONNEG, "controller.d_max": _NONNEG, "controller.phi": _NONNEG,
     "controller.phi1": _NONNEG, "controller.phi2": _NONNEG, "controller.lam_s": _POS,
@@ -358,6 +358,14 @@ def validate(name: str, overrides: Mapping[str, object], lenient_controller_keys
     kl = np.asarray(overrides.get("plant.kl", float(nominal.kl)), float)
     if np.any(kl + dkl <= 0):
         raise ConfigError("plant.dkl: kl + dkl must be positive (the true stiffness); allowed: dkl > -kl")
+    for err, base, what in (("plant.dmt", "plant.mt", "mass"), ("plant.db", "plant.b", "damping")):
+        e = np.asarray(overrides.get(err, 0.0), float)
+        v = np.asarray(overrides.get(base, float(getattr(nominal, base.split(".")[1]))), float)
+        if np.any(v + e <= 0 if what == "mass" else v + e < 0):
+            raise ConfigError(f"{err}: {base.split('.')[1]} + {err.split('.')[1]} must be "
+                              f"{'positive' if what == 'mass' else 'non-negative'} (the true {what}); "
+                              f"allowed: {err.split('.')[1]} {'>' if what == 'mass' else '>='} "
+                              f"-{base.split('.')[1]}")
 
 
 def structure(name: str, structural: Mapping[str, object]) -> Scenario:

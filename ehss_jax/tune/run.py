@@ -116,23 +116,23 @@ class Tuner:
         return self.problem.put(tree, self.problem.replicated)
 
     def values(self, u) -> np.ndarray:
-        """The gains at ``u``, computed on the host (see ``Box.decode``)."""
-        return self.problem.box.decode(np.asarray(u, float), np)
+        """The gains at ``u``, computed on the host (see ``Box.decode``); at the start,
+        the configured initial values themselves, not their round trip through the box."""
+        u = np.asarray(u, float)
+        if np.array_equal(u, np.asarray(self.u0)):
+            return np.array([p.init for p in self.cfg.params], float)
+        return self.problem.box.decode(u, np)
 
-    def evaluate(self, us, batch, real, phis=None, exact_initial=False):
-        """``(J, Metrics)`` of each ``u`` (rows); ``exact_initial`` evaluates the first
-        row at the configured initial values themselves, not at their round trip."""
-        V = np.stack([self.values(u) for u in us])
-        if exact_initial:
-            V[0] = [p.init for p in self.cfg.params]
-        return self.many(jnp.asarray(V), batch, real, phis)
+    def evaluate(self, us, batch, real, phis=None):
+        """``(J, Metrics)`` of the gains at each ``u`` (rows)."""
+        return self.many(jnp.asarray(np.stack([self.values(u) for u in us])), batch, real, phis)
 
     def phis(self, step: int):
         return {k: jnp.asarray(v, jnp.float64) for k, v in self.cfg.phi_at(step).items()}
 
     def deployed_train(self, u) -> float:
         b, real, _ = self.problem.batch(TRAIN)
-        J, _ = self.evaluate([u], b, real, exact_initial=np.array_equal(np.asarray(u), np.asarray(self.u0)))
+        J, _ = self.evaluate([u], b, real)
         return float(J[0])
 
     def gradient_check(self, u, g, step: int) -> float:
@@ -255,7 +255,7 @@ class Tuner:
         # turns last-bit differences into percent ones. So these numbers are the ones
         # ``ehss simulate --set-file gains.toml`` gives, to the bit.
         n = self.cfg.n_test
-        out = [self.evaluate([u], b, real, exact_initial=(i == 0)) for i, u in enumerate(us)]
+        out = [self.evaluate([u], b, real) for u in us]
         J = np.array([float(o[0][0]) for o in out])
         m = jax.tree.map(lambda *a: np.concatenate([np.asarray(x)[:, :n] for x in a]), *[o[1] for o in out])
         return J, m

@@ -1,0 +1,180 @@
+"""Benchmark configuration: laws, gain sets, conditions.
+
+A bench is a set of sweeps on the same draws: for each ``[[condition]]`` (a
+scenario, ``[set]`` and ``[sample."KEY"]``) and each gain set, one sweep of the
+laws that have that gain set. ``thesis`` (the registry's values for the
+condition's scenario) is every law's; a ``gains.toml`` (an ``ehss tune`` result)
+adds a named set for its law. Every sweep of a condition draws from the same seed
+and stream, so every law and gain set sees the same samples (paired).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tomllib
+
+from ..scenarios import CONTROLLERS, ConfigError, get_spec, known_keys, parse_value, read_set_file
+from ..sweep import config as sweep_config
+
+TOP_KEYS = ("name", "controllers", "gains", "n_samples", "seed", "tolerance", "chunk_size", "condition", "provenance")
+CONDITION_KEYS = ("name", "scenario", "set", "sample")
+THESIS = "thesis"
+
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    name: str
+    scenario: str
+    fixed: dict
+    sample: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    name: str
+    controllers: tuple
+    gains: dict  # controller -> {set name: {key: value}}, "thesis" -> {}
+    gain_files: dict  # controller -> {set name: path}
+    n_samples: int
+    seed: int
+    tolerance: float
+    chunk_size: int
+    conditions: tuple
+    text: str
+
+    @property
+    def entries(self) -> list[tuple[str, str]]:
+        """(controller, gain set) in table order: laws in the given order, thesis first."""
+        return [(c, g) for c in self.controllers for g in self.gains[c]]
+
+    def fingerprint(self) -> str:
+        d = dataclasses.asdict(self)
+        for k in ("text", "name", "chunk_size", "gain_files"):
+            d.pop(k)
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+    def sweeps(self, cond: Condition) -> list[tuple[str, str, object]]:
+        """``(gain set, sweep id, SweepConfig)`` of a condition: one sweep of every law
+        on its thesis gains, one per law and tuned gain set."""
+        out = [(THESIS, THESIS, sweep_for(self, cond, list(self.controllers), THESIS))]
+        for law in self.controllers:
+            for g in self.gains[law]:
+                if g != THESIS:
+                    out.append((g, f"{law}-{g}", sweep_for(self, cond, [law], g)))
+        return out
+
+
+def sweep_for(cfg: BenchConfig, cond: Condition, laws: list, gain_set: str):
+    raw = {"name": f"{cond.name}-{gain_set}", "scenario": cond.scenario, "controllers": laws,
+           "n_samples": cfg.n_samples, "seed": cfg.seed, "tolerance": cfg.tolerance,
+           "metric": "max_abs_error_ss", "chunk_size": cfg.chunk_size,
+           "set": dict(cond.fixed), "sample": {k: dict(v) for k, v in cond.sample.items()}}
+    if gain_set != THESIS:
+        (law,) = laws
+        raw["set"] = {**cfg.gains[law][gain_set], **raw["set"]}
+    try:
+        return sweep_config.parse(raw, json.dumps(raw, indent=1), raw["name"])
+    except ConfigError as e:
+        raise ConfigError(f"condition {cond.name!r}: {e}") from None
+
+
+def load(path: str) -> BenchConfig:
+    try:
+        with open(path, "rb") as f:
+            text = f.read().decode()
+        raw = tomllib.loads(text)
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
+    return parse(raw, text, os.path.splitext(os.path.basename(path))[0], os.path.dirname(os.path.abspath(path)))
+
+
+def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str = ".") -> BenchConfig:
+    unknown = set(raw) - set(TOP_KEYS)
+    if unknown:
+        raise ConfigError(f"unknown top-level key {sorted(unknown)[0]!r}; allowed: {', '.join(TOP_KEYS)}")
+    laws = raw.get("controllers")
+    if not isinstance(laws, list) or not laws:
+        raise ConfigError(f"controllers: expected a non-empty list; allowed: {', '.join(CONTROLLERS)}")
+    for c in laws:
+        if c not in CONTROLLERS:
+            raise ConfigError(f"controllers: {c!r} is unknown; allowed: {', '.join(CONTROLLERS)}")
+    if len(set(laws)) != len(laws):
+        raise ConfigError("controllers: a controller is listed twice")
+    n = raw.get("n_samples", 64)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 2:
+        raise ConfigError(f"n_samples: {n!r}; allowed: an integer >= 2 (paired statistics need pairs)")
+    seed = raw.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed: {seed!r}; allowed: a non-negative integer")
+    tol = sweep_config._num("tolerance", raw.get("tolerance", 0.005))
+    if tol <= 0:
+        raise ConfigError(f"tolerance: {tol:g}; allowed: > 0 (metres, on max_abs_error_ss)")
+    chunk = raw.get("chunk_size", 256)
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0:
+        raise ConfigError(f"chunk_size: {chunk!r}; allowed: a positive integer")
+
+    conds = raw.get("condition")
+    if not isinstance(conds, list) or not conds:
+        raise ConfigError("condition: no [[condition]] blocks; allowed: one or more, each with name, scenario, "
+                          "[condition.set] and [condition.sample.\"KEY\"]")
+    conditions, names = [], set()
+    for i, c in enumerate(conds):
+        if not isinstance(c, dict):
+            raise ConfigError(f"condition[{i}]: expected a table with name and scenario")
+        bad = set(c) - set(CONDITION_KEYS)
+        if bad:
+            raise ConfigError(f"condition[{i}].{sorted(bad)[0]}: unknown key; allowed: {', '.join(CONDITION_KEYS)}")
+        name = c.get("name")
+        if not isinstance(name, str) or not name or not all(ch.isalnum() or ch in "-_.+" for ch in name):
+            raise ConfigError(f"condition[{i}].name: {name!r}; allowed: a non-empty name of letters, digits, - _ . +")
+        if name in names:
+            raise ConfigError(f"condition[{i}].name: {name!r} is used twice")
+        names.add(name)
+        if "scenario" not in c:
+            raise ConfigError(f"condition {name!r}: scenario missing; name a registered scenario (see 'ehss list')")
+        get_spec(str(c["scenario"]))
+        for sec in ("set", "sample"):
+            if not isinstance(c.get(sec, {}), dict):
+                raise ConfigError(f"condition {name!r}.{sec}: expected a table")
+        if "controller.kind" in (c.get("set") or {}):
+            raise ConfigError(f"condition {name!r}: set.controller.kind; list the laws under 'controllers'")
+        conditions.append(Condition(name, str(c["scenario"]), dict(c.get("set") or {}), dict(c.get("sample") or {})))
+
+    gains_raw = raw.get("gains") or {}
+    if not isinstance(gains_raw, dict):
+        raise ConfigError("gains: expected a table, e.g. gains.bs_tv = { tuned = \"gains/bs-tv.toml\" }")
+    gains = {c: {THESIS: {}} for c in laws}
+    files = {c: {} for c in laws}
+    for law, sets in gains_raw.items():
+        if law not in laws:
+            raise ConfigError(f"gains.{law}: {law!r} is not among controllers ({', '.join(laws)})")
+        if not isinstance(sets, dict):
+            raise ConfigError(f"gains.{law}: expected {{ NAME = \"FILE.toml\" }}")
+        for gname, p in sets.items():
+            if gname == THESIS:
+                raise ConfigError(f"gains.{law}.thesis: 'thesis' is the registry's gains; name a file's set otherwise")
+            if not isinstance(p, str):
+                raise ConfigError(f"gains.{law}.{gname}: {p!r}; allowed: a path to a gains.toml")
+            full = p if os.path.isabs(p) else os.path.join(base_dir, p)
+            values = read_set_file(full)
+            for cond in conditions:
+                spec = get_spec(cond.scenario)
+                st = cond.fixed
+                keys = known_keys(spec, law, st.get("disturbance.kind"), st.get("observer.kind"))
+                for key, v in values.items():
+                    if key not in keys or key.split(".")[0] not in ("controller", "observer"):
+                        raise ConfigError(f"gains.{law}.{gname}: {p} sets {key!r}, which {law} on {cond.scenario} "
+                                          f"lacks; allowed: its controller.* (and observer.*) keys")
+                    parse_value(key, v)
+            gains[law][gname] = dict(values)
+            files[law][gname] = p
+    cfg = BenchConfig(str(raw.get("name", default_name)), tuple(laws), gains, files, n, seed, tol, chunk,
+                      tuple(conditions), text)
+    for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute
+        cfg.sweeps(cond)
+    return cfg

@@ -1,0 +1,211 @@
+"""Bench outputs: ``bench.md``, ``bench.csv``, ``bench.tex`` (booktabs), ``bench.json``
+and ``plots/``, each written atomically."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+
+import numpy as np
+
+from .._io import atomic_write_bytes, atomic_write_text, dumps
+from .stats import ERRORS, PAIR_METRIC, group, scores
+
+
+def _mm(v):
+    return "-" if v is None else f"{1e3 * v:.3g}"
+
+
+def _g(v, d=3):
+    return "-" if v is None else f"{v:.{d}g}"
+
+
+def _success(s):
+    return f"{100 * s['p']:.0f} % [{100 * s['low']:.0f}, {100 * s['high']:.0f}]"
+
+
+def markdown(cfg, S: dict) -> str:
+    conds, entries = S["conditions"], S["entries"]
+    L = [f"# Bench `{cfg.name}`", "",
+         f"{len(entries)} law / gain-set entries x {len(conds)} conditions x {cfg.n_samples} paired draws "
+         f"(seed {cfg.seed}). Success: not diverged and max steady-state error <= {1e3 * cfg.tolerance:g} mm. "
+         "Errors in mm, over the non-diverged rollouts; intervals are 95 %.", "",
+         "## Headline: rank per condition (1 = lowest median max_abs_error_ss, a diverged draw counted as "
+         "infinite)", "",
+         "| entry | " + " | ".join(conds) + " | mean rank | worst condition (median, mm) |",
+         "|---|" + "---|" * (len(conds) + 2)]
+    for e in sorted(entries, key=lambda e: S["headline"][e]["mean_rank"]):
+        h = S["headline"][e]
+        L.append(f"| {e} | " + " | ".join(str(h["ranks"][c]) for c in conds)
+                 + f" | {h['mean_rank']:.2f} | {h['worst_condition']} ({_mm(h['worst_median'])}) |")
+    L += ["", "## Per condition", ""]
+    for c in conds:
+        L += [f"### {c}", "",
+              "| entry | max err median / IQM / p95 [mm] | rms err median / IQM / p95 [mm] | success | "
+              "effort [A^2 s] | chattering [A/s] | saturation | diverged |",
+              "|---|---|---|---|---|---|---|---|"]
+        for e in entries:
+            s = S["per_condition"][c][e]
+            m, r = s["max_abs_error_ss"], s["rms_error"]
+            L.append(f"| {e} | {_mm(m['median'])} / {_mm(m['iqm'])} / {_mm(m['p95'])} | "
+                     f"{_mm(r['median'])} / {_mm(r['iqm'])} / {_mm(r['p95'])} | {_success(s['success'])} | "
+                     f"{_g(s['control_effort'])} | {_g(s['chattering'])} | {_g(s['saturation_fraction'], 2)} | "
+                     f"{s['diverged']} |")
+        L.append("")
+    L += ["## Paired comparisons", "",
+          f"P(A beats B) on {PAIR_METRIC} over the same draws (a diverged rollout loses its pair, ties count 1/2), "
+          "percentile-bootstrap 95 % interval, Wilcoxon signed-rank p-value. Shown: laws against each other on "
+          "the same gain set, and each law's tuned gains against its thesis gains; `bench.csv` and `bench.json` "
+          "hold every pair.", "",
+          "| condition | A | B | P(A beats B) | 95 % interval | Wilcoxon p |", "|---|---|---|---|---|---|"]
+    for p in S["pairs"]:
+        (la, ga), (lb, gb) = p["a"].split("/"), p["b"].split("/")
+        if ga == gb or la == lb:
+            L.append(f"| {p['condition']} | {p['a']} | {p['b']} | {p['p_a_beats_b']:.2f} | "
+                     f"[{p['low']:.2f}, {p['high']:.2f}] | {p['wilcoxon_p']:.2g} |")
+    return "\n".join(L) + "\n"
+
+
+def csv_text(S: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["table", "condition", "entry", "other", "max_abs_error_ss_median", "max_abs_error_ss_iqm",
+                "max_abs_error_ss_p95", "rms_error_median", "rms_error_iqm", "rms_error_p95", "success",
+                "success_low", "success_high", "control_effort_median", "chattering_median",
+                "saturation_fraction_median", "diverged", "p_a_beats_b", "p_low", "p_high", "wilcoxon_p"])
+    for c in S["conditions"]:
+        for e in S["entries"]:
+            s = S["per_condition"][c][e]
+            w.writerow(["entry", c, e, "", *[s[m][k] for m in ERRORS for k in ("median", "iqm", "p95")],
+                        s["success"]["p"], s["success"]["low"], s["success"]["high"], s["control_effort"],
+                        s["chattering"], s["saturation_fraction"], s["diverged"], "", "", "", ""])
+    for p in S["pairs"]:
+        w.writerow(["pair", p["condition"], p["a"], p["b"], *[""] * 13, p["p_a_beats_b"], p["low"], p["high"],
+                    p["wilcoxon_p"]])
+    return buf.getvalue()
+
+
+def _tex(s: str) -> str:
+    return s.replace("_", r"\_").replace("%", r"\%")
+
+
+def latex(cfg, S: dict) -> str:
+    """Two booktabs tables: the headline ranks, and max-error median / p95 and success per condition."""
+    conds, entries = S["conditions"], S["entries"]
+    L = [r"% ehss bench " + cfg.name + r" -- needs \usepackage{booktabs}",
+         r"\begin{table}[t]", r"\centering",
+         r"\caption{Rank per condition (1: lowest median steady-state max error; diverged counts as infinite).}",
+         r"\begin{tabular}{l" + "c" * len(conds) + "cl}", r"\toprule",
+         "Entry & " + " & ".join(_tex(c) for c in conds) + r" & Mean & Worst \\", r"\midrule"]
+    for e in sorted(entries, key=lambda e: S["headline"][e]["mean_rank"]):
+        h = S["headline"][e]
+        L.append(_tex(e) + " & " + " & ".join(str(h["ranks"][c]) for c in conds)
+                 + f" & {h['mean_rank']:.2f} & {_tex(h['worst_condition'])} \\\\")
+    L += [r"\bottomrule", r"\end{tabular}", r"\end{table}", "",
+          r"\begin{table}[t]", r"\centering",
+          r"\caption{Steady-state max error, median and p95 [mm], and success probability [\%] with its "
+          r"Wilson 95\,\% interval, per condition.}",
+          r"\begin{tabular}{ll" + "r" * 3 + "}", r"\toprule",
+          r"Condition & Entry & Median & p95 & Success \\", r"\midrule"]
+    for c in conds:
+        for i, e in enumerate(entries):
+            s = S["per_condition"][c][e]
+            m, su = s["max_abs_error_ss"], s["success"]
+            L.append(f"{_tex(c) if i == 0 else ''} & {_tex(e)} & {_mm(m['median'])} & {_mm(m['p95'])} & "
+                     f"{100 * su['p']:.0f} [{100 * su['low']:.0f}, {100 * su['high']:.0f}] \\\\")
+        L.append(r"\midrule" if c != conds[-1] else r"\bottomrule")
+    L += [r"\end{tabular}", r"\end{table}"]
+    return "\n".join(L) + "\n"
+
+
+def _save(fig, path):
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def plots(cfg, S: dict, table, out: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = group(table)
+    entries = [tuple(e.split("/")) for e in S["entries"]]
+    labels = S["entries"]
+    colors = {law: f"C{i}" for i, law in enumerate(cfg.controllers)}
+    for c in S["conditions"]:
+        fig, ax = plt.subplots(figsize=(1.1 * len(entries) + 2, 4))
+        data, names = [], []
+        for (law, gs), lab in zip(entries, labels):
+            cols = g[(c, law, gs)]
+            v = np.asarray(cols[PAIR_METRIC], float)[~np.asarray(cols["diverged"], bool)]
+            data.append(np.maximum(v, 1e-9))
+            nd = S["per_condition"][c][lab]["diverged"]
+            names.append(lab + (f"\n({nd} diverged)" if nd else ""))
+        bp = ax.boxplot(data, patch_artist=True, showfliers=True, medianprops={"color": "k"})
+        for patch, (law, gs) in zip(bp["boxes"], entries):
+            patch.set_facecolor(colors[law])
+            patch.set_alpha(0.35 if gs == "thesis" else 0.8)
+        ax.set_xticks(range(1, len(names) + 1), names, rotation=30, ha="right", fontsize=8)
+        ax.set_yscale("log")
+        ax.axhline(cfg.tolerance, color="k", ls="--", lw=0.8, label=f"tolerance {1e3 * cfg.tolerance:g} mm")
+        ax.set_ylabel("max |e| in the steady-state window [m]")
+        ax.set_title(f"{cfg.name}: {c} ({cfg.n_samples} paired draws; pale: thesis gains)")
+        ax.legend(fontsize=8)
+        _save(fig, os.path.join(out, "plots", f"box_{c}.png"))
+        plt.close(fig)
+
+    # Win probability, averaged over the conditions.
+    n = len(labels)
+    W = np.full((n, n), np.nan)
+    acc = {}
+    for p in S["pairs"]:
+        acc.setdefault((p["a"], p["b"]), []).append(p["p_a_beats_b"])
+    idx = {e: i for i, e in enumerate(labels)}
+    for (a, b), v in acc.items():
+        W[idx[a], idx[b]] = np.mean(v)
+        W[idx[b], idx[a]] = 1 - np.mean(v)
+    fig, ax = plt.subplots(figsize=(0.8 * n + 3, 0.7 * n + 2))
+    im = ax.imshow(W, cmap="RdBu", vmin=0, vmax=1)
+    for i in range(n):
+        for j in range(n):
+            if i != j:
+                ax.text(j, i, f"{W[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                        color="w" if abs(W[i, j] - 0.5) > 0.3 else "k")
+    ax.set_xticks(range(n), labels, rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(range(n), labels, fontsize=8)
+    ax.set_xlabel("B")
+    ax.set_ylabel("A")
+    fig.colorbar(im, ax=ax, label="P(A beats B), mean over conditions")
+    ax.set_title(f"{cfg.name}: win probability on {PAIR_METRIC}")
+    _save(fig, os.path.join(out, "plots", "win_matrix.png"))
+    plt.close(fig)
+
+    # Performance profile over every (condition, draw).
+    E = np.stack([np.concatenate([scores(g[(c, law, gs)]) for c in S["conditions"]]) for law, gs in entries])
+    best = np.min(E, axis=0)
+    ratio = np.where(np.isfinite(E) & (best[None] > 0), E / np.where(best > 0, best, 1.0)[None], np.inf)
+    ratio = np.where(np.isfinite(E) & (best[None] == 0), np.where(E == 0, 1.0, np.inf), ratio)
+    taus = np.logspace(0, 3, 200)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for k, ((law, gs), lab) in enumerate(zip(entries, labels)):
+        ax.plot(taus, [(ratio[k] <= t).mean() for t in taus], color=colors[law],
+                ls="--" if gs == "thesis" else "-", label=lab)
+    ax.set_xscale("log")
+    ax.set_xlabel("tau: factor of the best entry's max |e| on the same draw")
+    ax.set_ylabel("share of (condition, draw) within tau of the best")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"{cfg.name}: performance profile ({len(S['conditions'])} conditions x {cfg.n_samples} draws)")
+    ax.legend(fontsize=8, ncol=2)
+    _save(fig, os.path.join(out, "plots", "profile.png"))
+    plt.close(fig)
+
+
+def write_outputs(cfg, S: dict, table, out: str) -> None:
+    atomic_write_text(os.path.join(out, "bench.md"), markdown(cfg, S))
+    atomic_write_text(os.path.join(out, "bench.csv"), csv_text(S))
+    atomic_write_text(os.path.join(out, "bench.tex"), latex(cfg, S))
+    plots(cfg, S, table, out)
+    atomic_write_text(os.path.join(out, "bench.json"), dumps(S, indent=1))

@@ -1,0 +1,104 @@
+"""Run a bench on the sweep machinery: one sweep per condition and gain set, each
+with its chunks, atomic chunk files and resume, then one merged table.
+
+``DIR/sweeps/<condition>/<sweep id>/`` is an ordinary sweep folder
+(``ehss sweep --merge`` reads it); ``DIR/results.parquet`` stacks their rows with
+``condition`` and ``gains`` columns.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pyarrow as pa
+
+from .._io import atomic_write_bytes, atomic_write_text, toml_table
+from ..scenarios import ConfigError
+from ..sweep import run as sweep_run
+from ..sweep.plan import make_plan
+from .config import BenchConfig
+
+
+def sub_dir(out: str, cond, sweep_id: str) -> str:
+    return os.path.join(out, "sweeps", cond.name, sweep_id)
+
+
+def plans(cfg: BenchConfig) -> list:
+    """``(condition, gain set, sweep id, Plan)`` for every sweep of the bench."""
+    return [(cond, g, sid, make_plan(sc)) for cond in cfg.conditions for g, sid, sc in cfg.sweeps(cond)]
+
+
+def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list) -> None:
+    meta = os.path.join(out, "bench-plan.json")
+    if resume:
+        if not os.path.exists(meta):
+            raise ConfigError(f"--resume {out}: no bench-plan.json there; allowed: a folder an earlier bench wrote")
+        with open(meta) as f:
+            if json.load(f).get("fingerprint") != cfg.fingerprint():
+                raise ConfigError(f"--resume {out}: its config differs from this one; allowed: the same config")
+        return
+    if os.path.exists(meta):
+        raise ConfigError(f"--out {out}: already holds a bench; allowed: a new folder, or --resume")
+    import jax
+
+    from .. import __version__
+
+    atomic_write_text(meta, json.dumps({"fingerprint": cfg.fingerprint()}))
+    prov = (f"\n\n# --- provenance, added by ehss bench ---\n[provenance]\nversion = \"{__version__}\"\n"
+            f"seed = {cfg.seed}\nfingerprint = \"{cfg.fingerprint()}\"\n"
+            f"devices = {json.dumps([str(d) for d in devices])}\nplatform = \"{jax.default_backend()}\"\n")
+    for law, sets in cfg.gain_files.items():
+        for g, path in sets.items():
+            prov += f"\n# {path}\n" + toml_table(f"provenance.gains.{law}.{g}", cfg.gains[law][g])
+    atomic_write_text(os.path.join(out, "config.toml"), cfg.text.rstrip() + prov)
+
+
+def execute(cfg: BenchConfig, out: str, n_devices=None, process_index=0, process_count=1, progress=True):
+    """Run every unfinished chunk of this process; process 0 then merges. Returns the
+    merged table (process 0) or ``None``."""
+    ps = plans(cfg)
+    bar = None
+    if progress and process_index == 0:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(p.rollouts for *_, p in ps), unit="rollout", desc=f"bench {cfg.name}",
+                   dynamic_ncols=True, smoothing=0.1)
+    for cond, g, sid, plan in ps:
+        d = sub_dir(out, cond, sid)
+        if process_index == 0:
+            sweep_run.prepare_dir(plan, d, os.path.exists(os.path.join(d, "plan.json")), [])
+        else:
+            from ..sweep.cli import _wait_for
+
+            _wait_for(os.path.join(d, "plan.json"))
+        # Compiled programs are cached by structure and width, so sweeps of one
+        # structure (a law's thesis and tuned gains) share them.
+        sweep_run.execute(plan, d, sweep_run.Runner(plan, n_devices), process_index, process_count, progress=False)
+        if bar is not None:
+            bar.update(plan.rollouts)
+    if bar is not None:
+        bar.close()
+    if process_index != 0:
+        return None
+    tables = []
+    for cond, g, sid, plan in ps:
+        d = sub_dir(out, cond, sid)
+        sweep_run.wait_for_chunks(plan, d)
+        t = sweep_run.merge(plan, d)
+        n = t.num_rows
+        t = t.append_column("condition", pa.array([cond.name] * n, pa.string()))
+        t = t.append_column("gains", pa.array([g] * n, pa.string()))
+        tables.append(t)
+    table = pa.concat_tables(tables, promote_options="default")
+    # Table order: conditions as configured, laws as listed, thesis first, then samples.
+    cond_rank = {c.name: i for i, c in enumerate(cfg.conditions)}
+    entry_rank = {e: i for i, e in enumerate(cfg.entries)}
+    c = np.array([cond_rank[x] for x in table.column("condition").to_pylist()])
+    e = np.array([entry_rank[(a, b)] for a, b in zip(table.column("controller").to_pylist(),
+                                                       table.column("gains").to_pylist())])
+    idx = np.lexsort((table.column("sample_id").to_numpy(), e, c))
+    table = table.take(pa.array(idx))
+    atomic_write_bytes(os.path.join(out, "results.parquet"), sweep_run._table_bytes(table))
+    return table

@@ -1,0 +1,128 @@
+"""Benchmark statistics (TUNING.md section 4), from the merged table.
+
+Per condition and entry (a law with a gain set): median, interquartile mean and
+p95 of the error metrics over the non-diverged rollouts; the success probability
+(not diverged and ``max_abs_error_ss <= tolerance``) with a Wilson 95 % interval;
+the medians of effort, chattering and saturation; the diverged count.
+
+Paired, per condition and pair of entries, on the same samples: the probability
+that A beats B on ``max_abs_error_ss`` (a diverged rollout counts as an infinite
+error, so it loses its pair; ties count one half), with a percentile-bootstrap
+95 % interval, and a Wilcoxon signed-rank p-value. The test is on ranks, so a
+diverged rollout enters as a value above every finite one.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+from scipy import stats
+
+ERRORS = ("max_abs_error_ss", "rms_error")
+EFFORTS = ("control_effort", "chattering", "saturation_fraction")
+PAIR_METRIC = "max_abs_error_ss"
+N_BOOT = 2000
+
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    ci = stats.binomtest(int(k), int(n)).proportion_ci(0.95, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def iqm(x) -> float:
+    """Interquartile mean: the mean of the middle half (scipy's ``trim_mean(x, 0.25)``)."""
+    return float(stats.trim_mean(np.asarray(x, float), 0.25))
+
+
+def entry_stats(cols: dict, tol: float) -> dict:
+    """Statistics of one entry on one condition; ``cols`` maps metric -> per-sample array."""
+    div = np.asarray(cols["diverged"], bool)
+    ok = ~div
+    out = {"n": int(len(div)), "diverged": int(div.sum())}
+    for m in ERRORS:
+        v = np.asarray(cols[m], float)[ok]
+        out[m] = ({"median": float(np.median(v)), "iqm": iqm(v), "p95": float(np.quantile(v, 0.95))}
+                  if v.size else {"median": None, "iqm": None, "p95": None})
+    k = int(np.sum(ok & (np.asarray(cols["max_abs_error_ss"], float) <= tol)))
+    lo, hi = wilson(k, len(div))
+    out["success"] = {"p": k / len(div), "low": lo, "high": hi, "k": k}
+    for m in EFFORTS:
+        v = np.asarray(cols[m], float)[ok]
+        out[m] = float(np.median(v)) if v.size else None
+    return out
+
+
+def scores(cols: dict) -> np.ndarray:
+    """The pair metric per sample, ``inf`` where the rollout diverged."""
+    return np.where(np.asarray(cols["diverged"], bool), np.inf, np.asarray(cols[PAIR_METRIC], float))
+
+
+def wins(a, b) -> np.ndarray:
+    """1 where A beats B, 0 where B beats A, 1/2 for a tie (both diverged included)."""
+    return np.where(a < b, 1.0, np.where(a > b, 0.0, 0.5))
+
+
+def paired(a, b, seed: int = 0) -> dict:
+    """P(A beats B) with a bootstrap 95 % interval, and a Wilcoxon signed-rank p-value."""
+    w = wins(a, b)
+    p = float(w.mean())
+    if np.ptp(w) == 0:
+        lo = hi = p  # every resample has the same mean
+    else:
+        res = stats.bootstrap((w,), np.mean, confidence_level=0.95, n_resamples=N_BOOT, method="percentile",
+                              rng=np.random.default_rng(seed))
+        lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    finite = np.concatenate([a[np.isfinite(a)], b[np.isfinite(b)]])
+    big = (np.max(np.abs(finite)) if finite.size else 1.0) * 10.0 + 1.0
+    d = np.where(np.isfinite(a), a, big) - np.where(np.isfinite(b), b, big)
+    if np.all(d == 0):
+        pval = 1.0
+    else:
+        pval = float(stats.wilcoxon(d).pvalue)
+    return {"p_a_beats_b": p, "low": lo, "high": hi, "wilcoxon_p": pval, "n": int(len(w))}
+
+
+def group(table) -> dict:
+    """``{(condition, controller, gains): {metric: per-sample array (by sample_id)}}``."""
+    d = table.to_pydict()
+    keys = list(zip(d["condition"], d["controller"], d["gains"]))
+    out = {}
+    order = np.lexsort((np.asarray(d["sample_id"]),))
+    for i in order:
+        k = keys[i]
+        g = out.setdefault(k, {})
+        for m in ("sample_id", "diverged", *ERRORS, *EFFORTS):
+            g.setdefault(m, []).append(d[m][i])
+    return {k: {m: np.asarray(v) for m, v in g.items()} for k, g in out.items()}
+
+
+def summarize(cfg, table) -> dict:
+    g = group(table)
+    entries = cfg.entries
+    per, pairs, ranks = {}, {}, {}
+    for ci, cond in enumerate(cfg.conditions):
+        c = cond.name
+        per[c] = {f"{law}/{gs}": entry_stats(g[(c, law, gs)], cfg.tolerance) for law, gs in entries}
+        sc = {f"{law}/{gs}": scores(g[(c, law, gs)]) for law, gs in entries}
+        for x, y in itertools.combinations(sc, 2):
+            assert np.array_equal(g[(c, *x.split("/"))]["sample_id"], g[(c, *y.split("/"))]["sample_id"])
+            pairs[(c, x, y)] = paired(sc[x], sc[y], seed=cfg.seed + ci)
+        # Rank by the median error over every sample, a diverged one counted as infinite,
+        # so a law that diverges on half the draws ranks below one that never does.
+        med = {e: float(np.median(v)) for e, v in sc.items()}
+        order = sorted(med, key=lambda e: (med[e], -per[c][e]["success"]["p"]))
+        ranks[c] = {e: order.index(e) + 1 for e in med}
+        for e in med:
+            per[c][e]["median_all"] = med[e]
+    headline = {}
+    for law, gs in entries:
+        e = f"{law}/{gs}"
+        worst = max(cfg.conditions, key=lambda cond: per[cond.name][e]["median_all"])
+        headline[e] = {"ranks": {c: ranks[c][e] for c in ranks}, "mean_rank": float(np.mean([ranks[c][e]
+                                                                                             for c in ranks])),
+                       "worst_condition": worst.name, "worst_median": per[worst.name][e]["median_all"]}
+    return {"entries": [f"{a}/{b}" for a, b in entries], "conditions": [c.name for c in cfg.conditions],
+            "tolerance": cfg.tolerance, "n_samples": cfg.n_samples, "per_condition": per,
+            "pairs": [{"condition": c, "a": a, "b": b, **v} for (c, a, b), v in pairs.items()],
+            "headline": headline}

@@ -1,0 +1,242 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from scipy import stats as sps
+
+from ehss_jax.bench import stats as S
+from ehss_jax.cli import main
+
+SWEEPS = os.path.join(os.path.dirname(__file__), "..", "sweeps")
+
+# ------------------------------------------------------------------ statistics
+
+
+def test_entry_statistics_against_independent_computations():
+    rng = np.random.default_rng(1)
+    n = 37
+    cols = {"max_abs_error_ss": rng.lognormal(-6, 1, n), "rms_error": rng.lognormal(-7, 1, n),
+            "control_effort": rng.random(n), "chattering": rng.random(n) * 50,
+            "saturation_fraction": rng.random(n), "diverged": rng.random(n) < 0.15}
+    cols["max_abs_error_ss"][cols["diverged"]] = np.inf
+    tol = 0.003
+    s = S.entry_stats(cols, tol)
+    ok = ~cols["diverged"]
+    v = np.sort(cols["max_abs_error_ss"][ok])
+    cut = int(0.25 * v.size)
+    assert np.isclose(s["max_abs_error_ss"]["iqm"], v[cut:v.size - cut].mean())
+    assert np.isclose(s["max_abs_error_ss"]["median"], np.median(v))
+    assert np.isclose(s["max_abs_error_ss"]["p95"], np.quantile(v, 0.95))
+    assert s["diverged"] == int(cols["diverged"].sum())
+    k = int(np.sum(ok & (cols["max_abs_error_ss"] <= tol)))
+    # Wilson score interval, closed form.
+    z = sps.norm.ppf(0.975)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    assert s["success"]["k"] == k
+    assert np.isclose(s["success"]["low"], centre - half) and np.isclose(s["success"]["high"], centre + half)
+    assert np.isclose(s["chattering"], np.median(cols["chattering"][ok]))
+
+
+def test_paired_statistics_against_a_hand_count():
+    a = np.array([1.0, 2.0, np.inf, 4.0, 0.5, np.inf, 3.0, 2.5])
+    b = np.array([2.0, 1.0, 3.0, np.inf, 0.7, np.inf, 3.5, 2.0])
+    r = S.paired(a, b)
+    # a wins: 0, 4, 6 (and 3: b diverged); b wins: 1, 2, 7; 5 is a tie of two divergences.
+    assert np.isclose(r["p_a_beats_b"], (4 + 0.5) / 8)
+    assert r["low"] <= r["p_a_beats_b"] <= r["high"]
+    # Signed ranks by hand: a diverged value ranks above every finite one.
+    big = 1e6
+    d = np.where(np.isfinite(a), a, big) - np.where(np.isfinite(b), b, big)
+    d = d[d != 0]
+    ranks = sps.rankdata(np.abs(d))
+    w_plus, w_minus = ranks[d > 0].sum(), ranks[d < 0].sum()
+    res = sps.wilcoxon(d)
+    assert np.isclose(res.statistic, min(w_plus, w_minus))
+    assert np.isclose(r["wilcoxon_p"], res.pvalue)
+
+
+def test_bootstrap_interval_covers_the_true_win_probability():
+    """a ~ N(0, 1), b ~ N(delta, 1) independent: P(a < b) = Phi(delta / sqrt 2)."""
+    rng = np.random.default_rng(7)
+    delta, n, reps = 0.5, 64, 200
+    truth = sps.norm.cdf(delta / np.sqrt(2))
+    hits = 0
+    for i in range(reps):
+        a, b = rng.normal(0, 1, n), rng.normal(delta, 1, n)
+        r = S.paired(a, b, seed=i)
+        hits += r["low"] <= truth <= r["high"]
+    assert 0.88 <= hits / reps <= 0.99, hits / reps
+
+
+# ------------------------------------------------------------------ the command
+
+SMALL = """
+name = "small-bench"
+controllers = ["bs_tv", "smcd"]
+n_samples = 3
+seed = 7
+tolerance = 0.004
+chunk_size = 4
+
+[gains]
+bs_tv = {{ tuned = "{gains}" }}
+
+[[condition]]
+name = "const"
+scenario = "fig4.6"
+[condition.set]
+"sim.ts" = 1e-4
+"sim.t_final" = 0.2
+[condition.sample."plant.dkl"]
+dist = "uniform"
+low = -2500.0
+high = 2500.0
+{more}"""
+
+MORE = """
+[[condition]]
+name = "sine"
+scenario = "fig4.6"
+[condition.set]
+"sim.ts" = 1e-4
+"sim.t_final" = 0.2
+"disturbance.kind" = "sine"
+[condition.sample."disturbance.amplitude"]
+dist = "uniform"
+low = 0.0
+high = 0.2
+
+[[condition]]
+name = "fast"
+scenario = "fig4.10"
+[condition.set]
+"sim.ts" = 1e-4
+"sim.t_final" = 0.2
+"""
+
+SWEEP = """
+scenario = "fig4.6"
+controllers = ["bs_tv", "smcd"]
+n_samples = 3
+seed = 7
+tolerance = 0.004
+chunk_size = 4
+[set]
+"sim.ts" = 1e-4
+"sim.t_final" = 0.2
+[sample."plant.dkl"]
+dist = "uniform"
+low = -2500.0
+high = 2500.0
+"""
+
+
+def _write(tmp_path, more=""):
+    (tmp_path / "g.toml").write_text('[set]\n"controller.lam_max" = 60.0\n"controller.eps1" = 2.0\n')
+    p = tmp_path / "b.toml"
+    p.write_text(SMALL.format(gains="g.toml", more=more))
+    return p
+
+
+@pytest.fixture(scope="module")
+def bench_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bench")
+    p = _write(d)
+    out = d / "out"
+    assert main(["bench", str(p), "--out", str(out), "--no-progress"]) == 0
+    return d, out
+
+
+def test_bench_writes_its_outputs(bench_run):
+    d, out = bench_run
+    for f in ("bench.md", "bench.csv", "bench.tex", "bench.json", "results.parquet", "config.toml",
+              "plots/box_const.png", "plots/win_matrix.png", "plots/profile.png"):
+        assert (out / f).exists(), f
+    j = json.load(open(out / "bench.json"))
+    assert j["entries"] == ["bs_tv/thesis", "bs_tv/tuned", "smcd/thesis"]
+    assert len(j["pairs"]) == 3
+    assert "provenance.gains.bs_tv.tuned" in (out / "config.toml").read_text()
+    tex = (out / "bench.tex").read_text()
+    assert r"\toprule" in tex and r"\bottomrule" in tex
+
+
+def test_bench_equals_sweep_row_for_row(bench_run, tmp_path):
+    d, out = bench_run
+    bench = pq.read_table(out / "results.parquet")
+    b = bench.to_pydict()
+    (tmp_path / "s.toml").write_text(SWEEP)
+    for gains, extra in (("thesis", []), ("tuned", ["--set-file", str(d / "g.toml")])):
+        so = tmp_path / f"sweep-{gains}"
+        assert main(["sweep", str(tmp_path / "s.toml"), "--out", str(so), "--no-progress", *extra]) == 0
+        s = pq.read_table(so / "results.parquet").to_pydict()
+        for ctrl in (["bs_tv", "smcd"] if gains == "thesis" else ["bs_tv"]):
+            rows_b = [i for i in range(len(b["sample_id"])) if b["gains"][i] == gains and b["controller"][i] == ctrl]
+            rows_s = [i for i in range(len(s["sample_id"])) if s["controller"][i] == ctrl]
+            assert len(rows_b) == len(rows_s) == 3
+            for m in ("sample_id", "plant.dkl", "rms_error", "max_abs_error_ss", "iae", "chattering"):
+                assert [b[m][i] for i in rows_b] == [s[m][i] for i in rows_s], (gains, ctrl, m)
+
+
+def test_bench_resume_after_kill(tmp_path):
+    p = _write(tmp_path, MORE)
+    ref = tmp_path / "ref"
+    assert main(["bench", str(p), "--out", str(ref), "--no-progress"]) == 0
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "ehss_jax.cli", "bench", str(p), "--out", str(out),
+                             "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while proc.poll() is None and time.time() - t0 < 300:
+        if len(list(out.glob("sweeps/*/*/chunks/*.parquet"))) >= 2:
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "results.parquet").exists()  # killed before the end
+    done = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "bench", "--resume", str(out), "--no-progress"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert pq.read_table(out / "results.parquet").equals(pq.read_table(ref / "results.parquet"))
+
+
+BAD = [
+    (lambda t: t.replace('name = "const"', 'name = "const"\ncolour = "red"'), "colour"),
+    (lambda t: t.replace("bs_tv = { tuned", "smc = { tuned"), "gains.smc"),
+    (lambda t: t[: t.index("[[condition]]")], "condition"),
+]
+
+
+@pytest.mark.parametrize("edit,needle", BAD)
+def test_bad_bench_configs_are_refused(tmp_path, capsys, edit, needle):
+    p = _write(tmp_path)
+    p.write_text(edit(p.read_text()))
+    out = tmp_path / "out"
+    assert main(["bench", str(p), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_a_gains_key_the_law_lacks_is_refused(tmp_path, capsys):
+    p = _write(tmp_path)
+    (tmp_path / "g.toml").write_text('[set]\n"controller.W1" = 60.0\n')  # an smcd gain, not bs_tv's
+    assert main(["bench", str(p), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "controller.W1" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_shipped_bench_config_loads():
+    from ehss_jax.bench.config import load
+    from ehss_jax.bench.run import plans
+
+    cfg = load(os.path.join(SWEEPS, "bench-smc-vs-backstepping.toml"))
+    assert len(cfg.conditions) == 12 and len(cfg.entries) == 8
+    assert sum(p.rollouts for *_, p in plans(cfg)) == 12 * 8 * cfg.n_samples
