@@ -160,8 +160,13 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
                 raise ConfigError(f"gains.{law}.thesis: 'thesis' is the registry's gains; name a file's set otherwise")
             if not isinstance(p, str):
                 raise ConfigError(f"gains.{law}.{gname}: {p!r}; allowed: a path to a gains.toml")
-            full = p if os.path.isabs(p) else os.path.join(base_dir, p)
-            values = read_set_file(full)
+            # A bench's own config.toml carries the values it ran with, so --resume DIR
+            # needs no gains file beside it.
+            saved = (((raw.get("provenance") or {}).get("gains") or {}).get(law) or {}).get(gname)
+            if isinstance(saved, dict):
+                values = dict(saved)
+            else:
+                values = read_set_file(p if os.path.isabs(p) else os.path.join(base_dir, p))
             for cond in conditions:
                 spec = get_spec(cond.scenario)
                 st = cond.fixed

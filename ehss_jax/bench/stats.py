@@ -111,8 +111,10 @@ def summarize(cfg, table) -> dict:
         # Rank by the median error over every sample, a diverged one counted as infinite,
         # so a law that diverges on half the draws ranks below one that never does.
         med = {e: float(np.median(v)) for e, v in sc.items()}
-        order = sorted(med, key=lambda e: (med[e], -per[c][e]["success"]["p"]))
-        ranks[c] = {e: order.index(e) + 1 for e in med}
+        key = {e: (med[e], -per[c][e]["success"]["p"]) for e in med}
+        # Competition ranking: equal results share a rank (a law whose tuned gains are its
+        # thesis gains ranks with them).
+        ranks[c] = {e: 1 + sum(key[o] < key[e] for o in med) for e in med}
         for e in med:
             per[c][e]["median_all"] = med[e]
     headline = {}
