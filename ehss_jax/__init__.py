@@ -10,9 +10,9 @@ from . import _numerics  # noqa: F401  (float64 on)
 from .closed_loop import Scenario, SimParams, Trajectory, rollout, simulate, simulate_batch
 from .metrics import METRIC_NAMES, Metrics
 from .plant import PlantParams
-from .scenarios import REGISTRY, build
+from .scenarios import REGISTRY, build, build_batch
 
 __version__ = "0.1.0"
 
 __all__ = ["Scenario", "SimParams", "Trajectory", "rollout", "simulate", "simulate_batch", "METRIC_NAMES",
-           "Metrics", "PlantParams", "REGISTRY", "build", "__version__"]
+           "Metrics", "PlantParams", "REGISTRY", "build", "build_batch", "__version__"]

@@ -1,4 +1,4 @@
-"""``ehss`` command line: ``list``, ``simulate``, ``sweep``.
+"""``ehss`` command line: ``list``, ``show``, ``simulate``, ``sweep``, ``tune``, ``bench``, ``claims``.
 
 Bad input is refused before any compute with one line on stderr and exit
 status 2; nothing is written.
@@ -58,17 +58,26 @@ def cmd_list(args) -> int:
 
 
 def _format_table(metrics: dict) -> str:
+    """One line per metric, with its unit; ``null`` where JSON has null (a window never
+    reached, no divergence time)."""
+    import math
+
+    from .metrics import CAUSES, display
+
     lines = []
     for k, v in metrics.items():
+        scale, unit = display(k)
         if isinstance(v, bool):
-            s = str(v).lower()
-        elif v is None:
-            s = "-"
+            s, unit = str(v).lower(), ""
+        elif v is None or (isinstance(v, float) and not math.isfinite(v)):
+            s, unit = "null", ""
+        elif k == "diverged_cause":
+            s, unit = f"{v} ({CAUSES.get(v, '?')})", ""
         elif isinstance(v, list):
-            s = "[" + ", ".join(f"{a:.6g}" for a in v) + "]"
+            s = "[" + ", ".join(f"{a * scale:.6g}" for a in v) + "]"
         else:
-            s = f"{v:.6g}"
-        lines.append(f"  {k:<20} {s}")
+            s = f"{v * scale:.6g}"
+        lines.append(f"  {k:<20} {s} {unit}".rstrip())
     return "\n".join(lines)
 
 
@@ -92,6 +101,10 @@ def cmd_simulate(args) -> int:
     from ._io import atomic_write_bytes, dumps
     from .closed_loop import simulate
 
+    from .scenarios import numerical_warnings
+
+    for w in numerical_warnings(scn):
+        print(f"ehss: warning: {w}", file=sys.stderr)
     want_traj = bool(args.plot or args.save_trajectory)
     if want_traj:
         metrics, traj = simulate(scn, save_every=max(1, scn.n_steps // 5000))
@@ -105,7 +118,16 @@ def cmd_simulate(args) -> int:
         traj = type(traj)(*(None if a is None else np.asarray(a) for a in traj))
         if args.save_trajectory:
             buf = io.BytesIO()
-            np.savez(buf, **{k: v for k, v in traj._asdict().items() if v is not None})
+            arrays = {k: v for k, v in traj._asdict().items() if v is not None}
+            # Names and units ride along: np.load(f)["meta"] is a JSON string.
+            units = {"t": "s", "x": "x1 load pressure [Pa], x2 velocity [m/s], x3 position [m]",
+                     "r": "m", "u": "A (applied current, held over the period ending at t)",
+                     "x_hat": "the observer's estimate of x, same units", "theta": "the estimates"}
+            import json
+
+            arrays["meta"] = np.array(json.dumps({"scenario": args.name, "overrides": overrides,
+                                                  "units": {k: units[k] for k in arrays}}))
+            np.savez(buf, **arrays)
             atomic_write_bytes(args.save_trajectory, buf.getvalue())
         if args.plot:
             from .plotting import plot_trajectory
@@ -135,6 +157,12 @@ def main(argv=None) -> int:
     p.add_argument("--plot", metavar="FILE.png")
     p.add_argument("--save-trajectory", metavar="FILE.npz")
     p.set_defaults(func=cmd_simulate)
+    p = sub.add_parser("show", help="every parameter of a scenario: value, unit, meaning, source")
+    p.add_argument("name")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter")
+    p.add_argument("--set-file", metavar="FILE.toml", help="a [set] table of overrides; --set wins")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=lambda a: __import__("ehss_jax.show", fromlist=["cmd_show"]).cmd_show(a))
     p = sub.add_parser("claims", help="measure the thesis's Chapter 4 claims")
     p.add_argument("--out", metavar="FILE.md")
     p.add_argument("--json", action="store_true")

@@ -39,6 +39,25 @@ OBSERVER_METRIC_NAMES = ("est_rms_position", "est_rms_velocity", "est_rms_pressu
 ADAPTIVE_METRIC_NAMES = ("theta_final", "theta_max_abs")
 ALL_METRIC_NAMES = METRIC_NAMES + OBSERVER_METRIC_NAMES + ADAPTIVE_METRIC_NAMES
 
+# SI unit of each metric, and how a table or text output shows it (scale, unit): errors
+# in mm and currents in mA, the units a servo engineer reads them in.
+UNITS = {
+    "rms_error": "m", "max_abs_error_ss": "m", "iae": "m s", "ise": "m^2 s", "control_effort": "A^2 s",
+    "max_abs_u": "A", "chattering": "A/s", "saturation_fraction": "-", "max_pressure_ratio": "-",
+    "settling_time": "s", "diverged": "", "diverged_time": "s", "diverged_cause": "",
+    "est_rms_position": "m", "est_rms_velocity": "m/s", "est_rms_pressure": "Pa",
+    "theta_final": "-", "theta_max_abs": "-",
+}
+DISPLAY = {"rms_error": (1e3, "mm"), "max_abs_error_ss": (1e3, "mm"), "iae": (1e3, "mm s"),
+           "est_rms_position": (1e3, "mm"), "est_rms_velocity": (1e3, "mm/s"), "max_abs_u": (1e3, "mA"),
+           "est_rms_pressure": (1e-5, "bar")}
+
+
+def display(name: str) -> tuple[float, str]:
+    """``(scale, unit)`` to show metric ``name`` in: ``value * scale`` [unit]."""
+    return DISPLAY.get(name, (1.0, UNITS.get(name, "")))
+
+
 # ``diverged_cause`` codes: the guard's verdict, kept in the loop carry.
 ALIVE, NONFINITE, STROKE = 0, 1, 2
 CAUSES = {ALIVE: "none", NONFINITE: "non-finite state", STROKE: "beyond the stroke"}
@@ -80,7 +99,7 @@ class Metrics(eqx.Module):
     """Scalar metrics of one rollout; names match ``ehss simulate --json``.
 
     ``rms_error``, ``max_abs_error_ss`` [m]: over the steady-state window
-    ``t >= (1 - ss_fraction) t_final``. ``iae`` [m s], ``ise`` [m^2 s]: over the
+    ``t >= (1 - ss_fraction) t_final``; NaN when the rollout diverged before it. ``iae`` [m s], ``ise`` [m^2 s]: over the
     horizon. ``control_effort = int u^2 dt`` [A^2 s]; ``max_abs_u`` [A];
     ``chattering = sum |u_{k+1} - u_k| / T`` [A/s]; ``saturation_fraction``: share
     of samples whose commanded current exceeded ``u_max``; ``max_pressure_ratio =
@@ -111,8 +130,49 @@ class Metrics(eqx.Module):
     theta_max_abs: jnp.ndarray | None = None
 
     def as_dict(self) -> dict:
-        """The metrics this rollout has, in ``ALL_METRIC_NAMES`` order."""
+        """The metrics this rollout (or batch) has, in ``ALL_METRIC_NAMES`` order."""
         return {name: getattr(self, name) for name in ALL_METRIC_NAMES if getattr(self, name) is not None}
+
+    def to_dict(self) -> dict:
+        """Plain Python values (lists for a batch), NaN and inf as ``None`` as in ``--json``."""
+        import math
+
+        import numpy as np
+
+        def plain(v):
+            v = np.asarray(v).tolist()
+            if isinstance(v, list):
+                return [plain(x) for x in v]
+            return None if isinstance(v, float) and not math.isfinite(v) else v
+
+        return {k: plain(v) for k, v in self.as_dict().items()}
+
+    def to_table(self):
+        """A ``pyarrow.Table``, one row per rollout, the sweep's column names and types."""
+        import numpy as np
+        import pyarrow as pa
+
+        from .sweep.run import metric_columns
+
+        d = self.as_dict()
+        n = int(np.size(d["diverged"]))
+        m = self if np.ndim(d["diverged"]) else jax.tree.map(lambda a: jnp.asarray(a)[None], self)
+        return pa.table({k: pa.array(v) for k, v in metric_columns(m, n).items()})
+
+    def __repr__(self) -> str:
+        import numpy as np
+
+        rows = []
+        for k, v in self.as_dict().items():
+            scale, unit = display(k)
+            a = np.asarray(v)
+            if a.ndim == 0 and k not in ("diverged", "diverged_cause"):
+                rows.append(f"{k}={float(a) * scale:.4g} {unit}".rstrip())
+            elif a.ndim == 0:
+                rows.append(f"{k}={a.item()}")
+            else:
+                rows.append(f"{k}=<{a.shape}>")
+        return "Metrics(" + ", ".join(rows) + ")"
 
 
 def init(observer: bool = False, adaptive: bool = False) -> Accumulator:
@@ -201,9 +261,12 @@ def finalize(acc: Accumulator, cause, ts, t_final, theta_final=None) -> Metrics:
     diverged = cause != ALIVE
     # A diverged run never settles, whatever its last in-band sample says.
     settling = jnp.where(diverged, t_final, acc.t_last_out)
+    # A rollout that diverged before the steady-state window has no steady-state error:
+    # NaN (null in JSON and Parquet), never a 0 that reads as perfect tracking.
+    reached = S["n_ss"] > 0
     return Metrics(
-        rms_error=jnp.sqrt(S["e2_ss"] / jnp.maximum(S["n_ss"], 1.0)),
-        max_abs_error_ss=M["e_ss"],
+        rms_error=jnp.where(reached, jnp.sqrt(S["e2_ss"] / jnp.maximum(S["n_ss"], 1.0)), jnp.nan),
+        max_abs_error_ss=jnp.where(reached, M["e_ss"], jnp.nan),
         iae=S["abs_e"] * ts,
         ise=S["e2"] * ts,
         control_effort=S["u2"] * ts,
@@ -224,5 +287,5 @@ def finalize(acc: Accumulator, cause, ts, t_final, theta_final=None) -> Metrics:
 def _estimation(acc: Accumulator, n_ss) -> dict:
     if acc.est2_ss is None:
         return {}
-    rms = jnp.sqrt(acc.est2_ss / jnp.maximum(n_ss, 1.0))
+    rms = jnp.where(n_ss > 0, jnp.sqrt(acc.est2_ss / jnp.maximum(n_ss, 1.0)), jnp.nan)
     return {"est_rms_pressure": rms[0], "est_rms_velocity": rms[1], "est_rms_position": rms[2]}

@@ -10,9 +10,9 @@ from ._io import atomic_write_bytes
 
 
 def save_figure(fig, path: str) -> None:
-    """Render to memory, then write atomically."""
+    """Render to memory in the format of the path's extension, then write atomically."""
     buf = io.BytesIO()
-    fig.savefig(buf, dpi=110, format="png")
+    fig.savefig(buf, dpi=110, format=path.rsplit(".", 1)[-1].lower(), bbox_inches="tight")
     atomic_write_bytes(path, buf.getvalue())
 
 

@@ -490,3 +490,69 @@ def read_set_file(path: str) -> dict:
         if isinstance(value, (dict, list)):
             raise ConfigError(f"--set-file {path}: set.{key} is a {type(value).__name__}; allowed: a number or a name")
     return dict(table)
+
+
+def build_batch(name: str, values: Mapping[str, object] | None = None, n: int | None = None) -> Scenario:
+    """A batch of ``n`` rollouts of scenario ``name``, with the CLI's rules: each value is a
+    scalar (every rollout) or an array of length ``n``, checked against its key's range
+    and the cross-field rules (``kl + dkl > 0``, ...), and ``controller.d_max`` follows
+    ``disturbance.amplitude`` unless set itself. Structural keys (``controller.kind``,
+    ``sim.ts``, ...) must be scalars. Raises :class:`ConfigError` on a bad key or value.
+
+    ``build_batch("fig4.10", {"plant.dkl": np.linspace(-2500, 2500, 64)}, 64)``
+    """
+    values = dict(values or {})
+    if n is None:
+        sizes = {np.size(v) for v in values.values() if not isinstance(v, str) and np.ndim(v) > 0}
+        n = sizes.pop() if len(sizes) == 1 else 1
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ConfigError(f"n: {n!r}; allowed: a positive integer, the batch size")
+    parsed = {}
+    for key, v in values.items():
+        if key in STRUCTURAL or key in STRUCTURAL_NUMERIC:
+            if np.ndim(v) > 0:
+                raise ConfigError(f"{key}: an array; allowed: one value (a structural key fixes the compiled program)")
+            parsed[key] = parse_value(key, v)
+            continue
+        if isinstance(v, str):
+            parsed[key] = parse_value(key, v)
+            continue
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key}: {v!r} is not a number or an array of numbers") from None
+        if a.ndim > 1 or (a.ndim == 1 and a.shape[0] != n):
+            raise ConfigError(f"{key}: shape {a.shape}; allowed: a scalar or an array of length n = {n}")
+        parsed[key] = a if a.ndim else float(a)
+    validate(name, parsed)
+    structural, numeric = split_overrides(parsed)
+    numeric.pop("sim.t_final", None)
+    return set_leaves(structure(name, structural), numeric, batch=n)
+
+
+def numerical_warnings(scn: Scenario) -> list[str]:
+    """Settings that run but mislead, one line each (printed once, never refused):
+
+    - the steady-state window opens before the time-varying gain (4.30) has reached 95 %
+      of ``lam_max`` (at ``ln(20) / eps1``), so the "steady-state" error still carries
+      the start-up;
+    - a pure-sign law (``phi = 0``) at ``Ts >= 1e-4``: its chattering and control effort
+      are 10-100 times their converged values (README, convergence in Ts).
+    """
+    from .controllers import BacksteppingTimeVarying
+
+    out = []
+    ts = float(np.max(np.asarray(scn.sim.ts)))
+    tf = scn.n_steps * ts
+    start = (1.0 - float(np.min(np.asarray(scn.sim.ss_fraction)))) * tf
+    c = scn.controller
+    if isinstance(c, BacksteppingTimeVarying):
+        t95 = math.log(20.0) / float(np.min(np.asarray(c.eps1)))
+        if t95 > start:
+            out.append(f"the steady-state window opens at {start:g} s, before the time-varying gain reaches 95 % "
+                       f"of lam_max ({t95:.3g} s = ln 20 / eps1): its errors include the start-up")
+    phis = [np.asarray(getattr(c, f)) for f in ("phi", "phi1", "phi2") if hasattr(c, f)]
+    if ts >= 1e-4 - 1e-12 and phis and any(np.any(p == 0) for p in phis):
+        out.append(f"Ts = {ts:g} s with a pure-sign law (phi = 0): chattering and control effort are 10-100x "
+                   "their converged values (README, convergence in Ts); the tracking errors are not")
+    return out

@@ -120,7 +120,8 @@ def resolve(name: str, overrides: dict | None = None) -> dict:
             if section == "controller" and f in spec.controller_kwargs and key not in overrides:
                 src = f"thesis {name} (registry)"
             add(key, _leaf(getattr(mod, f)), src)
-    add("controller.kind", type(scn.controller).__name__, None)
+    add("controller.kind", type(scn.controller).__name__, "scenario")
+    out["controller.kind"]["meaning"] = "the law"
     add("sim.t_final", float(scn.t_final))
     add("sim.solver", scn.solver)
     add("sim.substeps", scn.substeps)

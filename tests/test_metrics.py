@@ -28,8 +28,9 @@ def numpy_metrics(scn, traj):
     ss = t >= (1.0 - float(scn.sim.ss_fraction)) * T
     out = np.abs(e) > float(scn.sim.settle_band)
     m = {
-        "rms_error": np.sqrt(np.mean(e[ss] ** 2)) if ss.any() else 0.0,
-        "max_abs_error_ss": np.max(np.abs(e[ss])) if ss.any() else 0.0,
+        # A window the rollout never reached has no value: NaN, not a perfect 0.
+        "rms_error": np.sqrt(np.mean(e[ss] ** 2)) if ss.any() else np.nan,
+        "max_abs_error_ss": np.max(np.abs(e[ss])) if ss.any() else np.nan,
         "iae": np.sum(np.abs(e)) * ts,
         "ise": np.sum(e ** 2) * ts,
         "control_effort": np.sum(u ** 2) * ts,
@@ -43,7 +44,7 @@ def numpy_metrics(scn, traj):
     }
     if traj.x_hat is not None:
         err = x[:live] - np.asarray(traj.x_hat)[:live]
-        rms = np.sqrt(np.mean(err[ss] ** 2, axis=0))
+        rms = np.sqrt(np.mean(err[ss] ** 2, axis=0)) if ss.any() else np.full(3, np.nan)
         m |= {"est_rms_pressure": rms[0], "est_rms_velocity": rms[1], "est_rms_position": rms[2]}
     if traj.theta is not None:
         th = np.asarray(traj.theta)

@@ -143,7 +143,16 @@ def test_diverged_rollouts_counted_and_excluded(tmp_path):
         assert g["diverged"] + len(sel) == g["rollouts"]
         if sel:
             assert g["metrics"]["rms_error"]["mean"] == pytest.approx(np.mean([r["rms_error"] for r in sel]))
-            assert all(np.isfinite(v) for v in g["metrics"]["iae"].values())
+            assert all(np.isfinite(v) for k, v in g["metrics"]["iae"].items() if k != "worst")
+        # The worst case counts a divergence: a group with one reports it, never a finite max.
+        for name in ("iae", "rms_error"):
+            w = g["metrics"][name]["worst"]
+            if g["diverged"]:
+                assert w == "diverged"
+            else:
+                assert w == pytest.approx(max(r[name] for r in sel))
+    md = open(os.path.join(out, "summary.md")).read()
+    assert "diverged" in md.split("## Worst case")[1]
 
 
 BAD_CONFIGS = [

@@ -20,6 +20,7 @@ def add_parser(sub):
     p.add_argument("--chunk-size", type=int, metavar="N", help="rollouts per compiled call (overrides config)")
     p.add_argument("--devices", type=int, metavar="N", help="local devices to shard over (CPU: host devices)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and an estimated time; run nothing")
+    p.add_argument("--format", choices=("png", "svg", "pdf"), default="png", help="figure format (default png)")
     p.add_argument("--no-progress", action="store_true")
     g = p.add_argument_group("multi-process (jax.distributed)")
     g.add_argument("--coordinator", metavar="HOST:PORT", help="coordinator address of process 0")
@@ -110,7 +111,7 @@ def cmd_sweep(args) -> int:
         if out is None:
             out = os.path.join("runs", f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}")
         if args.merge:
-            return _finish(plan, out)
+            return _finish(plan, out, args.format)
     except ConfigError as e:
         return _fail(str(e))
 
@@ -130,6 +131,10 @@ def cmd_sweep(args) -> int:
             prepare_dir(plan, out, True, runner.devices)
     except ConfigError as e:
         return _fail(str(e))
+    warns = sweep_warnings(plan)
+    if pi == 0:
+        for w in warns:
+            print(f"ehss: warning: {w}", file=sys.stderr)
     print(f"sweep {cfg.name}: {plan.rollouts} rollouts in {len(plan.chunks)} chunks on "
           f"{len(runner.devices)} {jax.default_backend()} device(s) -> {out}", file=sys.stderr)
     t0 = time.perf_counter()
@@ -137,7 +142,7 @@ def cmd_sweep(args) -> int:
     if pi != 0:
         return 0
     wait_for_chunks(plan, out)
-    rc = _finish(plan, out)
+    rc = _finish(plan, out, args.format)
     print(f"done in {time.perf_counter() - t0:.1f} s: {out}/summary.md", file=sys.stderr)
     return rc
 
@@ -150,7 +155,24 @@ def _wait_for(path, timeout_s=600.0):
         time.sleep(0.2)
 
 
-def _finish(plan, out) -> int:
+def sweep_warnings(plan) -> list[str]:
+    """The numerical warnings of every structure of the plan, each once."""
+    from ..scenarios import numerical_warnings, set_leaves, split_overrides, structure
+
+    out = []
+    fixed_struct, numeric = split_overrides(plan.cfg.fixed)
+    numeric.pop("sim.t_final", None)
+    for c in plan.chunks:
+        scn = structure(plan.cfg.scenario, {**fixed_struct, **dict(c.structural), "controller.kind": c.controller})
+        scn = set_leaves(scn, numeric, skip_missing=True)
+        for w in numerical_warnings(scn):
+            w = f"{c.controller}: {w}"
+            if w not in out:
+                out.append(w)
+    return out
+
+
+def _finish(plan, out, fmt: str = "png") -> int:
     from .._io import atomic_write_text, dumps
     from .plots import make_plots
     from .run import merge
@@ -158,9 +180,10 @@ def _finish(plan, out) -> int:
 
     table = merge(plan, out)
     summary = summarize(plan.cfg, table)
+    summary["warnings"] = sweep_warnings(plan)
     atomic_write_text(os.path.join(out, "summary.json"), dumps(summary, indent=1))
     atomic_write_text(os.path.join(out, "summary.md"), to_markdown(summary))
-    make_plots(plan.cfg, table, out)
+    make_plots(plan.cfg, table, out, fmt)
     return 0
 
 

@@ -32,7 +32,9 @@ from ..scenarios import (
 )
 
 DISTRIBUTIONS = ("uniform", "normal", "loguniform", "choice")
-TOP_KEYS = ("name", "scenario", "controllers", "n_samples", "seed", "tolerance", "quantiles", "metric",
+AGGREGATES = ("mean", "median", "max", "cvar")
+TOP_KEYS = ("name", "scenario", "controllers", "n_samples", "seed", "tolerance", "quantiles", "metric", "metrics",
+            "aggregate",
             "chunk_size", "set", "set_file", "sample", "grid", "provenance")
 _DIST_FIELDS = {
     "uniform": ({"low", "high"}, set()),
@@ -58,6 +60,12 @@ class SweepConfig:
     grid: dict
     text: str
     set_file: dict = dataclasses.field(default_factory=dict)  # the values a set file contributed
+    metrics: tuple = ()  # the summary's tables (default: the one ``metric``)
+    aggregate: str = "mean"  # what a heatmap cell shows: mean, median, max or cvar (worst 10 %)
+
+    @property
+    def table_metrics(self) -> tuple:
+        return self.metrics or (self.metric,)
 
     @property
     def swept_keys(self) -> list[str]:
@@ -66,7 +74,7 @@ class SweepConfig:
     def fingerprint(self) -> str:
         """Hash of everything that determines the results (not the chunk size)."""
         d = dataclasses.asdict(self)
-        for k in ("text", "name", "chunk_size", "set_file"):
+        for k in ("text", "name", "chunk_size", "set_file", "metrics", "aggregate"):
             d.pop(k)
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -205,6 +213,15 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
     allowed_metrics = [m for m in ALL_METRIC_NAMES if m not in ("diverged", "diverged_time", "diverged_cause", "theta_final")]
     if metric not in allowed_metrics:
         raise ConfigError(f"metric: {metric!r}; allowed: {', '.join(allowed_metrics)}")
+    metrics = raw.get("metrics", [])
+    if not isinstance(metrics, list) or not all(isinstance(x, str) for x in metrics):
+        raise ConfigError("metrics: expected a list of metric names, e.g. [\"max_abs_error_ss\", \"chattering\"]")
+    for x in metrics:
+        if x not in allowed_metrics:
+            raise ConfigError(f"metrics: {x!r}; allowed: {', '.join(allowed_metrics)}")
+    aggregate = raw.get("aggregate", "mean")
+    if aggregate not in AGGREGATES:
+        raise ConfigError(f"aggregate: {aggregate!r}; allowed: {', '.join(AGGREGATES)}")
     chunk = raw.get("chunk_size", 256)
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0:
         raise ConfigError(f"chunk_size: {chunk!r}; allowed: a positive integer")
@@ -248,7 +265,8 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
     if overlap:
         raise ConfigError(f"set.{sorted(overlap)[0]}: also swept; a key is either fixed or swept")
     cfg = SweepConfig(str(raw.get("name", default_name)), str(scenario), tuple(controllers), n, seed, tol, qs,
-                      metric, chunk, fixed, sample, grid, text, dict(from_file))
+                      metric, chunk, fixed, sample, grid, text, dict(from_file), tuple(dict.fromkeys(metrics)),
+                      aggregate)
     # Validate every structure the plan will build (ts vs t_final, key sets per law). A key or
     # metric that only some structures have (an observer's, in a grid over observer.kind) is
     # fine; one that no structure has would be silently ignored, so it is refused.
@@ -273,9 +291,10 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
         if key.split(".")[0] in ("observer", "sensor", "contact") and key not in have_keys:
             raise ConfigError(f"{key}: no rollout of scenario {cfg.scenario} has it (no observer or contact "
                               "model there); allowed: set or grid observer.kind first, or pick a scenario that has it")
-    if metric not in measured:
-        raise ConfigError(f"metric: {metric!r} is not measured by any rollout of scenario {cfg.scenario}; "
-                          f"allowed there: {', '.join(m for m in allowed_metrics if m in measured)}")
+    for label, m in [("metric", metric)] + [("metrics", x) for x in metrics]:
+        if m not in measured:
+            raise ConfigError(f"{label}: {m!r} is not measured by any rollout of scenario {cfg.scenario}; "
+                              f"allowed there: {', '.join(x for x in allowed_metrics if x in measured)}")
     return cfg
 
 

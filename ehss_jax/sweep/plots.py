@@ -1,4 +1,10 @@
-"""Robustness maps and histograms of a sweep (PNG, written atomically)."""
+"""Robustness maps, heatmaps, trade-offs and histograms of a sweep, written atomically.
+
+Report conventions: values in their display unit (errors in mm), the unit on every
+axis; a log axis where the data span more than a decade, the same scale on every
+panel that is compared; categorical grid points as markers, never joined by lines;
+the tolerance drawn where the metric is the steady-state error; legends off the data.
+"""
 
 from __future__ import annotations
 
@@ -7,89 +13,199 @@ import os
 import matplotlib.colors
 import numpy as np
 
+from ..metrics import display
 from ..plotting import pyplot, save_figure
+
+FORMATS = ("png", "svg", "pdf")
 
 
 def _safe(name: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in name)
 
 
-def make_plots(cfg, table, out_dir: str) -> list[str]:
+def _spans_decades(v) -> bool:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    return bool(v.size and v.min() > 0 and v.max() > 10 * v.min())
+
+
+def _label(key: str) -> str:
+    from ..show import META
+
+    unit = META.get(key, ("-",))[0]
+    return f"{key} [{unit}]" if unit not in ("-", "") else key
+
+
+def aggregate(v, diverged, how: str) -> float:
+    """One number for a cell: ``mean`` and ``median`` over the non-diverged rollouts;
+    ``max`` and ``cvar`` (the mean of the worst 10 %) count a diverged rollout as
+    infinitely bad, so a cell with one is ``inf``."""
+    v = np.asarray(v, float)
+    d = np.asarray(diverged, bool)
+    if how in ("mean", "median"):
+        ok = v[~d & np.isfinite(v)]
+        return float(np.mean(ok) if how == "mean" else np.median(ok)) if ok.size else np.nan
+    w = np.where(d | ~np.isfinite(v), np.inf, v)
+    if how == "max":
+        return float(np.max(w)) if w.size else np.nan
+    k = max(1, int(np.ceil(0.1 * w.size)))
+    return float(np.mean(np.sort(w)[-k:])) if w.size else np.nan
+
+
+def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
     plt = pyplot()
     d = os.path.join(out_dir, "plots")
     cols = {n: np.asarray(table.column(n).to_pylist()) for n in table.column_names}
     m = cfg.metric
-    ok = ~cols["diverged"].astype(bool)
+    scale, unit = display(m)
+    div = cols["diverged"].astype(bool)
+    ok = ~div
+    y_all = np.array([np.nan if v is None else v for v in cols[m]], float) * scale
+    log = _spans_decades(y_all[ok])
+    tol = cfg.tolerance * scale if m == "max_abs_error_ss" else None
+    colors = {c: f"C{i}" for i, c in enumerate(cfg.controllers)}
     written = []
-    for key in cfg.swept_keys:
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for ctrl in cfg.controllers:
-            sel = ok & (cols["controller"] == ctrl)
-            x = cols[key][sel]
-            y = cols[m][sel].astype(float)
-            if key in cfg.grid:
-                levels = list(dict.fromkeys(cols[key][cols["controller"] == ctrl].tolist()))
-                means = [np.mean(y[x == lv]) if np.any(x == lv) else np.nan for lv in levels]
-                pos = levels if cols[key].dtype != object else range(len(levels))
-                ax.plot(pos, means, "o-", label=f"{ctrl} (mean)")
-                if cols[key].dtype == object:
-                    ax.set_xticks(range(len(levels)), levels)
-            else:
-                ax.plot(x, y, ".", ms=3, alpha=0.6, label=ctrl)
-        ax.set_xlabel(key)
-        ax.set_ylabel(m)
-        if np.all(cols[m][ok].astype(float) > 0):
-            ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        ax.set_title(f"{cfg.name}: {m} against {key}")
+
+    def finish(fig, ax, name, title):
+        ax.set_title(title)
+        if tol is not None:
+            ax.axhline(tol, color="k", ls="--", lw=0.8, label=f"tolerance {tol:g} {unit}")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
         fig.tight_layout()
-        path = os.path.join(d, f"map_{_safe(key)}.png")
+        path = os.path.join(d, f"{name}.{fmt}")
         save_figure(fig, path)
         plt.close(fig)
         written.append(path)
+
+    for key in cfg.swept_keys:
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        categorical = not np.issubdtype(cols[key].dtype, np.number)
+        for ci, ctrl in enumerate(cfg.controllers):
+            mine = cols["controller"] == ctrl
+            nd = int(np.sum(div & mine))
+            tag = f" ({nd} diverged)" if nd else ""
+            if key in cfg.grid:
+                levels = list(dict.fromkeys(cols[key][mine].tolist()))
+                q = [np.nanquantile(y_all[ok & mine & (cols[key] == lv)], [0.5, min(cfg.quantiles),
+                                                                           max(cfg.quantiles)])
+                     if np.any(ok & mine & (cols[key] == lv)) else [np.nan] * 3 for lv in levels]
+                q = np.asarray(q)
+                if categorical:
+                    # Markers side by side per category: categories have no order to draw a line along.
+                    x = np.arange(len(levels)) + (ci - (len(cfg.controllers) - 1) / 2) * 0.12
+                    ax.errorbar(x, q[:, 0], yerr=[q[:, 0] - q[:, 1], q[:, 2] - q[:, 0]], fmt="o",
+                                color=colors[ctrl], capsize=3, label=f"{ctrl}{tag}")
+                    ax.set_xticks(range(len(levels)), levels)
+                else:
+                    x = np.asarray(levels, float)
+                    ax.plot(x, q[:, 0], "o-", color=colors[ctrl], label=f"{ctrl} median{tag}")
+                    ax.fill_between(x, q[:, 1], q[:, 2], color=colors[ctrl], alpha=0.15)
+            else:
+                sel = ok & mine
+                ax.plot(cols[key][sel].astype(float), y_all[sel], ".", ms=3, alpha=0.6, color=colors[ctrl],
+                        label=f"{ctrl}{tag}")
+        ax.set_xlabel(_label(key))
+        ax.set_ylabel(f"{m} [{unit}]")
+        if log:
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        band = "" if key not in cfg.grid else f" (median, band/bars q{min(cfg.quantiles):g}-q{max(cfg.quantiles):g})"
+        finish(fig, ax, f"map_{_safe(key)}", f"{cfg.name}: {m} against {key}{band}")
+
     if len(cfg.grid) == 2:
         kx, ky = list(cfg.grid)
         xs, ys = cfg.grid[kx], cfg.grid[ky]
-        fig, axes = plt.subplots(1, len(cfg.controllers), figsize=(5 * len(cfg.controllers), 4.2), squeeze=False)
-        for ax, ctrl in zip(axes[0], cfg.controllers):
+        n = len(cfg.controllers)
+        fig, axes = plt.subplots(1, n, figsize=(4.8 * n + 1, 4.4), squeeze=False)
+        Zs = []
+        for ctrl in cfg.controllers:
             Z = np.full((len(ys), len(xs)), np.nan)
             for i, yv in enumerate(ys):
                 for j, xv in enumerate(xs):
-                    sel = ok & (cols["controller"] == ctrl) & (cols[kx] == xv) & (cols[ky] == yv)
+                    sel = (cols["controller"] == ctrl) & (cols[kx] == xv) & (cols[ky] == yv)
                     if sel.any():
-                        Z[i, j] = np.mean(cols[m][sel].astype(float))
-            fin = Z[np.isfinite(Z)]
-            # Colour on a log scale when the map spans decades (noise against bandwidth does).
-            log = fin.size and fin.min() > 0 and fin.max() > 100 * fin.min()
-            norm = matplotlib.colors.LogNorm(fin.min(), fin.max()) if log else None
-            im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis", norm=norm)
+                        Z[i, j] = aggregate(y_all[sel], div[sel], cfg.aggregate)
+            Zs.append(Z)
+        fin = np.concatenate([Z[np.isfinite(Z)] for Z in Zs]) if Zs else np.array([])
+        # One colour scale for every panel, log when the maps span decades.
+        if fin.size:
+            norm = (matplotlib.colors.LogNorm(fin.min(), fin.max()) if _spans_decades(fin)
+                    else matplotlib.colors.Normalize(fin.min(), fin.max()))
+        else:
+            norm = None
+        for ax, ctrl, Z in zip(axes[0], cfg.controllers, Zs):
+            im = ax.imshow(np.ma.masked_invalid(Z), origin="lower", aspect="auto", cmap="viridis", norm=norm)
+            for i in range(len(ys)):
+                for j in range(len(xs)):
+                    if np.isfinite(Z[i, j]):
+                        rgb = im.cmap(im.norm(Z[i, j]))[:3]
+                        ax.text(j, i, f"{Z[i, j]:.3g}", ha="center", va="center", fontsize=7,
+                                color="k" if sum(rgb) > 1.5 else "w")
+                    elif Z[i, j] == np.inf:
+                        ax.text(j, i, "div.", ha="center", va="center", fontsize=7, color="r")
             ax.set_xticks(range(len(xs)), [f"{v:g}" if not isinstance(v, str) else v for v in xs], rotation=45)
             ax.set_yticks(range(len(ys)), [f"{v:g}" if not isinstance(v, str) else v for v in ys])
-            ax.set_xlabel(kx)
-            ax.set_ylabel(ky)
-            ax.set_title(f"{ctrl}: mean {m}")
-            fig.colorbar(im, ax=ax)
-        fig.tight_layout()
-        path = os.path.join(d, "heatmap.png")
+            ax.set_xlabel(_label(kx))
+            if ax is axes[0][0]:
+                ax.set_ylabel(_label(ky))
+            ax.set_title(f"{ctrl}: {cfg.aggregate} {m} [{unit}]")
+        fig.colorbar(im, ax=list(axes[0]), label=f"{cfg.aggregate} {m} [{unit}]" + (
+            " (div.: a rollout diverged)" if cfg.aggregate in ("max", "cvar") else ""))
+        path = os.path.join(d, f"heatmap.{fmt}")
         save_figure(fig, path)
         plt.close(fig)
         written.append(path)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    vals = cols[m][ok].astype(float)
-    logx = vals.size and np.all(vals > 0)
-    bins = np.geomspace(vals.min(), vals.max() * 1.0001, 40) if logx and vals.min() < vals.max() else 40
+
+    # Trade-off: the error against the chattering, one point per grid point and law, Pareto front marked.
+    other = "chattering" if m != "chattering" else "control_effort"
+    if other in cols:
+        fig, ax = plt.subplots(figsize=(8, 4.8))
+        oscale, ounit = display(other)
+        yo = np.array([np.nan if v is None else v for v in cols[other]], float) * oscale
+        gp = cols["sample_id"] // cfg.n_samples
+        pts = []
+        for ctrl in cfg.controllers:
+            xs_, ys_ = [], []
+            for g in np.unique(gp):
+                sel = ok & (cols["controller"] == ctrl) & (gp == g)
+                if sel.any():
+                    xs_.append(np.median(yo[sel]))
+                    ys_.append(np.median(y_all[sel]))
+                    pts.append((xs_[-1], ys_[-1]))
+            ax.plot(xs_, ys_, "o", color=colors[ctrl], label=ctrl)
+        P = np.asarray(pts)
+        if P.size:
+            front = [p for p in P if not np.any((P[:, 0] <= p[0]) & (P[:, 1] <= p[1]) & np.any(P != p, axis=1))]
+            front = np.asarray(sorted(map(tuple, front)))
+            ax.plot(front[:, 0], front[:, 1], "k-", lw=1, alpha=0.6, label="Pareto front")
+        if _spans_decades(P[:, 0]) if P.size else False:
+            ax.set_xscale("log")
+        if log:
+            ax.set_yscale("log")
+        ax.set_xlabel(f"median {other} [{ounit}]")
+        ax.set_ylabel(f"median {m} [{unit}]")
+        ax.grid(alpha=0.3)
+        finish(fig, ax, "tradeoff", f"{cfg.name}: {m} against {other}, one point per grid point and law")
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    vals = y_all[ok]
+    vals = vals[np.isfinite(vals)]
+    logx = _spans_decades(vals)
+    bins = np.geomspace(vals.min(), vals.max() * 1.0001, 40) if logx else 40
     for ctrl in cfg.controllers:
         sel = ok & (cols["controller"] == ctrl)
-        ax.hist(cols[m][sel].astype(float), bins=bins, alpha=0.5, label=ctrl)
+        v = y_all[sel]
+        ax.hist(v[np.isfinite(v)], bins=bins, alpha=0.5, color=colors[ctrl], label=ctrl)
     if logx:
         ax.set_xscale("log")
-    ax.set_xlabel(m)
+    ax.set_xlabel(f"{m} [{unit}]")
     ax.set_ylabel("rollouts")
-    ax.legend()
-    ax.set_title(f"{cfg.name}: distribution of {m} (diverged excluded)")
+    if tol is not None:
+        ax.axvline(tol, color="k", ls="--", lw=0.8, label=f"tolerance {tol:g} {unit}")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    ax.set_title(f"{cfg.name}: distribution of {m} ({int(div.sum())} diverged, not shown)")
     fig.tight_layout()
-    path = os.path.join(d, "histogram.png")
+    path = os.path.join(d, f"histogram.{fmt}")
     save_figure(fig, path)
     plt.close(fig)
     written.append(path)

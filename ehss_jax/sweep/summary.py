@@ -1,8 +1,9 @@
 """Statistics of a results table: per controller and grid point, paired comparisons.
 
-Diverged rollouts are counted, left out of every statistic (so none is NaN),
-and count as failures in the success probability and as losses in the
-paired comparison.
+Diverged rollouts are counted and left out of the distribution statistics (so none
+is NaN), but not out of the worst case: a group's ``worst`` of a metric is
+``"diverged"`` when any of its rollouts diverged. They count as failures in the
+success probability and as losses in the paired comparison.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import itertools
 
 import numpy as np
 
-from ..metrics import ALL_METRIC_NAMES, OBSERVER_METRIC_NAMES
+from ..metrics import ALL_METRIC_NAMES, OBSERVER_METRIC_NAMES, display
 
 _NOT_STATS = ("diverged", "diverged_time", "diverged_cause", "theta_final")
 
@@ -25,8 +26,9 @@ def stat_metrics(columns) -> list[str]:
 def _stats(values: np.ndarray, quantiles) -> dict:
     values = values[~np.isnan(values)]  # null: this structure has no such metric
     if values.size == 0:
-        return {"mean": None, "std": None, "max": None, **{f"q{q:g}": None for q in quantiles}}
-    out = {"mean": float(np.mean(values)), "std": float(np.std(values)), "max": float(np.max(values))}
+        return {"mean": None, "median": None, "std": None, "max": None, **{f"q{q:g}": None for q in quantiles}}
+    out = {"mean": float(np.mean(values)), "median": float(np.median(values)), "std": float(np.std(values)),
+           "max": float(np.max(values))}
     for q in quantiles:
         out[f"q{q:g}"] = float(np.quantile(values, q))
     return out
@@ -62,6 +64,13 @@ def summarize(cfg, table) -> dict:
                      "success_probability": float(np.mean((cols["max_abs_error_ss"][sel] <= cfg.tolerance) & ~div))
                      if sel.any() else None,
                      "metrics": {m: _stats(_floats(cols[m][ok]), cfg.quantiles) for m in stat_names}}
+            for m in stat_names:
+                entry["metrics"][m]["worst"] = "diverged" if div.any() else entry["metrics"][m]["max"]
+                if m in cfg.table_metrics:
+                    from .plots import aggregate
+
+                    cv = aggregate(_floats(cols[m][sel]), div, "cvar")
+                    entry["metrics"][m]["cvar10"] = "diverged" if cv == np.inf else cv
             groups.append(entry)
         # Paired: same sample_id, same grid point, two controllers.
     comparisons = []
@@ -79,56 +88,114 @@ def summarize(cfg, table) -> dict:
                                 "fraction_a_beats_b": float(np.mean(beats)), "pairs": int(len(ma))})
     return {"name": cfg.name, "scenario": cfg.scenario, "controllers": list(cfg.controllers),
             "n_samples": cfg.n_samples, "seed": cfg.seed, "tolerance": cfg.tolerance,
-            "quantiles": list(cfg.quantiles), "metric": cfg.metric, "grid": cfg.grid,
+            "quantiles": list(cfg.quantiles), "metric": cfg.metric, "metrics": list(cfg.table_metrics),
+            "aggregate": cfg.aggregate,
+            "grid": cfg.grid,
             "sample": cfg.sample, "groups": groups, "paired": comparisons}
 
 
+def _point(point: dict) -> str:
+    return ", ".join(f"{k}={v:g}" if not isinstance(v, str) else f"{k}={v}" for k, v in point.items()) or "all"
+
+
 def to_markdown(summary: dict) -> str:
-    m = summary["metric"]
+    """A compact report: per metric one pivot (grid points x laws) of the median and the
+    outer quantiles, the worst case with divergence counted, success, and one paired
+    line per pair of laws."""
+    m0 = summary["metric"]
+    laws = summary["controllers"]
     qs = summary["quantiles"]
-    lines = [f"# Sweep {summary['name']}", "",
-             f"Scenario `{summary['scenario']}`, controllers {', '.join(summary['controllers'])}, "
-             f"{summary['n_samples']} samples per grid point, seed {summary['seed']}. "
-             f"Success: `max_abs_error_ss` <= {summary['tolerance']:g} m and not diverged.", "",
-             f"## `{m}` and success probability", "",
-             "| controller | grid point | rollouts | diverged | P(success) | mean | std | "
-             + " | ".join(f"q{q:g}" for q in qs) + " | max |",
-             "|---|---|---|---|---|---|---|" + "---|" * len(qs) + "---|"]
-    fmt = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
-    for g in summary["groups"]:
-        s = g["metrics"][m]
-        point = ", ".join(f"{k}={v}" for k, v in g["point"].items()) or "-"
-        lines.append(f"| {g['controller']} | {point} | {g['rollouts']} | {g['diverged']} | "
-                     f"{fmt(g['success_probability'])} | {fmt(s['mean'])} | {fmt(s['std'])} | "
-                     + " | ".join(fmt(s[f"q{q:g}"]) for q in qs) + f" | {fmt(s['max'])} |")
+    lo, hi = (min(qs), max(qs)) if qs else (None, None)
+    single = summary["n_samples"] == 1
+    by = {(g["grid_point"], g["controller"]): g for g in summary["groups"]}
+    points = {g["grid_point"]: g["point"] for g in summary["groups"]}
+    tol_scale, tol_unit = display("max_abs_error_ss")
+    L = [f"# Sweep {summary['name']}", "",
+         f"Scenario `{summary['scenario']}`, laws {', '.join(laws)}, {summary['n_samples']} paired draws per grid "
+         f"point, seed {summary['seed']}. Success: not diverged and `max_abs_error_ss` <= "
+         f"{summary['tolerance'] * tol_scale:g} {tol_unit}. Statistics over the non-diverged rollouts; the worst "
+         "case counts a divergence as the worst.", ""]
+    for w in summary.get("warnings", []):
+        L.append(f"> warning: {w}")
+    if summary.get("warnings"):
+        L.append("")
+    head = "| grid point | " + " | ".join(laws) + " |"
+    rule = "|---|" + "---|" * len(laws)
+
+    def cell(v, scale):
+        if isinstance(v, str):
+            return v
+        return "-" if v is None else f"{v * scale:.3g}"
+
+    for m in summary["metrics"]:
+        scale, unit = display(m)
+        what = "value" if single else f"median [q{lo:g}, q{hi:g}]"
+        L += [f"## `{m}` [{unit}]: {what}", "", head, rule]
+        for gp in sorted(points):
+            row = []
+            for law in laws:
+                g = by.get((gp, law))
+                st = g["metrics"].get(m) if g else None
+                if not st or st["mean"] is None:
+                    row.append("-" if not g or not g["diverged"] else "diverged")
+                    continue
+                if single:
+                    row.append(cell(st["median"], scale))
+                else:
+                    row.append(f"{cell(st['median'], scale)} [{cell(st[f'q{lo:g}'], scale)}, {cell(st[f'q{hi:g}'], scale)}]")
+            L.append(f"| {_point(points[gp])} | " + " | ".join(row) + " |")
+        L.append("")
+    scale, unit = display(m0)
+    L += [f"## Worst case of `{m0}` [{unit}] and success", "",
+          "Cells: the worst rollout (`diverged` if any did), then P(success) and the diverged count.", "", head, rule]
+    for gp in sorted(points):
+        row = []
+        for law in laws:
+            g = by.get((gp, law))
+            if not g:
+                row.append("-")
+                continue
+            wv = g["metrics"][m0]["worst"]
+            wtxt = "diverged" if wv == "diverged" else cell(wv, scale)
+            row.append(f"{wtxt}; {100 * g['success_probability']:.0f} % ({g['diverged']} div.)")
+        L.append(f"| {_point(points[gp])} | " + " | ".join(row) + " |")
+    if summary["paired"]:
+        L += ["", f"## Paired: share of draws where A beats B on `{m0}`", "",
+              "A diverged rollout loses its pair. Pooled over the grid points; the range is over the points "
+              "(per point in `summary.json`).", "",
+              "| A | B | A beats B | range over grid points |", "|---|---|---|---|"]
+        seen = set()
+        for c in summary["paired"]:
+            key = (c["a"], c["b"])
+            if key in seen or (c["b"], c["a"]) in seen:
+                continue
+            seen.add(key)
+            rows = [x for x in summary["paired"] if (x["a"], x["b"]) == key]
+            n = sum(x["pairs"] for x in rows)
+            pooled = sum(x["fraction_a_beats_b"] * x["pairs"] for x in rows) / max(n, 1)
+            fr = [x["fraction_a_beats_b"] for x in rows]
+            L.append(f"| {c['a']} | {c['b']} | {pooled:.2f} | {min(fr):.2f}-{max(fr):.2f} |")
     grid = summary["grid"]
     if len(grid) == 2:
         kx, ky = list(grid)
-        for ctrl in summary["controllers"]:
-            cell = {(g["point"][kx], g["point"][ky]): g["metrics"][m]["mean"]
-                    for g in summary["groups"] if g["controller"] == ctrl}
-            lines += ["", f"## Mean `{m}`, {ctrl}: `{kx}` (rows) x `{ky}` (columns)", "",
-                      f"| {kx} \\ {ky} | " + " | ".join(f"{v:g}" if not isinstance(v, str) else v
-                                                          for v in grid[ky]) + " |",
-                      "|---|" + "---|" * len(grid[ky])]
+        for law in laws:
+            agg = summary.get("aggregate", "mean")
+            field = {"mean": "mean", "median": "median", "max": "worst", "cvar": "cvar10"}[agg]
+            cellv = {(g["point"][kx], g["point"][ky]): g["metrics"][m0].get(field)
+                     for g in summary["groups"] if g["controller"] == law}
+            L += ["", f"## {agg.capitalize()} `{m0}` [{unit}], {law}: `{kx}` (rows) x `{ky}` (columns)", "",
+                  f"| {kx} \\ {ky} | " + " | ".join(f"{v:g}" if not isinstance(v, str) else v for v in grid[ky]) + " |",
+                  "|---|" + "---|" * len(grid[ky])]
             for xv in grid[kx]:
-                lines.append(f"| {xv:g} | " if not isinstance(xv, str) else f"| {xv} | ")
-                lines[-1] += " | ".join(fmt(cell.get((xv, yv))) for yv in grid[ky]) + " |"
-    if summary["paired"]:
-        lines += ["", f"## Paired comparison on `{m}` (same samples)", "",
-                  "| A | B | grid point | fraction A beats B | pairs |", "|---|---|---|---|---|"]
-        points = {g["grid_point"]: g["point"] for g in summary["groups"]}
-        for c in summary["paired"]:
-            point = ", ".join(f"{k}={v}" for k, v in points.get(c["grid_point"], {}).items()) or "-"
-            lines.append(f"| {c['a']} | {c['b']} | {point} | {c['fraction_a_beats_b']:.3f} | {c['pairs']} |")
-    est = [n for n in OBSERVER_METRIC_NAMES if any(g["metrics"].get(n, {}).get("mean") is not None
-                                                   for g in summary["groups"])]
+                L.append((f"| {xv:g} | " if not isinstance(xv, str) else f"| {xv} | ")
+                         + " | ".join(cell(cellv.get((xv, yv)), scale) for yv in grid[ky]) + " |")
+    est = [n for n in OBSERVER_METRIC_NAMES if n not in summary["metrics"]
+           and any(g["metrics"].get(n, {}).get("mean") is not None for g in summary["groups"])]
     if est:
-        lines += ["", "## Estimation error (mean over non-diverged rollouts)", "",
-                  "| controller | grid point | " + " | ".join(f"`{n}`" for n in est) + " | `rms_error` |",
-                  "|---|---|" + "---|" * (len(est) + 1)]
+        L += ["", "## Estimation error (mean over non-diverged rollouts)", "",
+              "| law | grid point | " + " | ".join(f"`{n}` [{display(n)[1]}]" for n in est) + " |",
+              "|---|---|" + "---|" * len(est)]
         for g in summary["groups"]:
-            point = ", ".join(f"{k}={v}" for k, v in g["point"].items()) or "-"
-            cells = [fmt(g["metrics"].get(n, {}).get("mean")) for n in est + ["rms_error"]]
-            lines.append(f"| {g['controller']} | {point} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+            L.append(f"| {g['controller']} | {_point(g['point'])} | "
+                     + " | ".join(cell(g["metrics"].get(n, {}).get("mean"), display(n)[0]) for n in est) + " |")
+    return "\n".join(L) + "\n"
