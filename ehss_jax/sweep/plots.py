@@ -17,6 +17,7 @@ from ..metrics import display
 from ..plotting import pyplot, save_figure
 
 FORMATS = ("png", "svg", "pdf")
+MARKERS = (".", "x", "+", "^", "s", "v", "d", "*")
 
 
 def _safe(name: str) -> str:
@@ -101,9 +102,19 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
                     ax.plot(x, q[:, 0], "o-", color=colors[ctrl], label=f"{ctrl} median{tag}")
                     ax.fill_between(x, q[:, 1], q[:, 2], color=colors[ctrl], alpha=0.15)
             else:
-                sel = ok & mine
-                ax.plot(cols[key][sel].astype(float), y_all[sel], ".", ms=3, alpha=0.6, color=colors[ctrl],
-                        label=f"{ctrl}{tag}")
+                # Grid points marked by their own marker shape, so that they stay apart.
+                gp = cols["sample_id"] // cfg.n_samples
+                points = np.unique(gp)
+                for gi, g in enumerate(points):
+                    sel = ok & mine & (gp == g)
+                    ax.plot(cols[key][sel].astype(float), y_all[sel], MARKERS[gi % len(MARKERS)], ms=3,
+                            alpha=0.6, color=colors[ctrl], label=f"{ctrl}{tag}" if gi == 0 else None)
+                if len(points) > 1 and ci == len(cfg.controllers) - 1:
+                    from .config import grid_points
+
+                    for gi, pt in enumerate(grid_points(cfg)):
+                        ax.plot([], [], MARKERS[gi % len(MARKERS)], color="grey",
+                                label=", ".join(f"{k}={v}" for k, v in pt.items()))
         ax.set_xlabel(_label(key))
         ax.set_ylabel(f"{m} [{unit}]")
         if log:
