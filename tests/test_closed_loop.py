@@ -104,8 +104,15 @@ def test_divergence_is_flagged_with_time_and_stays_finite():
     assert list(np.asarray(m.diverged)) == [True, False]
     t_div = float(m.diverged_time[0])
     assert 0 < t_div < 0.5 and np.isinf(float(m.diverged_time[1]))
-    for v in _metrics_np(m).values():
-        assert np.all(np.isfinite(v[0].astype(float))) or v.dtype == bool
+    # Every metric finite except those of the steady-state window, which the rollout
+    # never reached (it diverged before 0.7 t_final): those are NaN, not a perfect 0.
+    window = ("rms_error", "max_abs_error_ss")
+    assert t_div < 0.7 * 0.5
+    for k, v in _metrics_np(m).items():
+        if k in window:
+            assert np.isnan(float(v[0])) and np.isfinite(float(v[1])), k
+        else:
+            assert np.all(np.isfinite(v[0].astype(float))) or v.dtype == bool, k
 
 
 def test_unstable_gain_diverges_without_nan():
@@ -115,7 +122,8 @@ def test_unstable_gain_diverges_without_nan():
     assert bool(m.diverged)
     assert float(m.diverged_time) == pytest.approx(1e-3)
     for k, v in _metrics_np(m).items():
-        assert np.isfinite(float(v)), k
+        # Diverged in the first period: the steady-state window was never reached.
+        assert np.isnan(float(v)) if k in ("rms_error", "max_abs_error_ss") else np.isfinite(float(v)), k
 
 
 def test_trajectory_decimation_and_metrics_unchanged():
