@@ -7,6 +7,10 @@ import math
 import os
 import tempfile
 
+# (command, output folder) of the run in progress, for the CLI's interrupt message. Here,
+# not in cli.py: under ``python -m ehss_jax.cli`` that module is ``__main__``.
+RUN = [None]
+
 
 def atomic_write_bytes(path: str, data: bytes) -> None:
     d = os.path.dirname(os.path.abspath(path))

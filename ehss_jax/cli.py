@@ -32,20 +32,17 @@ def _parse_sets(items):
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. controller.lam=20")
         key, value = item.split("=", 1)
-        out[key.strip()] = value.strip()
+        key = key.strip()
+        if key in out:
+            raise ConfigError(f"--set {key}: given twice ({out[key]!r}, then {value.strip()!r}); allowed: once")
+        out[key] = value.strip()
     return out
 
 
 def _check_out_path(path, suffix, flag):
-    from .scenarios import ConfigError
+    from . import _validate
 
-    if path is None:
-        return
-    if not path.lower().endswith(suffix):
-        raise ConfigError(f"{flag} {path!r}: the file name must end in {suffix}")
-    parent = os.path.dirname(os.path.abspath(path))
-    if os.path.exists(parent) and not os.path.isdir(parent):
-        raise ConfigError(f"{flag} {path!r}: {parent} is not a folder")
+    _validate.out_file(path, (suffix,), flag)
 
 
 def cmd_list(args) -> int:
@@ -142,7 +139,41 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _claims(args) -> int:
+    from .scenarios import ConfigError
+
+    try:
+        _check_out_path(args.out, ".md", "--out")  # before minutes of measuring
+    except ConfigError as e:
+        return _fail(str(e))
+    from .claims import cmd_claims
+
+    return cmd_claims(args)
+
+
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except BrokenPipeError:  # a reader (head, less) left early: nothing more to say
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
+    except KeyboardInterrupt:
+        # Every output is written atomically, so what is on disk is whole.
+        from ._io import RUN
+
+        if RUN[0]:
+            cmd, out = RUN[0]
+            print(f"ehss: interrupted; the finished work in {out} is kept; continue with "
+                  f"'ehss {cmd} --resume {out}'", file=sys.stderr)
+        else:
+            print("ehss: interrupted; nothing was written", file=sys.stderr)
+        sys.stderr.flush()
+        # Exit now: unwinding with XLA's threads mid-computation can crash the interpreter.
+        os._exit(130)
+
+
+def _main(argv=None) -> int:
     parser = _Parser(prog="ehss", description="Batch simulator for robust control of EHSS")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
     sub.required = True
@@ -166,7 +197,7 @@ def main(argv=None) -> int:
     p = sub.add_parser("claims", help="measure the thesis's Chapter 4 claims")
     p.add_argument("--out", metavar="FILE.md")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=lambda a: __import__("ehss_jax.claims", fromlist=["cmd_claims"]).cmd_claims(a))
+    p.set_defaults(func=_claims)
     try:
         from .sweep.cli import add_parser as add_sweep
     except ImportError:  # pragma: no cover

@@ -40,6 +40,8 @@ from .solvers import DEFAULT_SOLVER, get_solver
 # stay in cache: on the 2-core CPU, 100 ran 1.2x faster than 1000 and 1.6x faster
 # than 5000 (benchmarks/throughput.py --t-final 0.5 --block N).
 DEFAULT_BLOCK = 100
+# Substeps up to this many are unrolled (fastest); more run in a loop (compile time).
+_UNROLL_SUBSTEPS = 4
 
 
 class SimParams(eqx.Module):
@@ -195,9 +197,18 @@ def integrate(scn: Scenario, lay: _Layout, solver, term, t, X, u, noise, solver_
     (``substeps`` solver steps), then project: ``|x1| <= Pd`` and each estimate into
     its box."""
     h = scn.sim.ts / scn.substeps
-    for i in range(scn.substeps):
-        X, _, _, solver_state, _ = solver.step(term, t + i * h, t + (i + 1) * h, X, (u, noise),
-                                               solver_state, True)
+
+    def sub(i, carry):
+        X, solver_state = carry
+        X, _, _, solver_state, _ = solver.step(term, t + i * h, t + (i + 1) * h, X, (u, noise), solver_state, True)
+        return X, solver_state
+
+    if scn.substeps <= _UNROLL_SUBSTEPS:
+        for i in range(scn.substeps):
+            X, solver_state = sub(i, (X, solver_state))
+    else:
+        # Unrolled, 100 substeps of RK4 compile for minutes; a loop compiles one.
+        X, solver_state = jax.lax.fori_loop(0, scn.substeps, sub, (X, solver_state))
     x, z, c = lay.split(X)
     x = project_pressure(x, scn.plant)
     if scn.observer is not None:

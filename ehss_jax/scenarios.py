@@ -276,7 +276,7 @@ def parse_value(key: str, raw):
         raise ConfigError(f"{key}: {raw!r} is not a number; allowed: {_range_text(_RANGES.get(key, _REAL))}")
     try:
         value = float(raw)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         allowed = _range_text(_RANGES.get(key, _REAL))
         if key == "plant.u_max":
             allowed += ", or 'none'"
@@ -284,11 +284,24 @@ def parse_value(key: str, raw):
     return value
 
 
+# Keys whose values are counts or seeds: integral, within bounds (a seed beyond 2^32 - 1
+# would alias another once cast to the PRNG's uint32).
+INTEGER_KEYS = {"sim.substeps": (1, 100), "disturbance.seed": (0, 2**32 - 1), "sensor.seed": (0, 2**32 - 1)}
+
+
 def check_range(key: str, values) -> None:
     """Refuse values outside the key's physical range (scalars or arrays)."""
     if key in STRUCTURAL:
         return
-    v = np.asarray(values, dtype=float)
+    try:
+        v = np.asarray(values, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise ConfigError(f"{key}: {values!r} is not a number; allowed: {_range_text(_RANGES.get(key, _REAL))}") from None
+    if key in INTEGER_KEYS:
+        lo, hi = INTEGER_KEYS[key]
+        bad = ~np.isfinite(v) | (v != np.round(v)) | (v < lo) | (v > hi)
+        if np.any(bad):
+            raise ConfigError(f"{key}: {v[bad].ravel()[0]:g}; allowed: an integer from {lo} to {hi}")
     rng = _RANGES.get(key, _REAL)
     lo, loi, hi, hii = rng
     finite = np.isfinite(v) | ((key == "plant.u_max") & (v == np.inf))
@@ -349,6 +362,9 @@ def validate(name: str, overrides: Mapping[str, object], lenient_controller_keys
         raise ConfigError(f"sim.ts: {ts:g} exceeds sim.t_final = {tf:g}; allowed: 0 < sim.ts <= sim.t_final")
     if round(tf / ts) > MAX_STEPS:
         raise ConfigError(f"sim.t_final/sim.ts: {tf / ts:.3g} sample periods; allowed: at most {MAX_STEPS:g}")
+    if abs(tf / ts - round(tf / ts)) > 1e-6 * max(1.0, tf / ts):
+        raise ConfigError(f"sim.t_final: {tf:g} s is {tf / ts:.6g} sample periods of {ts:g} s; allowed: a whole "
+                          f"number of periods (e.g. {round(tf / ts) * ts:g} s)")
     nominal = PlantParams()
     ps = np.asarray(overrides.get("plant.Ps", float(nominal.Ps)), float)
     pr = np.asarray(overrides.get("plant.Pr", float(nominal.Pr)), float)

@@ -35,6 +35,12 @@ def cmd_bench(args) -> int:
     from ..sweep.cli import _resolve_devices
 
     try:
+        from .. import _validate
+
+        _validate.out_dir(args.out, "--out")
+        _validate.out_dir(args.resume, "--resume")
+        if args.resume is not None and not os.path.exists(os.path.join(args.resume, "config.toml")):
+            raise ConfigError(f"--resume {args.resume}: no run there; allowed: a folder an earlier run wrote")
         out, cfg_path = args.out, args.config
         if args.resume is not None:
             if out and os.path.abspath(out) != os.path.abspath(args.resume):
@@ -78,6 +84,9 @@ def cmd_bench(args) -> int:
     if pi == 0:
         print(f"bench {cfg.name}: {len(cfg.conditions)} conditions x {len(cfg.entries)} entries, {n} rollouts "
               f"in {len(ps)} sweeps -> {out}", file=sys.stderr)
+    from .._io import RUN
+
+    RUN[0] = ("bench", out)
     t0 = time.perf_counter()
     table = execute(cfg, out, args.devices, pi, pc, progress=not args.no_progress)
     if pi != 0:

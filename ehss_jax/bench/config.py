@@ -16,6 +16,7 @@ import json
 import os
 import tomllib
 
+from .. import _validate as V
 from ..scenarios import CONTROLLERS, ConfigError, get_spec, known_keys, parse_value, read_set_file
 from ..sweep import config as sweep_config
 
@@ -98,7 +99,7 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
     if unknown:
         raise ConfigError(f"unknown top-level key {sorted(unknown)[0]!r}; allowed: {', '.join(TOP_KEYS)}")
     laws = raw.get("controllers")
-    if not isinstance(laws, list) or not laws:
+    if not isinstance(laws, list) or not laws or not all(isinstance(c, str) for c in laws):
         raise ConfigError(f"controllers: expected a non-empty list; allowed: {', '.join(CONTROLLERS)}")
     for c in laws:
         if c not in CONTROLLERS:
@@ -108,9 +109,8 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
     n = raw.get("n_samples", 64)
     if isinstance(n, bool) or not isinstance(n, int) or n < 2:
         raise ConfigError(f"n_samples: {n!r}; allowed: an integer >= 2 (paired statistics need pairs)")
-    seed = raw.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"seed: {seed!r}; allowed: a non-negative integer")
+    seed = V.seed("seed", raw.get("seed", 0))
+    name = V.name("name", raw["name"]) if "name" in raw else default_name
     tol = sweep_config._num("tolerance", raw.get("tolerance", 0.005))
     if tol <= 0:
         raise ConfigError(f"tolerance: {tol:g}; allowed: > 0 (metres, on max_abs_error_ss)")
@@ -129,21 +129,19 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
         bad = set(c) - set(CONDITION_KEYS)
         if bad:
             raise ConfigError(f"condition[{i}].{sorted(bad)[0]}: unknown key; allowed: {', '.join(CONDITION_KEYS)}")
-        name = c.get("name")
-        if not isinstance(name, str) or not name or not all(ch.isalnum() or ch in "-_.+" for ch in name):
-            raise ConfigError(f"condition[{i}].name: {name!r}; allowed: a non-empty name of letters, digits, - _ . +")
-        if name in names:
-            raise ConfigError(f"condition[{i}].name: {name!r} is used twice")
-        names.add(name)
-        if "scenario" not in c:
-            raise ConfigError(f"condition {name!r}: scenario missing; name a registered scenario (see 'ehss list')")
-        get_spec(str(c["scenario"]))
+        cname = V.name(f"condition[{i}].name", c.get("name"))
+        if cname in names:
+            raise ConfigError(f"condition[{i}].name: {cname!r} is used twice")
+        names.add(cname)
+        if not isinstance(c.get("scenario"), str):
+            raise ConfigError(f"condition {cname!r}: scenario missing; name a registered scenario (see 'ehss list')")
+        get_spec(c["scenario"])
         for sec in ("set", "sample"):
             if not isinstance(c.get(sec, {}), dict):
-                raise ConfigError(f"condition {name!r}.{sec}: expected a table")
+                raise ConfigError(f"condition {cname!r}.{sec}: expected a table")
         if "controller.kind" in (c.get("set") or {}):
-            raise ConfigError(f"condition {name!r}: set.controller.kind; list the laws under 'controllers'")
-        conditions.append(Condition(name, str(c["scenario"]), dict(c.get("set") or {}), dict(c.get("sample") or {})))
+            raise ConfigError(f"condition {cname!r}: set.controller.kind; list the laws under 'controllers'")
+        conditions.append(Condition(cname, c["scenario"], dict(c.get("set") or {}), dict(c.get("sample") or {})))
 
     gains_raw = raw.get("gains") or {}
     if not isinstance(gains_raw, dict):
@@ -156,6 +154,7 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
         if not isinstance(sets, dict):
             raise ConfigError(f"gains.{law}: expected {{ NAME = \"FILE.toml\" }}")
         for gname, p in sets.items():
+            V.name(f"gains.{law}", gname)
             if gname == THESIS:
                 raise ConfigError(f"gains.{law}.thesis: 'thesis' is the registry's gains; name a file's set otherwise")
             if not isinstance(p, str):
@@ -178,7 +177,8 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
                     parse_value(key, v)
             gains[law][gname] = dict(values)
             files[law][gname] = p
-    cfg = BenchConfig(str(raw.get("name", default_name)), tuple(laws), gains, files, n, seed, tol, chunk,
+    V.sizes(n, 1, n * len(conditions) * sum(len(gains[c]) for c in laws), chunk)
+    cfg = BenchConfig(name, tuple(laws), gains, files, n, seed, tol, chunk,
                       tuple(conditions), text)
     for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute
         cfg.sweeps(cond)

@@ -40,7 +40,17 @@ def _resolve(args):
     """(config path, out dir, resume?) after checking the flags against each other."""
     from ..scenarios import ConfigError
 
+    from .. import _validate
+
+    for flag in ("out", "merge"):
+        _validate.out_dir(getattr(args, flag), f"--{flag}")
+    if isinstance(args.resume, str):
+        _validate.out_dir(args.resume, "--resume")
     if args.merge:
+        if args.dry_run:
+            raise ConfigError("--dry-run and --merge: --merge writes the summary; allowed: one of them")
+        if not os.path.exists(os.path.join(args.merge, "plan.json")):
+            raise ConfigError(f"--merge {args.merge}: no plan.json there; allowed: a folder an earlier sweep wrote")
         cfg = args.config or os.path.join(args.merge, "config.toml")
         return cfg, args.merge, True
     out, resume = args.out, False
@@ -52,6 +62,8 @@ def _resolve(args):
             out = args.resume
         if out is None:
             raise ConfigError("--resume: name the folder, --resume DIR")
+        if not os.path.exists(os.path.join(out, "plan.json")):
+            raise ConfigError(f"--resume {out}: no plan.json there; allowed: a folder an earlier sweep wrote")
     cfg = args.config
     if cfg is None:
         if resume:
@@ -60,6 +72,8 @@ def _resolve(args):
             raise ConfigError("sweep: give CONFIG.toml (or --resume DIR / --merge DIR)")
     if args.chunk_size is not None and args.chunk_size <= 0:
         raise ConfigError(f"--chunk-size: {args.chunk_size}; allowed: a positive integer")
+    if args.chunk_size is not None:
+        _validate.sizes(0, 1, 0, args.chunk_size, "--chunk-size")
     return cfg, out, resume
 
 
@@ -69,23 +83,42 @@ def _resolve_devices(args) -> None:
     samples does). Shared by ``ehss sweep`` and ``ehss tune``."""
     from ..scenarios import ConfigError
 
-    if args.devices is not None and args.devices <= 0:
-        raise ConfigError(f"--devices: {args.devices}; allowed: a positive integer")
+    from .. import _validate
+
+    if args.devices is not None and not 1 <= args.devices <= 4096:
+        raise ConfigError(f"--devices: {args.devices}; allowed: a positive integer (at most the devices there are)")
     multi = [args.coordinator, args.num_processes, args.process_id]
     if any(v is not None for v in multi) and not all(v is not None for v in multi):
         raise ConfigError("--coordinator, --num-processes and --process-id go together")
+    _validate.coordinator(args.coordinator)
+    if args.num_processes is not None and args.num_processes < 1:
+        raise ConfigError(f"--num-processes: {args.num_processes}; allowed: a positive integer")
     if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:
         raise ConfigError(f"--process-id: {args.process_id}; allowed: 0 .. {args.num_processes - 1}")
+    if args.coordinator is not None and args.distributed:
+        raise ConfigError("--distributed and --coordinator: give one (auto-detection, or the address by hand)")
     if "XLA_FLAGS" not in os.environ:
         n = args.devices or os.cpu_count() or 1
         os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
     if args.coordinator is not None or args.distributed:
         import jax
 
-        if args.coordinator is not None:
-            jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-        else:
-            jax.distributed.initialize()
+        try:
+            if args.coordinator is not None:
+                jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+            else:
+                jax.distributed.initialize()
+        except Exception as e:  # noqa: BLE001  (jax raises ValueError or RuntimeError by cluster type)
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ConfigError(f"jax.distributed.initialize failed ({first}); allowed: --distributed inside a "
+                              "detected cluster (SLURM, ...), or --coordinator HOST:PORT with --num-processes "
+                              "and --process-id") from None
+    if args.devices is not None:
+        import jax
+
+        have = len(jax.local_devices())
+        if args.devices > have:
+            raise ConfigError(f"--devices: {args.devices}; allowed: at most {have}, the local devices there are")
 
 
 def cmd_sweep(args) -> int:
@@ -101,8 +134,11 @@ def cmd_sweep(args) -> int:
         chunk_size = args.chunk_size
         meta = os.path.join(out, "plan.json") if out else None
         if chunk_size is None and resume and meta and os.path.exists(meta):
-            with open(meta) as f:
-                chunk_size = json.load(f).get("chunk_size")  # resume with the chunking it started with
+            from .run import read_plan_meta
+
+            chunk_size = read_plan_meta(out).get("chunk_size")  # resume with the chunking it started with
+            if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+                raise ConfigError(f"--resume {out}: plan.json is corrupt; allowed: a folder an earlier sweep wrote")
         if chunk_size:
             import dataclasses
 
@@ -111,6 +147,9 @@ def cmd_sweep(args) -> int:
         if out is None:
             out = os.path.join("runs", f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}")
         if args.merge:
+            from .run import check_matches
+
+            check_matches(plan, out, "--merge")
             return _finish(plan, out, args.format)
     except ConfigError as e:
         return _fail(str(e))
@@ -128,13 +167,16 @@ def cmd_sweep(args) -> int:
             prepare_dir(plan, out, resume, runner.devices)
         else:
             _wait_for(os.path.join(out, "plan.json"))
-            prepare_dir(plan, out, True, runner.devices)
+            prepare_dir(plan, out, True, runner.devices, owner=False)
     except ConfigError as e:
         return _fail(str(e))
     warns = sweep_warnings(plan)
     if pi == 0:
         for w in warns:
             print(f"ehss: warning: {w}", file=sys.stderr)
+    from .._io import RUN
+
+    RUN[0] = ("sweep", out)
     print(f"sweep {cfg.name}: {plan.rollouts} rollouts in {len(plan.chunks)} chunks on "
           f"{len(runner.devices)} {jax.default_backend()} device(s) -> {out}", file=sys.stderr)
     t0 = time.perf_counter()

@@ -15,6 +15,7 @@ import os
 import tomllib
 
 from ..closed_loop import metric_names
+from .. import _validate as V
 from ..metrics import ALL_METRIC_NAMES
 from ..scenarios import (
     CONTROLLERS,
@@ -80,7 +81,11 @@ class SweepConfig:
 
 
 def _num(key, v, what="a number"):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+    try:
+        ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    except OverflowError:
+        ok = False
+    if not ok:
         raise ConfigError(f"{key}: {v!r} is not {what}")
     return float(v)
 
@@ -128,6 +133,8 @@ def _sample_spec(key, spec):
 
 
 def _value(key, v):
+    if isinstance(v, (list, dict)):
+        raise ConfigError(f"{key}: a {type(v).__name__}; allowed: one value")
     if key in STRUCTURAL:
         return parse_value(key, v)
     if isinstance(v, str):
@@ -185,10 +192,14 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
     if "scenario" not in raw:
         raise ConfigError("scenario: missing; name a registered scenario (see 'ehss list')")
     scenario = raw["scenario"]
-    spec = get_spec(str(scenario))
+    if not isinstance(scenario, str):
+        raise ConfigError(f"scenario: {scenario!r}; allowed: a scenario name (see 'ehss list')")
+    spec = get_spec(scenario)
+    for sec in ("set", "grid", "sample"):
+        V.table(sec, raw.get(sec))
     controllers = raw.get("controllers", [spec.controller])
-    if not isinstance(controllers, list) or not controllers:
-        raise ConfigError(f"controllers: expected a non-empty list; allowed: {', '.join(CONTROLLERS)}")
+    if not isinstance(controllers, list) or not controllers or not all(isinstance(c, str) for c in controllers):
+        raise ConfigError(f"controllers: expected a non-empty list of names; allowed: {', '.join(CONTROLLERS)}")
     for c in controllers:
         if c not in CONTROLLERS:
             raise ConfigError(f"controllers: {c!r} is unknown; allowed: {', '.join(CONTROLLERS)}")
@@ -197,19 +208,21 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
     n = raw.get("n_samples", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n <= 0:
         raise ConfigError(f"n_samples: {n!r}; allowed: a positive integer")
-    seed = raw.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"seed: {seed!r}; allowed: a non-negative integer")
+    V.sizes(n, 1, 0, 0)
+    seed = V.seed("seed", raw.get("seed", 0))
+    name = V.name("name", raw.get("name", default_name)) if "name" in raw else default_name
     tol = _num("tolerance", raw.get("tolerance", 0.005))
     if tol <= 0:
         raise ConfigError(f"tolerance: {tol:g}; allowed: > 0 (metres, on max_abs_error_ss)")
     qs = raw.get("quantiles", [0.05, 0.5, 0.95])
-    if not isinstance(qs, list) or not qs:
+    if not isinstance(qs, list) or not qs or len(qs) > 20:
         raise ConfigError("quantiles: expected a non-empty list of numbers in [0, 1]")
     qs = tuple(_num("quantiles", q) for q in qs)
     if any(not 0 <= q <= 1 for q in qs):
         raise ConfigError("quantiles: every quantile must lie in [0, 1]")
     metric = raw.get("metric", "rms_error")
+    if not isinstance(metric, str):
+        raise ConfigError(f"metric: {metric!r}; allowed: a metric name")
     allowed_metrics = [m for m in ALL_METRIC_NAMES if m not in ("diverged", "diverged_time", "diverged_cause", "theta_final")]
     if metric not in allowed_metrics:
         raise ConfigError(f"metric: {metric!r}; allowed: {', '.join(allowed_metrics)}")
@@ -220,11 +233,12 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
         if x not in allowed_metrics:
             raise ConfigError(f"metrics: {x!r}; allowed: {', '.join(allowed_metrics)}")
     aggregate = raw.get("aggregate", "mean")
-    if aggregate not in AGGREGATES:
+    if not isinstance(aggregate, str) or aggregate not in AGGREGATES:
         raise ConfigError(f"aggregate: {aggregate!r}; allowed: {', '.join(AGGREGATES)}")
     chunk = raw.get("chunk_size", 256)
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0:
         raise ConfigError(f"chunk_size: {chunk!r}; allowed: a positive integer")
+    V.sizes(0, 1, 0, chunk)
 
     known = all_keys()
 
@@ -246,16 +260,24 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
         if key not in STRUCTURAL:
             check_range(key, fixed[key])
     grid = {}
+    n_points = 1
     for key, vals in (raw.get("grid") or {}).items():
         check_key("grid", key)
+        if key in ("disturbance.seed", "sensor.seed"):
+            raise ConfigError(f"grid.{key}: drawn per sample from the seed, so a grid over it would be "
+                              "overwritten; allowed: vary the top-level seed instead")
         if not isinstance(vals, list) or not vals:
             raise ConfigError(f"grid.{key}: expected a non-empty list of values")
+        n_points *= len(vals)
+        V.sizes(0, n_points, 0, 0)
         grid[key] = [_value(key, v) for v in vals]
         if key not in STRUCTURAL:
             check_range(key, grid[key])
     sample = {}
     for key, s in (raw.get("sample") or {}).items():
         check_key("sample", key)
+        if key in ("disturbance.seed", "sensor.seed"):
+            raise ConfigError(f"sample.{key}: drawn per sample from the seed already; allowed: vary the seed")
         if key in grid:
             raise ConfigError(f"sample.{key}: already swept by grid.{key}; use one of them")
         sample[key] = _sample_spec(key, s)
@@ -264,7 +286,8 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
     overlap = set(fixed) & (set(grid) | set(sample))
     if overlap:
         raise ConfigError(f"set.{sorted(overlap)[0]}: also swept; a key is either fixed or swept")
-    cfg = SweepConfig(str(raw.get("name", default_name)), str(scenario), tuple(controllers), n, seed, tol, qs,
+    V.sizes(n, n_points, n * n_points * len(controllers), chunk)
+    cfg = SweepConfig(name, str(scenario), tuple(controllers), n, seed, tol, qs,
                       metric, chunk, fixed, sample, grid, text, dict(from_file), tuple(dict.fromkeys(metrics)),
                       aggregate)
     # Validate every structure the plan will build (ts vs t_final, key sets per law). A key or

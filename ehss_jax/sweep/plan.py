@@ -98,12 +98,58 @@ class Plan:
         return "random" in kinds
 
 
+def check_draws(cfg, draws: dict, points: list) -> None:
+    """Every drawn value within its key's range, and the true plant physical (``kl + dkl``,
+    ``mt + dmt`` positive, ``b + db`` non-negative, ``Ps > Pr``) at every grid point: a
+    distribution can be valid while its draws are not (an untruncated normal on a mass)."""
+    from ..plant import PlantParams
+    from ..scenarios import _RANGES, _REAL, ConfigError, _range_text
+
+    for key, v in draws.items():
+        if key == "disturbance.seed" or key in STRUCT_KEYS or np.asarray(v).dtype == object:
+            continue
+        lo, loi, hi, hii = _RANGES.get(key, _REAL)
+        a = np.asarray(v, float)
+        bad = ~np.isfinite(a)
+        if lo is not None:
+            bad |= (a < lo) if loi else (a <= lo)
+        if hi is not None:
+            bad |= (a > hi) if hii else (a >= hi)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ConfigError(f"sample.{key}: draw {i} is {a[i]:g}, outside {_range_text(_RANGES.get(key, _REAL))}; "
+                              "allowed: a distribution whose draws stay in range (add low/high to a normal)")
+    nominal = PlantParams()
+    for point in points:
+        def val(key):
+            if key in draws:
+                return np.asarray(draws[key], float)
+            return np.asarray(point.get(key, cfg.fixed.get(key, float(getattr(nominal, key.split(".")[1])))), float)
+
+        for (a, b, rule, strict) in (("plant.kl", "plant.dkl", "kl + dkl", True), ("plant.mt", "plant.dmt", "mt + dmt", True),
+                                     ("plant.b", "plant.db", "b + db", False)):
+            if a not in draws and b not in draws:
+                continue
+            tot = val(a) + val(b)
+            bad = np.atleast_1d(tot <= 0 if strict else tot < 0)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                drawn = ", ".join(f"sample.{k}" for k in (a, b) if k in draws)
+                raise ConfigError(f"{drawn}: draw {i} gives {rule} = {np.atleast_1d(tot)[i]:g}; allowed: draws with "
+                                  f"{rule} {'>' if strict else '>='} 0 (the true plant; truncate the distribution)")
+        if "plant.Ps" in draws or "plant.Pr" in draws:
+            bad = np.atleast_1d(val("plant.Ps") <= val("plant.Pr"))
+            if bad.any():
+                raise ConfigError(f"sample: draw {int(np.flatnonzero(bad)[0])} has Ps <= Pr; allowed: Ps > Pr")
+
+
 def make_plan(cfg: SweepConfig) -> Plan:
     from ..scenarios import get_spec
 
     spec = get_spec(cfg.scenario)
     points = grid_points(cfg)
     draws = draw(cfg)
+    check_draws(cfg, draws, points)
     n, G = cfg.n_samples, len(points)
     cols: dict[str, np.ndarray] = {
         "sample_id": np.arange(G * n, dtype=np.int64),

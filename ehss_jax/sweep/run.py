@@ -105,20 +105,62 @@ def _meta(plan: Plan) -> dict:
             "n_chunks": len(plan.chunks), "rollouts": plan.rollouts}
 
 
-def prepare_dir(plan: Plan, out_dir: str, resume: bool, devices: list) -> None:
-    """Create ``out_dir`` (or check it matches the plan when resuming)."""
+_LOCKS: dict = {}  # out folder -> open lock file, held for the life of the process
+
+
+def read_plan_meta(out_dir: str, flag: str = "--resume") -> dict:
+    """``plan.json``, checked: a corrupt or foreign one is refused in one line."""
+    meta_path = os.path.join(out_dir, "plan.json")
+    if not os.path.exists(meta_path):
+        raise ConfigError(f"{flag} {out_dir}: no plan.json there; allowed: a folder an earlier sweep wrote")
+    try:
+        with open(meta_path) as f:
+            meta = json.load(f)
+        if not isinstance(meta, dict) or not isinstance(meta.get("fingerprint"), str):
+            raise ValueError
+    except (OSError, ValueError):
+        raise ConfigError(f"{flag} {out_dir}: plan.json is corrupt; allowed: a folder an earlier sweep wrote "
+                          "(or start afresh with a new --out)") from None
+    return meta
+
+
+def check_matches(plan: Plan, out_dir: str, flag: str) -> None:
+    old = read_plan_meta(out_dir, flag)
+    if old.get("fingerprint") != plan.cfg.fingerprint() or old.get("chunk_size") != plan.cfg.chunk_size:
+        raise ConfigError(f"{flag} {out_dir}: its config differs from this one (other values, seed or "
+                          "chunk size); allowed: the same config and --chunk-size")
+
+
+def _lock(out_dir: str) -> None:
+    """One writer per folder: a second ``--resume`` of a running sweep is refused, so
+    neither can delete the other's temporary files mid-write."""
+    import fcntl
+
+    if out_dir in _LOCKS:
+        return
+    f = open(os.path.join(out_dir, ".lock"), "w")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise ConfigError(f"{out_dir}: another ehss process is writing this folder; allowed: wait for it, "
+                          "or use another --out") from None
+    _LOCKS[out_dir] = f
+
+
+def prepare_dir(plan: Plan, out_dir: str, resume: bool, devices: list, owner: bool = True) -> None:
+    """Create ``out_dir`` (or check it matches the plan when resuming). The owner (process
+    0) locks the folder and clears the debris of a killed run; the other processes of a
+    distributed run only check."""
     meta_path = os.path.join(out_dir, "plan.json")
     if resume:
-        if not os.path.exists(meta_path):
-            raise ConfigError(f"--resume {out_dir}: no plan.json there; allowed: a folder an earlier sweep wrote")
-        with open(meta_path) as f:
-            old = json.load(f)
-        if old.get("fingerprint") != plan.cfg.fingerprint() or old.get("chunk_size") != plan.cfg.chunk_size:
-            raise ConfigError(f"--resume {out_dir}: its config differs from this one (other values, seed or "
-                              "chunk size); allowed: the same config and --chunk-size")
+        check_matches(plan, out_dir, "--resume")
     elif os.path.exists(meta_path):
         raise ConfigError(f"--out {out_dir}: already holds a sweep; allowed: a new folder, or --resume")
     os.makedirs(os.path.join(out_dir, "chunks"), exist_ok=True)
+    if not owner:
+        return
+    _lock(out_dir)
     for tmp in glob.glob(os.path.join(out_dir, "chunks", ".tmp-*")):
         os.unlink(tmp)  # debris of a chunk that was in flight when the sweep was killed
     if not resume:
@@ -140,7 +182,7 @@ def execute(plan: Plan, out_dir: str, runner: Runner, process_index: int = 0, pr
             progress: bool = True) -> int:
     """Run this process's unfinished chunks. Returns how many were run."""
     mine = [c for i, c in enumerate(plan.chunks) if i % process_count == process_index]
-    todo = [c for c in mine if not os.path.exists(chunk_path(out_dir, c))]
+    todo = [c for c in mine if not chunk_ok(out_dir, c)]
     done_rollouts = sum(len(c.rows) for c in mine) - sum(len(c.rows) for c in todo)
     bar = None
     if progress:
@@ -157,6 +199,21 @@ def execute(plan: Plan, out_dir: str, runner: Runner, process_index: int = 0, pr
     if bar is not None:
         bar.close()
     return len(todo)
+
+
+def chunk_ok(out_dir: str, chunk: Chunk) -> bool:
+    """A finished chunk: a readable Parquet file with its rows. Anything else (garbage, an
+    empty file, a truncated one) is removed, to be run again."""
+    path = chunk_path(out_dir, chunk)
+    if not os.path.exists(path):
+        return False
+    try:
+        ok = pq.ParquetFile(path).metadata.num_rows == len(chunk.rows)
+    except Exception:  # noqa: BLE001  (pyarrow raises several kinds on a bad file)
+        ok = False
+    if not ok:
+        os.unlink(path)
+    return ok
 
 
 def wait_for_chunks(plan: Plan, out_dir: str, timeout_s: float = 3600.0, poll_s: float = 0.5) -> None:

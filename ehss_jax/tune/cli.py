@@ -37,6 +37,12 @@ def cmd_tune(args) -> int:
     from ..sweep.cli import _resolve_devices
 
     try:
+        from .. import _validate
+
+        _validate.out_dir(args.out, "--out")
+        _validate.out_dir(args.resume, "--resume")
+        if args.resume is not None and not os.path.exists(os.path.join(args.resume, "config.toml")):
+            raise ConfigError(f"--resume {args.resume}: no run there; allowed: a folder an earlier run wrote")
         out, cfg_path = args.out, args.config
         if args.resume is not None:
             if out and os.path.abspath(out) != os.path.abspath(args.resume):
@@ -73,6 +79,9 @@ def cmd_tune(args) -> int:
         except ConfigError as e:
             return _fail(str(e))
         return 0
+    from .._io import RUN
+
+    RUN[0] = ("tune", out)
     print(f"tune {cfg.name}: {cfg.controller} on {cfg.scenario}, {len(cfg.params)} gains, {cfg.steps} steps "
           f"x {cfg.n_train} draws -> {out}", file=sys.stderr)
     try:

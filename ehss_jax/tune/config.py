@@ -16,6 +16,7 @@ import math
 import os
 import tomllib
 
+from .. import _validate as V
 from ..metrics import ALL_METRIC_NAMES
 from ..scenarios import (
     CONTROLLERS,
@@ -136,7 +137,7 @@ def _int(key, v, low=1):
 
 
 def _choice(key, v, allowed):
-    if v not in allowed:
+    if not isinstance(v, str) or v not in allowed:
         raise ConfigError(f"{key}: {v!r} is unknown; allowed: {', '.join(allowed)}")
     return v
 
@@ -161,9 +162,17 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
         raise ConfigError(f"unknown top-level key {sorted(unknown)[0]!r}; allowed: {', '.join(TOP_KEYS)}")
     if "scenario" not in raw:
         raise ConfigError("scenario: missing; name a registered scenario (see 'ehss list')")
-    spec = get_spec(str(raw["scenario"]))
-    controller = _choice("controller", raw.get("controller", spec.controller), tuple(CONTROLLERS))
-    seed = _int("seed", raw.get("seed", 0), 0)
+    if not isinstance(raw["scenario"], str):
+        raise ConfigError(f"scenario: {raw['scenario']!r}; allowed: a scenario name (see 'ehss list')")
+    spec = get_spec(raw["scenario"])
+    controller = raw.get("controller", spec.controller)
+    if not isinstance(controller, str):
+        raise ConfigError(f"controller: {controller!r}; allowed: {', '.join(CONTROLLERS)}")
+    _choice("controller", controller, tuple(CONTROLLERS))
+    seed = V.seed("seed", raw.get("seed", 0))
+    name = V.name("name", raw["name"]) if "name" in raw else default_name
+    for sec in ("set", "sample", "tune"):
+        V.table(sec, raw.get(sec, {}))
     n_train = _int("n_train", raw.get("n_train", 32))
     n_test = _int("n_test", raw.get("n_test", 64))
 
@@ -336,6 +345,7 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
             raise ConfigError(f"{label}.weight: {w:g}; allowed: > 0 (the tuner minimises)")
         terms.append(Term(metric, red, level, w))
 
-    return TuneConfig(str(raw.get("name", default_name)), spec.name, controller, seed, fixed, sample, n_train,
+    V.sizes(n_train + n_test, 1, (n_train + n_test) * steps, 0)
+    return TuneConfig(name, spec.name, controller, seed, fixed, sample, n_train,
                       n_test, steps, optimizer, lr, schedule, clip, gradient, phi_train, curriculum, ckpt, baseline, fd_step,
                       outlier, tuple(params), tuple(terms), text, dict(from_file))
