@@ -121,14 +121,18 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
           f"{result['skipped_steps']}.", "",
           *(["## Warnings", "", *[f"- {w}" for w in result["warnings"]], ""] if result["warnings"] else []),
           "## Held-out metrics (median / p95 over non-diverged rollouts)", "",
-          "| metric | initial | tuned |", "|---|---|---|"]
+          "| metric | unit | initial | tuned |", "|---|---|---|---|"]
     ti, tf = result["test_metrics"]["initial"], result["test_metrics"]["final"]
+    from ..metrics import display
+
     for name in ti:
         if name == "diverged":
-            L.append(f"| diverged | {ti[name]} | {tf[name]} |")
+            L.append(f"| diverged | rollouts | {ti[name]} | {tf[name]} |")
             continue
-        L.append(f"| {name} | {_fmt(ti[name]['median'])} / {_fmt(ti[name]['p95'])} | "
-                 f"{_fmt(tf[name]['median'])} / {_fmt(tf[name]['p95'])} |")
+        k, unit = display(name)
+        sc = lambda v: None if v is None else v * k  # noqa: E731
+        L.append(f"| {name} | {unit} | {_fmt(sc(ti[name]['median']))} / {_fmt(sc(ti[name]['p95']))} | "
+                 f"{_fmt(sc(tf[name]['median']))} / {_fmt(sc(tf[name]['p95']))} |")
     return "\n".join(L) + "\n"
 
 
