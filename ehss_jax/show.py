@@ -10,7 +10,6 @@ peak flow, and the steady-state current that flow needs.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np

@@ -254,3 +254,20 @@ def test_sigint_prints_one_line(tmp_path):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "--resume" in err.strip().splitlines()[-1], err
+
+
+def test_corrupt_tune_checkpoint_and_bench_plan_are_refused(capsys, tmp_path):
+    tune_cfg = ('scenario = "fig4.10"\nn_train = 2\nn_test = 2\n[set]\n"sim.ts" = 1e-3\n"sim.t_final" = 0.01\n'
+                '[tune]\nsteps = 2\n[tune.params."controller.lam_max"]\nlow = 5.0\nhigh = 50.0\n'
+                '[[tune.objective]]\nmetric = "rms_error"\n')
+    d = tmp_path / "t"
+    d.mkdir()
+    (d / "config.toml").write_text(tune_cfg)
+    (d / "checkpoint.npz").write_bytes(b"not a zip")
+    assert "checkpoint.npz is corrupt" in _refused(capsys, ["tune", "--resume", str(d), "--no-progress"])
+    b = tmp_path / "b"
+    b.mkdir()
+    (b / "config.toml").write_text('controllers = ["bs_tv"]\n[[condition]]\nname = "c"\nscenario = "fig4.6"\n'
+                                   '[condition.set]\n"sim.ts" = 1e-3\n"sim.t_final" = 0.01\n')
+    (b / "bench-plan.json").write_text("{garbage")
+    assert "bench-plan.json is corrupt" in _refused(capsys, ["bench", "--resume", str(b), "--no-progress"])

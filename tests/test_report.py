@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from ehss_jax import PlantParams, build, build_batch, simulate, simulate_batch
+from ehss_jax import PlantParams, build, build_batch, simulate_batch
 from ehss_jax.cli import main
 from ehss_jax.scenarios import ConfigError, numerical_warnings
 

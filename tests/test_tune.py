@@ -16,7 +16,7 @@ import pytest
 from ehss_jax.cli import main
 from ehss_jax.tune import objective as O
 from ehss_jax.tune.config import parse
-from ehss_jax.tune.problem import TEST, TRAIN
+from ehss_jax.tune.problem import TRAIN
 from ehss_jax.tune.run import Tuner, tune
 
 # A small tuning problem: the time-varying law on the 5 Hz sine, a random disturbance

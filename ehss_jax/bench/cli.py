@@ -26,8 +26,9 @@ def add_parser(sub):
 
 
 def _fail(msg):
-    print(f"ehss: error: {msg}", file=sys.stderr)
-    return 2
+    from ..cli import _fail as fail
+
+    return fail(msg)
 
 
 def cmd_bench(args) -> int:

@@ -9,7 +9,8 @@ import os
 
 import numpy as np
 
-from .._io import atomic_write_bytes, atomic_write_text, dumps
+from .._io import atomic_write_text, dumps
+from ..plotting import save_figure
 from .stats import ERRORS, PAIR_METRIC, group, scores
 
 
@@ -119,12 +120,6 @@ def latex(cfg, S: dict) -> str:
     return "\n".join(L) + "\n"
 
 
-def _save(fig, path):
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def plots(cfg, S: dict, table, out: str) -> None:
     import matplotlib
 
@@ -140,8 +135,8 @@ def plots(cfg, S: dict, table, out: str) -> None:
         data, names = [], []
         for (law, gs), lab in zip(entries, labels):
             cols = g[(c, law, gs)]
-            v = np.asarray(cols[PAIR_METRIC], float)[~np.asarray(cols["diverged"], bool)]
-            data.append(np.maximum(v, 1e-9))
+            v = 1e3 * np.asarray(cols[PAIR_METRIC], float)[~np.asarray(cols["diverged"], bool)]  # mm
+            data.append(np.maximum(v, 1e-6))
             nd = S["per_condition"][c][lab]["diverged"]
             names.append(lab + (f"\n({nd} diverged)" if nd else ""))
         bp = ax.boxplot(data, patch_artist=True, showfliers=True, medianprops={"color": "k"})
@@ -150,11 +145,11 @@ def plots(cfg, S: dict, table, out: str) -> None:
             patch.set_alpha(0.35 if gs == "thesis" else 0.8)
         ax.set_xticks(range(1, len(names) + 1), names, rotation=30, ha="right", fontsize=8)
         ax.set_yscale("log")
-        ax.axhline(cfg.tolerance, color="k", ls="--", lw=0.8, label=f"tolerance {1e3 * cfg.tolerance:g} mm")
-        ax.set_ylabel("max |e| in the steady-state window [m]")
+        ax.axhline(1e3 * cfg.tolerance, color="k", ls="--", lw=0.8, label=f"tolerance {1e3 * cfg.tolerance:g} mm")
+        ax.set_ylabel("max |e| in the steady-state window [mm]")
         ax.set_title(f"{cfg.name}: {c} ({cfg.n_samples} paired draws; pale: thesis gains)")
         ax.legend(fontsize=8)
-        _save(fig, os.path.join(out, "plots", f"box_{c}.png"))
+        save_figure(fig, os.path.join(out, "plots", f"box_{c}.png"))
         plt.close(fig)
 
     # Win probability, averaged over the conditions.
@@ -180,7 +175,7 @@ def plots(cfg, S: dict, table, out: str) -> None:
     ax.set_ylabel("A")
     fig.colorbar(im, ax=ax, label="P(A beats B), mean over conditions")
     ax.set_title(f"{cfg.name}: win probability on {PAIR_METRIC}")
-    _save(fig, os.path.join(out, "plots", "win_matrix.png"))
+    save_figure(fig, os.path.join(out, "plots", "win_matrix.png"))
     plt.close(fig)
 
     # Performance profile over every (condition, draw).
@@ -199,7 +194,7 @@ def plots(cfg, S: dict, table, out: str) -> None:
     ax.set_ylim(0, 1.02)
     ax.set_title(f"{cfg.name}: performance profile ({len(S['conditions'])} conditions x {cfg.n_samples} draws)")
     ax.legend(fontsize=8, ncol=2)
-    _save(fig, os.path.join(out, "plots", "profile.png"))
+    save_figure(fig, os.path.join(out, "plots", "profile.png"))
     plt.close(fig)
 
 

@@ -35,9 +35,14 @@ def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list) -> None
     if resume:
         if not os.path.exists(meta):
             raise ConfigError(f"--resume {out}: no bench-plan.json there; allowed: a folder an earlier bench wrote")
-        with open(meta) as f:
-            if json.load(f).get("fingerprint") != cfg.fingerprint():
-                raise ConfigError(f"--resume {out}: its config differs from this one; allowed: the same config")
+        try:
+            with open(meta) as f:
+                fp = json.load(f).get("fingerprint")
+        except (OSError, ValueError, AttributeError):
+            raise ConfigError(f"--resume {out}: bench-plan.json is corrupt; allowed: a folder an earlier bench "
+                              "wrote") from None
+        if fp != cfg.fingerprint():
+            raise ConfigError(f"--resume {out}: its config differs from this one; allowed: the same config")
         return
     if os.path.exists(meta):
         raise ConfigError(f"--out {out}: already holds a bench; allowed: a new folder, or --resume")

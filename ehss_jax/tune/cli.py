@@ -28,8 +28,9 @@ def add_parser(sub):
 
 
 def _fail(msg):
-    print(f"ehss: error: {msg}", file=sys.stderr)
-    return 2
+    from ..cli import _fail as fail
+
+    return fail(msg)
 
 
 def cmd_tune(args) -> int:
@@ -108,7 +109,6 @@ def _dry_run(cfg, n_devices) -> int:
     import dataclasses
 
     import jax
-    import jax.numpy as jnp
 
     from .problem import TRAIN
     from .run import Tuner

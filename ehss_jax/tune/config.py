@@ -26,7 +26,6 @@ from ..scenarios import (
     check_range,
     get_spec,
     known_keys,
-    parse_value,
     structure,
     validate,
 )

@@ -3,25 +3,18 @@
 
 from __future__ import annotations
 
-import io
 import json
 import os
 
 import numpy as np
 
 from .._io import atomic_write_bytes, atomic_write_text, dumps, toml_value
+from ..plotting import save_figure
+from ..sweep.run import _table_bytes
 from .config import TuneConfig
 from .problem import TEST
 
 LABELS = ("initial", "tuned", "last", "baseline")
-
-
-def _parquet(table) -> bytes:
-    import pyarrow.parquet as pq
-
-    buf = io.BytesIO()
-    pq.write_table(table, buf)
-    return buf.getvalue()
 
 
 def history_table(cfg: TuneConfig, history: list):
@@ -136,12 +129,6 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
     return "\n".join(L) + "\n"
 
 
-def _save_fig(fig, path):
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -> None:
     import matplotlib
 
@@ -175,7 +162,7 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
     a2.set_title("objective reached per rollout spent")
     a2.legend(fontsize=8)
     fig.suptitle(f"{cfg.name}: {cfg.controller} on {cfg.scenario}")
-    _save_fig(fig, os.path.join(out, "plots", "convergence.png"))
+    save_figure(fig, os.path.join(out, "plots", "convergence.png"))
     plt.close(fig)
 
     P = len(cfg.params)
@@ -194,13 +181,13 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
         ax.set_title(p.key)
     fig.suptitle(f"{cfg.name}: parameters per step (bounds dashed)")
     fig.tight_layout()
-    _save_fig(fig, os.path.join(out, "plots", "params.png"))
+    save_figure(fig, os.path.join(out, "plots", "params.png"))
     plt.close(fig)
 
 
 def write_outputs(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, tuner, m, us) -> None:
-    atomic_write_bytes(os.path.join(out, "history.parquet"), _parquet(history_table(cfg, history)))
-    atomic_write_bytes(os.path.join(out, "heldout.parquet"), _parquet(heldout_table(cfg, tuner, m, len(us))))
+    atomic_write_bytes(os.path.join(out, "history.parquet"), _table_bytes(history_table(cfg, history)))
+    atomic_write_bytes(os.path.join(out, "heldout.parquet"), _table_bytes(heldout_table(cfg, tuner, m, len(us))))
     atomic_write_text(os.path.join(out, "gains.toml"), gains_toml(cfg, result))
     atomic_write_text(os.path.join(out, "tune.md"), to_markdown(cfg, result))
     plots(cfg, out, result, history, curve)

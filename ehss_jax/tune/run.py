@@ -68,13 +68,18 @@ def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> dict | None:
     path = os.path.join(out, CHECKPOINT)
     if not os.path.exists(path):
         return None
-    with np.load(path) as z:
-        meta = json.loads(bytes(z["meta"]).decode())
-        if meta.get("fingerprint") != cfg.fingerprint():
-            raise ConfigError(f"--resume {out}: its checkpoint is of another config; allowed: the same config")
-        treedef = jax.tree.structure(opt_state_like)
-        leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(treedef.num_leaves)]
-        state = dict(meta, u=jnp.asarray(z["u"]), opt_state=jax.tree.unflatten(treedef, leaves))
+    try:
+        with np.load(path) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            treedef = jax.tree.structure(opt_state_like)
+            leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(treedef.num_leaves)]
+            u = jnp.asarray(z["u"])
+    except Exception:  # noqa: BLE001  (zip, key and JSON errors alike)
+        raise ConfigError(f"--resume {out}: {CHECKPOINT} is corrupt; allowed: a folder an earlier 'ehss tune' "
+                          "wrote (or start afresh with a new --out)") from None
+    if not isinstance(meta, dict) or meta.get("fingerprint") != cfg.fingerprint():
+        raise ConfigError(f"--resume {out}: its checkpoint is of another config; allowed: the same config")
+    state = dict(meta, u=u, opt_state=jax.tree.unflatten(treedef, leaves))
     state.pop("fingerprint")
     return state
 
