@@ -61,6 +61,10 @@ def cmd_tune(args) -> int:
         cfg = load(cfg_path, args.set_file)
         if out is None:
             out = os.path.join("runs", f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        if args.resume is not None:
+            from .run import check_checkpoint
+
+            check_checkpoint(out, cfg)
         first = args.process_id in (None, 0)  # under jax.distributed, process 0 owns the folder
         if first and args.resume is None and os.path.exists(os.path.join(out, "config.toml")):
             raise ConfigError(f"--out {out}: already holds a tuning run; allowed: a new folder, or --resume {out}")

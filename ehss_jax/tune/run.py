@@ -84,6 +84,22 @@ def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> dict | None:
     return state
 
 
+def check_checkpoint(out: str, cfg: TuneConfig) -> None:
+    """Refuse a corrupt or foreign checkpoint before anything runs."""
+    path = os.path.join(out, CHECKPOINT)
+    if not os.path.exists(path):
+        return
+    try:
+        with np.load(path) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            z["u"]
+    except Exception:  # noqa: BLE001  (zip, key and JSON errors alike)
+        raise ConfigError(f"--resume {out}: {CHECKPOINT} is corrupt; allowed: a folder an earlier 'ehss tune' "
+                          "wrote (or start afresh with a new --out)") from None
+    if not isinstance(meta, dict) or meta.get("fingerprint") != cfg.fingerprint():
+        raise ConfigError(f"--resume {out}: its checkpoint is of another config; allowed: the same config")
+
+
 def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:
     cfg_path = os.path.join(out, "config.toml")
     if resume:
