@@ -14,7 +14,7 @@ import os
 import numpy as np
 import pyarrow as pa
 
-from .._io import atomic_write_bytes, atomic_write_text, toml_table
+from .._io import atomic_write_bytes, atomic_write_text, provenance, toml_table
 from ..scenarios import ConfigError
 from ..sweep import run as sweep_run
 from ..sweep.plan import make_plan
@@ -46,14 +46,8 @@ def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list) -> None
         return
     if os.path.exists(meta):
         raise ConfigError(f"--out {out}: already holds a bench; allowed: a new folder, or --resume")
-    import jax
-
-    from .. import __version__
-
     atomic_write_text(meta, json.dumps({"fingerprint": cfg.fingerprint()}))
-    prov = (f"\n\n# --- provenance, added by ehss bench ---\n[provenance]\nversion = \"{__version__}\"\n"
-            f"seed = {cfg.seed}\nfingerprint = \"{cfg.fingerprint()}\"\n"
-            f"devices = {json.dumps([str(d) for d in devices])}\nplatform = \"{jax.default_backend()}\"\n")
+    prov = provenance("bench", cfg.seed, cfg.fingerprint(), devices)
     for law, sets in cfg.gain_files.items():
         for g, path in sets.items():
             prov += f"\n# {path}\n" + toml_table(f"provenance.gains.{law}.{g}", cfg.gains[law][g])

@@ -19,7 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .._io import atomic_write_bytes, atomic_write_text, toml_table
+from .._io import atomic_write_bytes, atomic_write_text, provenance, toml_table
 from ..scenarios import STRUCTURAL, ConfigError, set_leaves, split_overrides, structure
 from .plan import Chunk, Plan
 
@@ -165,14 +165,7 @@ def prepare_dir(plan: Plan, out_dir: str, resume: bool, devices: list, owner: bo
         os.unlink(tmp)  # debris of a chunk that was in flight when the sweep was killed
     if not resume:
         atomic_write_text(meta_path, json.dumps(_meta(plan), indent=1))
-        import jax
-
-        from .. import __version__
-
-        prov = (f"\n\n# --- provenance, added by ehss sweep ---\n[provenance]\nversion = \"{__version__}\"\n"
-                f"seed = {plan.cfg.seed}\nfingerprint = \"{plan.cfg.fingerprint()}\"\n"
-                f"devices = {json.dumps([str(d) for d in devices])}\n"
-                f"platform = \"{jax.default_backend()}\"\n")
+        prov = provenance("sweep", plan.cfg.seed, plan.cfg.fingerprint(), devices)
         if plan.cfg.set_file:
             prov += "\n" + toml_table("provenance.set_file", plan.cfg.set_file)
         atomic_write_text(os.path.join(out_dir, "config.toml"), plan.cfg.text.rstrip() + prov)

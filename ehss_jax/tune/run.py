@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._io import atomic_write_bytes, atomic_write_text, toml_table, dumps
+from .._io import atomic_write_bytes, atomic_write_text, dumps, provenance, toml_table
 from ..scenarios import ConfigError, _getter
 from . import objective as O
 from .config import TuneConfig
@@ -108,11 +108,7 @@ def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:
         return
     if os.path.exists(cfg_path):
         raise ConfigError(f"--out {out}: already holds a tuning run; allowed: a new folder, or --resume")
-    from .. import __version__
-
-    prov = (f"\n\n# --- provenance, added by ehss tune ---\n[provenance]\nversion = \"{__version__}\"\n"
-            f"seed = {cfg.seed}\nfingerprint = \"{cfg.fingerprint()}\"\n"
-            f"devices = {json.dumps([str(d) for d in devices])}\nplatform = \"{jax.default_backend()}\"\n")
+    prov = provenance("tune", cfg.seed, cfg.fingerprint(), devices)
     if cfg.set_file:
         prov += "\n" + toml_table("provenance.set_file", cfg.set_file)
     atomic_write_text(cfg_path, cfg.text.rstrip() + prov)
