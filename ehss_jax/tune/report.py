@@ -136,7 +136,7 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
     import matplotlib.pyplot as plt
 
     steps = [r["step"] + 1 for r in history]
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.4), constrained_layout=True)
     a1.plot(steps, [r["objective"] for r in history], "-", label="surrogate (phi_train), training draws"
             if cfg.phi_train else "training draws")
     pts = [(r["step"] + 1, r["train_deployed_after"]) for r in history if "train_deployed_after" in r]
