@@ -31,6 +31,33 @@ def _error(msg):
     return ConfigError(msg)
 
 
+def read_toml(path: str, label: str = "") -> tuple[dict, str]:
+    """``(table, text)`` of a TOML file; unreadable or invalid is one line (``label`` is
+    the flag it came from, e.g. ``"--set-file "``)."""
+    import tomllib
+
+    try:
+        with open(path, "rb") as f:
+            text = f.read().decode()
+        return tomllib.loads(text), text
+    except OSError as e:
+        raise _error(f"{label}{path}: cannot read ({e.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise _error(f"{label}{path}: not valid TOML ({str(e).splitlines()[0]})") from None
+
+
+def laws(key: str, v, known) -> list:
+    """A non-empty list of distinct law names."""
+    if not isinstance(v, list) or not v or not all(isinstance(c, str) for c in v):
+        raise _error(f"{key}: expected a non-empty list of names; allowed: {', '.join(known)}")
+    for c in v:
+        if c not in known:
+            raise _error(f"{key}: {c!r} is unknown; allowed: {', '.join(known)}")
+    if len(set(v)) != len(v):
+        raise _error(f"{key}: a controller is listed twice")
+    return v
+
+
 def integer(key: str, v, low: int | None = None, high: int | None = None) -> int:
     """An integral value (``3`` or ``3.0``, never ``1.5``, ``true`` or ``"3"``) within bounds."""
     rng = f"an integer{'' if low is None else f' >= {low}'}{'' if high is None else f' <= {high}'}"

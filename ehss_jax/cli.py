@@ -11,17 +11,12 @@ import io
 import os
 import sys
 
-EXIT_USAGE = 2
+from ._runcli import fail as _fail
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         raise SystemExit(_fail(f"{self.prog}: {message}"))
-
-
-def _fail(message: str) -> int:
-    print(f"ehss: error: {message}", file=sys.stderr)
-    return EXIT_USAGE
 
 
 def _parse_sets(items):

@@ -489,15 +489,9 @@ def read_set_file(path: str) -> dict:
     """The ``[set]`` table of a TOML file (a tuner's ``gains.toml``), values unparsed.
 
     Other tables (``[tuned]``: where the gains came from) are informational."""
-    import tomllib
+    from ._validate import read_toml
 
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.loads(f.read().decode())
-    except OSError as e:
-        raise ConfigError(f"--set-file {path}: cannot read ({e.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"--set-file {path}: not valid TOML ({str(e).splitlines()[0]})") from None
+    raw, _ = read_toml(path, "--set-file ")
     table = raw.get("set")
     if not isinstance(table, dict) or not table:
         raise ConfigError(f"--set-file {path}: no [set] table of KEY = VALUE; allowed: a file such as an "

@@ -14,7 +14,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import tomllib
 
 from .. import _validate as V
 from ..scenarios import CONTROLLERS, ConfigError, get_spec, known_keys, parse_value, read_set_file
@@ -83,14 +82,7 @@ def sweep_for(cfg: BenchConfig, cond: Condition, laws: list, gain_set: str):
 
 
 def load(path: str) -> BenchConfig:
-    try:
-        with open(path, "rb") as f:
-            text = f.read().decode()
-        raw = tomllib.loads(text)
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
+    raw, text = V.read_toml(path)
     return parse(raw, text, os.path.splitext(os.path.basename(path))[0], os.path.dirname(os.path.abspath(path)))
 
 
@@ -98,14 +90,7 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
     unknown = set(raw) - set(TOP_KEYS)
     if unknown:
         raise ConfigError(f"unknown top-level key {sorted(unknown)[0]!r}; allowed: {', '.join(TOP_KEYS)}")
-    laws = raw.get("controllers")
-    if not isinstance(laws, list) or not laws or not all(isinstance(c, str) for c in laws):
-        raise ConfigError(f"controllers: expected a non-empty list; allowed: {', '.join(CONTROLLERS)}")
-    for c in laws:
-        if c not in CONTROLLERS:
-            raise ConfigError(f"controllers: {c!r} is unknown; allowed: {', '.join(CONTROLLERS)}")
-    if len(set(laws)) != len(laws):
-        raise ConfigError("controllers: a controller is listed twice")
+    laws = V.laws("controllers", raw.get("controllers"), tuple(CONTROLLERS))
     n = raw.get("n_samples", 64)
     if isinstance(n, bool) or not isinstance(n, int) or n < 2:
         raise ConfigError(f"n_samples: {n!r}; allowed: an integer >= 2 (paired statistics need pairs)")

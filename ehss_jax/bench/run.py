@@ -54,10 +54,11 @@ def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list) -> None
     atomic_write_text(os.path.join(out, "config.toml"), cfg.text.rstrip() + prov)
 
 
-def execute(cfg: BenchConfig, out: str, n_devices=None, process_index=0, process_count=1, progress=True):
+def execute(cfg: BenchConfig, out: str, n_devices=None, process_index=0, process_count=1, progress=True,
+            ps: list | None = None):
     """Run every unfinished chunk of this process; process 0 then merges. Returns the
-    merged table (process 0) or ``None``."""
-    ps = plans(cfg)
+    merged table (process 0) or ``None``. ``ps``: the :func:`plans`, if already made."""
+    ps = plans(cfg) if ps is None else ps
     bar = None
     if progress and process_index == 0:
         from tqdm import tqdm
@@ -69,9 +70,9 @@ def execute(cfg: BenchConfig, out: str, n_devices=None, process_index=0, process
         if process_index == 0:
             sweep_run.prepare_dir(plan, d, os.path.exists(os.path.join(d, "plan.json")), [])
         else:
-            from ..sweep.cli import _wait_for
+            from .._runcli import wait_for
 
-            _wait_for(os.path.join(d, "plan.json"))
+            wait_for(os.path.join(d, "plan.json"))
         # Compiled programs are cached by structure and width, so sweeps of one
         # structure (a law's thesis and tuned gains) share them.
         sweep_run.execute(plan, d, sweep_run.Runner(plan, n_devices), process_index, process_count, progress=False)

@@ -7,6 +7,8 @@ import os
 import sys
 import time
 
+from .._runcli import add_distributed, default_out, fail as _fail, resolve_devices, wait_for
+
 
 def add_parser(sub):
     p = sub.add_parser("sweep", help="run a Monte Carlo robustness sweep from a TOML config")
@@ -22,19 +24,8 @@ def add_parser(sub):
     p.add_argument("--dry-run", action="store_true", help="print the plan and an estimated time; run nothing")
     p.add_argument("--format", choices=("png", "svg", "pdf"), default="png", help="figure format (default png)")
     p.add_argument("--no-progress", action="store_true")
-    g = p.add_argument_group("multi-process (jax.distributed)")
-    g.add_argument("--coordinator", metavar="HOST:PORT", help="coordinator address of process 0")
-    g.add_argument("--num-processes", type=int, metavar="N")
-    g.add_argument("--process-id", type=int, metavar="I")
-    g.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() with cluster auto-detection (SLURM, ...)")
+    add_distributed(p)
     p.set_defaults(func=cmd_sweep)
-
-
-def _fail(msg):
-    from ..cli import _fail as fail
-
-    return fail(msg)
 
 
 def _resolve(args):
@@ -78,56 +69,12 @@ def _resolve(args):
     return cfg, out, resume
 
 
-def _resolve_devices(args) -> None:
-    """Check ``--devices`` and the multi-process flags, set the host device count and
-    start ``jax.distributed``: before anything touches the XLA backend (drawing
-    samples does). Shared by ``ehss sweep`` and ``ehss tune``."""
-    from ..scenarios import ConfigError
-
-    from .. import _validate
-
-    if args.devices is not None and not 1 <= args.devices <= 4096:
-        raise ConfigError(f"--devices: {args.devices}; allowed: a positive integer (at most the devices there are)")
-    multi = [args.coordinator, args.num_processes, args.process_id]
-    if any(v is not None for v in multi) and not all(v is not None for v in multi):
-        raise ConfigError("--coordinator, --num-processes and --process-id go together")
-    _validate.coordinator(args.coordinator)
-    if args.num_processes is not None and args.num_processes < 1:
-        raise ConfigError(f"--num-processes: {args.num_processes}; allowed: a positive integer")
-    if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:
-        raise ConfigError(f"--process-id: {args.process_id}; allowed: 0 .. {args.num_processes - 1}")
-    if args.coordinator is not None and args.distributed:
-        raise ConfigError("--distributed and --coordinator: give one (auto-detection, or the address by hand)")
-    if "XLA_FLAGS" not in os.environ:
-        n = args.devices or os.cpu_count() or 1
-        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
-    if args.coordinator is not None or args.distributed:
-        import jax
-
-        try:
-            if args.coordinator is not None:
-                jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-            else:
-                jax.distributed.initialize()
-        except Exception as e:  # noqa: BLE001  (jax raises ValueError or RuntimeError by cluster type)
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise ConfigError(f"jax.distributed.initialize failed ({first}); allowed: --distributed inside a "
-                              "detected cluster (SLURM, ...), or --coordinator HOST:PORT with --num-processes "
-                              "and --process-id") from None
-    if args.devices is not None:
-        import jax
-
-        have = len(jax.local_devices())
-        if args.devices > have:
-            raise ConfigError(f"--devices: {args.devices}; allowed: at most {have}, the local devices there are")
-
-
 def cmd_sweep(args) -> int:
     from ..scenarios import ConfigError
 
     try:
         cfg_path, out, resume = _resolve(args)
-        _resolve_devices(args)
+        resolve_devices(args)
         from . import config as C
         from .plan import make_plan
 
@@ -146,7 +93,7 @@ def cmd_sweep(args) -> int:
             cfg = dataclasses.replace(cfg, chunk_size=int(chunk_size))
         plan = make_plan(cfg)
         if out is None:
-            out = os.path.join("runs", f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+            out = default_out(cfg.name)
         if args.merge:
             from .run import check_matches
 
@@ -167,7 +114,7 @@ def cmd_sweep(args) -> int:
         if pi == 0:
             prepare_dir(plan, out, resume, runner.devices)
         else:
-            _wait_for(os.path.join(out, "plan.json"))
+            wait_for(os.path.join(out, "plan.json"))
             prepare_dir(plan, out, True, runner.devices, owner=False)
     except ConfigError as e:
         return _fail(str(e))
@@ -185,17 +132,9 @@ def cmd_sweep(args) -> int:
     if pi != 0:
         return 0
     wait_for_chunks(plan, out)
-    rc = _finish(plan, out, args.format)
+    rc = _finish(plan, out, args.format, warns)
     print(f"done in {time.perf_counter() - t0:.1f} s: {out}/summary.md", file=sys.stderr)
     return rc
-
-
-def _wait_for(path, timeout_s=600.0):
-    t0 = time.time()
-    while not os.path.exists(path):
-        if time.time() - t0 > timeout_s:
-            raise RuntimeError(f"{path} did not appear in {timeout_s:.0f} s")
-        time.sleep(0.2)
 
 
 def sweep_warnings(plan) -> list[str]:
@@ -205,17 +144,18 @@ def sweep_warnings(plan) -> list[str]:
     out = []
     fixed_struct, numeric = split_overrides(plan.cfg.fixed)
     numeric.pop("sim.t_final", None)
-    for c in plan.chunks:
-        scn = structure(plan.cfg.scenario, {**fixed_struct, **dict(c.structural), "controller.kind": c.controller})
+    # Warnings depend on the structure only: one build per (law, structure), not per chunk.
+    for ctrl, st in dict.fromkeys((c.controller, c.structural) for c in plan.chunks):
+        scn = structure(plan.cfg.scenario, {**fixed_struct, **dict(st), "controller.kind": ctrl})
         scn = set_leaves(scn, numeric, skip_missing=True)
         for w in numerical_warnings(scn):
-            w = f"{c.controller}: {w}"
+            w = f"{ctrl}: {w}"
             if w not in out:
                 out.append(w)
     return out
 
 
-def _finish(plan, out, fmt: str = "png") -> int:
+def _finish(plan, out, fmt: str = "png", warnings: list | None = None) -> int:
     from .._io import atomic_write_text, dumps
     from .plots import make_plots
     from .run import merge
@@ -223,7 +163,7 @@ def _finish(plan, out, fmt: str = "png") -> int:
 
     table = merge(plan, out)
     summary = summarize(plan.cfg, table)
-    summary["warnings"] = sweep_warnings(plan)
+    summary["warnings"] = sweep_warnings(plan) if warnings is None else warnings
     atomic_write_text(os.path.join(out, "summary.json"), dumps(summary, indent=1))
     atomic_write_text(os.path.join(out, "summary.md"), to_markdown(summary))
     make_plots(plan.cfg, table, out, fmt)

@@ -12,7 +12,6 @@ import itertools
 import json
 import math
 import os
-import tomllib
 
 from ..closed_loop import metric_names
 from .. import _validate as V
@@ -169,17 +168,9 @@ def merged_set(raw: dict, base_dir: str, set_file: str | None) -> tuple[dict, di
 
 
 def load(path: str, set_file: str | None = None) -> SweepConfig:
-    try:
-        with open(path, "rb") as f:
-            raw_bytes = f.read()
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
-    try:
-        raw = tomllib.loads(raw_bytes.decode())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
-    return parse(raw, raw_bytes.decode(), os.path.splitext(os.path.basename(path))[0],
-                 os.path.dirname(os.path.abspath(path)), set_file)
+    raw, text = V.read_toml(path)
+    return parse(raw, text, os.path.splitext(os.path.basename(path))[0], os.path.dirname(os.path.abspath(path)),
+                 set_file)
 
 
 def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str = ".",
@@ -197,14 +188,7 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
     spec = get_spec(scenario)
     for sec in ("set", "grid", "sample"):
         V.table(sec, raw.get(sec))
-    controllers = raw.get("controllers", [spec.controller])
-    if not isinstance(controllers, list) or not controllers or not all(isinstance(c, str) for c in controllers):
-        raise ConfigError(f"controllers: expected a non-empty list of names; allowed: {', '.join(CONTROLLERS)}")
-    for c in controllers:
-        if c not in CONTROLLERS:
-            raise ConfigError(f"controllers: {c!r} is unknown; allowed: {', '.join(CONTROLLERS)}")
-    if len(set(controllers)) != len(controllers):
-        raise ConfigError("controllers: a controller is listed twice")
+    controllers = V.laws("controllers", raw.get("controllers", [spec.controller]), tuple(CONTROLLERS))
     n = raw.get("n_samples", 1)
     if isinstance(n, bool) or not isinstance(n, int) or n <= 0:
         raise ConfigError(f"n_samples: {n!r}; allowed: a positive integer")

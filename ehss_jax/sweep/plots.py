@@ -15,6 +15,7 @@ import numpy as np
 
 from ..metrics import display
 from ..plotting import pyplot, save_figure
+from .summary import aggregate
 
 FORMATS = ("png", "svg", "pdf")
 MARKERS = (".", "x", "+", "^", "s", "v", "d", "*")
@@ -35,22 +36,6 @@ def _label(key: str) -> str:
 
     unit = META.get(key, ("-",))[0]
     return f"{key} [{unit}]" if unit not in ("-", "") else key
-
-
-def aggregate(v, diverged, how: str) -> float:
-    """One number for a cell: ``mean`` and ``median`` over the non-diverged rollouts;
-    ``max`` and ``cvar`` (the mean of the worst 10 %) count a diverged rollout as
-    infinitely bad, so a cell with one is ``inf``."""
-    v = np.asarray(v, float)
-    d = np.asarray(diverged, bool)
-    if how in ("mean", "median"):
-        ok = v[~d & np.isfinite(v)]
-        return float(np.mean(ok) if how == "mean" else np.median(ok)) if ok.size else np.nan
-    w = np.where(d | ~np.isfinite(v), np.inf, v)
-    if how == "max":
-        return float(np.max(w)) if w.size else np.nan
-    k = max(1, int(np.ceil(0.1 * w.size)))
-    return float(np.mean(np.sort(w)[-k:])) if w.size else np.nan
 
 
 def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:

@@ -34,6 +34,22 @@ def _stats(values: np.ndarray, quantiles) -> dict:
     return out
 
 
+def aggregate(v, diverged, how: str) -> float:
+    """One number for a cell: ``mean`` and ``median`` over the non-diverged rollouts;
+    ``max`` and ``cvar`` (the mean of the worst 10 %) count a diverged rollout as
+    infinitely bad, so a cell with one is ``inf``."""
+    v = np.asarray(v, float)
+    d = np.asarray(diverged, bool)
+    if how in ("mean", "median"):
+        ok = v[~d & np.isfinite(v)]
+        return float(np.mean(ok) if how == "mean" else np.median(ok)) if ok.size else np.nan
+    w = np.where(d | ~np.isfinite(v), np.inf, v)
+    if how == "max":
+        return float(np.max(w)) if w.size else np.nan
+    k = max(1, int(np.ceil(0.1 * w.size)))
+    return float(np.mean(np.sort(w)[-k:])) if w.size else np.nan
+
+
 def _floats(a) -> np.ndarray:
     return np.array([np.nan if v is None else v for v in a.tolist()], dtype=float)
 
@@ -67,8 +83,6 @@ def summarize(cfg, table) -> dict:
             for m in stat_names:
                 entry["metrics"][m]["worst"] = "diverged" if div.any() else entry["metrics"][m]["max"]
                 if m in cfg.table_metrics:
-                    from .plots import aggregate
-
                     cv = aggregate(_floats(cols[m][sel]), div, "cvar")
                     entry["metrics"][m]["cvar10"] = "diverged" if cv == np.inf else cv
             groups.append(entry)

@@ -7,6 +7,8 @@ import os
 import sys
 import time
 
+from .._runcli import add_distributed, default_out, fail as _fail, resolve_devices, run_folder
+
 
 def add_parser(sub):
     p = sub.add_parser("tune", help="tune a law's gains by gradients over Monte Carlo draws (TOML config)")
@@ -18,49 +20,24 @@ def add_parser(sub):
     p.add_argument("--devices", type=int, metavar="N", help="local devices to shard the draws over (CPU: host devices)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and an estimated time; run nothing")
     p.add_argument("--no-progress", action="store_true")
-    g = p.add_argument_group("multi-process (jax.distributed)")
-    g.add_argument("--coordinator", metavar="HOST:PORT", help="coordinator address of process 0")
-    g.add_argument("--num-processes", type=int, metavar="N")
-    g.add_argument("--process-id", type=int, metavar="I")
-    g.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() with cluster auto-detection (SLURM, ...)")
+    add_distributed(p)
     p.set_defaults(func=cmd_tune)
-
-
-def _fail(msg):
-    from ..cli import _fail as fail
-
-    return fail(msg)
 
 
 def cmd_tune(args) -> int:
     from ..scenarios import ConfigError
-    from ..sweep.cli import _resolve_devices
 
     try:
-        from .. import _validate
-
-        _validate.out_dir(args.out, "--out")
-        _validate.out_dir(args.resume, "--resume")
-        if args.resume is not None and not os.path.exists(os.path.join(args.resume, "config.toml")):
-            raise ConfigError(f"--resume {args.resume}: no run there; allowed: a folder an earlier run wrote")
-        out, cfg_path = args.out, args.config
-        if args.resume is not None:
-            if out and os.path.abspath(out) != os.path.abspath(args.resume):
-                raise ConfigError("--resume DIR and --out DIR name different folders; give one")
-            out = args.resume
-            cfg_path = cfg_path or os.path.join(out, "config.toml")
-        if cfg_path is None:
-            raise ConfigError("tune: give CONFIG.toml (or --resume DIR)")
+        out, cfg_path = run_folder(args, "tune")
         from ..cli import _check_out_path
 
         _check_out_path(args.gains, ".toml", "--gains")
-        _resolve_devices(args)
+        resolve_devices(args)
         from .config import load
 
         cfg = load(cfg_path, args.set_file)
         if out is None:
-            out = os.path.join("runs", f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+            out = default_out(cfg.name)
         if args.resume is not None:
             from .run import check_checkpoint
 

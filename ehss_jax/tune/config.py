@@ -14,7 +14,6 @@ import hashlib
 import json
 import math
 import os
-import tomllib
 
 from .. import _validate as V
 from ..metrics import ALL_METRIC_NAMES
@@ -142,14 +141,7 @@ def _choice(key, v, allowed):
 
 
 def load(path: str, set_file: str | None = None) -> TuneConfig:
-    try:
-        with open(path, "rb") as f:
-            text = f.read().decode()
-        raw = tomllib.loads(text)
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path}: not valid TOML ({str(e).splitlines()[0]})") from None
+    raw, text = V.read_toml(path)
     return parse(raw, text, os.path.splitext(os.path.basename(path))[0], os.path.dirname(os.path.abspath(path)),
                  set_file)
 

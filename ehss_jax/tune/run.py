@@ -64,40 +64,44 @@ def _save_checkpoint(out: str, cfg: TuneConfig, state: dict) -> None:
     atomic_write_bytes(os.path.join(out, CHECKPOINT), buf.getvalue())
 
 
-def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> dict | None:
+def _read_checkpoint(out: str, cfg: TuneConfig) -> tuple[dict, dict] | None:
+    """``(meta, arrays)`` of the checkpoint in ``out`` (``None`` if there is none); a
+    corrupt or foreign one is refused."""
     path = os.path.join(out, CHECKPOINT)
     if not os.path.exists(path):
         return None
     try:
         with np.load(path) as z:
-            meta = json.loads(bytes(z["meta"]).decode())
-            treedef = jax.tree.structure(opt_state_like)
-            leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(treedef.num_leaves)]
-            u = jnp.asarray(z["u"])
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(bytes(arrays.pop("meta")).decode())
+        arrays["u"]
     except Exception:  # noqa: BLE001  (zip, key and JSON errors alike)
         raise ConfigError(f"--resume {out}: {CHECKPOINT} is corrupt; allowed: a folder an earlier 'ehss tune' "
                           "wrote (or start afresh with a new --out)") from None
     if not isinstance(meta, dict) or meta.get("fingerprint") != cfg.fingerprint():
         raise ConfigError(f"--resume {out}: its checkpoint is of another config; allowed: the same config")
-    state = dict(meta, u=u, opt_state=jax.tree.unflatten(treedef, leaves))
-    state.pop("fingerprint")
-    return state
+    return meta, arrays
 
 
 def check_checkpoint(out: str, cfg: TuneConfig) -> None:
     """Refuse a corrupt or foreign checkpoint before anything runs."""
-    path = os.path.join(out, CHECKPOINT)
-    if not os.path.exists(path):
-        return
+    _read_checkpoint(out, cfg)
+
+
+def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> dict | None:
+    read = _read_checkpoint(out, cfg)
+    if read is None:
+        return None
+    meta, arrays = read
+    treedef = jax.tree.structure(opt_state_like)
     try:
-        with np.load(path) as z:
-            meta = json.loads(bytes(z["meta"]).decode())
-            z["u"]
-    except Exception:  # noqa: BLE001  (zip, key and JSON errors alike)
+        leaves = [jnp.asarray(arrays[f"opt_{i}"]) for i in range(treedef.num_leaves)]
+    except KeyError:
         raise ConfigError(f"--resume {out}: {CHECKPOINT} is corrupt; allowed: a folder an earlier 'ehss tune' "
                           "wrote (or start afresh with a new --out)") from None
-    if not isinstance(meta, dict) or meta.get("fingerprint") != cfg.fingerprint():
-        raise ConfigError(f"--resume {out}: its checkpoint is of another config; allowed: the same config")
+    state = dict(meta, u=jnp.asarray(arrays["u"]), opt_state=jax.tree.unflatten(treedef, leaves))
+    state.pop("fingerprint")
+    return state
 
 
 def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:

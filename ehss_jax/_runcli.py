@@ -1,0 +1,102 @@
+"""What the run commands (``ehss sweep``, ``tune``, ``bench``) share on the command line:
+the failure line, the multi-process flags, the device count, the run folder."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+EXIT_USAGE = 2
+
+
+def fail(message: str) -> int:
+    """One line on stderr, exit status 2."""
+    print(f"ehss: error: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def add_distributed(p) -> None:
+    g = p.add_argument_group("multi-process (jax.distributed)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="coordinator address of process 0")
+    g.add_argument("--num-processes", type=int, metavar="N")
+    g.add_argument("--process-id", type=int, metavar="I")
+    g.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() with cluster auto-detection (SLURM, ...)")
+
+
+def default_out(name: str) -> str:
+    return os.path.join("runs", f"{name}-{time.strftime('%Y%m%d-%H%M%S')}")
+
+
+def run_folder(args, command: str) -> tuple:
+    """``(out, config path)`` of ``ehss tune`` or ``bench`` from ``--out``, ``--resume`` and
+    CONFIG, checked against each other; ``out`` is ``None`` until the config names it."""
+    from . import _validate
+    from .scenarios import ConfigError
+
+    _validate.out_dir(args.out, "--out")
+    _validate.out_dir(args.resume, "--resume")
+    out, cfg_path = args.out, args.config
+    if args.resume is not None:
+        if not os.path.exists(os.path.join(args.resume, "config.toml")):
+            raise ConfigError(f"--resume {args.resume}: no run there; allowed: a folder an earlier run wrote")
+        if out and os.path.abspath(out) != os.path.abspath(args.resume):
+            raise ConfigError("--resume DIR and --out DIR name different folders; give one")
+        out = args.resume
+        cfg_path = cfg_path or os.path.join(out, "config.toml")
+    if cfg_path is None:
+        raise ConfigError(f"{command}: give CONFIG.toml (or --resume DIR)")
+    return out, cfg_path
+
+
+def resolve_devices(args) -> None:
+    """Check ``--devices`` and the multi-process flags, set the host device count and
+    start ``jax.distributed``: before anything touches the XLA backend (drawing
+    samples does)."""
+    from .scenarios import ConfigError
+
+    from . import _validate
+
+    if args.devices is not None and not 1 <= args.devices <= 4096:
+        raise ConfigError(f"--devices: {args.devices}; allowed: a positive integer (at most the devices there are)")
+    multi = [args.coordinator, args.num_processes, args.process_id]
+    if any(v is not None for v in multi) and not all(v is not None for v in multi):
+        raise ConfigError("--coordinator, --num-processes and --process-id go together")
+    _validate.coordinator(args.coordinator)
+    if args.num_processes is not None and args.num_processes < 1:
+        raise ConfigError(f"--num-processes: {args.num_processes}; allowed: a positive integer")
+    if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:
+        raise ConfigError(f"--process-id: {args.process_id}; allowed: 0 .. {args.num_processes - 1}")
+    if args.coordinator is not None and args.distributed:
+        raise ConfigError("--distributed and --coordinator: give one (auto-detection, or the address by hand)")
+    if "XLA_FLAGS" not in os.environ:
+        n = args.devices or os.cpu_count() or 1
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
+    if args.coordinator is not None or args.distributed:
+        import jax
+
+        try:
+            if args.coordinator is not None:
+                jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+            else:
+                jax.distributed.initialize()
+        except Exception as e:  # noqa: BLE001  (jax raises ValueError or RuntimeError by cluster type)
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ConfigError(f"jax.distributed.initialize failed ({first}); allowed: --distributed inside a "
+                              "detected cluster (SLURM, ...), or --coordinator HOST:PORT with --num-processes "
+                              "and --process-id") from None
+    if args.devices is not None:
+        import jax
+
+        have = len(jax.local_devices())
+        if args.devices > have:
+            raise ConfigError(f"--devices: {args.devices}; allowed: at most {have}, the local devices there are")
+
+
+def wait_for(path, timeout_s=600.0):
+    t0 = time.time()
+    while not os.path.exists(path):
+        if time.time() - t0 > timeout_s:
+            raise RuntimeError(f"{path} did not appear in {timeout_s:.0f} s")
+        time.sleep(0.2)
