@@ -7,13 +7,14 @@ import subprocess
 import sys
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from ehss_jax.cli import main
 from ehss_jax.scenarios import ConfigError, all_keys, build
 
-SETTINGS = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(max_examples=int(os.environ.get("EHSS_HYPOTHESIS_EXAMPLES", 120)), deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow])
 
 scalars = st.one_of(st.booleans(), st.integers(min_value=-(2**70), max_value=2**70),
                     st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12))
@@ -78,6 +79,7 @@ def test_tune_configs_parse_or_refuse_in_one_line(tune, param, term):
 @given(st.dictionaries(st.sampled_from(["name", "controllers", "gains", "n_samples", "seed", "tolerance",
                                         "chunk_size", "condition", "extra"]), values, max_size=4),
        st.dictionaries(st.sampled_from(["name", "scenario", "set", "sample", "other"]), values, max_size=3))
+@example(top={}, cond={"sample": {"": False}})  # found by hypothesis: a sample spec that is not a table
 def test_bench_configs_parse_or_refuse_in_one_line(top, cond):
     from ehss_jax.bench.config import parse
 

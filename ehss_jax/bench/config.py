@@ -71,7 +71,7 @@ def sweep_for(cfg: BenchConfig, cond: Condition, laws: list, gain_set: str):
     raw = {"name": f"{cond.name}-{gain_set}", "scenario": cond.scenario, "controllers": laws,
            "n_samples": cfg.n_samples, "seed": cfg.seed, "tolerance": cfg.tolerance,
            "metric": "max_abs_error_ss", "chunk_size": cfg.chunk_size,
-           "set": dict(cond.fixed), "sample": {k: dict(v) for k, v in cond.sample.items()}}
+           "set": dict(cond.fixed), "sample": dict(cond.sample)}
     if gain_set != THESIS:
         (law,) = laws
         raw["set"] = {**cfg.gains[law][gain_set], **raw["set"]}
