@@ -7,12 +7,14 @@ import os
 import sys
 import time
 
+from .scenarios import one_line
+
 EXIT_USAGE = 2
 
 
 def fail(message: str) -> int:
     """One line on stderr, exit status 2."""
-    print(f"ehss: error: {message}", file=sys.stderr)
+    print(f"ehss: error: {one_line(str(message))}", file=sys.stderr)
     return EXIT_USAGE
 
 

@@ -13,7 +13,10 @@ from hypothesis import strategies as st
 from ehss_jax.cli import main
 from ehss_jax.scenarios import ConfigError, all_keys, build
 
+# Derandomized by default, so that a pass here is a pass in CI; EHSS_HYPOTHESIS_RANDOM=1 draws new
+# examples on every run (a CI run once found a TOML key holding a newline that way).
 SETTINGS = settings(max_examples=int(os.environ.get("EHSS_HYPOTHESIS_EXAMPLES", 120)), deadline=None,
+                    derandomize=not os.environ.get("EHSS_HYPOTHESIS_RANDOM"),
                     suppress_health_check=[HealthCheck.too_slow])
 
 scalars = st.one_of(st.booleans(), st.integers(min_value=-(2**70), max_value=2**70),
@@ -26,7 +29,7 @@ KEYS = sorted(all_keys())
 
 def _one_line(e: Exception):
     msg = str(e)
-    assert msg and "\n" not in msg, msg
+    assert msg and msg.isprintable(), msg  # no newline, carriage return or other control character
 
 
 def _parse_or_refuse(parse, raw):
@@ -43,6 +46,8 @@ SWEEP_TOP = ["name", "scenario", "controllers", "n_samples", "seed", "tolerance"
 @SETTINGS
 @given(st.dictionaries(st.sampled_from(SWEEP_TOP), values, max_size=5),
        st.dictionaries(st.sampled_from(KEYS), values, max_size=3))
+@example(top={"set": {"\n": False}}, section={})  # found in CI: the key is quoted in the message
+@example(top={"grid": {"a\r\x1b[2J": [1.0]}}, section={})
 def test_sweep_configs_parse_or_refuse_in_one_line(top, section):
     from ehss_jax.sweep.config import parse
     from ehss_jax.sweep.plan import make_plan
@@ -273,3 +278,14 @@ def test_corrupt_tune_checkpoint_and_bench_plan_are_refused(capsys, tmp_path):
                                    '[condition.set]\n"sim.ts" = 1e-3\n"sim.t_final" = 0.01\n')
     (b / "bench-plan.json").write_text("{garbage")
     assert "bench-plan.json is corrupt" in _refused(capsys, ["bench", "--resume", str(b), "--no-progress"])
+
+
+def test_control_characters_in_user_text_stay_on_one_line(capsys, tmp_path):
+    """A key or value quoted back in a refusal is escaped: a newline would split the line and an
+    escape sequence would rewrite the user's terminal."""
+    err = _refused(capsys, ["simulate", "fig4.10", "--set", "plant.\nb\x1b[2J=1"])
+    assert "\\n" in err and "\x1b" not in err, err
+    p = tmp_path / "c.toml"
+    p.write_text('scenario = "fig4.6"\n[set]\n"a\\nb" = 1.0\n')
+    out = tmp_path / "out"
+    assert "a\\nb" in _refused(capsys, ["sweep", str(p), "--out", str(out), "--no-progress"], written=[out])
