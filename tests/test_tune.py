@@ -124,7 +124,7 @@ def test_gradient_matches_central_differences(mode):
     b, real, _ = tu.problem.batch(TRAIN)
     phis = tu.phis(0)
     u = jnp.asarray([0.4, 0.3])
-    J, _, valid, g, used = jax.jit(tu.problem.value_and_grad)(u, b, real, phis)
+    J, _, valid, g, used, _ = jax.jit(tu.problem.value_and_grad)(u, b, real, phis)
     assert int(used.sum()) == cfg.n_train
     h = 1e-5
     E = np.eye(2)
@@ -151,6 +151,27 @@ def test_forward_and_reverse_agree_and_values_do_not_retrace():
         tu.step_fn(out[0], out[1], b, real, tu.phis(3))
         assert len(traces) == n
     assert np.allclose(grads["forward"], grads["reverse"], rtol=1e-8)
+
+
+def test_gradient_snr_against_numpy_and_known_cases():
+    from ehss_jax.tune.problem import gradient_snr
+
+    rng = np.random.default_rng(0)
+    C = rng.normal(0.3, 1.0, (40, 3))
+    used = rng.random(40) < 0.7
+    Cu = C[used]
+    want = np.linalg.norm(Cu.mean(0)) / np.sqrt(Cu.var(0, ddof=1).sum() / len(Cu))
+    assert np.isclose(gradient_snr(jnp.asarray(C), jnp.asarray(used)), want, rtol=1e-12)
+    # One draw carries the whole gradient (a max term): exactly 1, whatever n and c.
+    one = np.zeros((17, 2))
+    one[5] = [3.0, -4.0]
+    assert np.isclose(gradient_snr(jnp.asarray(one), jnp.ones(17, bool)), 1.0, rtol=1e-12)
+    # Draws that cancel: 0; agreeing draws: grows like sqrt(n).
+    pm = np.array([[1.0, 2.0], [-1.0, -2.0]] * 5)
+    assert gradient_snr(jnp.asarray(pm), jnp.ones(10, bool)) == 0.0
+    agree = 1.0 + 0.01 * rng.normal(size=(100, 1))
+    assert gradient_snr(jnp.asarray(agree), jnp.ones(100, bool)) > 500
+    assert np.isnan(gradient_snr(jnp.asarray(C), jnp.asarray(np.arange(40) == 3)))
 
 
 # ------------------------------------------------------------------ the whole run
@@ -181,6 +202,10 @@ def test_run_writes_every_output(small_run):
     assert j["gradient_check"]["rel_error_first"] < 1e-3
     h = pq.read_table(os.path.join(out, "history.parquet")).to_pydict()
     assert h["step"] == list(range(cfg.steps))
+    snr = np.asarray(h["grad_snr"])
+    assert np.all(np.isfinite(snr) & (snr >= 0))
+    assert np.isclose(j["gradient_snr"]["median"], np.median(snr))
+    assert j["gradient_snr"]["steps_below_1"] == int(np.sum(snr < 1))
     assert all(f"param:{k}" in h for k in cfg.keys) and "phi_train:controller.phi" in h
     # phi_train shrinks geometrically from start to end.
     assert np.isclose(h["phi_train:controller.phi"][0], 1e6) and np.isclose(h["phi_train:controller.phi"][-1], 2e5)

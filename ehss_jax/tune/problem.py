@@ -138,7 +138,7 @@ class Problem:
         return jax.vmap(rollout)(self._apply(batch, V, phis))
 
     def value_and_grad(self, u, batch, real, phis):
-        """``(J, term values, valid, dJ/du, rollouts used)`` of the surrogate at ``u``.
+        """``(J, term values, valid, dJ/du, rollouts used, gradient SNR)`` of the surrogate at ``u``.
 
         By the chain rule ``dJ/du = sum_i c_i``, with ``c_i = (dJ/dX_i)(dX_i/du)`` the
         contribution of rollout ``i`` (``X_i``: its terms' metrics). A rollout whose
@@ -182,7 +182,7 @@ class Problem:
         g = jnp.sum(jnp.where(used[:, None], C, 0.0), axis=0)
         # No valid rollout or no finite contribution: no gradient, and the step is skipped.
         g = jnp.where(jnp.isfinite(J) & jnp.any(used), g, jnp.nan)
-        return J, vals, valid, g, used
+        return J, vals, valid, g, used, gradient_snr(C, used)
 
     def objective_many(self, V, batch, real, phis=None):
         """``J`` of each candidate row of values ``V`` (``(C, P)``), with its per-rollout ``Metrics``."""
@@ -197,6 +197,23 @@ class Problem:
         return J, jax.lax.with_sharding_constraint(m, self.replicated)
 
 
+def gradient_snr(C, used):
+    """How far the training draws agree on the gradient: ``|mean c| / se(mean c)`` over the
+    per-rollout contributions ``c_i`` (rows of ``C``) that were used, with the standard error
+    ``sqrt(trace Cov(c) / n)``.
+
+    The training draws are fixed, so the gradient itself is exact; this says whether it would
+    survive other draws (TUNING.md 1, after Metz et al. 2021). Well above 1: the draws pull the
+    same way. Near or below 1: a few draws set the direction (a ``max`` term gives about 1 by
+    construction: one draw carries the whole gradient). NaN with fewer than two rollouts."""
+    n = jnp.sum(used)
+    mean = jnp.sum(jnp.where(used[:, None], C, 0.0), axis=0) / jnp.maximum(n, 1)
+    var = jnp.sum(jnp.where(used[:, None], (C - mean) ** 2, 0.0), axis=0) / jnp.maximum(n - 1, 1)
+    se = jnp.sqrt(jnp.sum(var) / jnp.maximum(n, 1))
+    snr = jnp.sqrt(jnp.sum(mean**2)) / se
+    return jnp.where(n >= 2, snr, jnp.nan)
+
+
 def make_train_step(problem: Problem, opt):
     """One projected optimiser step, compiled; returns the new ``u`` and optimiser
     state and the objective, terms, valid count and gradient at the old ``u``."""
@@ -204,10 +221,10 @@ def make_train_step(problem: Problem, opt):
 
     @eqx.filter_jit
     def step(u, opt_state, batch, real, phis):
-        J, vals, valid, g, used = problem.value_and_grad(u, batch, real, phis)
+        J, vals, valid, g, used, snr = problem.value_and_grad(u, batch, real, phis)
         updates, opt_state = opt.update(g, opt_state, u)
         u_new = optax.projections.projection_box(optax.apply_updates(u, updates), 0.0, 1.0)
-        return u_new, opt_state, J, vals, jnp.sum(valid), jnp.sum(used), g
+        return u_new, opt_state, J, vals, jnp.sum(valid), jnp.sum(used), g, snr
 
     return step
 

@@ -93,6 +93,7 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
         L.append(f"| `{key}` | {_fmt(p['initial'])} | {_fmt(p['final'])} | {_fmt(bp)} | "
                  f"[{p['low']:g}, {p['high']:g}] | {p['scale']} |")
     li = result["last_iterate"]
+    sn = result["gradient_snr"]
     L += ["", f"Tuned: the gains after step {result['selected_step']}, the best of the checkpoints on the training "
           "draws with the law as deployed; the last iterate is its own column.", "",
           "## Objective", "", "| | initial | tuned | last iterate | baseline |", "|---|---|---|---|---|",
@@ -112,6 +113,10 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
           f"{result['gradient_dropped_rollouts']} more from the gradient only (a tangent that was not finite or "
           f"over {cfg.grad_outlier:g} x the median rollout's); steps skipped for want of a finite gradient: "
           f"{result['skipped_steps']}.", "",
+          f"Gradient signal-to-noise ratio across the training draws (|mean| / standard error of the "
+          f"per-draw contributions; above 1: the draws agree on its direction): median "
+          f"{_fmt(sn['median'], 2)}, lowest {_fmt(sn['min'], 2)}, below 1 on {sn['steps_below_1']} of "
+          f"{sn['steps_with_value']} steps.", "",
           *(["## Warnings", "", *[f"- {w}" for w in result["warnings"]], ""] if result["warnings"] else []),
           "## Held-out metrics (median / p95 over non-diverged rollouts)", "",
           "| metric | unit | initial | tuned |", "|---|---|---|---|"]
@@ -136,7 +141,7 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
     import matplotlib.pyplot as plt
 
     steps = [r["step"] + 1 for r in history]
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.4), constrained_layout=True)
+    fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(16, 4.4), constrained_layout=True)
     a1.plot(steps, [r["objective"] for r in history], "-", label="surrogate (phi_train), training draws"
             if cfg.phi_train else "training draws")
     pts = [(r["step"] + 1, r["train_deployed_after"]) for r in history if "train_deployed_after" in r]
@@ -161,6 +166,17 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
     a2.set_ylabel("objective (deployed, training draws)")
     a2.set_title("objective reached per rollout spent")
     a2.legend(fontsize=8)
+    snr = [(r["step"] + 1, r["grad_snr"]) for r in history if np.isfinite(r.get("grad_snr", np.nan))]
+    if snr:
+        a3.plot(*zip(*snr), ".-")
+        a3.set_yscale("log")
+        lo, hi = min(v for _, v in snr), max(v for _, v in snr)
+        a3.set_ylim(min(lo, 1.0) / 2, max(hi, 1.0) * 2)  # the reference line inside the frame
+    a3.axhline(1.0, color="grey", lw=0.8, ls="--", label="1: noise as large as the mean")
+    a3.set_xlabel("gradient step")
+    a3.set_ylabel("|mean| / standard error")
+    a3.set_title("gradient agreement across training draws")
+    a3.legend(fontsize=8)
     fig.suptitle(f"{cfg.name}: {cfg.controller} on {cfg.scenario}")
     save_figure(fig, os.path.join(out, "plots", "convergence.png"))
     plt.close(fig)

@@ -191,10 +191,10 @@ class Tuner:
         for k in range(state["step"], cfg.steps):
             b, real, _ = self.problem.batch(TRAIN, cfg.horizon_at(k))
             phis = self.phis(k)
-            u_new, opt_state, J, vals, n_valid, n_used, g = self.step_fn(u, opt_state, b, real, phis)
+            u_new, opt_state, J, vals, n_valid, n_used, g, snr = self.step_fn(u, opt_state, b, real, phis)
             g = np.asarray(g)
             row = {"step": k, "objective": float(J), **{f"term_{i}": float(v) for i, v in enumerate(vals)},
-                   "grad_norm": _norm(g),
+                   "grad_norm": _norm(g), "grad_snr": float(snr),
                    "skipped": bool(not np.all(np.isfinite(g))), "n_masked": int(cfg.n_train - int(n_valid)),
                    "n_grad_dropped": int(int(n_valid) - int(n_used)),
                    "horizon": cfg.horizon_at(k),
@@ -306,6 +306,14 @@ def _stats(m, i: int) -> dict:
     return out
 
 
+def _snr_summary(history: list) -> dict:
+    snr = np.array([r.get("grad_snr", np.nan) for r in history], dtype=float)
+    ok = np.isfinite(snr)
+    return {"median": float(np.median(snr[ok])) if ok.any() else None,
+            "min": float(snr[ok].min()) if ok.any() else None,
+            "steps_below_1": int(np.sum(snr[ok] < 1.0)), "steps_with_value": int(ok.sum())}
+
+
 def warnings(cfg: TuneConfig, r: dict) -> list[str]:
     """What a user must know before trusting the tuned gains, one line each."""
     w = []
@@ -320,6 +328,11 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
     if r["steps_on_few_rollouts"]:
         w.append(f"{r['steps_on_few_rollouts']} of {cfg.steps} steps took their gradient from under half the "
                  "training rollouts (the rest diverged or their tangents blew up)")
+    snr = r["gradient_snr"]
+    if snr["steps_with_value"] and snr["steps_below_1"] > snr["steps_with_value"] / 2:
+        w.append(f"the training draws disagree on the gradient: its signal-to-noise ratio across them was below 1 "
+                 f"on {snr['steps_below_1']} of {snr['steps_with_value']} steps (median {snr['median']:.2g}), so a "
+                 "few draws set its direction; trust the baseline's answer as much as the gradient's")
     o = r["objective"]
     if not o["test_final"] < o["test_initial"]:
         w.append("tuning did not improve the held-out objective")
@@ -375,6 +388,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "steps_on_few_rollouts": int(sum(r["n_grad_dropped"] + r["n_masked"] > cfg.n_train / 2
                                          for r in state["history"])),
         "skipped_steps": int(sum(r["skipped"] for r in state["history"])),
+        "gradient_snr": _snr_summary(state["history"]),
         "rollouts": state["rollouts"], "steps": cfg.steps,
         "n_train": cfg.n_train, "n_test": cfg.n_test,
         "phi_deployed": {k: float(_getter(k)(tuner.problem.batch(TEST)[0])[0]) for k in cfg.phi_train},
