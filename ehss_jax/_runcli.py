@@ -18,6 +18,10 @@ def fail(message: str) -> int:
     return EXIT_USAGE
 
 
+def add_format(p) -> None:
+    p.add_argument("--format", choices=("png", "svg", "pdf"), default="png", help="figure format (default png)")
+
+
 def add_distributed(p) -> None:
     g = p.add_argument_group("multi-process (jax.distributed)")
     g.add_argument("--coordinator", metavar="HOST:PORT", help="coordinator address of process 0")

@@ -200,10 +200,12 @@ def test_bench_resume_after_kill(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (out / "results.parquet").exists()  # killed before the end
-    done = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "bench", "--resume", str(out), "--no-progress"],
-                          capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "bench", "--resume", str(out), "--no-progress",
+                           "--format", "pdf"], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert pq.read_table(out / "results.parquet").equals(pq.read_table(ref / "results.parquet"))
+    for f in ("win_matrix", "profile"):  # the figures in the format asked for, and only in it
+        assert (out / "plots" / f"{f}.pdf").read_bytes()[:5] == b"%PDF-" and not (out / "plots" / f"{f}.png").exists()
 
 
 BAD = [

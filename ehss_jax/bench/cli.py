@@ -6,7 +6,7 @@ import json
 import sys
 import time
 
-from .._runcli import add_distributed, default_out, fail as _fail, resolve_devices, run_folder
+from .._runcli import add_distributed, add_format, default_out, fail as _fail, resolve_devices, run_folder
 
 
 def add_parser(sub):
@@ -16,6 +16,7 @@ def add_parser(sub):
     p.add_argument("--resume", metavar="DIR", help="skip the finished chunks of the bench in DIR")
     p.add_argument("--devices", type=int, metavar="N", help="local devices to shard over (CPU: host devices)")
     p.add_argument("--dry-run", action="store_true", help="print the plan; run nothing")
+    add_format(p)
     p.add_argument("--no-progress", action="store_true")
     add_distributed(p)
     p.set_defaults(func=cmd_bench)
@@ -70,6 +71,6 @@ def cmd_bench(args) -> int:
         return 0
     S = summarize(cfg, table)
     S["wall_s"] = time.perf_counter() - t0
-    write_outputs(cfg, S, table, out)
+    write_outputs(cfg, S, table, out, args.format)
     print(f"done in {S['wall_s']:.1f} s: {out}/bench.md", file=sys.stderr)
     return 0

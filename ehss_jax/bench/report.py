@@ -120,7 +120,7 @@ def latex(cfg, S: dict) -> str:
     return "\n".join(L) + "\n"
 
 
-def plots(cfg, S: dict, table, out: str) -> None:
+def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -149,7 +149,7 @@ def plots(cfg, S: dict, table, out: str) -> None:
         ax.set_ylabel("max |e| in the steady-state window [mm]")
         ax.set_title(f"{cfg.name}: {c} ({cfg.n_samples} paired draws; pale: thesis gains)")
         ax.legend(fontsize=8)
-        save_figure(fig, os.path.join(out, "plots", f"box_{c}.png"))
+        save_figure(fig, os.path.join(out, "plots", f"box_{c}.{fmt}"))
         plt.close(fig)
 
     # Win probability, averaged over the conditions.
@@ -175,7 +175,7 @@ def plots(cfg, S: dict, table, out: str) -> None:
     ax.set_ylabel("A")
     fig.colorbar(im, ax=ax, label="P(A beats B), mean over conditions")
     ax.set_title(f"{cfg.name}: win probability on {PAIR_METRIC}")
-    save_figure(fig, os.path.join(out, "plots", "win_matrix.png"))
+    save_figure(fig, os.path.join(out, "plots", f"win_matrix.{fmt}"))
     plt.close(fig)
 
     # Performance profile over every (condition, draw).
@@ -194,13 +194,13 @@ def plots(cfg, S: dict, table, out: str) -> None:
     ax.set_ylim(0, 1.02)
     ax.set_title(f"{cfg.name}: performance profile ({len(S['conditions'])} conditions x {cfg.n_samples} draws)")
     ax.legend(fontsize=8, ncol=2)
-    save_figure(fig, os.path.join(out, "plots", "profile.png"))
+    save_figure(fig, os.path.join(out, "plots", f"profile.{fmt}"))
     plt.close(fig)
 
 
-def write_outputs(cfg, S: dict, table, out: str) -> None:
+def write_outputs(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     atomic_write_text(os.path.join(out, "bench.md"), markdown(cfg, S))
     atomic_write_text(os.path.join(out, "bench.csv"), csv_text(S))
     atomic_write_text(os.path.join(out, "bench.tex"), latex(cfg, S))
-    plots(cfg, S, table, out)
+    plots(cfg, S, table, out, fmt)
     atomic_write_text(os.path.join(out, "bench.json"), dumps(S, indent=1))

@@ -7,7 +7,7 @@ import os
 import sys
 import time
 
-from .._runcli import add_distributed, default_out, fail as _fail, resolve_devices, run_folder
+from .._runcli import add_distributed, add_format, default_out, fail as _fail, resolve_devices, run_folder
 
 
 def add_parser(sub):
@@ -19,6 +19,7 @@ def add_parser(sub):
     p.add_argument("--gains", metavar="FILE.toml", help="also write the tuned gains.toml to FILE.toml")
     p.add_argument("--devices", type=int, metavar="N", help="local devices to shard the draws over (CPU: host devices)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and an estimated time; run nothing")
+    add_format(p)
     p.add_argument("--no-progress", action="store_true")
     add_distributed(p)
     p.set_defaults(func=cmd_tune)
@@ -68,7 +69,7 @@ def cmd_tune(args) -> int:
           f"x {cfg.n_train} draws -> {out}", file=sys.stderr)
     try:
         result = tune(cfg, out, resume=args.resume is not None, n_devices=args.devices,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, fmt=args.format)
     except ConfigError as e:
         return _fail(str(e))
     if args.gains:

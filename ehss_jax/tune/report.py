@@ -134,7 +134,7 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
     return "\n".join(L) + "\n"
 
 
-def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -> None:
+def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, fmt: str = "png") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -178,7 +178,7 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
     a3.set_title("gradient agreement across training draws")
     a3.legend(fontsize=8)
     fig.suptitle(f"{cfg.name}: {cfg.controller} on {cfg.scenario}")
-    save_figure(fig, os.path.join(out, "plots", "convergence.png"))
+    save_figure(fig, os.path.join(out, "plots", f"convergence.{fmt}"))
     plt.close(fig)
 
     P = len(cfg.params)
@@ -197,14 +197,15 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list) -
         ax.set_title(p.key)
     fig.suptitle(f"{cfg.name}: parameters per step (bounds dashed)")
     fig.tight_layout()
-    save_figure(fig, os.path.join(out, "plots", "params.png"))
+    save_figure(fig, os.path.join(out, "plots", f"params.{fmt}"))
     plt.close(fig)
 
 
-def write_outputs(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, tuner, m, us) -> None:
+def write_outputs(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, tuner, m, us,
+                  fmt: str = "png") -> None:
     atomic_write_bytes(os.path.join(out, "history.parquet"), _table_bytes(history_table(cfg, history)))
     atomic_write_bytes(os.path.join(out, "heldout.parquet"), _table_bytes(heldout_table(cfg, tuner, m, len(us))))
     atomic_write_text(os.path.join(out, "gains.toml"), gains_toml(cfg, result))
     atomic_write_text(os.path.join(out, "tune.md"), to_markdown(cfg, result))
-    plots(cfg, out, result, history, curve)
+    plots(cfg, out, result, history, curve, fmt)
     atomic_write_text(os.path.join(out, "tune.json"), dumps(result, indent=1))

@@ -346,7 +346,7 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
 
 
 def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None = None,
-         progress: bool = True) -> dict:
+         progress: bool = True, fmt: str = "png") -> dict:
     """Run (or resume) a tuning config into ``out``; returns ``tune.json``'s content."""
     tuner = Tuner(cfg, n_devices)
     if tuner.writer:
@@ -399,5 +399,5 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
     from .report import write_outputs
 
     if tuner.writer:
-        write_outputs(cfg, out, result, state["history"], base["curve"], tuner, m, us)
+        write_outputs(cfg, out, result, state["history"], base["curve"], tuner, m, us, fmt)
     return result
