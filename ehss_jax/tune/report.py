@@ -172,6 +172,9 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, f
         a3.set_yscale("log")
         lo, hi = min(v for _, v in snr), max(v for _, v in snr)
         a3.set_ylim(min(lo, 1.0) / 2, max(hi, 1.0) * 2)  # the reference line inside the frame
+        a3.yaxis.set_major_locator(matplotlib.ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+        a3.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+        a3.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     a3.axhline(1.0, color="grey", lw=0.8, ls="--", label="1: noise as large as the mean")
     a3.set_xlabel("gradient step")
     a3.set_ylabel("|mean| / standard error")
