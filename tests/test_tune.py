@@ -187,7 +187,8 @@ def small_run(tmp_path_factory):
 
 def test_run_writes_every_output(small_run):
     cfg, out, r = small_run
-    for f in ("tune.json", "history.parquet", "heldout.parquet", "tune.md", "gains.toml", "config.toml",
+    for f in ("tune.json", "history.parquet", "heldout.parquet", "tune.md", "gains.toml", "gains-baseline.toml",
+              "config.toml",
               "plots/convergence.png", "plots/params.png", "checkpoint.npz"):
         assert os.path.exists(os.path.join(out, f)), f
     j = json.load(open(os.path.join(out, "tune.json")))
@@ -225,12 +226,13 @@ def test_held_out_numbers_equal_simulate_with_the_gains_file(small_run, capsys):
     for i in (0, cfg.n_test - 1):
         sets = [f"{k}={v if isinstance(v, str) else repr(v)}" for k, v in cfg.fixed.items()]
         sets += [f"{k}={ho[k][i]!r}" for k in ("plant.dkl", "disturbance.amplitude", "disturbance.seed")]
-        capsys.readouterr()
-        assert main(["simulate", cfg.scenario, "--set-file", os.path.join(out, "gains.toml"), "--json",
-                     *sum((["--set", s] for s in sets), [])]) == 0
-        m = json.loads(capsys.readouterr().out)["metrics"]
-        for name in ("rms_error", "max_abs_error_ss", "iae"):
-            assert np.isclose(m[name], ho[f"tuned:{name}"][i], rtol=1e-10), name
+        for gains_file, label in (("gains.toml", "tuned"), ("gains-baseline.toml", "baseline")):
+            capsys.readouterr()
+            assert main(["simulate", cfg.scenario, "--set-file", os.path.join(out, gains_file), "--json",
+                         *sum((["--set", s] for s in sets), [])]) == 0
+            m = json.loads(capsys.readouterr().out)["metrics"]
+            for name in ("rms_error", "max_abs_error_ss", "iae"):
+                assert np.isclose(m[name], ho[f"{label}:{name}"][i], rtol=1e-10), (label, name)
     # And the held-out objective is the objective of those per-draw metrics.
     x = np.asarray(ho["tuned:rms_error"])
     y = np.asarray(ho["tuned:max_abs_error_ss"])

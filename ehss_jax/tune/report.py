@@ -55,14 +55,19 @@ def heldout_table(cfg: TuneConfig, tuner, m, n_rows: int):
     return pa.table(data)
 
 
-def gains_toml(cfg: TuneConfig, result: dict) -> str:
-    o = result["objective"]
-    lines = [f"# ehss tune {cfg.name}: {cfg.controller} on {cfg.scenario}, "
-             f"held-out objective {o['test_initial']:.6g} -> {o['test_final']:.6g}",
+def gains_toml(cfg: TuneConfig, result: dict, baseline: bool = False) -> str:
+    """``gains.toml`` (the gradient tuner's gains), or with ``baseline`` the gradient-free
+    baseline's best training candidate, for ``--set-file``."""
+    o, b = result["objective"], result["baseline"]
+    what = (f"{b['method']} baseline, held-out objective {o['test_initial']:.6g} -> {b['test_final']:.6g}"
+            if baseline else f"held-out objective {o['test_initial']:.6g} -> {o['test_final']:.6g}")
+    lines = [f"# ehss tune {cfg.name}: {cfg.controller} on {cfg.scenario}, {what}",
              "[tuned]", f"controller = {json.dumps(cfg.controller)}", f"scenario = {json.dumps(cfg.scenario)}",
+             f"method = {json.dumps(b['method'] if baseline else 'gradient')}",
              f"fingerprint = {json.dumps(cfg.fingerprint())}", "", "[set]"]
-    for key, p in result["params"].items():
-        lines.append(f"{json.dumps(key)} = {toml_value(p['final'])}")
+    values = b["params"] if baseline else {key: p["final"] for key, p in result["params"].items()}
+    for key, v in values.items():
+        lines.append(f"{json.dumps(key)} = {toml_value(v)}")
     return "\n".join(lines) + "\n"
 
 
@@ -209,6 +214,8 @@ def write_outputs(cfg: TuneConfig, out: str, result: dict, history: list, curve:
     atomic_write_bytes(os.path.join(out, "history.parquet"), _table_bytes(history_table(cfg, history)))
     atomic_write_bytes(os.path.join(out, "heldout.parquet"), _table_bytes(heldout_table(cfg, tuner, m, len(us))))
     atomic_write_text(os.path.join(out, "gains.toml"), gains_toml(cfg, result))
+    if result["baseline"]["params"] is not None:
+        atomic_write_text(os.path.join(out, "gains-baseline.toml"), gains_toml(cfg, result, baseline=True))
     atomic_write_text(os.path.join(out, "tune.md"), to_markdown(cfg, result))
     plots(cfg, out, result, history, curve, fmt)
     atomic_write_text(os.path.join(out, "tune.json"), dumps(result, indent=1))
