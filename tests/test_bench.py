@@ -240,5 +240,5 @@ def test_shipped_bench_config_loads():
     from ehss_jax.bench.run import plans
 
     cfg = load(os.path.join(SWEEPS, "bench-smc-vs-backstepping.toml"))
-    assert len(cfg.conditions) == 12 and len(cfg.entries) == 8
-    assert sum(p.rollouts for *_, p in plans(cfg)) == 12 * 8 * cfg.n_samples
+    assert len(cfg.conditions) == 12 and len(cfg.entries) == 12  # 4 laws x (thesis, tuned, cmaes)
+    assert sum(p.rollouts for *_, p in plans(cfg)) == 12 * 12 * cfg.n_samples

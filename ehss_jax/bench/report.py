@@ -40,6 +40,17 @@ def markdown(cfg, S: dict) -> str:
         h = S["headline"][e]
         L.append(f"| {e} | " + " | ".join(str(h["ranks"][c]) for c in conds)
                  + f" | {h['mean_rank']:.2f} | {h['worst_condition']} ({_mm(h['worst_median'])}) |")
+    L += ["", f"## At a glance: median max steady-state error [mm] / success [%] ({1e3 * cfg.tolerance:g} mm "
+          "tolerance)", "",
+          "| condition | " + " | ".join(entries) + " |", "|---|" + "---|" * len(entries)]
+    for c in conds:
+        cells = []
+        for e in entries:
+            s = S["per_condition"][c][e]
+            m = s["max_abs_error_ss"]["median"]
+            cells.append(("-" if m is None else f"{1e3 * m:.2g}") + f" / {100 * s['success']['p']:.0f}"
+                         + (f" ({s['diverged']} div.)" if s["diverged"] else ""))
+        L.append(f"| {c} | " + " | ".join(cells) + " |")
     L += ["", "## Per condition", ""]
     for c in conds:
         L += [f"### {c}", "",
@@ -130,6 +141,11 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     entries = [tuple(e.split("/")) for e in S["entries"]]
     labels = S["entries"]
     colors = {law: f"C{i}" for i, law in enumerate(cfg.controllers)}
+    # The colour is the law, the style the gain set: thesis pale (boxes) or dashed (lines), and
+    # each further set its own hatch and line style.
+    sets = list(dict.fromkeys(["thesis"] + [gs for _, gs in entries if gs != "thesis"]))
+    hatch = {gs: ["", "", "//", "..", "xx"][min(i, 4)] for i, gs in enumerate(sets)}
+    line = {gs: ["--", "-", ":", "-.", (0, (5, 1, 1, 1))][min(i, 4)] for i, gs in enumerate(sets)}
     for c in S["conditions"]:
         fig, ax = plt.subplots(figsize=(1.1 * len(entries) + 2, 4))
         data, names = [], []
@@ -141,14 +157,19 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
             names.append(lab + (f"\n({nd} diverged)" if nd else ""))
         bp = ax.boxplot(data, patch_artist=True, showfliers=True, medianprops={"color": "k"})
         for patch, (law, gs) in zip(bp["boxes"], entries):
-            patch.set_facecolor(colors[law])
-            patch.set_alpha(0.35 if gs == "thesis" else 0.8)
+            patch.set_facecolor(matplotlib.colors.to_rgba(colors[law], 0.35 if gs == "thesis" else 0.8))
+            patch.set_hatch(hatch[gs])
         ax.set_xticks(range(1, len(names) + 1), names, rotation=30, ha="right", fontsize=8)
         ax.set_yscale("log")
         ax.axhline(1e3 * cfg.tolerance, color="k", ls="--", lw=0.8, label=f"tolerance {1e3 * cfg.tolerance:g} mm")
+        for gs in sets:
+            if any(g_ == gs for _, g_ in entries):
+                ax.bar(0, 0, color=(0.5, 0.5, 0.5, 0.35 if gs == "thesis" else 0.8), hatch=hatch[gs],
+                       label=f"{gs} gains")
+        ax.set_xlim(0.4, len(names) + 0.6)
         ax.set_ylabel("max |e| in the steady-state window [mm]")
-        ax.set_title(f"{cfg.name}: {c} ({cfg.n_samples} paired draws; pale: thesis gains)")
-        ax.legend(fontsize=8)
+        ax.set_title(f"{cfg.name}: {c} ({cfg.n_samples} paired draws)")
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.005, 1.0))
         save_figure(fig, os.path.join(out, "plots", f"box_{c}.{fmt}"))
         plt.close(fig)
 
@@ -184,16 +205,15 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     ratio = np.where(np.isfinite(E) & (best[None] > 0), E / np.where(best > 0, best, 1.0)[None], np.inf)
     ratio = np.where(np.isfinite(E) & (best[None] == 0), np.where(E == 0, 1.0, np.inf), ratio)
     taus = np.logspace(0, 3, 200)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(8.5, 4.5))
     for k, ((law, gs), lab) in enumerate(zip(entries, labels)):
-        ax.plot(taus, [(ratio[k] <= t).mean() for t in taus], color=colors[law],
-                ls="--" if gs == "thesis" else "-", label=lab)
+        ax.plot(taus, [(ratio[k] <= t).mean() for t in taus], color=colors[law], ls=line[gs], label=lab)
     ax.set_xscale("log")
     ax.set_xlabel("tau: factor of the best entry's max |e| on the same draw")
     ax.set_ylabel("share of (condition, draw) within tau of the best")
     ax.set_ylim(0, 1.02)
     ax.set_title(f"{cfg.name}: performance profile ({len(S['conditions'])} conditions x {cfg.n_samples} draws)")
-    ax.legend(fontsize=8, ncol=2)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     save_figure(fig, os.path.join(out, "plots", f"profile.{fmt}"))
     plt.close(fig)
 
