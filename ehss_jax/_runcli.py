@@ -18,8 +18,15 @@ def fail(message: str) -> int:
     return EXIT_USAGE
 
 
-def add_format(p) -> None:
+def add_run_flags(p, devices_help="local devices to shard over (CPU: host devices)",
+                  dry_run_help="print the plan and an estimated time; run nothing") -> None:
+    """The flags every run command ends with: devices, dry run, figure format, progress bar,
+    and the multi-process group."""
+    p.add_argument("--devices", type=int, metavar="N", help=devices_help)
+    p.add_argument("--dry-run", action="store_true", help=dry_run_help)
     p.add_argument("--format", choices=("png", "svg", "pdf"), default="png", help="figure format (default png)")
+    p.add_argument("--no-progress", action="store_true")
+    add_distributed(p)
 
 
 def add_distributed(p) -> None:

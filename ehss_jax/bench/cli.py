@@ -6,7 +6,7 @@ import json
 import sys
 import time
 
-from .._runcli import add_distributed, add_format, default_out, fail as _fail, resolve_devices, run_folder
+from .._runcli import add_run_flags, default_out, fail as _fail, resolve_devices, run_folder
 
 
 def add_parser(sub):
@@ -14,11 +14,7 @@ def add_parser(sub):
     p.add_argument("config", nargs="?", help="CONFIG.toml (optional with --resume DIR)")
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/<config-name>-<timestamp>)")
     p.add_argument("--resume", metavar="DIR", help="skip the finished chunks of the bench in DIR")
-    p.add_argument("--devices", type=int, metavar="N", help="local devices to shard over (CPU: host devices)")
-    p.add_argument("--dry-run", action="store_true", help="print the plan; run nothing")
-    add_format(p)
-    p.add_argument("--no-progress", action="store_true")
-    add_distributed(p)
+    add_run_flags(p, dry_run_help="print the plan; run nothing")
     p.set_defaults(func=cmd_bench)
 
 

@@ -7,7 +7,7 @@ import os
 import sys
 import time
 
-from .._runcli import add_distributed, add_format, default_out, fail as _fail, resolve_devices, wait_for
+from .._runcli import add_run_flags, default_out, fail as _fail, resolve_devices, wait_for
 
 
 def add_parser(sub):
@@ -20,11 +20,7 @@ def add_parser(sub):
     p.add_argument("--set-file", metavar="FILE.toml",
                    help="a [set] table (e.g. an 'ehss tune' run's gains.toml) under the config's [set]")
     p.add_argument("--chunk-size", type=int, metavar="N", help="rollouts per compiled call (overrides config)")
-    p.add_argument("--devices", type=int, metavar="N", help="local devices to shard over (CPU: host devices)")
-    p.add_argument("--dry-run", action="store_true", help="print the plan and an estimated time; run nothing")
-    add_format(p)
-    p.add_argument("--no-progress", action="store_true")
-    add_distributed(p)
+    add_run_flags(p)
     p.set_defaults(func=cmd_sweep)
 
 

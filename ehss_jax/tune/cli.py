@@ -7,7 +7,7 @@ import os
 import sys
 import time
 
-from .._runcli import add_distributed, add_format, default_out, fail as _fail, resolve_devices, run_folder
+from .._runcli import add_run_flags, default_out, fail as _fail, resolve_devices, run_folder
 
 
 def add_parser(sub):
@@ -17,11 +17,7 @@ def add_parser(sub):
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     p.add_argument("--set-file", metavar="FILE.toml", help="a [set] table (e.g. gains.toml) under the config's [set]")
     p.add_argument("--gains", metavar="FILE.toml", help="also write the tuned gains.toml to FILE.toml")
-    p.add_argument("--devices", type=int, metavar="N", help="local devices to shard the draws over (CPU: host devices)")
-    p.add_argument("--dry-run", action="store_true", help="print the plan and an estimated time; run nothing")
-    add_format(p)
-    p.add_argument("--no-progress", action="store_true")
-    add_distributed(p)
+    add_run_flags(p, devices_help="local devices to shard the draws over (CPU: host devices)")
     p.set_defaults(func=cmd_tune)
 
 
