@@ -166,6 +166,20 @@ def test_bench_writes_its_outputs(bench_run):
     assert "provenance.gains.bs_tv.tuned" in (out / "config.toml").read_text()
     tex = (out / "bench.tex").read_text()
     assert r"\toprule" in tex and r"\bottomrule" in tex
+    # The at-a-glance row: each cell's median and success, recomputed from the rows with numpy.
+    md = (out / "bench.md").read_text()
+    head, row = [ln for ln in md[md.index("## At a glance"):].splitlines() if ln.startswith("| ")][:2]
+    cols = [c.strip() for c in head.strip("|").split("|")][1:]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[0] == "const" and cols == j["entries"]
+    t = pq.read_table(out / "results.parquet").to_pydict()
+    for entry, cell in zip(cols, cells[1:]):
+        law, gs = entry.split("/")
+        rows = [i for i in range(len(t["gains"])) if t["controller"][i] == law and t["gains"][i] == gs]
+        e = np.array([t["max_abs_error_ss"][i] for i in rows])
+        ok = ~np.array([t["diverged"][i] for i in rows])
+        success = np.mean(ok & (e <= 0.004))
+        assert cell.split(" (")[0] == f"{1e3 * np.median(e[ok]):.2g} / {100 * success:.0f}", (entry, cell)
 
 
 def test_bench_equals_sweep_row_for_row(bench_run, tmp_path):
