@@ -31,11 +31,18 @@ def _error(msg):
     return ConfigError(msg)
 
 
+def _no_nul(path: str, flag: str) -> None:
+    # The OS cannot name a file with a NUL byte; Python raises ValueError, not OSError.
+    if "\x00" in path:
+        raise _error(f"{flag} {path!r}: holds a NUL byte; allowed: a file system path")
+
+
 def read_toml(path: str, label: str = "") -> tuple[dict, str]:
     """``(table, text)`` of a TOML file; unreadable or invalid is one line (``label`` is
     the flag it came from, e.g. ``"--set-file "``)."""
     import tomllib
 
+    _no_nul(path, label.strip() or "config")
     try:
         with open(path, "rb") as f:
             text = f.read().decode()
@@ -128,6 +135,7 @@ def out_file(path: str | None, suffixes: tuple, flag: str) -> None:
         return
     if not isinstance(path, str) or not path.strip():
         raise _error(f"{flag}: an empty path; allowed: a file name ending in {' or '.join(suffixes)}")
+    _no_nul(path, flag)
     if not path.lower().endswith(suffixes):
         raise _error(f"{flag} {path!r}: the file name must end in {' or '.join(suffixes)}")
     if len(os.path.basename(path)) > MAX_FILE_NAME:
@@ -147,6 +155,7 @@ def out_dir(path: str | None, flag: str) -> None:
         return
     if not isinstance(path, str) or not path.strip():
         raise _error(f"{flag}: an empty path; allowed: a folder name")
+    _no_nul(path, flag)
     if os.path.exists(path) and not os.path.isdir(path):
         raise _error(f"{flag} {path!r}: is a file; allowed: a folder")
     if len(os.path.basename(os.path.normpath(path))) > MAX_FILE_NAME:

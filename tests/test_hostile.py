@@ -289,3 +289,17 @@ def test_control_characters_in_user_text_stay_on_one_line(capsys, tmp_path):
     p.write_text('scenario = "fig4.6"\n[set]\n"a\\nb" = 1.0\n')
     out = tmp_path / "out"
     assert "a\\nb" in _refused(capsys, ["sweep", str(p), "--out", str(out), "--no-progress"], written=[out])
+
+
+def test_a_nul_byte_in_any_path_is_refused(capsys, tmp_path):
+    """The OS cannot name such a file and Python raises ValueError, not OSError (found by a
+    fuzz of every path flag)."""
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(SMALL)
+    for args in (["sweep", "a\x00.toml"], ["sweep", str(cfg), "--out", str(tmp_path / "o\x00")],
+                 ["sweep", "--merge", "m\x00"], ["bench", str(cfg), "--resume", "r\x00"],
+                 ["simulate", "fig4.10", "--set-file", "g\x00.toml"], ["simulate", "fig4.10", "--plot", "p\x00.png"],
+                 ["claims", "--out", "c\x00.md"]):
+        assert "NUL" in _refused(capsys, args), args
+    cfg.write_text('set_file = "g\\u0000.toml"\n' + SMALL)  # a TOML string may hold U+0000
+    assert "NUL" in _refused(capsys, ["sweep", str(cfg), "--dry-run"])
