@@ -256,3 +256,19 @@ def test_shipped_bench_config_loads():
     cfg = load(os.path.join(SWEEPS, "bench-smc-vs-backstepping.toml"))
     assert len(cfg.conditions) == 12 and len(cfg.entries) == 12  # 4 laws x (thesis, tuned, cmaes)
     assert sum(p.rollouts for *_, p in plans(cfg)) == 12 * 12 * cfg.n_samples
+
+
+def test_dry_run_plans_and_estimates_and_writes_nothing(tmp_path, capsys):
+    p = _write(tmp_path, MORE)
+    out = tmp_path / "out"
+    capsys.readouterr()
+    assert main(["bench", str(p), "--out", str(out), "--dry-run"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert not out.exists()
+    # 3 conditions x (bs_tv thesis, bs_tv tuned, smcd thesis) x 3 draws; 2e3 periods each.
+    assert info["sweeps"] == 3 * 2 and info["rollouts"] == 3 * 3 * 3
+    assert info["rollout_steps"] == info["rollouts"] * 2000
+    # Three compiled structures per law: fig4.6 with a constant and with a sine disturbance,
+    # and fig4.10's sine reference; the tuned gains share the thesis gains' programs.
+    assert info["structures"] == 3 * 2
+    assert 0 < info["estimated_s"] < 600

@@ -18,6 +18,25 @@ def add_parser(sub):
     p.set_defaults(func=cmd_bench)
 
 
+def _dry_run(cfg, ps, n_devices) -> int:
+    """The plan, plus an estimate: one calibration run of the first sweep's first structure
+    stands in for every structure's speed and compile time."""
+    from ..sweep.cli import calibrate, padded_steps, structures
+    from ..sweep.run import Runner
+
+    runners = [Runner(p, n_devices) for *_, p in ps]
+    rate, t_compile = calibrate(ps[0][3], runners[0])
+    structs = set().union(*(structures(p) for *_, p in ps))
+    est = sum(padded_steps(p, r) for (*_, p), r in zip(ps, runners)) / rate + len(structs) * t_compile
+    info = {"conditions": len(cfg.conditions), "entries": [f"{a}/{b}" for a, b in cfg.entries],
+            "sweeps": len(ps), "rollouts": sum(p.rollouts for *_, p in ps),
+            "rollout_steps": sum(p.rollout_steps for *_, p in ps), "structures": len(structs),
+            "devices": len(runners[0].devices), "calibration_rollout_steps_per_s": rate,
+            "calibration_compile_s": t_compile, "estimated_s": est}
+    print(json.dumps(info, indent=1))
+    return 0
+
+
 def cmd_bench(args) -> int:
     from ..scenarios import ConfigError
 
@@ -32,12 +51,7 @@ def cmd_bench(args) -> int:
         if out is None:
             out = default_out(cfg.name)
         if args.dry_run:
-            info = {"conditions": len(cfg.conditions), "entries": [f"{a}/{b}" for a, b in cfg.entries],
-                    "sweeps": len(ps), "rollouts": sum(p.rollouts for *_, p in ps),
-                    "rollout_steps": sum(p.rollout_steps for *_, p in ps),
-                    }
-            print(json.dumps(info, indent=1))
-            return 0
+            return _dry_run(cfg, ps, args.devices)
         import jax
 
         from .run import prepare_dir

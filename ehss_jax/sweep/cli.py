@@ -166,8 +166,8 @@ def _finish(plan, out, fmt: str = "png", warnings: list | None = None) -> int:
     return 0
 
 
-def _dry_run(plan, runner) -> int:
-    """Plan, plus an estimate from a short calibration run of the first chunk's structure."""
+def calibrate(plan, runner) -> tuple[float, float]:
+    """``(rollout-steps/s, compile s)`` of a short run of the plan's first chunk structure."""
     import dataclasses
 
     import jax
@@ -185,12 +185,29 @@ def _dry_run(plan, runner) -> int:
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
     jax.block_until_ready(simulate_batch(b))
-    rate = runner.width * n_cal / (time.perf_counter() - t0)
-    structures = {(c.controller, c.structural) for c in plan.chunks}
-    padded = sum(runner.width * plan.n_steps[c.structural] for c in plan.chunks)
-    est = padded / rate + len(structures) * t_compile
+    return runner.width * n_cal / (time.perf_counter() - t0), t_compile
+
+
+def structures(plan) -> set:
+    """The compiled programs a plan needs: one per scenario structure and law."""
+    from ..scenarios import split_overrides
+
+    fixed = tuple(sorted(split_overrides(plan.cfg.fixed)[0].items()))
+    return {(plan.cfg.scenario, fixed, c.controller, c.structural) for c in plan.chunks}
+
+
+def padded_steps(plan, runner) -> int:
+    """Rollout-steps as run: every chunk padded to the runner's width."""
+    return sum(runner.width * plan.n_steps[c.structural] for c in plan.chunks)
+
+
+def _dry_run(plan, runner) -> int:
+    """Plan, plus an estimate from a short calibration run of the first chunk's structure."""
+    rate, t_compile = calibrate(plan, runner)
+    structs = structures(plan)
+    est = padded_steps(plan, runner) / rate + len(structs) * t_compile
     info = {"rollouts": plan.rollouts, "chunks": len(plan.chunks), "chunk_width": runner.width,
-            "structures": len(structures), "sample_periods": sorted(set(plan.n_steps.values())),
+            "structures": len(structs), "sample_periods": sorted(set(plan.n_steps.values())),
             "rollout_steps": plan.rollout_steps, "devices": len(runner.devices),
             "calibration_rollout_steps_per_s": rate, "estimated_s": est}
     print(json.dumps(info, indent=1))
