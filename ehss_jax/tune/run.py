@@ -338,7 +338,8 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
         w.append("tuning did not improve the held-out objective")
     b = r["baseline"]
     if b["test_final"] is not None and b["test_final"] < o["test_final"]:
-        w.append(f"the gradient-free baseline ({b['method']}) beat the gradient tuner on the held-out draws")
+        w.append(f"the gradient-free baseline ({b['method']}) beat the gradient tuner on the held-out draws; "
+                 "its gains are in gains-baseline.toml (apply with --set-file)")
     for key, p in r["params"].items():
         if np.isclose(p["final"], p["low"]) or np.isclose(p["final"], p["high"]):
             w.append(f"{key} ended on a bound ({p['final']:.4g}): widen [low, high] to see beyond it")
