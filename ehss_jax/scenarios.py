@@ -7,7 +7,9 @@ Keys are ``section.param`` with sections ``plant``, ``controller``,
 may take an array (one value per rollout); *structural* keys change the compiled
 program (``controller.kind``, ``disturbance.kind``, ``observer.kind``, ``sim.ts``,
 ``sim.t_final``, ``sim.solver``, ``sim.substeps``) and take one value per compiled batch.
-All validation lives here, once, for the CLI and the sweep alike.
+The keys' ranges and cross-field rules live here, once, for the CLI, the configs and
+:func:`build_batch` alike; the checks that do not depend on a key (paths, integers, seeds,
+sizes, TOML files) are in :mod:`ehss_jax._validate`.
 """
 
 from __future__ import annotations
