@@ -166,6 +166,10 @@ def test_bench_writes_its_outputs(bench_run):
     assert "provenance.gains.bs_tv.tuned" in (out / "config.toml").read_text()
     tex = (out / "bench.tex").read_text()
     assert r"\toprule" in tex and r"\bottomrule" in tex
+    # It compiles as far as a text check can tell: balanced braces and environments.
+    assert tex.count("{") == tex.count("}")
+    for env in ("table", "tabular"):
+        assert tex.count(rf"\begin{{{env}}}") == tex.count(rf"\end{{{env}}}") == 2
     # The at-a-glance row: each cell's median and success, recomputed from the rows with numpy.
     md = (out / "bench.md").read_text()
     head, row = [ln for ln in md[md.index("## At a glance"):].splitlines() if ln.startswith("| ")][:2]

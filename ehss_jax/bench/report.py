@@ -105,16 +105,17 @@ def _tex(s: str) -> str:
 def latex(cfg, S: dict) -> str:
     """Two booktabs tables: the headline ranks, and max-error median / p95 and success per condition."""
     conds, entries = S["conditions"], S["entries"]
-    L = [r"% ehss bench " + cfg.name + r" -- needs \usepackage{booktabs}",
+    L = [r"% ehss bench " + cfg.name + r" -- needs \usepackage{booktabs} and \usepackage{graphicx}",
          r"\begin{table}[t]", r"\centering",
          r"\caption{Rank per condition (1: lowest median steady-state max error; diverged counts as infinite).}",
-         r"\begin{tabular}{l" + "c" * len(conds) + "cl}", r"\toprule",
+         # One column per condition: scaled to the text width so that a dozen conditions fit.
+         r"\resizebox{\textwidth}{!}{%", r"\begin{tabular}{l" + "c" * len(conds) + "cl}", r"\toprule",
          "Entry & " + " & ".join(_tex(c) for c in conds) + r" & Mean & Worst \\", r"\midrule"]
     for e in sorted(entries, key=lambda e: S["headline"][e]["mean_rank"]):
         h = S["headline"][e]
         L.append(_tex(e) + " & " + " & ".join(str(h["ranks"][c]) for c in conds)
                  + f" & {h['mean_rank']:.2f} & {_tex(h['worst_condition'])} \\\\")
-    L += [r"\bottomrule", r"\end{tabular}", r"\end{table}", "",
+    L += [r"\bottomrule", r"\end{tabular}}", r"\end{table}", "",
           r"\begin{table}[t]", r"\centering",
           r"\caption{Steady-state max error, median and p95 [mm], and success probability [\%] with its "
           r"Wilson 95\,\% interval, per condition.}",
