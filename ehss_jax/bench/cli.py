@@ -20,18 +20,18 @@ def add_parser(sub):
 
 def _dry_run(cfg, ps, n_devices) -> int:
     """The plan, plus an estimate: one calibration run of the first sweep's first structure
-    stands in for every structure's speed and compile time."""
-    from ..sweep.cli import calibrate, padded_steps, structures
-    from ..sweep.run import Runner
+    stands in for every structure's speed and compile time. Every sweep of a bench has the
+    config's chunk size, so one runner's width holds for all."""
+    from ..sweep.run import Runner, calibrate, padded_steps, structures
 
-    runners = [Runner(p, n_devices) for *_, p in ps]
-    rate, t_compile = calibrate(ps[0][3], runners[0])
+    runner = Runner(ps[0][3], n_devices)
+    rate, t_compile = calibrate(runner)
     structs = set().union(*(structures(p) for *_, p in ps))
-    est = sum(padded_steps(p, r) for (*_, p), r in zip(ps, runners)) / rate + len(structs) * t_compile
+    est = sum(padded_steps(p, runner.width) for *_, p in ps) / rate + len(structs) * t_compile
     info = {"conditions": len(cfg.conditions), "entries": [f"{a}/{b}" for a, b in cfg.entries],
             "sweeps": len(ps), "rollouts": sum(p.rollouts for *_, p in ps),
             "rollout_steps": sum(p.rollout_steps for *_, p in ps), "structures": len(structs),
-            "devices": len(runners[0].devices), "calibration_rollout_steps_per_s": rate,
+            "devices": len(runner.devices), "calibration_rollout_steps_per_s": rate,
             "calibration_compile_s": t_compile, "estimated_s": est}
     print(json.dumps(info, indent=1))
     return 0

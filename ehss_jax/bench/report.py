@@ -163,14 +163,12 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
         ax.set_xticks(range(1, len(names) + 1), names, rotation=30, ha="right", fontsize=8)
         ax.set_yscale("log")
         ax.axhline(1e3 * cfg.tolerance, color="k", ls="--", lw=0.8, label=f"tolerance {1e3 * cfg.tolerance:g} mm")
-        for gs in sets:
-            if any(g_ == gs for _, g_ in entries):
-                ax.bar(0, 0, color=(0.5, 0.5, 0.5, 0.35 if gs == "thesis" else 0.8), hatch=hatch[gs],
-                       label=f"{gs} gains")
-        ax.set_xlim(0.4, len(names) + 0.6)
+        handles = ax.get_legend_handles_labels()[0] + [
+            matplotlib.patches.Patch(facecolor=(0.5, 0.5, 0.5, 0.35 if gs == "thesis" else 0.8), hatch=hatch[gs],
+                                     label=f"{gs} gains") for gs in sets]
         ax.set_ylabel("max |e| in the steady-state window [mm]")
         ax.set_title(f"{cfg.name}: {c} ({cfg.n_samples} paired draws)")
-        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.005, 1.0))
+        ax.legend(handles=handles, fontsize=8, loc="upper left", bbox_to_anchor=(1.005, 1.0))
         save_figure(fig, os.path.join(out, "plots", f"box_{c}.{fmt}"))
         plt.close(fig)
 

@@ -166,46 +166,13 @@ def _finish(plan, out, fmt: str = "png", warnings: list | None = None) -> int:
     return 0
 
 
-def calibrate(plan, runner) -> tuple[float, float]:
-    """``(rollout-steps/s, compile s)`` of a short run of the plan's first chunk structure."""
-    import dataclasses
-
-    import jax
-
-    from ..closed_loop import canonical, simulate_batch
-
-    chunk = plan.chunks[0]
-    n_cal = min(2000, plan.n_steps[chunk.structural])
-    scn = runner.batch_for(chunk)
-    # The calibration program has its own (short) length; its compile time stands in for each structure's.
-    scn = dataclasses.replace(scn, n_steps=n_cal)
-    b = jax.device_put(canonical(scn), runner.sharding)
-    t0 = time.perf_counter()
-    jax.block_until_ready(simulate_batch(b))
-    t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(simulate_batch(b))
-    return runner.width * n_cal / (time.perf_counter() - t0), t_compile
-
-
-def structures(plan) -> set:
-    """The compiled programs a plan needs: one per scenario structure and law."""
-    from ..scenarios import split_overrides
-
-    fixed = tuple(sorted(split_overrides(plan.cfg.fixed)[0].items()))
-    return {(plan.cfg.scenario, fixed, c.controller, c.structural) for c in plan.chunks}
-
-
-def padded_steps(plan, runner) -> int:
-    """Rollout-steps as run: every chunk padded to the runner's width."""
-    return sum(runner.width * plan.n_steps[c.structural] for c in plan.chunks)
-
-
 def _dry_run(plan, runner) -> int:
     """Plan, plus an estimate from a short calibration run of the first chunk's structure."""
-    rate, t_compile = calibrate(plan, runner)
+    from .run import calibrate, padded_steps, structures
+
+    rate, t_compile = calibrate(runner)
     structs = structures(plan)
-    est = padded_steps(plan, runner) / rate + len(structs) * t_compile
+    est = padded_steps(plan, runner.width) / rate + len(structs) * t_compile
     info = {"rollouts": plan.rollouts, "chunks": len(plan.chunks), "chunk_width": runner.width,
             "structures": len(structs), "sample_periods": sorted(set(plan.n_steps.values())),
             "rollout_steps": plan.rollout_steps, "devices": len(runner.devices),

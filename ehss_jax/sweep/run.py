@@ -24,6 +24,38 @@ from ..scenarios import STRUCTURAL, ConfigError, set_leaves, split_overrides, st
 from .plan import Chunk, Plan
 
 
+def calibrate(runner: "Runner") -> tuple[float, float]:
+    """``(rollout-steps/s, compile s)`` of a short run of the runner's first chunk structure."""
+    import dataclasses
+
+    import jax
+
+    from ..closed_loop import canonical, simulate_batch
+
+    chunk = runner.plan.chunks[0]
+    n_cal = min(2000, runner.plan.n_steps[chunk.structural])
+    # The calibration program has its own (short) length; its compile time stands in for each structure's.
+    scn = dataclasses.replace(runner.batch_for(chunk), n_steps=n_cal)
+    b = jax.device_put(canonical(scn), runner.sharding)
+    t0 = time.perf_counter()
+    jax.block_until_ready(simulate_batch(b))
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(simulate_batch(b))
+    return runner.width * n_cal / (time.perf_counter() - t0), t_compile
+
+
+def structures(plan: Plan) -> set:
+    """The compiled programs a plan needs: one per scenario structure and law."""
+    fixed = tuple(sorted(split_overrides(plan.cfg.fixed)[0].items()))
+    return {(plan.cfg.scenario, fixed, c.controller, c.structural) for c in plan.chunks}
+
+
+def padded_steps(plan: Plan, width: int) -> int:
+    """Rollout-steps as run: every chunk padded to the runner's ``width``."""
+    return sum(width * plan.n_steps[c.structural] for c in plan.chunks)
+
+
 def chunk_path(out_dir: str, chunk: Chunk) -> str:
     return os.path.join(out_dir, "chunks", f"{chunk.id}.parquet")
 
