@@ -1,0 +1,62 @@
+"""Results reproduce across refactors: reduced sweep, tune and bench configs
+(``tests/golden/*.toml``) give the outputs the code gave before the shared run path
+(``tests/golden/expected/``, written by the pre-refactor main, commit bf05f35)."""
+
+import json
+import os
+import tomllib
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from ehss_jax.cli import main
+
+HERE = os.path.join(os.path.dirname(__file__), "golden")
+EXPECTED = os.path.join(HERE, "expected")
+
+
+def _tables_equal(a, b):
+    assert a.column_names == b.column_names
+    for name in a.column_names:
+        x, y = a.column(name).to_pylist(), b.column(name).to_pylist()
+        assert x == y, name
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("golden")
+    for cmd in ("sweep", "tune", "bench"):
+        assert main([cmd, os.path.join(HERE, f"{cmd}.toml"), "--out", str(out / cmd), "--no-progress"]) == 0
+    return out
+
+
+def test_sweep_rows_reproduce(runs):
+    _tables_equal(pq.read_table(runs / "sweep" / "results.parquet"),
+                  pq.read_table(os.path.join(EXPECTED, "sweep-results.parquet")))
+    got = json.load(open(runs / "sweep" / "summary.json"))
+    want = json.load(open(os.path.join(EXPECTED, "sweep-summary.json")))
+    for key in ("groups", "paired"):
+        assert got[key] == want[key], key
+
+
+def test_tune_gains_and_objectives_reproduce(runs):
+    for name, want in (("gains.toml", "tune-gains.toml"), ("gains-baseline.toml", "tune-gains-baseline.toml")):
+        got = tomllib.load(open(runs / "tune" / name, "rb"))["set"]
+        assert got == tomllib.load(open(os.path.join(EXPECTED, want), "rb"))["set"], name
+    got = json.load(open(runs / "tune" / "tune.json"))
+    want = json.load(open(os.path.join(EXPECTED, "tune.json")))
+    for key in ("params", "objective", "selected_step", "paired_win_fraction", "test_metrics"):
+        assert got[key] == want[key], key
+    assert got["baseline"]["test_final"] == want["baseline"]["test_final"]
+    h, hw = pq.read_table(runs / "tune" / "history.parquet"), pq.read_table(os.path.join(EXPECTED, "tune-history.parquet"))
+    for col in hw.column_names:
+        if col != "wall_s":
+            np.testing.assert_array_equal(np.asarray(h.column(col).to_pylist(), dtype=object),
+                                          np.asarray(hw.column(col).to_pylist(), dtype=object), err_msg=col)
+
+
+def test_bench_rows_and_tables_reproduce(runs):
+    _tables_equal(pq.read_table(runs / "bench" / "results.parquet"),
+                  pq.read_table(os.path.join(EXPECTED, "bench-results.parquet")))
+    assert open(runs / "bench" / "bench.md").read() == open(os.path.join(EXPECTED, "bench.md")).read()
