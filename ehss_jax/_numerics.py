@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 
 jax.config.update("jax_enable_x64", True)
+# The dtype of every number the package computes; importing it from here turns float64 on.
+FLOAT64 = jnp.float64
 
 # Floor under sqrt arguments [Pa]: sqrt(1e-6) = 1e-3 against sqrt(Pd) ~ 5e3.
 _SQRT_FLOOR = 1e-6

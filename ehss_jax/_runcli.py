@@ -1,13 +1,17 @@
-"""What the run commands (``ehss sweep``, ``tune``, ``bench``) share on the command line:
-the failure line, the multi-process flags, the device count, the run folder."""
+"""What every ``ehss`` command shares on the command line: the parser that refuses in one
+line, the failure line, ``--set`` pairs, output paths; and for the run commands (``sweep``,
+``tune``, ``bench``) the multi-process flags, the device count and the run folder.
+No jax is imported here: ``ehss --help`` builds every parser from this module."""
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import time
 
-from .scenarios import one_line
+from ._validate import coordinator, out_dir, out_file
+from .errors import ConfigError, one_line
 
 EXIT_USAGE = 2
 
@@ -16,6 +20,32 @@ def fail(message: str) -> int:
     """One line on stderr, exit status 2."""
     print(f"ehss: error: {one_line(str(message))}", file=sys.stderr)
     return EXIT_USAGE
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose refusals are :func:`fail`'s one line."""
+
+    def error(self, message):
+        raise SystemExit(fail(f"{self.prog}: {message}"))
+
+
+def parse_sets(items) -> dict:
+    """``--set KEY=VALUE`` pairs, values unparsed; a key given twice is refused."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. controller.lam=20")
+        key, value = item.split("=", 1)
+        key = key.strip()
+        if key in out:
+            raise ConfigError(f"--set {key}: given twice ({out[key]!r}, then {value.strip()!r}); allowed: once")
+        out[key] = value.strip()
+    return out
+
+
+def check_out_path(path, suffix: str, flag: str) -> None:
+    """An output file's path, checked before any compute (see ``_validate.out_file``)."""
+    out_file(path, (suffix,), flag)
 
 
 def add_run_flags(p, devices_help="local devices to shard over (CPU: host devices)",
@@ -45,11 +75,8 @@ def default_out(name: str) -> str:
 def run_folder(args, command: str) -> tuple:
     """``(out, config path)`` of ``ehss tune`` or ``bench`` from ``--out``, ``--resume`` and
     CONFIG, checked against each other; ``out`` is ``None`` until the config names it."""
-    from . import _validate
-    from .scenarios import ConfigError
-
-    _validate.out_dir(args.out, "--out")
-    _validate.out_dir(args.resume, "--resume")
+    out_dir(args.out, "--out")
+    out_dir(args.resume, "--resume")
     out, cfg_path = args.out, args.config
     if args.resume is not None:
         if not os.path.exists(os.path.join(args.resume, "config.toml")):
@@ -67,16 +94,12 @@ def resolve_devices(args) -> None:
     """Check ``--devices`` and the multi-process flags, set the host device count and
     start ``jax.distributed``: before anything touches the XLA backend (drawing
     samples does)."""
-    from .scenarios import ConfigError
-
-    from . import _validate
-
     if args.devices is not None and not 1 <= args.devices <= 4096:
         raise ConfigError(f"--devices: {args.devices}; allowed: a positive integer (at most the devices there are)")
     multi = [args.coordinator, args.num_processes, args.process_id]
     if any(v is not None for v in multi) and not all(v is not None for v in multi):
         raise ConfigError("--coordinator, --num-processes and --process-id go together")
-    _validate.coordinator(args.coordinator)
+    coordinator(args.coordinator)
     if args.num_processes is not None and args.num_processes < 1:
         raise ConfigError(f"--num-processes: {args.num_processes}; allowed: a positive integer")
     if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:

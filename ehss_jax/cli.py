@@ -6,38 +6,13 @@ status 2; nothing is written.
 
 from __future__ import annotations
 
-import argparse
 import io
 import os
 import sys
 
-from ._runcli import fail as _fail
+from .errors import ConfigError
 
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise SystemExit(_fail(f"{self.prog}: {message}"))
-
-
-def _parse_sets(items):
-    from .scenarios import ConfigError
-
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. controller.lam=20")
-        key, value = item.split("=", 1)
-        key = key.strip()
-        if key in out:
-            raise ConfigError(f"--set {key}: given twice ({out[key]!r}, then {value.strip()!r}); allowed: once")
-        out[key] = value.strip()
-    return out
-
-
-def _check_out_path(path, suffix, flag):
-    from . import _validate
-
-    _validate.out_file(path, (suffix,), flag)
+from ._runcli import Parser, check_out_path, fail, parse_sets
 
 
 def cmd_list(args) -> int:
@@ -74,19 +49,19 @@ def _format_table(metrics: dict) -> str:
 
 
 def cmd_simulate(args) -> int:
-    from .scenarios import ConfigError, build
+    from .scenarios import build
 
     try:
-        overrides = _parse_sets(args.set)
+        overrides = parse_sets(args.set)
         if args.set_file:
-            from .scenarios import read_set_file
+            from ._validate import read_set_file
 
             overrides = {**read_set_file(args.set_file), **overrides}  # explicit --set wins
-        _check_out_path(args.plot, ".png", "--plot")
-        _check_out_path(args.save_trajectory, ".npz", "--save-trajectory")
+        check_out_path(args.plot, ".png", "--plot")
+        check_out_path(args.save_trajectory, ".npz", "--save-trajectory")
         scn = build(args.name, overrides)
     except ConfigError as e:
-        return _fail(str(e))
+        return fail(str(e))
 
     import numpy as np
 
@@ -134,13 +109,43 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def _claims(args) -> int:
-    from .scenarios import ConfigError
+def cmd_show(args) -> int:
+    from ._io import dumps
+    from ._validate import read_set_file
+    from .show import demand, resolve
 
     try:
-        _check_out_path(args.out, ".md", "--out")  # before minutes of measuring
+        overrides = parse_sets(args.set)
+        if args.set_file:
+            overrides = {**read_set_file(args.set_file), **overrides}
+        params, scn = resolve(args.name, overrides)
     except ConfigError as e:
-        return _fail(str(e))
+        return fail(str(e))
+    dem = demand(scn)
+    if args.json:
+        print(dumps({"scenario": args.name, "parameters": params, "demand": dem}))
+        return 0
+    from .scenarios import get_spec
+
+    print(f"{args.name}: {get_spec(args.name).description}")
+    w = max(len(k) for k in params)
+    for key, p in params.items():
+        v = p["value"]
+        vs = (f"{v:.6g}" if isinstance(v, float) else str(v)) if not isinstance(v, list) else \
+            "[" + ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v) + "]"
+        print(f"  {key:<{w}}  {vs:>12} {p['unit']:<20} {p['meaning']}  [{p['source']}]")
+    if dem is not None:
+        print(f"  sine reference demand at no disturbance: peak load pressure {dem['peak_pressure_over_Pd']:.2f} Pd "
+              f"({dem['peak_pressure_Pa'] / 1e5:.1f} bar), peak flow {1e3 * dem['peak_flow_m3_s']:.3g} L/s, "
+              f"at least {1e3 * dem['current_lower_bound_A']:.3g} mA of current (u_max {1e3 * dem['u_max_A']:.3g} mA)")
+    return 0
+
+
+def _claims(args) -> int:
+    try:
+        check_out_path(args.out, ".md", "--out")  # before minutes of measuring
+    except ConfigError as e:
+        return fail(str(e))
     from .claims import cmd_claims
 
     return cmd_claims(args)
@@ -169,8 +174,8 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    parser = _Parser(prog="ehss", description="Batch simulator for robust control of EHSS")
-    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+    parser = Parser(prog="ehss", description="Batch simulator for robust control of EHSS")
+    sub = parser.add_subparsers(dest="command", parser_class=Parser)
     sub.required = True
     p = sub.add_parser("list", help="list the named scenarios")
     p.set_defaults(func=cmd_list)
@@ -188,7 +193,7 @@ def _main(argv=None) -> int:
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter")
     p.add_argument("--set-file", metavar="FILE.toml", help="a [set] table of overrides; --set wins")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=lambda a: __import__("ehss_jax.show", fromlist=["cmd_show"]).cmd_show(a))
+    p.set_defaults(func=cmd_show)
     p = sub.add_parser("claims", help="measure the thesis's Chapter 4 claims")
     p.add_argument("--out", metavar="FILE.md")
     p.add_argument("--json", action="store_true")

@@ -31,7 +31,7 @@ from . import metrics as _metrics
 from .controllers import AbstractController
 from .disturbances import AbstractDisturbance
 from .observers import AbstractObserver, Sensor
-from .plant import Contact, PlantParams, _f, project_pressure, saturate, vector_field
+from .plant import Contact, PlantParams, f64, project_pressure, saturate, vector_field
 from .references import AbstractReference, derivatives
 from .solvers import DEFAULT_SOLVER, get_solver
 
@@ -48,9 +48,9 @@ class SimParams(eqx.Module):
     """Numeric simulation settings: sample period ``ts`` [s], steady-state window
     fraction ``ss_fraction`` (last 30 % by default) and settling band [m]."""
 
-    ts: jnp.ndarray = eqx.field(converter=_f, default=1e-5)
-    ss_fraction: jnp.ndarray = eqx.field(converter=_f, default=0.3)
-    settle_band: jnp.ndarray = eqx.field(converter=_f, default=1e-3)
+    ts: jnp.ndarray = eqx.field(converter=f64, default=1e-5)
+    ss_fraction: jnp.ndarray = eqx.field(converter=f64, default=0.3)
+    settle_band: jnp.ndarray = eqx.field(converter=f64, default=1e-3)
 
 
 class Scenario(eqx.Module):
@@ -65,7 +65,7 @@ class Scenario(eqx.Module):
     reference: AbstractReference
     disturbance: AbstractDisturbance
     sim: SimParams
-    x0: jnp.ndarray = eqx.field(converter=_f, default=(0.0, 0.0, 0.0))
+    x0: jnp.ndarray = eqx.field(converter=f64, default=(0.0, 0.0, 0.0))
     n_steps: int = eqx.field(static=True, default=1_000_000)
     solver: str = eqx.field(static=True, default=DEFAULT_SOLVER)
     substeps: int = eqx.field(static=True, default=1)

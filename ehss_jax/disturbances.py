@@ -13,7 +13,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .plant import _f
+from .plant import f64
 
 
 class AbstractDisturbance(eqx.Module):
@@ -29,7 +29,7 @@ class AbstractDisturbance(eqx.Module):
 class ConstantDisturbance(AbstractDisturbance):
     """``d = amplitude`` (thesis: 0.1)."""
 
-    amplitude: jnp.ndarray = eqx.field(converter=_f, default=0.1)
+    amplitude: jnp.ndarray = eqx.field(converter=f64, default=0.1)
 
     def __call__(self, t):
         return self.amplitude + 0.0 * t
@@ -38,8 +38,8 @@ class ConstantDisturbance(AbstractDisturbance):
 class SineDisturbance(AbstractDisturbance):
     """``d = amplitude * sin(omega t)``, ``omega`` in rad/s (thesis: 0.1 sin t, 0.3 sin t)."""
 
-    amplitude: jnp.ndarray = eqx.field(converter=_f, default=0.1)
-    omega: jnp.ndarray = eqx.field(converter=_f, default=1.0)
+    amplitude: jnp.ndarray = eqx.field(converter=f64, default=0.1)
+    omega: jnp.ndarray = eqx.field(converter=f64, default=1.0)
 
     def __call__(self, t):
         return self.amplitude * jnp.sin(self.omega * t)
@@ -65,8 +65,8 @@ class RandomDisturbance(AbstractDisturbance):
     """
 
     key: jnp.ndarray
-    amplitude: jnp.ndarray = eqx.field(converter=_f, default=0.1)
-    bandwidth: jnp.ndarray = eqx.field(converter=_f, default=5.0)
+    amplitude: jnp.ndarray = eqx.field(converter=f64, default=0.1)
+    bandwidth: jnp.ndarray = eqx.field(converter=f64, default=5.0)
     n_components: int = eqx.field(static=True, default=16)
 
     def __call__(self, t):

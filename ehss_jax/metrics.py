@@ -152,12 +152,10 @@ class Metrics(eqx.Module):
         import numpy as np
         import pyarrow as pa
 
-        from .sweep.run import metric_columns
-
         d = self.as_dict()
         n = int(np.size(d["diverged"]))
         m = self if np.ndim(d["diverged"]) else jax.tree.map(lambda a: jnp.asarray(a)[None], self)
-        return pa.table({k: pa.array(v) for k, v in metric_columns(m, n).items()})
+        return pa.table({k: pa.array(v) for k, v in to_columns(m, n).items()})
 
     def __repr__(self) -> str:
         import numpy as np
@@ -289,3 +287,20 @@ def _estimation(acc: Accumulator, n_ss) -> dict:
         return {}
     rms = jnp.where(n_ss > 0, jnp.sqrt(acc.est2_ss / jnp.maximum(n_ss, 1.0)), jnp.nan)
     return {"est_rms_pressure": rms[0], "est_rms_velocity": rms[1], "est_rms_position": rms[2]}
+
+
+def to_columns(m: Metrics, n: int) -> dict:
+    """One column per scalar metric; a vector metric (``theta_final``) becomes
+    ``theta_final_0``, ``theta_final_1``, ... Structures without a metric lack its column."""
+    import numpy as np
+
+    out = {}
+    for name, v in m.as_dict().items():
+        v = np.asarray(v)[:n]
+        if v.ndim == 2:
+            for i in range(v.shape[1]):
+                out[f"{name}_{i}"] = v[:, i].astype(np.float64)
+        else:
+            out[name] = (v.astype(bool) if name == "diverged" else v.astype(np.int32) if name == "diverged_cause"
+                         else v.astype(np.float64))
+    return out

@@ -14,7 +14,8 @@ from ._numerics import safe_sqrt
 Array = jnp.ndarray
 
 
-def _f(x) -> Array:
+def f64(x) -> Array:
+    """A float64 array: the converter of every numeric leaf, so that vmap batches it."""
     return jnp.asarray(x, dtype=jnp.float64)
 
 
@@ -29,22 +30,22 @@ class PlantParams(eqx.Module):
     which a rollout counts as diverged.
     """
 
-    B: Array = eqx.field(converter=_f, default=2.2e9)          # bulk modulus [Pa]
-    Vt: Array = eqx.field(converter=_f, default=1e-3)          # total volume [m^3]
-    gamma: Array = eqx.field(converter=_f, default=8571.0)     # leakage-current coeff [1/A]
-    alpha: Array = eqx.field(converter=_f, default=4.1816e-12)  # leakage [m^3/(s Pa)]
-    k: Array = eqx.field(converter=_f, default=5.12e-5)        # flow gain [m^3/(s A sqrt(Pa))]
-    Ps: Array = eqx.field(converter=_f, default=300e5)         # supply pressure [Pa]
-    Pr: Array = eqx.field(converter=_f, default=1e5)           # return pressure [Pa]
-    S: Array = eqx.field(converter=_f, default=1.5e-3)         # piston area [m^2]
-    b: Array = eqx.field(converter=_f, default=590.0)          # viscous damping [kg/s]
-    kl: Array = eqx.field(converter=_f, default=12500.0)       # nominal load stiffness [N/m]
-    dkl: Array = eqx.field(converter=_f, default=2500.0)       # stiffness error [N/m]
-    mt: Array = eqx.field(converter=_f, default=70.0)          # moving mass [kg]
-    u_max: Array = eqx.field(converter=_f, default=0.05)       # valve saturation [A]
-    stroke: Array = eqx.field(converter=_f, default=1.0)       # divergence limit on |x3| [m]
-    db: Array = eqx.field(converter=_f, default=0.0)           # damping error [kg/s]
-    dmt: Array = eqx.field(converter=_f, default=0.0)          # mass error [kg]
+    B: Array = eqx.field(converter=f64, default=2.2e9)          # bulk modulus [Pa]
+    Vt: Array = eqx.field(converter=f64, default=1e-3)          # total volume [m^3]
+    gamma: Array = eqx.field(converter=f64, default=8571.0)     # leakage-current coeff [1/A]
+    alpha: Array = eqx.field(converter=f64, default=4.1816e-12)  # leakage [m^3/(s Pa)]
+    k: Array = eqx.field(converter=f64, default=5.12e-5)        # flow gain [m^3/(s A sqrt(Pa))]
+    Ps: Array = eqx.field(converter=f64, default=300e5)         # supply pressure [Pa]
+    Pr: Array = eqx.field(converter=f64, default=1e5)           # return pressure [Pa]
+    S: Array = eqx.field(converter=f64, default=1.5e-3)         # piston area [m^2]
+    b: Array = eqx.field(converter=f64, default=590.0)          # viscous damping [kg/s]
+    kl: Array = eqx.field(converter=f64, default=12500.0)       # nominal load stiffness [N/m]
+    dkl: Array = eqx.field(converter=f64, default=2500.0)       # stiffness error [N/m]
+    mt: Array = eqx.field(converter=f64, default=70.0)          # moving mass [kg]
+    u_max: Array = eqx.field(converter=f64, default=0.05)       # valve saturation [A]
+    stroke: Array = eqx.field(converter=f64, default=1.0)       # divergence limit on |x3| [m]
+    db: Array = eqx.field(converter=f64, default=0.0)           # damping error [kg/s]
+    dmt: Array = eqx.field(converter=f64, default=0.0)          # mass error [kg]
 
     @property
     def Pd(self) -> Array:
@@ -116,9 +117,9 @@ class Contact(eqx.Module):
     coefficient).
     """
 
-    g1: Array = eqx.field(converter=_f, default=15000.0 / 0.09)  # [N/m^3]
-    F_max: Array = eqx.field(converter=_f, default=118.0)        # [kg/s]
-    v0: Array = eqx.field(converter=_f, default=0.05)            # [m/s]
+    g1: Array = eqx.field(converter=f64, default=15000.0 / 0.09)  # [N/m^3]
+    F_max: Array = eqx.field(converter=f64, default=118.0)        # [kg/s]
+    v0: Array = eqx.field(converter=f64, default=0.05)            # [m/s]
 
     def stiffness(self, x3, p: "PlantParams") -> Array:
         """``beta(x3) = kl + dkl + g1 x3^2`` [N/m]."""

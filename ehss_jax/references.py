@@ -14,7 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .plant import _f
+from .plant import f64
 
 TWO_PI = 2.0 * jnp.pi
 
@@ -52,7 +52,7 @@ def derivatives(ref: AbstractReference, t):
 class Constant(AbstractReference):
     """``r = amplitude`` [m] (figures 4.2, 4.6, 4.7, 4.14-4.17)."""
 
-    amplitude: jnp.ndarray = eqx.field(converter=_f, default=0.2)
+    amplitude: jnp.ndarray = eqx.field(converter=f64, default=0.2)
 
     def __call__(self, t):
         return self.amplitude + 0.0 * t
@@ -68,9 +68,9 @@ class Sine(AbstractReference):
     ``0.05 sin(t)`` is ``frequency = 1/(2 pi)``.
     """
 
-    amplitude: jnp.ndarray = eqx.field(converter=_f, default=0.05)
-    frequency: jnp.ndarray = eqx.field(converter=_f, default=1.0 / (2.0 * 3.141592653589793))
-    phase: jnp.ndarray = eqx.field(converter=_f, default=0.0)
+    amplitude: jnp.ndarray = eqx.field(converter=f64, default=0.05)
+    frequency: jnp.ndarray = eqx.field(converter=f64, default=1.0 / (2.0 * 3.141592653589793))
+    phase: jnp.ndarray = eqx.field(converter=f64, default=0.0)
 
     def __call__(self, t):
         return self.amplitude * jnp.sin(TWO_PI * self.frequency * t + self.phase)
@@ -85,8 +85,8 @@ class Sine(AbstractReference):
 class SumOfSines(AbstractReference):
     """``r = amplitude * sum_i sin(omega_i t)``, ``omega`` in rad/s (default 1, 2, 3)."""
 
-    amplitude: jnp.ndarray = eqx.field(converter=_f, default=0.05)
-    omegas: jnp.ndarray = eqx.field(converter=_f, default=(1.0, 2.0, 3.0))
+    amplitude: jnp.ndarray = eqx.field(converter=f64, default=0.05)
+    omegas: jnp.ndarray = eqx.field(converter=f64, default=(1.0, 2.0, 3.0))
 
     def __call__(self, t):
         return self.amplitude * jnp.sum(jnp.sin(self.omegas * t))
@@ -116,11 +116,11 @@ class Chirp(AbstractReference):
     ``r = 0`` after ``duration``. This is what a vibroseis runs. Derivatives by jvp.
     """
 
-    amplitude: jnp.ndarray = eqx.field(converter=_f, default=0.05)
-    f0: jnp.ndarray = eqx.field(converter=_f, default=1.0)
-    f1: jnp.ndarray = eqx.field(converter=_f, default=17.0)
-    duration: jnp.ndarray = eqx.field(converter=_f, default=2.0)
-    taper: jnp.ndarray = eqx.field(converter=_f, default=0.1)
+    amplitude: jnp.ndarray = eqx.field(converter=f64, default=0.05)
+    f0: jnp.ndarray = eqx.field(converter=f64, default=1.0)
+    f1: jnp.ndarray = eqx.field(converter=f64, default=17.0)
+    duration: jnp.ndarray = eqx.field(converter=f64, default=2.0)
+    taper: jnp.ndarray = eqx.field(converter=f64, default=0.1)
 
     def __call__(self, t):
         tc = jnp.clip(t, 0.0, self.duration)

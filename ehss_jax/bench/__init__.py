@@ -1,5 +1,6 @@
 """Benchmark tables: ``ehss bench`` (config, run on the sweep machinery, statistics, report)."""
 
-from .config import BenchConfig, load, parse
+from .._lazy import exports
 
 __all__ = ["BenchConfig", "load", "parse"]
+__getattr__, __dir__ = exports(__name__, {"BenchConfig": "config", "load": "config", "parse": "config"})

@@ -6,7 +6,8 @@ import json
 import sys
 import time
 
-from .._runcli import add_run_flags, default_out, fail as _fail, resolve_devices, run_folder
+from .._runcli import add_run_flags, default_out, fail, resolve_devices, run_folder
+from ..errors import ConfigError
 
 
 def add_parser(sub):
@@ -38,8 +39,6 @@ def _dry_run(cfg, ps, n_devices) -> int:
 
 
 def cmd_bench(args) -> int:
-    from ..scenarios import ConfigError
-
     try:
         out, cfg_path = run_folder(args, "bench")
         resolve_devices(args)
@@ -59,7 +58,7 @@ def cmd_bench(args) -> int:
         if jax.process_index() == 0:
             prepare_dir(cfg, out, args.resume is not None, jax.devices())
     except ConfigError as e:
-        return _fail(str(e))
+        return fail(str(e))
 
     import jax
 

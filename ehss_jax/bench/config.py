@@ -11,12 +11,16 @@ and stream, so every law and gain set sees the same samples (paired).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 
-from .. import _validate as V
-from ..scenarios import CONTROLLERS, ConfigError, get_spec, known_keys, parse_value, read_set_file
+from .. import runspec as R
+from .._validate import laws as valid_laws
+from .._validate import name as valid_name
+from .._validate import read_set_file, sizes
+from .._validate import seed as valid_seed
+from ..errors import ConfigError
+from ..scenarios import CONTROLLERS, get_spec, known_keys, parse_value
 from ..sweep import config as sweep_config
 
 TOP_KEYS = ("name", "controllers", "gains", "n_samples", "seed", "tolerance", "chunk_size", "condition", "provenance")
@@ -51,10 +55,7 @@ class BenchConfig:
         return [(c, g) for c in self.controllers for g in self.gains[c]]
 
     def fingerprint(self) -> str:
-        d = dataclasses.asdict(self)
-        for k in ("text", "name", "chunk_size", "gain_files"):
-            d.pop(k)
-        return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        return R.fingerprint(self, ("text", "name", "chunk_size", "gain_files"))
 
     def sweeps(self, cond: Condition) -> list[tuple[str, str, object]]:
         """``(gain set, sweep id, SweepConfig)`` of a condition: one sweep of every law
@@ -74,7 +75,7 @@ def sweep_for(cfg: BenchConfig, cond: Condition, laws: list, gain_set: str):
            "set": dict(cond.fixed), "sample": dict(cond.sample)}
     if gain_set != THESIS:
         (law,) = laws
-        raw["set"] = {**cfg.gains[law][gain_set], **raw["set"]}
+        raw["set"] = {**cfg.gains[law][gain_set], **raw["set"]}  # parse refuses a key set by both
     try:
         return sweep_config.parse(raw, json.dumps(raw, indent=1), raw["name"])
     except ConfigError as e:
@@ -82,21 +83,20 @@ def sweep_for(cfg: BenchConfig, cond: Condition, laws: list, gain_set: str):
 
 
 def load(path: str) -> BenchConfig:
-    raw, text = V.read_toml(path)
-    return parse(raw, text, os.path.splitext(os.path.basename(path))[0], os.path.dirname(os.path.abspath(path)))
+    return parse(*R.read_config(path))
 
 
 def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str = ".") -> BenchConfig:
     unknown = set(raw) - set(TOP_KEYS)
     if unknown:
         raise ConfigError(f"unknown top-level key {sorted(unknown)[0]!r}; allowed: {', '.join(TOP_KEYS)}")
-    laws = V.laws("controllers", raw.get("controllers"), tuple(CONTROLLERS))
+    laws = valid_laws("controllers", raw.get("controllers"), tuple(CONTROLLERS))
     n = raw.get("n_samples", 64)
     if isinstance(n, bool) or not isinstance(n, int) or n < 2:
         raise ConfigError(f"n_samples: {n!r}; allowed: an integer >= 2 (paired statistics need pairs)")
-    seed = V.seed("seed", raw.get("seed", 0))
-    name = V.name("name", raw["name"]) if "name" in raw else default_name
-    tol = sweep_config._num("tolerance", raw.get("tolerance", 0.005))
+    seed = valid_seed("seed", raw.get("seed", 0))
+    name = valid_name("name", raw["name"]) if "name" in raw else default_name
+    tol = R.number("tolerance", raw.get("tolerance", 0.005))
     if tol <= 0:
         raise ConfigError(f"tolerance: {tol:g}; allowed: > 0 (metres, on max_abs_error_ss)")
     chunk = raw.get("chunk_size", 256)
@@ -114,7 +114,7 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
         bad = set(c) - set(CONDITION_KEYS)
         if bad:
             raise ConfigError(f"condition[{i}].{sorted(bad)[0]}: unknown key; allowed: {', '.join(CONDITION_KEYS)}")
-        cname = V.name(f"condition[{i}].name", c.get("name"))
+        cname = valid_name(f"condition[{i}].name", c.get("name"))
         if cname in names:
             raise ConfigError(f"condition[{i}].name: {cname!r} is used twice")
         names.add(cname)
@@ -139,7 +139,7 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
         if not isinstance(sets, dict):
             raise ConfigError(f"gains.{law}: expected {{ NAME = \"FILE.toml\" }}")
         for gname, p in sets.items():
-            V.name(f"gains.{law}", gname)
+            valid_name(f"gains.{law}", gname)
             if gname == THESIS:
                 raise ConfigError(f"gains.{law}.thesis: 'thesis' is the registry's gains; name a file's set otherwise")
             if not isinstance(p, str):
@@ -160,9 +160,13 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
                         raise ConfigError(f"gains.{law}.{gname}: {p} sets {key!r}, which {law} on {cond.scenario} "
                                           f"lacks; allowed: its controller.* (and observer.*) keys")
                     parse_value(key, v)
+                both = sorted(set(values) & set(cond.fixed))
+                if both:
+                    raise ConfigError(f"condition {cond.name!r}: set.{both[0]} is also set by gains.{law}.{gname} "
+                                      f"({p}); allowed: a condition that leaves the gain sets' keys to them")
             gains[law][gname] = dict(values)
             files[law][gname] = p
-    V.sizes(n, 1, n * len(conditions) * sum(len(gains[c]) for c in laws), chunk)
+    sizes(n, 1, n * len(conditions) * sum(len(gains[c]) for c in laws), chunk)
     cfg = BenchConfig(name, tuple(laws), gains, files, n, seed, tol, chunk,
                       tuple(conditions), text)
     for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute

@@ -14,8 +14,9 @@ import os
 import numpy as np
 import pyarrow as pa
 
-from .._io import atomic_write_bytes, atomic_write_text, provenance, toml_table
-from ..scenarios import ConfigError
+from .. import runspec as R
+from .._io import atomic_write_text
+from ..errors import ConfigError
 from ..sweep import run as sweep_run
 from ..sweep.plan import make_plan
 from .config import BenchConfig
@@ -31,27 +32,16 @@ def plans(cfg: BenchConfig) -> list:
 
 
 def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list) -> None:
-    meta = os.path.join(out, "bench-plan.json")
+    R.claim(out, resume, "bench-plan.json", "bench")
     if resume:
-        if not os.path.exists(meta):
-            raise ConfigError(f"--resume {out}: no bench-plan.json there; allowed: a folder an earlier bench wrote")
-        try:
-            with open(meta) as f:
-                fp = json.load(f).get("fingerprint")
-        except (OSError, ValueError, AttributeError):
-            raise ConfigError(f"--resume {out}: bench-plan.json is corrupt; allowed: a folder an earlier bench "
-                              "wrote") from None
+        fp = R.read_meta(out, "bench-plan.json", "--resume", "bench", {"fingerprint": str})["fingerprint"]
         if fp != cfg.fingerprint():
             raise ConfigError(f"--resume {out}: its config differs from this one; allowed: the same config")
         return
-    if os.path.exists(meta):
-        raise ConfigError(f"--out {out}: already holds a bench; allowed: a new folder, or --resume")
-    atomic_write_text(meta, json.dumps({"fingerprint": cfg.fingerprint()}))
-    prov = provenance("bench", cfg.seed, cfg.fingerprint(), devices)
-    for law, sets in cfg.gain_files.items():
-        for g, path in sets.items():
-            prov += f"\n# {path}\n" + toml_table(f"provenance.gains.{law}.{g}", cfg.gains[law][g])
-    atomic_write_text(os.path.join(out, "config.toml"), cfg.text.rstrip() + prov)
+    atomic_write_text(os.path.join(out, "bench-plan.json"), json.dumps({"fingerprint": cfg.fingerprint()}))
+    R.write_config(out, "bench", cfg.text, cfg.seed, cfg.fingerprint(), devices,
+                   [(path, f"provenance.gains.{law}.{g}", cfg.gains[law][g])
+                    for law, sets in cfg.gain_files.items() for g, path in sets.items()])
 
 
 def execute(cfg: BenchConfig, out: str, n_devices=None, process_index=0, process_count=1, progress=True,
@@ -100,5 +90,5 @@ def execute(cfg: BenchConfig, out: str, n_devices=None, process_index=0, process
                                                        table.column("gains").to_pylist())])
     idx = np.lexsort((table.column("sample_id").to_numpy(), e, c))
     table = table.take(pa.array(idx))
-    atomic_write_bytes(os.path.join(out, "results.parquet"), sweep_run._table_bytes(table))
+    R.write_table(os.path.join(out, "results.parquet"), table)
     return table

@@ -19,6 +19,8 @@ import itertools
 import numpy as np
 from scipy import stats
 
+from ..runspec import wins
+
 ERRORS = ("max_abs_error_ss", "rms_error")
 EFFORTS = ("control_effort", "chattering", "saturation_fraction")
 PAIR_METRIC = "max_abs_error_ss"
@@ -56,11 +58,6 @@ def entry_stats(cols: dict, tol: float) -> dict:
 def scores(cols: dict) -> np.ndarray:
     """The pair metric per sample, ``inf`` where the rollout diverged."""
     return np.where(np.asarray(cols["diverged"], bool), np.inf, np.asarray(cols[PAIR_METRIC], float))
-
-
-def wins(a, b) -> np.ndarray:
-    """1 where A beats B, 0 where B beats A, 1/2 for a tie (both diverged included)."""
-    return np.where(a < b, 1.0, np.where(a > b, 0.0, 0.5))
 
 
 def paired(a, b, seed: int = 0) -> dict:

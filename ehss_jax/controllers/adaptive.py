@@ -20,7 +20,7 @@ from typing import ClassVar, NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 
-from ..plant import PlantParams, _f
+from ..plant import PlantParams, f64
 from ._base import AbstractController, ErrorCoordinates, constant_gains, error_coordinates, robust_current
 
 
@@ -75,13 +75,13 @@ class RobustAdaptive(AbstractAdaptive):
     estimates, do the work), so ``Gamma`` only sets how fast the estimates wander.
     """
 
-    lam: jnp.ndarray = eqx.field(converter=_f, default=20.0)
-    ko: jnp.ndarray = eqx.field(converter=_f, default=1.0)
-    d_max: jnp.ndarray = eqx.field(converter=_f, default=0.1)
-    Gamma: jnp.ndarray = eqx.field(converter=_f, default=20.0)
-    box: jnp.ndarray = eqx.field(converter=_f, default=1.0)
-    phi: jnp.ndarray = eqx.field(converter=_f, default=0.0)
-    eps: jnp.ndarray = eqx.field(converter=_f, default=1e-3)
+    lam: jnp.ndarray = eqx.field(converter=f64, default=20.0)
+    ko: jnp.ndarray = eqx.field(converter=f64, default=1.0)
+    d_max: jnp.ndarray = eqx.field(converter=f64, default=0.1)
+    Gamma: jnp.ndarray = eqx.field(converter=f64, default=20.0)
+    box: jnp.ndarray = eqx.field(converter=f64, default=1.0)
+    phi: jnp.ndarray = eqx.field(converter=f64, default=0.0)
+    eps: jnp.ndarray = eqx.field(converter=f64, default=1e-3)
 
     def nominal(self, p: PlantParams):
         return jnp.stack([
@@ -155,15 +155,15 @@ class ContactAdaptive(AbstractAdaptive):
     ``theta_1 in kl (1 +- box)``, ``theta_2 in +-g1_bound``, ``theta_d = theta box / mt``.
     """
 
-    lam: jnp.ndarray = eqx.field(converter=_f, default=20.0)
-    ko: jnp.ndarray = eqx.field(converter=_f, default=1.0)
-    d_max: jnp.ndarray = eqx.field(converter=_f, default=0.1)
-    F_max: jnp.ndarray = eqx.field(converter=_f, default=118.0)
-    Gamma: jnp.ndarray = eqx.field(converter=_f, default=20.0)
-    box: jnp.ndarray = eqx.field(converter=_f, default=0.5)
-    g1_bound: jnp.ndarray = eqx.field(converter=_f, default=5e5)
-    phi: jnp.ndarray = eqx.field(converter=_f, default=0.0)
-    eps: jnp.ndarray = eqx.field(converter=_f, default=1e-3)
+    lam: jnp.ndarray = eqx.field(converter=f64, default=20.0)
+    ko: jnp.ndarray = eqx.field(converter=f64, default=1.0)
+    d_max: jnp.ndarray = eqx.field(converter=f64, default=0.1)
+    F_max: jnp.ndarray = eqx.field(converter=f64, default=118.0)
+    Gamma: jnp.ndarray = eqx.field(converter=f64, default=20.0)
+    box: jnp.ndarray = eqx.field(converter=f64, default=0.5)
+    g1_bound: jnp.ndarray = eqx.field(converter=f64, default=5e5)
+    phi: jnp.ndarray = eqx.field(converter=f64, default=0.0)
+    eps: jnp.ndarray = eqx.field(converter=f64, default=1e-3)
 
     def nominal(self, p: PlantParams):
         z = jnp.zeros(())

@@ -5,7 +5,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 
-from ..plant import PlantParams, _f
+from ..plant import PlantParams, f64
 from ._base import AbstractController, constant_gains, error_coordinates, robust_current
 
 
@@ -24,11 +24,11 @@ class BacksteppingConstant(AbstractController):
     ``eps`` floors ``Pd - |x1|`` at ``eps Pd`` in ``m_min``.
     """
 
-    lam: jnp.ndarray = eqx.field(converter=_f, default=20.0)
-    ko: jnp.ndarray = eqx.field(converter=_f, default=1.0)
-    d_max: jnp.ndarray = eqx.field(converter=_f, default=0.1)
-    phi: jnp.ndarray = eqx.field(converter=_f, default=0.0)
-    eps: jnp.ndarray = eqx.field(converter=_f, default=1e-3)
+    lam: jnp.ndarray = eqx.field(converter=f64, default=20.0)
+    ko: jnp.ndarray = eqx.field(converter=f64, default=1.0)
+    d_max: jnp.ndarray = eqx.field(converter=f64, default=0.1)
+    phi: jnp.ndarray = eqx.field(converter=f64, default=0.0)
+    eps: jnp.ndarray = eqx.field(converter=f64, default=1e-3)
 
     def step(self, t, y, state, ref, params: PlantParams):
         c = error_coordinates(y, ref, params, self.eps)
@@ -63,12 +63,12 @@ class BacksteppingTimeVarying(AbstractController):
     ``u = v / (a3 A m_min)``.
     """
 
-    lam_max: jnp.ndarray = eqx.field(converter=_f, default=35.0)
-    eps1: jnp.ndarray = eqx.field(converter=_f, default=0.9)
-    ko: jnp.ndarray = eqx.field(converter=_f, default=1.0)
-    d_max: jnp.ndarray = eqx.field(converter=_f, default=0.1)
-    phi: jnp.ndarray = eqx.field(converter=_f, default=0.0)
-    eps: jnp.ndarray = eqx.field(converter=_f, default=1e-3)
+    lam_max: jnp.ndarray = eqx.field(converter=f64, default=35.0)
+    eps1: jnp.ndarray = eqx.field(converter=f64, default=0.9)
+    ko: jnp.ndarray = eqx.field(converter=f64, default=1.0)
+    d_max: jnp.ndarray = eqx.field(converter=f64, default=0.1)
+    phi: jnp.ndarray = eqx.field(converter=f64, default=0.0)
+    eps: jnp.ndarray = eqx.field(converter=f64, default=1e-3)
 
     def step(self, t, y, state, ref, params: PlantParams):
         c = error_coordinates(y, ref, params, self.eps)

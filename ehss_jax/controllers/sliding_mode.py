@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .._numerics import sgn
-from ..plant import PlantParams, _f
+from ..plant import PlantParams, f64
 from ._base import AbstractController, valve_denominator
 
 
@@ -25,10 +25,10 @@ class SlidingModeClassical(AbstractController):
     The thesis gives no ``lam_s``; the default 20 rad/s is ours.
     """
 
-    lam_s: jnp.ndarray = eqx.field(converter=_f, default=20.0)
-    W: jnp.ndarray = eqx.field(converter=_f, default=1e7)
-    phi: jnp.ndarray = eqx.field(converter=_f, default=0.0)
-    eps: jnp.ndarray = eqx.field(converter=_f, default=1e-3)
+    lam_s: jnp.ndarray = eqx.field(converter=f64, default=20.0)
+    W: jnp.ndarray = eqx.field(converter=f64, default=1e7)
+    phi: jnp.ndarray = eqx.field(converter=f64, default=0.0)
+    eps: jnp.ndarray = eqx.field(converter=f64, default=1e-3)
 
     def step(self, t, y, state, ref, params: PlantParams):
         p = params
@@ -61,14 +61,14 @@ class SlidingModeDiscontinuous(AbstractController):
     Boundary layers: ``phi`` for ``sigma``, ``phi1`` for ``s1``, ``phi2`` for ``x3 - xr``.
     """
 
-    W: jnp.ndarray = eqx.field(converter=_f, default=1e7)
-    W1: jnp.ndarray = eqx.field(converter=_f, default=100.0)
-    W2: jnp.ndarray = eqx.field(converter=_f, default=0.15)
-    W3: jnp.ndarray = eqx.field(converter=_f, default=20.0)
-    phi: jnp.ndarray = eqx.field(converter=_f, default=0.0)
-    phi1: jnp.ndarray = eqx.field(converter=_f, default=0.0)
-    phi2: jnp.ndarray = eqx.field(converter=_f, default=0.0)
-    eps: jnp.ndarray = eqx.field(converter=_f, default=1e-3)
+    W: jnp.ndarray = eqx.field(converter=f64, default=1e7)
+    W1: jnp.ndarray = eqx.field(converter=f64, default=100.0)
+    W2: jnp.ndarray = eqx.field(converter=f64, default=0.15)
+    W3: jnp.ndarray = eqx.field(converter=f64, default=20.0)
+    phi: jnp.ndarray = eqx.field(converter=f64, default=0.0)
+    phi1: jnp.ndarray = eqx.field(converter=f64, default=0.0)
+    phi2: jnp.ndarray = eqx.field(converter=f64, default=0.0)
+    eps: jnp.ndarray = eqx.field(converter=f64, default=1e-3)
 
     def step(self, t, y, state, ref, params: PlantParams):
         p = params

@@ -8,14 +8,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..plant import PlantParams, _f, valve_flow_factor
+from ..plant import PlantParams, f64, valve_flow_factor
 
 
 class Sensor(eqx.Module):
     """Position sensor ``y_k = x3(t_k) + n_k``, ``n_k ~ N(0, noise_std^2)`` [m], drawn per
     sample from ``fold_in(key, k)`` and held over the sample period."""
 
-    noise_std: jnp.ndarray = eqx.field(converter=_f, default=0.0)
+    noise_std: jnp.ndarray = eqx.field(converter=f64, default=0.0)
     key: jax.Array = eqx.field(default_factory=lambda: jax.random.PRNGKey(0))
 
     def noise(self, k):

@@ -12,7 +12,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
-from ..plant import PlantParams, _f, valve_flow_factor
+from ..plant import PlantParams, f64, valve_flow_factor
 from ._base import AbstractObserver, copy_model, u_sup
 from .backstepping import high_gain_flow, high_gain_gains
 
@@ -48,10 +48,10 @@ class AdaptiveThesisObserver(AbstractAdaptiveObserver):
     Every one of these reads the true state: no real observer can run it.
     """
 
-    L1: jnp.ndarray = eqx.field(converter=_f, default=500.0)
-    gamma1: jnp.ndarray = eqx.field(converter=_f, default=8.0)
-    d_max: jnp.ndarray = eqx.field(converter=_f, default=0.1)
-    dkl_bound: jnp.ndarray = eqx.field(converter=_f, default=6250.0)
+    L1: jnp.ndarray = eqx.field(converter=f64, default=500.0)
+    gamma1: jnp.ndarray = eqx.field(converter=f64, default=8.0)
+    d_max: jnp.ndarray = eqx.field(converter=f64, default=0.1)
+    dkl_bound: jnp.ndarray = eqx.field(converter=f64, default=6250.0)
 
     def flow(self, t, z, y, u, x_true, params: PlantParams):
         p = params
@@ -96,10 +96,10 @@ class AdaptiveHighGainObserver(AbstractAdaptiveObserver):
     measures it.
     """
 
-    omega: jnp.ndarray = eqx.field(converter=_f, default=1000.0)
-    gamma1: jnp.ndarray = eqx.field(converter=_f, default=8.0)
-    x_n: jnp.ndarray = eqx.field(converter=_f, default=0.01)
-    dkl_bound: jnp.ndarray = eqx.field(converter=_f, default=6250.0)
+    omega: jnp.ndarray = eqx.field(converter=f64, default=1000.0)
+    gamma1: jnp.ndarray = eqx.field(converter=f64, default=8.0)
+    x_n: jnp.ndarray = eqx.field(converter=f64, default=0.01)
+    dkl_bound: jnp.ndarray = eqx.field(converter=f64, default=6250.0)
 
     def flow(self, t, z, y, u, x_true, params: PlantParams):
         del x_true

@@ -7,7 +7,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
-from ..plant import PlantParams, _f, valve_flow_factor
+from ..plant import PlantParams, f64, valve_flow_factor
 from ._base import AbstractObserver, copy_model, u_sup
 
 
@@ -30,8 +30,8 @@ class ThesisObserver(AbstractObserver):
     """
 
     state_size: ClassVar[int] = 3
-    L1: jnp.ndarray = eqx.field(converter=_f, default=500.0)
-    d_max: jnp.ndarray = eqx.field(converter=_f, default=0.1)
+    L1: jnp.ndarray = eqx.field(converter=f64, default=500.0)
+    d_max: jnp.ndarray = eqx.field(converter=f64, default=0.1)
 
     def flow(self, t, z, y, u, x_true, params: PlantParams):
         p = params
@@ -84,7 +84,7 @@ class HighGainObserver(AbstractObserver):
     """
 
     state_size: ClassVar[int] = 3
-    omega: jnp.ndarray = eqx.field(converter=_f, default=1000.0)
+    omega: jnp.ndarray = eqx.field(converter=f64, default=1000.0)
 
     def flow(self, t, z, y, u, x_true, params: PlantParams):
         del x_true

@@ -7,7 +7,9 @@ import os
 import sys
 import time
 
-from .._runcli import add_run_flags, default_out, fail as _fail, resolve_devices, wait_for
+from .._runcli import add_run_flags, default_out, fail, resolve_devices, wait_for
+from .._validate import out_dir, sizes
+from ..errors import ConfigError
 
 
 def add_parser(sub):
@@ -26,14 +28,10 @@ def add_parser(sub):
 
 def _resolve(args):
     """(config path, out dir, resume?) after checking the flags against each other."""
-    from ..scenarios import ConfigError
-
-    from .. import _validate
-
     for flag in ("out", "merge"):
-        _validate.out_dir(getattr(args, flag), f"--{flag}")
+        out_dir(getattr(args, flag), f"--{flag}")
     if isinstance(args.resume, str):
-        _validate.out_dir(args.resume, "--resume")
+        out_dir(args.resume, "--resume")
     if args.merge:
         if args.dry_run:
             raise ConfigError("--dry-run and --merge: --merge writes the summary; allowed: one of them")
@@ -61,13 +59,11 @@ def _resolve(args):
     if args.chunk_size is not None and args.chunk_size <= 0:
         raise ConfigError(f"--chunk-size: {args.chunk_size}; allowed: a positive integer")
     if args.chunk_size is not None:
-        _validate.sizes(0, 1, 0, args.chunk_size, "--chunk-size")
+        sizes(0, 1, 0, args.chunk_size, "--chunk-size")
     return cfg, out, resume
 
 
 def cmd_sweep(args) -> int:
-    from ..scenarios import ConfigError
-
     try:
         cfg_path, out, resume = _resolve(args)
         resolve_devices(args)
@@ -96,7 +92,7 @@ def cmd_sweep(args) -> int:
             check_matches(plan, out, "--merge")
             return _finish(plan, out, args.format)
     except ConfigError as e:
-        return _fail(str(e))
+        return fail(str(e))
 
     import jax
 
@@ -113,7 +109,7 @@ def cmd_sweep(args) -> int:
             wait_for(os.path.join(out, "plan.json"))
             prepare_dir(plan, out, True, runner.devices, owner=False)
     except ConfigError as e:
-        return _fail(str(e))
+        return fail(str(e))
     warns = sweep_warnings(plan)
     if pi == 0:
         for w in warns:

@@ -32,7 +32,7 @@ def _spans_decades(v) -> bool:
 
 
 def _label(key: str) -> str:
-    from ..show import META
+    from ..scenarios import META
 
     unit = META.get(key, ("-",))[0]
     return f"{key} [{unit}]" if unit not in ("-", "") else key

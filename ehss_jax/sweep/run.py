@@ -10,7 +10,6 @@ chunk in flight, and ``--resume`` skips what is on disk.
 from __future__ import annotations
 
 import glob
-import io
 import json
 import os
 import time
@@ -19,8 +18,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .._io import atomic_write_bytes, atomic_write_text, provenance, toml_table
-from ..scenarios import STRUCTURAL, ConfigError, set_leaves, split_overrides, structure
+from .. import runspec as R
+from .._io import atomic_write_text
+from ..errors import ConfigError
+from ..metrics import to_columns
+from ..scenarios import split_overrides
 from .plan import Chunk, Plan
 
 
@@ -60,12 +62,6 @@ def chunk_path(out_dir: str, chunk: Chunk) -> str:
     return os.path.join(out_dir, "chunks", f"{chunk.id}.parquet")
 
 
-def _table_bytes(table: pa.Table) -> bytes:
-    buf = io.BytesIO()
-    pq.write_table(table, buf)
-    return buf.getvalue()
-
-
 def swept_columns(plan: Plan) -> list[str]:
     cols = plan.cfg.swept_keys
     if plan.uses_random_disturbance() or plan.uses_sensor():
@@ -80,31 +76,21 @@ class Runner:
         import jax
 
         self.plan = plan
-        self.devices = jax.local_devices()[: n_devices or None]
-        pad = len(self.devices)
-        self.width = -(-plan.cfg.chunk_size // pad) * pad
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-        self.sharding = NamedSharding(Mesh(np.array(self.devices), ("batch",)), PartitionSpec("batch"))
+        self.place = R.Devices(jax.local_devices()[: n_devices or None])
+        self.devices = self.place.devices
+        self.width = self.place.width(plan.cfg.chunk_size)
+        self.sharding = self.place.sharding
 
     def batch_for(self, chunk: Chunk):
-        cfg, cols = self.plan.cfg, self.plan.columns
-        fixed_struct, numeric = split_overrides(cfg.fixed)
-        scn = structure(cfg.scenario, {**fixed_struct, **dict(chunk.structural), "controller.kind": chunk.controller})
-        # Pad with the last row so that a short final chunk reuses the compiled program.
-        rows = np.concatenate([chunk.rows, np.full(self.width - len(chunk.rows), chunk.rows[-1])])
-        for key in list(cfg.grid) + list(cfg.sample) + ["disturbance.seed"]:
-            if key in STRUCTURAL or key in dict(chunk.structural):
-                continue
-            numeric[key] = np.asarray(cols[key][rows], dtype=float if key != "disturbance.seed" else np.int64)
-        return set_leaves(scn, numeric, batch=self.width, skip_missing=True)
+        cfg = self.plan.cfg
+        return R.make_batch(cfg.scenario, cfg.fixed, {**dict(chunk.structural), "controller.kind": chunk.controller},
+                            self.plan.columns, chunk.rows, self.width,
+                            list(cfg.grid) + list(cfg.sample) + ["disturbance.seed"], skip_missing=True)
 
     def run_chunk(self, chunk: Chunk) -> pa.Table:
-        import jax
-
         from ..closed_loop import canonical, simulate_batch
 
-        batch = jax.device_put(canonical(self.batch_for(chunk)), self.sharding)
+        batch = self.place.put(canonical(self.batch_for(chunk)))
         m = simulate_batch(batch)
         n = len(chunk.rows)
         data = {"sample_id": pa.array(self.plan.columns["sample_id"][chunk.rows], pa.int64()),
@@ -112,24 +98,9 @@ class Runner:
         for key in swept_columns(self.plan):
             v = self.plan.columns[key][chunk.rows]
             data[key] = pa.array(v.tolist(), pa.string() if v.dtype == object else None)
-        for name, v in metric_columns(m, n).items():
+        for name, v in to_columns(m, n).items():
             data[name] = pa.array(v)
         return pa.table(data)
-
-
-def metric_columns(m, n: int) -> dict[str, np.ndarray]:
-    """One column per scalar metric; a vector metric (``theta_final``) becomes
-    ``theta_final_0``, ``theta_final_1``, ... Structures without a metric lack its column."""
-    out = {}
-    for name, v in m.as_dict().items():
-        v = np.asarray(v)[:n]
-        if v.ndim == 2:
-            for i in range(v.shape[1]):
-                out[f"{name}_{i}"] = v[:, i].astype(np.float64)
-        else:
-            out[name] = (v.astype(bool) if name == "diverged" else v.astype(np.int32) if name == "diverged_cause"
-                         else v.astype(np.float64))
-    return out
 
 
 def _meta(plan: Plan) -> dict:
@@ -137,23 +108,9 @@ def _meta(plan: Plan) -> dict:
             "n_chunks": len(plan.chunks), "rollouts": plan.rollouts}
 
 
-_LOCKS: dict = {}  # out folder -> open lock file, held for the life of the process
-
-
 def read_plan_meta(out_dir: str, flag: str = "--resume") -> dict:
     """``plan.json``, checked: a corrupt or foreign one is refused in one line."""
-    meta_path = os.path.join(out_dir, "plan.json")
-    if not os.path.exists(meta_path):
-        raise ConfigError(f"{flag} {out_dir}: no plan.json there; allowed: a folder an earlier sweep wrote")
-    try:
-        with open(meta_path) as f:
-            meta = json.load(f)
-        if not isinstance(meta, dict) or not isinstance(meta.get("fingerprint"), str):
-            raise ValueError
-    except (OSError, ValueError):
-        raise ConfigError(f"{flag} {out_dir}: plan.json is corrupt; allowed: a folder an earlier sweep wrote "
-                          "(or start afresh with a new --out)") from None
-    return meta
+    return R.read_meta(out_dir, "plan.json", flag, "sweep", {"fingerprint": str})
 
 
 def check_matches(plan: Plan, out_dir: str, flag: str) -> None:
@@ -161,23 +118,6 @@ def check_matches(plan: Plan, out_dir: str, flag: str) -> None:
     if old.get("fingerprint") != plan.cfg.fingerprint() or old.get("chunk_size") != plan.cfg.chunk_size:
         raise ConfigError(f"{flag} {out_dir}: its config differs from this one (other values, seed or "
                           "chunk size); allowed: the same config and --chunk-size")
-
-
-def _lock(out_dir: str) -> None:
-    """One writer per folder: a second ``--resume`` of a running sweep is refused, so
-    neither can delete the other's temporary files mid-write."""
-    import fcntl
-
-    if out_dir in _LOCKS:
-        return
-    f = open(os.path.join(out_dir, ".lock"), "w")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        f.close()
-        raise ConfigError(f"{out_dir}: another ehss process is writing this folder; allowed: wait for it, "
-                          "or use another --out") from None
-    _LOCKS[out_dir] = f
 
 
 def prepare_dir(plan: Plan, out_dir: str, resume: bool, devices: list, owner: bool = True) -> None:
@@ -192,15 +132,13 @@ def prepare_dir(plan: Plan, out_dir: str, resume: bool, devices: list, owner: bo
     os.makedirs(os.path.join(out_dir, "chunks"), exist_ok=True)
     if not owner:
         return
-    _lock(out_dir)
+    R.lock(out_dir)
     for tmp in glob.glob(os.path.join(out_dir, "chunks", ".tmp-*")):
         os.unlink(tmp)  # debris of a chunk that was in flight when the sweep was killed
     if not resume:
         atomic_write_text(meta_path, json.dumps(_meta(plan), indent=1))
-        prov = provenance("sweep", plan.cfg.seed, plan.cfg.fingerprint(), devices)
-        if plan.cfg.set_file:
-            prov += "\n" + toml_table("provenance.set_file", plan.cfg.set_file)
-        atomic_write_text(os.path.join(out_dir, "config.toml"), plan.cfg.text.rstrip() + prov)
+        R.write_config(out_dir, "sweep", plan.cfg.text, plan.cfg.seed, plan.cfg.fingerprint(), devices,
+                       R.set_file_tables(plan.cfg.set_file))
 
 
 def execute(plan: Plan, out_dir: str, runner: Runner, process_index: int = 0, process_count: int = 1,
@@ -218,7 +156,7 @@ def execute(plan: Plan, out_dir: str, runner: Runner, process_index: int = 0, pr
                    dynamic_ncols=True, smoothing=0.1)
     for c in todo:
         table = runner.run_chunk(c)
-        atomic_write_bytes(chunk_path(out_dir, c), _table_bytes(table))
+        R.write_table(chunk_path(out_dir, c), table)
         if bar is not None:
             bar.update(len(c.rows))
     if bar is not None:
@@ -265,5 +203,5 @@ def merge(plan: Plan, out_dir: str) -> pa.Table:
     ctrl_rank = np.array([order[c] for c in table.column("controller").to_pylist()])
     idx = np.lexsort((table.column("sample_id").to_numpy(), ctrl_rank))
     table = table.take(pa.array(idx))
-    atomic_write_bytes(os.path.join(out_dir, "results.parquet"), _table_bytes(table))
+    R.write_table(os.path.join(out_dir, "results.parquet"), table)
     return table

@@ -3,7 +3,8 @@
 Diverged rollouts are counted and left out of the distribution statistics (so none
 is NaN), but not out of the worst case: a group's ``worst`` of a metric is
 ``"diverged"`` when any of its rollouts diverged. They count as failures in the
-success probability and as losses in the paired comparison.
+success probability and as the worst value in the paired comparison
+(:func:`ehss_jax.runspec.wins`: a tie of two divergences counts one half).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import itertools
 import numpy as np
 
 from ..metrics import ALL_METRIC_NAMES, OBSERVER_METRIC_NAMES, display
+from ..runspec import scores, wins
 
 _NOT_STATS = ("diverged", "diverged_time", "diverged_cause", "theta_final")
 
@@ -97,7 +99,7 @@ def summarize(cfg, table) -> dict:
             ia, ib = np.argsort(cols["sample_id"][sa]), np.argsort(cols["sample_id"][sb])
             ma, mb = _floats(cols[cfg.metric][sa][ia]), _floats(cols[cfg.metric][sb][ib])
             da, db = cols["diverged"][sa][ia].astype(bool), cols["diverged"][sb][ib].astype(bool)
-            beats = ~da & (db | (ma < mb))
+            beats = wins(scores(ma, da), scores(mb, db))
             comparisons.append({"a": a, "b": b, "grid_point": int(g), "metric": cfg.metric,
                                 "fraction_a_beats_b": float(np.mean(beats)), "pairs": int(len(ma))})
     return {"name": cfg.name, "scenario": cfg.scenario, "controllers": list(cfg.controllers),

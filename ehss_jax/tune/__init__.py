@@ -1,6 +1,6 @@
 """Gain tuning: ``ehss tune`` (config, problem, objectives, run, report)."""
 
-from .config import TuneConfig, load, parse
-from .run import tune
+from .._lazy import exports
 
 __all__ = ["TuneConfig", "load", "parse", "tune"]
+__getattr__, __dir__ = exports(__name__, {"TuneConfig": "config", "load": "config", "parse": "config", "tune": "run"})

@@ -7,7 +7,8 @@ import os
 import sys
 import time
 
-from .._runcli import add_run_flags, default_out, fail as _fail, resolve_devices, run_folder
+from .._runcli import add_run_flags, check_out_path, default_out, fail, resolve_devices, run_folder
+from ..errors import ConfigError
 
 
 def add_parser(sub):
@@ -22,13 +23,9 @@ def add_parser(sub):
 
 
 def cmd_tune(args) -> int:
-    from ..scenarios import ConfigError
-
     try:
         out, cfg_path = run_folder(args, "tune")
-        from ..cli import _check_out_path
-
-        _check_out_path(args.gains, ".toml", "--gains")
+        check_out_path(args.gains, ".toml", "--gains")
         resolve_devices(args)
         from .config import load
 
@@ -43,7 +40,7 @@ def cmd_tune(args) -> int:
         if first and args.resume is None and os.path.exists(os.path.join(out, "config.toml")):
             raise ConfigError(f"--out {out}: already holds a tuning run; allowed: a new folder, or --resume {out}")
     except ConfigError as e:
-        return _fail(str(e))
+        return fail(str(e))
 
     import jax
 
@@ -56,7 +53,7 @@ def cmd_tune(args) -> int:
         try:
             tune(cfg, out, resume=args.resume is not None, progress=False)
         except ConfigError as e:
-            return _fail(str(e))
+            return fail(str(e))
         return 0
     from .._io import RUN
 
@@ -67,7 +64,7 @@ def cmd_tune(args) -> int:
         result = tune(cfg, out, resume=args.resume is not None, n_devices=args.devices,
                       progress=not args.no_progress, fmt=args.format)
     except ConfigError as e:
-        return _fail(str(e))
+        return fail(str(e))
     if args.gains:
         from .._io import atomic_write_text
 

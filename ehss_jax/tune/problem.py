@@ -14,21 +14,17 @@ are padded to a multiple of the device count; padding rollouts carry
 
 from __future__ import annotations
 
-import types
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import gradients
+from .. import runspec as R
 from ..closed_loop import canonical, rollout
-from ..scenarios import STRUCTURAL, STRUCTURAL_NUMERIC, _getter, set_leaves, split_overrides, structure
-from ..sweep.plan import draw
+from ..scenarios import getter
 from . import objective as O
-from .config import TuneConfig
-
-TRAIN, TEST = "train/", "test/"
+from .config import TRAIN, TuneConfig
 
 
 class Box:
@@ -58,44 +54,35 @@ class Box:
 
 
 def draws(cfg: TuneConfig, stream: str, n: int) -> dict[str, np.ndarray]:
-    spec = types.SimpleNamespace(n_samples=n, sample=cfg.sample, seed=cfg.seed)
-    return draw(spec, stream)
+    """The ``n`` draws of a stream (:data:`TRAIN` or :data:`TEST`), checked like a sweep's."""
+    d = R.draw(cfg.sample, cfg.seed, n, stream)
+    R.check_draws(cfg.fixed, d)
+    return d
 
 
 class Problem:
     """Batches and compiled functions of one tuning config on the given devices."""
 
     def __init__(self, cfg: TuneConfig, devices: list):
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
         self.cfg = cfg
         self.box = Box(cfg)
-        self.devices = devices
-        mesh = Mesh(np.array(devices), ("batch",))
-        self.sharding = NamedSharding(mesh, PartitionSpec("batch"))
+        self.place = R.Devices(devices)
+        self.devices = self.place.devices
+        self.sharding = self.place.sharding
         # The gains and the optimiser state live on every device. Placed so from the start:
         # an uncommitted first u would compile the step a second time for the sharded ones.
-        self.replicated = NamedSharding(mesh, PartitionSpec())
+        self.replicated = self.place.replicated
         self.mode = gradients.resolve_mode(cfg.gradient, len(cfg.params))
         self.terms = cfg.objective
         self._batches = {}
 
     def put(self, tree, sharding):
-        """Place host values. Under ``jax.distributed`` the mesh spans every process's
-        devices; each process holds the same values (the draws are deterministic) and
-        contributes the shards its devices own."""
-        if jax.process_count() == 1:
-            return jax.device_put(tree, sharding)
-
-        def one(x):
-            x = np.asarray(x)
-            return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-
-        return jax.tree.map(one, tree)
+        """Place host values; under ``jax.distributed`` each process holds the same values (the
+        draws are deterministic) and contributes the shards its devices own."""
+        return self.place.put(tree, sharding)
 
     def width(self, n: int) -> int:
-        d = len(self.devices)
-        return -(-n // d) * d
+        return self.place.width(n)
 
     def batch(self, stream: str, horizon: float | None = None):
         """``(scenario batch, real mask, draws)`` for the train or test draws at a horizon [s]."""
@@ -106,18 +93,9 @@ class Problem:
             return self._batches[key]
         n = cfg.n_train if stream == TRAIN else cfg.n_test
         w = self.width(n)
-        fixed_struct, numeric = split_overrides(cfg.fixed)
-        struct = {**fixed_struct, "sim.t_final": horizon, "controller.kind": cfg.controller}
-        scn = structure(cfg.scenario, struct)
         d = draws(cfg, stream, n)
-        rows = np.concatenate([np.arange(n), np.full(w - n, n - 1)])
-        values = {k: v for k, v in numeric.items()}
-        for k, v in d.items():
-            if k in STRUCTURAL or k in STRUCTURAL_NUMERIC:
-                continue
-            values[k] = np.asarray(v[rows], dtype=np.int64 if k == "disturbance.seed" else float)
-        init = {p.key: p.init for p in cfg.params}
-        b = set_leaves(scn, {**values, **init}, batch=w)
+        b = R.make_batch(cfg.scenario, cfg.fixed, {"sim.t_final": horizon, "controller.kind": cfg.controller}, d,
+                         np.arange(n), w, list(d), extra={p.key: p.init for p in cfg.params})
         real = np.arange(w) < n
         out = (self.put(canonical(b), self.sharding), self.put(jnp.asarray(real), self.sharding), d)
         self._batches[key] = out
@@ -129,9 +107,9 @@ class Problem:
         """Set the tuned values ``V`` (``(P,)`` or one row per rollout) and boundary layers."""
         w = jax.tree.leaves(batch.sim.ts)[0].shape[0]
         for i, key in enumerate(self.cfg.keys):
-            batch = eqx.tree_at(_getter(key), batch, jnp.broadcast_to(V[..., i], (w,)))
+            batch = eqx.tree_at(getter(key), batch, jnp.broadcast_to(V[..., i], (w,)))
         for key, phi in (phis or {}).items():
-            batch = eqx.tree_at(_getter(key), batch, jnp.broadcast_to(phi, (w,)))
+            batch = eqx.tree_at(getter(key), batch, jnp.broadcast_to(phi, (w,)))
         return batch
 
     def metrics(self, V, batch, phis=None):

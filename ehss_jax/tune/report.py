@@ -8,11 +8,10 @@ import os
 
 import numpy as np
 
-from .._io import atomic_write_bytes, atomic_write_text, dumps, toml_value
+from .._io import atomic_write_text, dumps, toml_value
 from ..plotting import save_figure
-from ..sweep.run import _table_bytes
-from .config import TuneConfig
-from .problem import TEST
+from ..runspec import write_table
+from .config import TEST, TuneConfig
 
 LABELS = ("initial", "tuned", "last", "baseline")
 
@@ -42,7 +41,7 @@ def heldout_table(cfg: TuneConfig, tuner, m, n_rows: int):
     import jax
     import pyarrow as pa
 
-    from ..sweep.run import metric_columns
+    from ..metrics import to_columns
 
     d = tuner.problem.batch(TEST)[2]
     data = {"sample_id": pa.array(np.arange(cfg.n_test), pa.int64())}
@@ -50,7 +49,7 @@ def heldout_table(cfg: TuneConfig, tuner, m, n_rows: int):
         data[k] = pa.array(np.asarray(v).tolist())
     for i in range(n_rows):
         one = jax.tree.map(lambda a: a[i], m)
-        for name, v in metric_columns(one, cfg.n_test).items():
+        for name, v in to_columns(one, cfg.n_test).items():
             data[f"{LABELS[i]}:{name}"] = pa.array(v)
     return pa.table(data)
 
@@ -211,8 +210,8 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, f
 
 def write_outputs(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, tuner, m, us,
                   fmt: str = "png") -> None:
-    atomic_write_bytes(os.path.join(out, "history.parquet"), _table_bytes(history_table(cfg, history)))
-    atomic_write_bytes(os.path.join(out, "heldout.parquet"), _table_bytes(heldout_table(cfg, tuner, m, len(us))))
+    write_table(os.path.join(out, "history.parquet"), history_table(cfg, history))
+    write_table(os.path.join(out, "heldout.parquet"), heldout_table(cfg, tuner, m, len(us)))
     atomic_write_text(os.path.join(out, "gains.toml"), gains_toml(cfg, result))
     if result["baseline"]["params"] is not None:
         atomic_write_text(os.path.join(out, "gains-baseline.toml"), gains_toml(cfg, result, baseline=True))

@@ -30,11 +30,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._io import atomic_write_bytes, atomic_write_text, dumps, provenance, toml_table
-from ..scenarios import ConfigError, _getter
+from .. import runspec as R
+from .._io import atomic_write_bytes, dumps
+from ..errors import ConfigError
+from ..runspec import scores, wins
+from ..scenarios import getter
 from . import objective as O
-from .config import TuneConfig
-from .problem import TEST, TRAIN, Problem, make_objective_many, make_train_step
+from .config import TEST, TRAIN, TuneConfig
+from .problem import Problem, make_objective_many, make_train_step
 
 CHECKPOINT = "checkpoint.npz"
 
@@ -105,17 +108,10 @@ def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> dict | None:
 
 
 def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:
-    cfg_path = os.path.join(out, "config.toml")
-    if resume:
-        if not os.path.exists(cfg_path):
-            raise ConfigError(f"--resume {out}: no config.toml there; allowed: a folder an earlier 'ehss tune' wrote")
-        return
-    if os.path.exists(cfg_path):
-        raise ConfigError(f"--out {out}: already holds a tuning run; allowed: a new folder, or --resume")
-    prov = provenance("tune", cfg.seed, cfg.fingerprint(), devices)
-    if cfg.set_file:
-        prov += "\n" + toml_table("provenance.set_file", cfg.set_file)
-    atomic_write_text(cfg_path, cfg.text.rstrip() + prov)
+    """Create (or, resuming, check) the run folder and lock it: one writer at a time."""
+    R.claim(out, resume, "config.toml", "tuning run")
+    if not resume:
+        R.write_config(out, "tune", cfg.text, cfg.seed, cfg.fingerprint(), devices, R.set_file_tables(cfg.set_file))
 
 
 # ------------------------------------------------------------------ the run
@@ -360,8 +356,8 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
     us = [np.asarray(tuner.u0), u_final, u_last] + ([base["u"]] if base["u"] is not None else [])
     J_test, m = tuner.held_out(us)
     score = np.asarray(O.per_sample_score(cfg.objective, m))
-    # A diverged rollout loses its pair; both diverged is no win.
-    wins = score[1] < score[0]
+    # One rule for every paired table: a diverged rollout scores worst, a tie counts one half.
+    won = wins(scores(score[1]), scores(score[0]))
     cfg_vals = {"initial": [p.init for p in cfg.params], "final": tuner.values(u_final).tolist()}
     result = {
         "name": cfg.name, "scenario": cfg.scenario, "controller": cfg.controller,
@@ -375,7 +371,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "last_iterate": {"params": dict(zip(cfg.keys, tuner.values(u_last).tolist())),
                          "train": state["history"][-1].get("train_deployed_after"), "test": float(J_test[2])},
         "test_metrics": {"initial": _stats(m, 0), "final": _stats(m, 1)},
-        "paired_win_fraction": float(wins.mean()),
+        "paired_win_fraction": float(won.mean()),
         "gradient_check": {"rel_error_first": state["fd_first"], "rel_error_last": state["fd_last"],
                            "fd_step": cfg.fd_step},
         "gradient_mode": tuner.problem.mode,
@@ -392,7 +388,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "gradient_snr": _snr_summary(state["history"]),
         "rollouts": state["rollouts"], "steps": cfg.steps,
         "n_train": cfg.n_train, "n_test": cfg.n_test,
-        "phi_deployed": {k: float(_getter(k)(tuner.problem.batch(TEST)[0])[0]) for k in cfg.phi_train},
+        "phi_deployed": {k: float(getter(k)(tuner.problem.batch(TEST)[0])[0]) for k in cfg.phi_train},
         "wall_s": state["wall_s"] + (time.perf_counter() - t0),
         "devices": len(tuner.devices),
     }

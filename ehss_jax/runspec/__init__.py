@@ -1,0 +1,32 @@
+"""The run path that ``ehss sweep``, ``ehss tune`` and ``ehss bench`` share:
+
+config schema (``_schema``) -> draws, checked (``_draws``) -> structure groups and batches
+padded and placed on the devices (``_batch``) -> run folders with lock, fingerprint and
+provenance (``_folder``) -> one paired-comparison rule (``_compare``). The sweep's chunked
+execution (:mod:`ehss_jax.sweep.run`) runs on these pieces, and the bench runs sweeps.
+"""
+
+from ._batch import Devices, make_batch, pad_rows
+from ._compare import scores, wins
+from ._draws import check_draws, draw, stream_key
+from ._folder import claim, lock, read_config, read_meta, set_file_tables, table_bytes, write_config, write_table
+from ._schema import (
+    DISTRIBUTIONS,
+    SEED_KEYS,
+    Header,
+    check_top_keys,
+    fingerprint,
+    header,
+    merged_set,
+    number,
+    sample_spec,
+    samples,
+    scenario_name,
+    tables,
+    value,
+)
+
+__all__ = ["Devices", "make_batch", "pad_rows", "scores", "wins", "check_draws", "draw", "stream_key", "claim", "lock", "read_config",
+           "read_meta", "set_file_tables", "table_bytes", "write_config", "write_table", "DISTRIBUTIONS",
+           "SEED_KEYS", "Header", "check_top_keys", "fingerprint", "header", "merged_set", "number",
+           "sample_spec", "samples", "scenario_name", "tables", "value"]
