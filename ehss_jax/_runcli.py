@@ -107,7 +107,9 @@ def resolve_devices(args) -> None:
     if args.coordinator is not None and args.distributed:
         raise ConfigError("--distributed and --coordinator: give one (auto-detection, or the address by hand)")
     if "XLA_FLAGS" not in os.environ:
-        n = args.devices or os.cpu_count() or 1
+        # One host device per core at most: more would be accepted by XLA and only contend.
+        cores = os.cpu_count() or 1
+        n = min(args.devices or cores, cores)
         os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
     if args.coordinator is not None or args.distributed:
         import jax

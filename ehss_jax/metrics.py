@@ -223,6 +223,10 @@ def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator
     ae, e2 = jnp.abs(e), e * e
     u_before = jnp.concatenate([acc.u_prev[None], u[:-1]])
     du = jnp.abs(u - u_before)
+    # A law that returned a non-finite current (it read a plant whose constants overflow) has
+    # diverged there; the whole-horizon current metrics cover the finite currents only.
+    u_ok = live & jnp.isfinite(u)
+    du_ok = u_ok & jnp.isfinite(du)
     is_last = live & ~jnp.concatenate([live[1:], jnp.zeros(1, bool)])
     zero = jnp.zeros((), e.dtype)
 
@@ -230,12 +234,12 @@ def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator
         return jnp.where(mask, v, zero)
 
     # The _SUMS, then the last live current and the squared estimation errors.
-    sum_terms = [on(in_ss, e2), on(in_ss, 1.0), on(live, ae), on(live, e2), on(live, u * u),
-                 on(live & (k > 0), du), on(live & s.saturated, 1.0), on(live, 1.0), on(is_last, u)]
+    sum_terms = [on(in_ss, e2), on(in_ss, 1.0), on(live, ae), on(live, e2), on(u_ok, u * u),
+                 on(du_ok & (k > 0), du), on(live & s.saturated, 1.0), on(live, 1.0), on(is_last & u_ok, u)]
     if acc.est2_ss is not None:
         sum_terms += [on(in_ss, s.est_err[:, i] ** 2) for i in range(3)]
     # The _MAXES, then the end of the last period out of the band and the largest estimate.
-    max_terms = [on(in_ss, ae), on(live, jnp.abs(u)), on(live, s.pressure_ratio), on(live & (ae > band), t + ts)]
+    max_terms = [on(in_ss, ae), on(u_ok, jnp.abs(u)), on(live, s.pressure_ratio), on(live & (ae > band), t + ts)]
     if acc.theta_max is not None:
         max_terms.append(on(live, s.theta_abs))
     sm, mx = _sums_and_maxes(tuple(sum_terms), tuple(max_terms))

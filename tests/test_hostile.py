@@ -303,3 +303,98 @@ def test_a_nul_byte_in_any_path_is_refused(capsys, tmp_path):
         assert "NUL" in _refused(capsys, args), args
     cfg.write_text('set_file = "g\\u0000.toml"\n' + SMALL)  # a TOML string may hold U+0000
     assert "NUL" in _refused(capsys, ["sweep", str(cfg), "--dry-run"])
+
+
+numbers = st.one_of(st.integers(min_value=-(2**70), max_value=2**70), st.floats(allow_nan=True, allow_infinity=True),
+                    st.sampled_from([0, 1, 2, -1, 1e-300, 1e308, 0.5, 1e12, 1e13, 7.5]))
+
+
+@SETTINGS
+@given(st.dictionaries(st.sampled_from(["n_train", "n_test", "seed"]), numbers, max_size=2),
+       st.dictionaries(st.sampled_from(["steps", "learning_rate", "clip", "fd_step", "grad_outlier",
+                                        "checkpoint_every"]), numbers, max_size=3),
+       st.dictionaries(st.sampled_from(["low", "high", "init"]), numbers, max_size=2),
+       st.dictionaries(st.sampled_from(["weight", "alpha", "q"]), numbers, max_size=2),
+       st.dictionaries(st.sampled_from(["mean", "std", "low", "high"]), numbers, max_size=4))
+def test_tune_numbers_parse_or_refuse_and_valid_draws_stay_physical(top, tune, param, term, normal):
+    """Every number of the tuning schema, and a normal distribution's: refused in one line, or
+    parsed into draws that the sweep's checks pass (ranges, the true plant)."""
+    from ehss_jax.runspec import check_draws, draw
+    from ehss_jax.tune.config import TEST, TRAIN, parse
+
+    reduce = {"alpha": "cvar", "q": "quantile"}
+    red = next((reduce[k] for k in term if k in reduce), "mean")
+    raw = {"scenario": "fig4.10", "n_train": 2, "n_test": 2, "set": {"sim.ts": 1e-3, "sim.t_final": 0.01},
+           "sample": {"plant.mt": {"dist": "normal", "mean": 70.0, "std": 5.0, **normal}},
+           "tune": {"steps": 2, "params": {"controller.lam_max": {"low": 1.0, "high": 50.0, **param}},
+                    "objective": [{"metric": "rms_error", "reduce": red, **term}], **tune}, **top}
+    try:
+        cfg = parse(raw)
+    except ConfigError as e:
+        _one_line(e)
+        return
+    for stream, n in ((TRAIN, cfg.n_train), (TEST, cfg.n_test)):
+        d = draw(cfg.sample, cfg.seed, n, stream)
+        check_draws(cfg.fixed, d)  # never raises for a config that parsed
+        assert (d["plant.mt"] > 0).all()
+
+
+@SETTINGS
+@given(st.dictionaries(st.sampled_from(["n_samples", "seed", "tolerance", "chunk_size"]), numbers, max_size=3),
+       st.dictionaries(st.sampled_from(["mean", "std", "low", "high"]), numbers, max_size=4))
+def test_bench_numbers_parse_or_refuse(top, normal):
+    from ehss_jax.bench.config import parse
+    from ehss_jax.bench.run import plans
+
+    raw = {"controllers": ["bs_tv"], "n_samples": 2,
+           "condition": [{"name": "c", "scenario": "fig4.6", "set": {"sim.ts": 1e-3, "sim.t_final": 0.01},
+                          "sample": {"plant.dkl": {"dist": "normal", "mean": 0.0, "std": 1000.0, **normal}}}], **top}
+
+    def go(r):
+        plans(parse(r))
+
+    _parse_or_refuse(go, raw)
+
+
+META_VALUES = st.one_of(numbers, st.booleans(), st.none(), st.text(max_size=5), st.lists(numbers, max_size=3),
+                        st.dictionaries(st.text(max_size=3), numbers, max_size=2))
+
+
+@SETTINGS
+@given(st.dictionaries(st.sampled_from(["step", "history", "wall_s", "train_initial", "rollouts", "best_J",
+                                        "best_u", "best_step", "fd_first", "fd_last", "fingerprint", "code"]),
+                       META_VALUES, max_size=3),
+       st.one_of(st.none(), st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=3)))
+def test_checkpoint_contents_resume_or_refuse_in_one_line(tmp_path_factory, meta, u):
+    """A checkpoint whose fields hold anything: the resume check refuses it in one line or
+    accepts it whole (the run then resumes from it), never another exception."""
+    import io
+    import json
+
+    import numpy as np
+
+    from ehss_jax.runspec import code_version, write_config
+    from ehss_jax.tune.config import parse
+    from ehss_jax.tune.run import build_optimizer, check_resume
+
+    raw = {"scenario": "fig4.10", "n_train": 2, "n_test": 2, "set": {"sim.ts": 1e-3, "sim.t_final": 0.01},
+           "tune": {"steps": 3, "params": {"controller.lam_max": {"low": 1.0, "high": 50.0}},
+                    "objective": [{"metric": "rms_error"}]}}
+    cfg = parse(raw)
+    d = tmp_path_factory.mktemp("ckpt")
+    write_config(str(d), "tune", "", cfg.seed, cfg.fingerprint(), [])
+    good = {"step": 1, "history": [{}], "wall_s": 1.0, "train_initial": 0.1, "rollouts": 2, "best_J": 0.1,
+            "best_u": [0.5], "best_step": 0, "fd_first": 0.01, "fingerprint": cfg.fingerprint(), "code": code_version()}
+    arrays = {"u": np.full(1, 0.5) if u is None else np.asarray(u, float)}
+    import jax.numpy as jnp
+
+    for i, leaf in enumerate(__import__("jax").tree.leaves(build_optimizer(cfg).init(jnp.zeros(1)))):
+        arrays[f"opt_{i}"] = np.asarray(leaf)
+    arrays["meta"] = np.frombuffer(json.dumps({**good, **meta}).encode(), dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    (d / "checkpoint.npz").write_bytes(buf.getvalue())
+    try:
+        check_resume(str(d), cfg)
+    except ConfigError as e:
+        _one_line(e)

@@ -1,6 +1,7 @@
 """The shared run path: tune and bench held to the sweep's refusals (the same draw checks,
 the same schema), and run folders that one process writes at a time."""
 
+import math
 import os
 import subprocess
 import sys
@@ -120,3 +121,229 @@ def test_one_paired_rule():
     b = scores([2.0, 1.0, 1.0, 4.0, 3.0], [False, False, False, False, True])
     # a wins, b wins, a diverged, a's value not finite, both diverged: a tie.
     np.testing.assert_array_equal(wins(a, b), [1.0, 0.0, 0.0, 0.0, 0.5])
+
+
+def test_more_devices_than_cores_is_refused(tmp_path):
+    """Without XLA_FLAGS the CPU is split into one host device per core at most, so a count
+    beyond the cores is refused in one line (before, 1000 host devices were made and ran)."""
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('scenario = "fig4.10"\n[set]\n"sim.ts" = 1e-4\n"sim.t_final" = 0.02\n')
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    n = (os.cpu_count() or 1) + 1
+    r = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "sweep", str(cfg), "--devices", str(n), "--dry-run"],
+                       capture_output=True, text=True, env=env)
+    assert r.returncode == 2, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and f"--devices: {n}" in r.stderr
+
+
+def _checkpoint_state(cfg, **over):
+    import jax.numpy as jnp
+
+    from ehss_jax.tune.run import build_optimizer
+
+    u = jnp.full(len(cfg.params), 0.5)
+    state = {"step": 1, "u": u, "opt_state": build_optimizer(cfg).init(u), "history": [{"grad_norm": math.inf}],
+             "wall_s": 1.0, "train_initial": 0.1, "rollouts": 4, "best_J": 0.1, "best_u": [0.5], "best_step": 0,
+             "fd_first": math.inf}
+    state.update(over)
+    return state
+
+
+def _tune_cfg(tmp_path, steps=1):
+    import tomllib
+
+    from ehss_jax.tune.config import parse
+
+    text = TUNE.format(sample="").replace("steps = 1", f"steps = {steps}")
+    (tmp_path / "t.toml").write_text(text)
+    return parse(tomllib.loads(text), text)
+
+
+def test_a_checkpoint_keeps_non_finite_numbers(tmp_path):
+    """A gradient check that is not finite (inf) survives the checkpoint, so the run resumes
+    (before, inf became null and the resume failed comparing None with a float)."""
+    import jax.numpy as jnp
+
+    from ehss_jax.tune.run import _load_checkpoint, _save_checkpoint
+
+    cfg = _tune_cfg(tmp_path)
+    _save_checkpoint(str(tmp_path), cfg, _checkpoint_state(cfg, fd_last=math.nan))
+    back = _load_checkpoint(str(tmp_path), cfg, _checkpoint_state(cfg)["opt_state"])
+    assert back["fd_first"] == math.inf and math.isnan(back["fd_last"])
+    assert back["history"][0]["grad_norm"] == math.inf
+    assert jnp.allclose(back["u"], 0.5)
+
+
+@pytest.mark.parametrize("damage", ["no wall_s", "u shape", "u outside the box", "history length", "other code"])
+def test_a_damaged_checkpoint_is_refused_in_one_line(tmp_path, capsys, damage):
+    import numpy as np
+
+    from ehss_jax.tune.run import _save_checkpoint
+
+    cfg = _tune_cfg(tmp_path, steps=3)
+    out = tmp_path / "run"
+    assert main(["tune", str(tmp_path / "t.toml"), "--out", str(out), "--dry-run"]) == 0
+    out.mkdir(exist_ok=True)
+    from ehss_jax.runspec import write_config
+
+    write_config(str(out), "tune", cfg.text, cfg.seed, cfg.fingerprint(), [])
+    state = _checkpoint_state(cfg)
+    if damage == "no wall_s":
+        state.pop("wall_s")
+    elif damage == "u shape":
+        state["u"] = np.full(3, 0.5)
+    elif damage == "u outside the box":
+        state["u"] = np.full(1, 7.0)
+    elif damage == "history length":
+        state["history"] = []
+    _save_checkpoint(str(out), cfg, state)
+    if damage == "other code":
+        import io
+        import json
+
+        z = dict(np.load(out / "checkpoint.npz"))
+        meta = json.loads(bytes(z["meta"]).decode())
+        meta["code"] = "0.0.1+mold"
+        z["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+        buf = io.BytesIO()
+        np.savez(buf, **z)
+        (out / "checkpoint.npz").write_bytes(buf.getvalue())
+    capsys.readouterr()
+    assert main(["tune", "--resume", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and ("corrupt" in err[0] or "another version" in err[0]), err
+
+
+def test_resume_of_a_folder_before_its_first_checkpoint_is_bound_to_its_config(tmp_path, capsys):
+    cfg = _tune_cfg(tmp_path)
+    out = tmp_path / "run"
+    out.mkdir()
+    from ehss_jax.runspec import write_config
+
+    write_config(str(out), "tune", cfg.text, cfg.seed, cfg.fingerprint(), [])
+    other = tmp_path / "other.toml"
+    other.write_text((tmp_path / "t.toml").read_text().replace("steps = 1", "steps = 2"))
+    assert main(["tune", str(other), "--resume", str(out), "--no-progress"]) == 2
+    assert "another config" in capsys.readouterr().err
+
+
+def test_a_truncated_normal_samples_the_truncated_law():
+    """Draws of a normal truncated to [mean + 2 std, mean + 3 std] follow scipy's truncnorm
+    (Kolmogorov-Smirnov), and a window too far in the tail is refused, never clipped."""
+    from scipy import stats
+
+    from ehss_jax.errors import ConfigError
+    from ehss_jax.runspec import draw, sample_spec
+
+    spec = sample_spec("plant.b", {"dist": "normal", "mean": 500.0, "std": 20.0, "low": 540.0, "high": 560.0})
+    v = draw({"plant.b": spec}, 3, 4000)["plant.b"]
+    assert v.min() >= 540.0 and v.max() <= 560.0
+    assert stats.kstest((v - 500.0) / 20.0, stats.truncnorm(2.0, 3.0).cdf).pvalue > 0.01
+    with pytest.raises(ConfigError, match="too far in the tail"):
+        sample_spec("plant.b", {"dist": "normal", "mean": 500.0, "std": 1.0, "low": 550.0, "high": 551.0})
+
+
+def test_an_empty_steady_state_window_is_refused(capsys):
+    for sets in (["sim.t_final=1e-4", "sim.ts=1e-4"], ["sim.ss_fraction=1e-9"]):
+        assert main(["simulate", "fig4.10", *[a for s in sets for a in ("--set", s)]]) == 2
+        err = capsys.readouterr().err
+        assert "steady-state window" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_weight_that_would_overflow_is_refused(tmp_path, capsys):
+    cfg = tmp_path / "t.toml"
+    cfg.write_text(TUNE.format(sample="") + "weight = 1e308\n")
+    assert main(["tune", str(cfg), "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+    assert "weight" in capsys.readouterr().err and not (tmp_path / "r").exists()
+
+
+def test_a_sweep_drawing_a_category_plots(tmp_path):
+    """A choice over disturbance.kind is drawn per sample; its map plot places the categories
+    (before, the plot tried to turn 'random' into a float after the results were written)."""
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('scenario = "fig4.10"\ncontrollers = ["bs_tv", "smc"]\nn_samples = 4\nmetric = "max_abs_error_ss"\n'
+                   '[set]\n"sim.ts" = 1e-4\n"sim.t_final" = 0.02\n'
+                   '[sample."disturbance.kind"]\ndist = "choice"\nvalues = ["constant", "random"]\n')
+    out = tmp_path / "o"
+    assert main(["sweep", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    assert (out / "plots" / "map_disturbance.kind.png").exists()
+
+
+def test_whole_horizon_current_metrics_are_never_null(capsys):
+    """A plant whose constants overflow the law (Vt = 1e-300) gives a non-finite current in the
+    first period: the rollout diverges there, and the current metrics cover the finite currents
+    (before, control_effort and max_abs_u were null)."""
+    import json
+
+    assert main(["simulate", "fig4.10", "--set", "plant.Vt=1e-300", "--set", "sim.t_final=0.01",
+                 "--set", "sim.ts=1e-4", "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)["metrics"]
+    assert m["diverged"] and m["diverged_cause"] == 1
+    for k in ("control_effort", "max_abs_u", "chattering", "iae", "ise"):
+        assert m[k] is not None and math.isfinite(m[k]), k
+
+
+KILL_CFG = """
+scenario = "fig4.10"
+controller = "bs_tv"
+seed = 2
+n_train = 2
+n_test = 2
+[set]
+"sim.ts" = 1e-3
+"sim.t_final" = 0.02
+{extra}
+[tune]
+steps = 4
+checkpoint_every = 2
+[tune.params."controller.lam_max"]
+low = 5.0
+high = 200.0
+[[tune.objective]]
+metric = "rms_error"
+"""
+
+
+@pytest.fixture(scope="module")
+def kill_refs(tmp_path_factory):
+    """Uninterrupted runs: an ordinary one, and one whose every rollout leaves the stroke (its
+    gradient checks are not finite)."""
+    d = tmp_path_factory.mktemp("kill")
+    out = {}
+    for label, extra in (("finite", ""), ("non-finite", '"plant.stroke" = 1e-4')):
+        cfg = d / f"{label}.toml"
+        cfg.write_text(KILL_CFG.format(extra=extra))
+        ref = d / f"{label}-ref"
+        r = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "tune", str(cfg), "--out", str(ref), "--no-progress"],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        out[label] = (cfg, ref)
+    import json
+
+    assert json.load(open(out["non-finite"][1] / "tune.json"))["gradient_check"]["rel_error_first"] is None
+    return out
+
+
+@pytest.mark.parametrize("phase", ["checkpoint", "baseline", "held_out", "outputs"])
+@pytest.mark.parametrize("label", ["finite", "non-finite"])
+def test_kill_at_any_phase_resumes_to_the_uninterrupted_result(tmp_path, kill_refs, phase, label):
+    import json
+    import tomllib
+
+    cfg, ref = kill_refs[label]
+    out = tmp_path / "run"
+    env = dict(os.environ, EHSS_TEST_KILL_AT=phase)
+    r = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "tune", str(cfg), "--out", str(out), "--no-progress"],
+                       capture_output=True, text=True, env=env)
+    assert r.returncode == -9, r.stderr  # killed where the hook stands, never after a sleep
+    assert not (out / "tune.json").exists()
+    r = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "tune", "--resume", str(out), "--no-progress"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    for f in ("gains.toml", "gains-baseline.toml"):
+        assert tomllib.load(open(out / f, "rb")) == tomllib.load(open(ref / f, "rb")), f
+    a, b = json.load(open(out / "tune.json")), json.load(open(ref / "tune.json"))
+    for key in ("params", "objective", "gradient_check", "baseline", "selected_step", "skipped_steps"):
+        if key == "baseline":
+            a[key].pop("wall_s", None), b[key].pop("wall_s", None)
+        assert a[key] == b[key], key

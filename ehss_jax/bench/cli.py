@@ -56,7 +56,7 @@ def cmd_bench(args) -> int:
         from .run import prepare_dir
 
         if jax.process_index() == 0:
-            prepare_dir(cfg, out, args.resume is not None, jax.devices())
+            prepare_dir(cfg, out, args.resume is not None, jax.devices(), ps)
     except ConfigError as e:
         return fail(str(e))
 

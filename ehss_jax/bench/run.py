@@ -31,14 +31,22 @@ def plans(cfg: BenchConfig) -> list:
     return [(cond, g, sid, make_plan(sc)) for cond in cfg.conditions for g, sid, sc in cfg.sweeps(cond)]
 
 
-def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list) -> None:
+def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list, ps: list = ()) -> None:
+    """Create (or, resuming, check) the bench folder and lock it. Resuming, every sweep folder
+    already there (``ps``: the :func:`plans`) is checked too, before anything runs."""
     R.claim(out, resume, "bench-plan.json", "bench")
     if resume:
-        fp = R.read_meta(out, "bench-plan.json", "--resume", "bench", {"fingerprint": str})["fingerprint"]
-        if fp != cfg.fingerprint():
+        meta = R.read_meta(out, "bench-plan.json", "--resume", "bench", {"fingerprint": str})
+        if meta["fingerprint"] != cfg.fingerprint():
             raise ConfigError(f"--resume {out}: its config differs from this one; allowed: the same config")
+        R.check_code(meta, out, "--resume", "bench-plan.json")
+        for cond, _, sid, plan in ps:
+            d = sub_dir(out, cond, sid)
+            if os.path.exists(os.path.join(d, "plan.json")):
+                sweep_run.check_matches(plan, d, "--resume")
         return
-    atomic_write_text(os.path.join(out, "bench-plan.json"), json.dumps({"fingerprint": cfg.fingerprint()}))
+    atomic_write_text(os.path.join(out, "bench-plan.json"),
+                      json.dumps({"fingerprint": cfg.fingerprint(), "code": R.code_version()}))
     R.write_config(out, "bench", cfg.text, cfg.seed, cfg.fingerprint(), devices,
                    [(path, f"provenance.gains.{law}.{g}", cfg.gains[law][g])
                     for law, sets in cfg.gain_files.items() for g, path in sets.items()])

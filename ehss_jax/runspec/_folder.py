@@ -13,6 +13,28 @@ from ..errors import ConfigError
 _LOCKS: dict = {}  # out folder -> open lock file, held for the life of the process
 
 
+def code_version() -> str:
+    """What a run folder's results depend on besides its config: the package version and the
+    metric columns (their names in order). A folder written by other code is never resumed
+    into, so one results table never mixes two versions."""
+    import hashlib
+
+    from .. import __version__
+    from ..metrics import ALL_METRIC_NAMES
+
+    digest = hashlib.sha256(json.dumps(list(ALL_METRIC_NAMES)).encode()).hexdigest()[:8]
+    return f"{__version__}+m{digest}"
+
+
+def check_code(meta: dict, out_dir: str, flag: str, file: str) -> None:
+    """Refuse a folder whose ``file`` was written by other code (or by code before this check)."""
+    have, want = meta.get("code"), code_version()
+    if have != want:
+        raise ConfigError(f"{flag} {out_dir}: {file} was written by another version of ehss "
+                          f"({have or 'unrecorded'}, this one is {want}); allowed: a folder this version wrote, "
+                          "or start afresh with a new --out")
+
+
 def lock(out_dir: str) -> None:
     """One writer per folder: a second ``--resume`` of a running sweep or tuning run is
     refused, so neither can delete the other's temporary files or checkpoints mid-write."""

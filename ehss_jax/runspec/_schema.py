@@ -31,6 +31,7 @@ DIST_FIELDS = {
 # Drawn per sample from the config's seed (a random disturbance's key, the sensor noise's),
 # so a [sample] or [grid] of them would be overwritten.
 SEED_KEYS = ("disturbance.seed", "sensor.seed")
+TAIL_LIMIT = 7.0  # std: how far from the mean a truncated normal's window may start
 
 
 def number(key, v, what="a number"):
@@ -76,6 +77,14 @@ def sample_spec(key, spec):
             raise ConfigError(f"sample.{key}.std: {out['std']:g}; allowed: > 0")
         if "low" in out and "high" in out and not out["low"] < out["high"]:
             raise ConfigError(f"sample.{key}: low must be below high")
+        # The truncated-normal sampler is exact (Kolmogorov-Smirnov against scipy) while the window
+        # reaches within TAIL_LIMIT std of the mean; beyond, its draws pile up on a bound (clipping).
+        a = (out.get("low", -math.inf) - out["mean"]) / out["std"]
+        b = (out.get("high", math.inf) - out["mean"]) / out["std"]
+        if a > TAIL_LIMIT or b < -TAIL_LIMIT:
+            raise ConfigError(f"sample.{key}: the window lies {min(abs(a), abs(b)):.3g} std from the mean, too far "
+                              f"in the tail to sample; allowed: a window reaching within {TAIL_LIMIT:g} std of the "
+                              "mean (or a uniform distribution over it)")
     if key in S.STRUCTURAL or key in S.STRUCTURAL_NUMERIC:
         raise ConfigError(f"sample.{key}: a structural key can only be swept by grid or choice")
     # Support bounds must be physical too.

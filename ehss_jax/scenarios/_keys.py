@@ -203,6 +203,11 @@ def validate(name: str, overrides: Mapping[str, object], lenient_controller_keys
     if abs(tf / ts - round(tf / ts)) > 1e-6 * max(1.0, tf / ts):
         raise ConfigError(f"sim.t_final: {tf:g} s is {tf / ts:.6g} sample periods of {ts:g} s; allowed: a whole "
                           f"number of periods (e.g. {round(tf / ts) * ts:g} s)")
+    # The steady-state metrics need samples: a window shorter than a period may hold none.
+    ss = float(np.min(np.asarray(overrides.get("sim.ss_fraction", 0.3), float)))
+    if ss * tf < ts * (1 - 1e-9):
+        raise ConfigError(f"sim.ss_fraction: a steady-state window of {ss:g} x {tf:g} s = {ss * tf:.3g} s is shorter "
+                          f"than one sample period ({ts:g} s); allowed: ss_fraction >= ts / t_final = {ts / tf:.3g}")
     bad = plant_violation(lambda key: overrides.get(key))
     if bad is not None:
         raise ConfigError(bad.rule.refusal)

@@ -90,9 +90,17 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
                 # Grid points marked by their own marker shape, so that they stay apart.
                 gp = cols["sample_id"] // cfg.n_samples
                 points = np.unique(gp)
+                if categorical:
+                    # A drawn category (a choice of disturbance.kind) sits at its index, each law beside the others.
+                    levels = sorted(set(cols[key].tolist()))
+                    xs = np.array([levels.index(v) for v in cols[key].tolist()], float) + \
+                        (ci - (len(cfg.controllers) - 1) / 2) * 0.12
+                    ax.set_xticks(range(len(levels)), levels)
+                else:
+                    xs = cols[key].astype(float)
                 for gi, g in enumerate(points):
                     sel = ok & mine & (gp == g)
-                    ax.plot(cols[key][sel].astype(float), y_all[sel], MARKERS[gi % len(MARKERS)], ms=3,
+                    ax.plot(xs[sel], y_all[sel], MARKERS[gi % len(MARKERS)], ms=3,
                             alpha=0.6, color=colors[ctrl], label=f"{ctrl}{tag}" if gi == 0 else None)
                 if len(points) > 1 and ci == len(cfg.controllers) - 1:
                     from .config import grid_points

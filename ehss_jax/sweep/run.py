@@ -105,7 +105,7 @@ class Runner:
 
 def _meta(plan: Plan) -> dict:
     return {"fingerprint": plan.cfg.fingerprint(), "chunk_size": plan.cfg.chunk_size,
-            "n_chunks": len(plan.chunks), "rollouts": plan.rollouts}
+            "n_chunks": len(plan.chunks), "rollouts": plan.rollouts, "code": R.code_version()}
 
 
 def read_plan_meta(out_dir: str, flag: str = "--resume") -> dict:
@@ -118,6 +118,7 @@ def check_matches(plan: Plan, out_dir: str, flag: str) -> None:
     if old.get("fingerprint") != plan.cfg.fingerprint() or old.get("chunk_size") != plan.cfg.chunk_size:
         raise ConfigError(f"{flag} {out_dir}: its config differs from this one (other values, seed or "
                           "chunk size); allowed: the same config and --chunk-size")
+    R.check_code(old, out_dir, flag, "plan.json")
 
 
 def prepare_dir(plan: Plan, out_dir: str, resume: bool, devices: list, owner: bool = True) -> None:

@@ -33,9 +33,9 @@ def cmd_tune(args) -> int:
         if out is None:
             out = default_out(cfg.name)
         if args.resume is not None:
-            from .run import check_checkpoint
+            from .run import check_resume
 
-            check_checkpoint(out, cfg)
+            check_resume(out, cfg)
         first = args.process_id in (None, 0)  # under jax.distributed, process 0 owns the folder
         if first and args.resume is None and os.path.exists(os.path.join(out, "config.toml")):
             raise ConfigError(f"--out {out}: already holds a tuning run; allowed: a new folder, or --resume {out}")

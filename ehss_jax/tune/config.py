@@ -49,6 +49,10 @@ NO_GRADIENT = ("settling_time", "diverged", "diverged_time", "diverged_cause", "
 # rates, bandwidths). The plant, reference and disturbance are what the gains must hold
 # against, not design choices.
 TUNABLE_SECTIONS = ("controller", "observer")
+# User numbers that reach the objective, its tables and figures: bounded, so that no run ends
+# in an overflow after its compute (a weight of 1e308 made the objective infinite).
+MAX_WEIGHT = 1e12
+MAX_BOUND = 1e30
 
 
 @dataclasses.dataclass(frozen=True)
@@ -260,6 +264,8 @@ def _params(params_raw, known, fixed, sample, explicit, scn, controller, scenari
         low, high = number(f"tune.params.{key}.low", p["low"]), number(f"tune.params.{key}.high", p["high"])
         if not low < high:
             raise ConfigError(f"tune.params.{key}: low must be below high (got {low:g}, {high:g})")
+        if max(abs(low), abs(high)) > MAX_BOUND:
+            raise ConfigError(f"tune.params.{key}: [{low:g}, {high:g}]; allowed: bounds within +-{MAX_BOUND:g}")
         scale = _choice(f"tune.params.{key}.scale", p.get("scale", "log"), ("log", "linear"))
         if scale == "log" and low <= 0:
             raise ConfigError(f"tune.params.{key}.low: {low:g}; allowed: > 0 on a log scale (or scale = \"linear\")")
@@ -344,7 +350,8 @@ def _objective(obj_raw, measured: set) -> list:
                 raise ConfigError(f"{label}.{other}: only for reduce = "
                                   f"\"{'cvar' if other == 'alpha' else 'quantile'}\"")
         w = number(f"{label}.weight", t.get("weight", 1.0))
-        if w <= 0:
-            raise ConfigError(f"{label}.weight: {w:g}; allowed: > 0 (the tuner minimises)")
+        if not 0 < w <= MAX_WEIGHT:
+            raise ConfigError(f"{label}.weight: {w:g}; allowed: 0 < weight <= {MAX_WEIGHT:g} (the tuner minimises; "
+                              "a larger weight overflows the objective's tables and figures)")
         terms.append(Term(metric, red, level, w))
     return terms

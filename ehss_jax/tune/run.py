@@ -20,6 +20,7 @@ of an uninterrupted run.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -31,12 +32,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import runspec as R
-from .._io import atomic_write_bytes, dumps
+from .._io import atomic_write_bytes
 from ..errors import ConfigError
 from ..runspec import scores, wins
 from ..scenarios import getter
 from . import objective as O
 from .config import TEST, TRAIN, TuneConfig
+from .methods import METHODS, Gradient, GradientState, norm
 from .problem import Problem, make_objective_many, make_train_step
 
 CHECKPOINT = "checkpoint.npz"
@@ -55,56 +57,86 @@ def build_optimizer(cfg: TuneConfig):
 
 # ------------------------------------------------------------------ checkpoints
 
-def _save_checkpoint(out: str, cfg: TuneConfig, state: dict) -> None:
-    leaves = jax.tree.leaves(state["opt_state"])
-    arrays = {"u": np.asarray(state["u"])}
+def _save_checkpoint(out: str, cfg: TuneConfig, state: GradientState) -> None:
+    leaves = jax.tree.leaves(state.opt_state)
+    arrays = {"u": np.asarray(state.u)}
     arrays.update({f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)})
-    meta = {k: v for k, v in state.items() if k not in ("u", "opt_state")}
-    meta["fingerprint"] = cfg.fingerprint()
-    arrays["meta"] = np.frombuffer(dumps(meta).encode(), dtype=np.uint8)
+    meta = {**state.meta(), "fingerprint": cfg.fingerprint(), "code": R.code_version()}
+    # Python's JSON writes inf and NaN as Infinity and NaN and reads them back exactly; the
+    # outputs' null (``dumps``) would lose a non-finite gradient check and break the resume.
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     atomic_write_bytes(os.path.join(out, CHECKPOINT), buf.getvalue())
 
 
+_NUMBER = (int, float)
+# What a checkpoint's meta must hold, and of which type (fd_last only after the last step).
+_META_FIELDS = {"step": int, "history": list, "wall_s": _NUMBER, "train_initial": _NUMBER, "rollouts": int,
+                "best_J": _NUMBER, "best_u": list, "best_step": int, "fingerprint": str, "code": str,
+                "fd_first": _NUMBER}
+
+
 def _read_checkpoint(out: str, cfg: TuneConfig) -> tuple[dict, dict] | None:
-    """``(meta, arrays)`` of the checkpoint in ``out`` (``None`` if there is none); a
-    corrupt or foreign one is refused."""
+    """``(meta, arrays)`` of the checkpoint in ``out`` (``None`` if there is none), checked
+    whole: every field of its type, the gains' and the optimiser state's shapes, the config
+    and the code that wrote it. Anything else is refused in one line."""
     path = os.path.join(out, CHECKPOINT)
     if not os.path.exists(path):
         return None
+    corrupt = ConfigError(f"--resume {out}: {CHECKPOINT} is corrupt; allowed: a folder an earlier 'ehss tune' "
+                          "wrote (or start afresh with a new --out)")
     try:
         with np.load(path) as z:
             arrays = {k: z[k] for k in z.files}
         meta = json.loads(bytes(arrays.pop("meta")).decode())
-        arrays["u"]
+        u = arrays["u"]
     except Exception:  # noqa: BLE001  (zip, key and JSON errors alike)
-        raise ConfigError(f"--resume {out}: {CHECKPOINT} is corrupt; allowed: a folder an earlier 'ehss tune' "
-                          "wrote (or start afresh with a new --out)") from None
-    if not isinstance(meta, dict) or meta.get("fingerprint") != cfg.fingerprint():
+        raise corrupt from None
+    if not isinstance(meta, dict):
+        raise corrupt
+    if meta.get("fingerprint") != cfg.fingerprint():
         raise ConfigError(f"--resume {out}: its checkpoint is of another config; allowed: the same config")
+    R.check_code(meta, out, "--resume", CHECKPOINT)
+    P = len(cfg.params)
+    bad_field = [k for k, t in _META_FIELDS.items() if not isinstance(meta.get(k), t) or isinstance(meta.get(k), bool)]
+    if bad_field or not 0 < meta["step"] <= cfg.steps or len(meta["history"]) != meta["step"] \
+            or len(meta["best_u"]) != P:
+        raise corrupt
+    if u.shape != (P,) or u.dtype.kind != "f" or not np.all((u >= 0) & (u <= 1)):
+        raise corrupt
+    like = build_optimizer(cfg).init(jnp.zeros(P))
+    leaves = jax.tree.leaves(like)
+    try:
+        opt = [arrays[f"opt_{i}"] for i in range(len(leaves))]
+    except KeyError:
+        raise corrupt from None
+    if len(arrays) != 1 + len(leaves) or any(np.shape(a) != np.shape(b) for a, b in zip(opt, leaves)):
+        raise corrupt
     return meta, arrays
 
 
-def check_checkpoint(out: str, cfg: TuneConfig) -> None:
-    """Refuse a corrupt or foreign checkpoint before anything runs."""
+def check_resume(out: str, cfg: TuneConfig) -> None:
+    """Refuse, before anything runs, a folder this config cannot resume: its ``config.toml``
+    of another config (even before its first checkpoint), or a checkpoint that is corrupt,
+    foreign or written by other code."""
+    from .._validate import read_toml
+
+    prov = (read_toml(os.path.join(out, "config.toml"), "--resume ")[0].get("provenance") or {})
+    if prov.get("fingerprint") != cfg.fingerprint():
+        raise ConfigError(f"--resume {out}: its config.toml is of another config; allowed: the same config "
+                          f"('ehss tune --resume {out}' alone resumes the folder's own)")
     _read_checkpoint(out, cfg)
 
 
-def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> dict | None:
+def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> GradientState | None:
     read = _read_checkpoint(out, cfg)
     if read is None:
         return None
     meta, arrays = read
     treedef = jax.tree.structure(opt_state_like)
-    try:
-        leaves = [jnp.asarray(arrays[f"opt_{i}"]) for i in range(treedef.num_leaves)]
-    except KeyError:
-        raise ConfigError(f"--resume {out}: {CHECKPOINT} is corrupt; allowed: a folder an earlier 'ehss tune' "
-                          "wrote (or start afresh with a new --out)") from None
-    state = dict(meta, u=jnp.asarray(arrays["u"]), opt_state=jax.tree.unflatten(treedef, leaves))
-    state.pop("fingerprint")
-    return state
+    leaves = [jnp.asarray(arrays[f"opt_{i}"]) for i in range(treedef.num_leaves)]
+    return GradientState.from_meta(meta, jnp.asarray(arrays["u"]), jax.tree.unflatten(treedef, leaves))
 
 
 def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:
@@ -168,101 +200,20 @@ class Tuner:
         g = np.asarray(g)
         if not (np.all(np.isfinite(g_fd)) and np.all(np.isfinite(g))):
             return math.inf
-        return _norm(g - g_fd) / max(_norm(g_fd), 1e-300)
+        return norm(g - g_fd) / max(norm(g_fd), 1e-300)
 
-    def run_steps(self, out: str, progress: bool = True, state: dict | None = None) -> dict:
-        cfg = self.cfg
-        if state is None:
-            state = {"step": 0, "u": self.u0, "opt_state": self.place(self.opt.init(self.u0)), "history": [],
-                     "wall_s": 0.0, "train_initial": self.deployed_train(self.u0), "rollouts": 0}
-            state.update(best_J=state["train_initial"], best_u=np.asarray(self.u0).tolist(), best_step=0)
-        t_start = time.perf_counter() - state["wall_s"]
-        bar = None
-        if progress and self.writer:
-            from tqdm import tqdm
-
-            bar = tqdm(total=cfg.steps, initial=state["step"], unit="step", desc=f"tune {cfg.name}",
-                       dynamic_ncols=True)
-        u, opt_state = self.place(state["u"]), self.place(state["opt_state"])
-        for k in range(state["step"], cfg.steps):
-            b, real, _ = self.problem.batch(TRAIN, cfg.horizon_at(k))
-            phis = self.phis(k)
-            u_new, opt_state, J, vals, n_valid, n_used, g, snr = self.step_fn(u, opt_state, b, real, phis)
-            g = np.asarray(g)
-            row = {"step": k, "objective": float(J), **{f"term_{i}": float(v) for i, v in enumerate(vals)},
-                   "grad_norm": _norm(g), "grad_snr": float(snr),
-                   "skipped": bool(not np.all(np.isfinite(g))), "n_masked": int(cfg.n_train - int(n_valid)),
-                   "n_grad_dropped": int(int(n_valid) - int(n_used)),
-                   "horizon": cfg.horizon_at(k),
-                   **{f"param:{key}": float(v) for key, v in zip(cfg.keys, self.values(u))},
-                   **{f"phi_train:{key}": float(v) for key, v in phis.items()},
-                   "grad": g.tolist()}
-            if k == 0:
-                state["fd_first"] = self.gradient_check(u, g, 0)
-            if k == cfg.steps - 1:
-                state["fd_last"] = self.gradient_check(u, g, k)
-            u = u_new
-            state["rollouts"] += cfg.n_train
-            row["rollouts"] = state["rollouts"]
-            last = k + 1 == cfg.steps
-            if (k + 1) % cfg.checkpoint_every == 0 or last:
-                row["train_deployed_after"] = Jd = self.deployed_train(u)
-                # The deployed law's objective is not the surrogate's: keep the best
-                # gains seen on the training draws (never the held-out ones).
-                if Jd < state["best_J"]:
-                    state.update(best_J=Jd, best_u=np.asarray(u).tolist(), best_step=k + 1)
-            row["wall_s"] = time.perf_counter() - t_start
-            state["history"].append(row)
-            if bar is not None:
-                bar.set_postfix_str(f"J={row['objective']:.4g} |g|={row['grad_norm']:.3g}")
-                bar.update(1)
-            if (k + 1) % cfg.checkpoint_every == 0 or last:
-                state.update(step=k + 1, u=u, opt_state=opt_state, wall_s=row["wall_s"])
-                if self.writer:
-                    _save_checkpoint(out, cfg, state)
-        if bar is not None:
-            bar.close()
-        state.update(step=cfg.steps, u=u, opt_state=opt_state)
-        return state
+    def run_steps(self, out: str, progress: bool = True, state: GradientState | None = None) -> GradientState:
+        """The gradient steps, checkpointed (``state``: a resumed checkpoint's)."""
+        return run_method(self, Gradient(), out, progress, state)
 
     def baseline(self, budget: int) -> dict:
         """The gradient-free baseline on the deployed law and the training draws, with
         ``budget`` rollouts: generations of one population each, a vmapped batch."""
-        cfg, P = self.cfg, len(self.cfg.params)
-        if cfg.baseline == "none":
+        if self.cfg.baseline == "none":
             return {"method": "none", "rollouts": 0, "u": None, "curve": []}
-        b, real, _ = self.problem.batch(TRAIN)
-        pop = 4 + int(3 * math.log(P))  # CMA-ES's default population size
-        gens = max(1, budget // (pop * cfg.n_train))
-        key = jax.random.PRNGKey(cfg.seed)
-        best_u, best_J, curve = np.asarray(self.u0), math.inf, []
-        if cfg.baseline == "cmaes":
-            from evosax.algorithms import CMA_ES
-
-            es = CMA_ES(population_size=pop, solution=jnp.zeros(P))
-            params = es.default_params.replace(std_init=0.25)  # a quarter of the box
-            key, k0 = jax.random.split(key)
-            es_state = es.init(k0, jnp.asarray(np.asarray(self.u0)), params)
-        spent = 0
-        for _ in range(gens):
-            key, ka, kt = jax.random.split(key, 3)
-            if cfg.baseline == "cmaes":
-                x, es_state = es.ask(ka, es_state, params)
-            else:
-                x = jax.random.uniform(ka, (pop, P), jnp.float64)
-            x = jnp.clip(x, 0.0, 1.0)  # repair onto the box, the bounds the tuner has too
-            J, _ = self.evaluate(np.asarray(x), b, real)
-            J = np.asarray(J)
-            fit = np.where(np.isfinite(J), J, 1e300)
-            if cfg.baseline == "cmaes":
-                es_state, _ = es.tell(kt, x, jnp.asarray(fit), es_state, params)
-            spent += pop * cfg.n_train
-            i = int(np.argmin(fit))
-            if fit[i] < best_J:
-                best_J, best_u = float(fit[i]), np.asarray(x[i])
-            curve.append({"rollouts": spent, "best_train": best_J})
-        return {"method": cfg.baseline, "rollouts": spent, "u": best_u, "train_final": best_J, "curve": curve,
-                "population": pop, "generations": gens}
+        st = run_method(self, METHODS[self.cfg.baseline](), None, False, budget=budget)
+        return {"method": self.cfg.baseline, "rollouts": st.rollouts, "u": st.best_u, "train_final": st.best_J,
+                "curve": list(st.curve), "population": st.population, "generations": st.generations}
 
     def held_out(self, us: list) -> tuple[np.ndarray, dict]:
         """Objective and per-rollout metrics of each ``u`` on the held-out draws, deployed."""
@@ -278,13 +229,41 @@ class Tuner:
         return J, m
 
 
-def _norm(g) -> float:
-    """Euclidean norm without overflow (contributions reach 1e200), inf if not finite."""
-    g = np.asarray(g, float)
-    if not np.all(np.isfinite(g)):
-        return math.inf
-    s = np.max(np.abs(g)) if g.size else 0.0
-    return float(s * np.linalg.norm(g / s)) if s > 0 else 0.0
+def run_method(tuner: Tuner, method, out: str | None, progress: bool = True, state=None, budget: int | None = None):
+    """Run a method (:mod:`~ehss_jax.tune.methods`) to its end from ``state`` (a resumed
+    checkpoint's) or its start; a checkpointed method's state goes to ``out`` whenever it is
+    due, atomically, so a killed run resumes to the uninterrupted result."""
+    cfg = tuner.cfg
+    state = method.init(tuner, budget) if state is None else state
+    if isinstance(state, GradientState):
+        state = dataclasses.replace(state, u=tuner.place(state.u), opt_state=tuner.place(state.opt_state))
+    t_start = time.perf_counter() - getattr(state, "wall_s", 0.0)
+    bar = None
+    if progress and tuner.writer:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=state.step, unit="step", desc=f"tune {cfg.name}", dynamic_ncols=True)
+    while not method.done(tuner, state):
+        state = method.step(tuner, state, lambda: time.perf_counter() - t_start)
+        if bar is not None:
+            bar.set_postfix_str(method.progress(state))
+            bar.update(1)
+        if method.checkpointed and method.checkpoint_due(tuner, state) and tuner.writer and out is not None:
+            _save_checkpoint(out, cfg, state)
+            test_hook("checkpoint")
+    if bar is not None:
+        bar.close()
+    return state
+
+
+def test_hook(phase: str) -> None:
+    """For the kill-and-resume tests: ``EHSS_TEST_KILL_AT=<phase>`` kills this process with
+    SIGKILL at that phase (``checkpoint``, ``baseline``, ``held_out``, ``outputs``), a
+    deterministic point instead of a sleep. Inert otherwise."""
+    if os.environ.get("EHSS_TEST_KILL_AT") == phase:
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _stats(m, i: int) -> dict:
@@ -350,9 +329,11 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         prepare_dir(cfg, out, resume, tuner.devices)
     state = _load_checkpoint(out, cfg, tuner.opt.init(tuner.u0)) if resume else None
     state = tuner.run_steps(out, progress, state)
-    u_final, u_last = np.asarray(state["best_u"]), np.asarray(state["u"])
+    u_final, u_last = np.asarray(state.best_u), np.asarray(state.u)
     t0 = time.perf_counter()
-    base = tuner.baseline(state["rollouts"])
+    test_hook("baseline")
+    base = tuner.baseline(state.rollouts)
+    test_hook("held_out")
     us = [np.asarray(tuner.u0), u_final, u_last] + ([base["u"]] if base["u"] is not None else [])
     J_test, m = tuner.held_out(us)
     score = np.asarray(O.per_sample_score(cfg.objective, m))
@@ -364,15 +345,15 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "params": {p.key: {"initial": cfg_vals["initial"][i], "final": cfg_vals["final"][i], "low": p.low,
                            "high": p.high, "scale": p.scale} for i, p in enumerate(cfg.params)},
         "objective": {"terms": [t.label + (f" x {t.weight:g}" if t.weight != 1 else "") for t in cfg.objective],
-                      "train_initial": state["train_initial"], "train_final": state["best_J"],
-                      "train_surrogate_final": state["history"][-1]["objective"],
+                      "train_initial": state.train_initial, "train_final": state.best_J,
+                      "train_surrogate_final": state.history[-1]["objective"],
                       "test_initial": float(J_test[0]), "test_final": float(J_test[1])},
-        "selected_step": state["best_step"],
+        "selected_step": state.best_step,
         "last_iterate": {"params": dict(zip(cfg.keys, tuner.values(u_last).tolist())),
-                         "train": state["history"][-1].get("train_deployed_after"), "test": float(J_test[2])},
+                         "train": state.history[-1].get("train_deployed_after"), "test": float(J_test[2])},
         "test_metrics": {"initial": _stats(m, 0), "final": _stats(m, 1)},
         "paired_win_fraction": float(won.mean()),
-        "gradient_check": {"rel_error_first": state["fd_first"], "rel_error_last": state["fd_last"],
+        "gradient_check": {"rel_error_first": state.fd_first, "rel_error_last": state.fd_last,
                            "fd_step": cfg.fd_step},
         "gradient_mode": tuner.problem.mode,
         "baseline": {"method": base["method"], "rollouts": base["rollouts"],
@@ -380,21 +361,22 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
                      "test_final": float(J_test[3]) if base["u"] is not None else None,
                      "params": dict(zip(cfg.keys, tuner.values(base["u"]).tolist())) if base["u"] is not None else None,
                      "population": base.get("population"), "generations": base.get("generations")},
-        "masked_rollouts": int(sum(r["n_masked"] for r in state["history"])),
-        "gradient_dropped_rollouts": int(sum(r["n_grad_dropped"] for r in state["history"])),
+        "masked_rollouts": int(sum(r["n_masked"] for r in state.history)),
+        "gradient_dropped_rollouts": int(sum(r["n_grad_dropped"] for r in state.history)),
         "steps_on_few_rollouts": int(sum(r["n_grad_dropped"] + r["n_masked"] > cfg.n_train / 2
-                                         for r in state["history"])),
-        "skipped_steps": int(sum(r["skipped"] for r in state["history"])),
-        "gradient_snr": _snr_summary(state["history"]),
-        "rollouts": state["rollouts"], "steps": cfg.steps,
+                                         for r in state.history)),
+        "skipped_steps": int(sum(r["skipped"] for r in state.history)),
+        "gradient_snr": _snr_summary(state.history),
+        "rollouts": state.rollouts, "steps": cfg.steps,
         "n_train": cfg.n_train, "n_test": cfg.n_test,
         "phi_deployed": {k: float(getter(k)(tuner.problem.batch(TEST)[0])[0]) for k in cfg.phi_train},
-        "wall_s": state["wall_s"] + (time.perf_counter() - t0),
+        "wall_s": state.wall_s + (time.perf_counter() - t0),
         "devices": len(tuner.devices),
     }
     result["warnings"] = warnings(cfg, result)
     from .report import write_outputs
 
     if tuner.writer:
-        write_outputs(cfg, out, result, state["history"], base["curve"], tuner, m, us, fmt)
+        test_hook("outputs")
+        write_outputs(cfg, out, result, list(state.history), base["curve"], tuner, m, us, fmt)
     return result
