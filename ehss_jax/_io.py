@@ -12,11 +12,20 @@ import tempfile
 RUN = [None]
 
 
+def _file_mode() -> int:
+    """The mode an ordinary ``open(path, "w")`` would give: 0666 under the user's umask."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write_bytes(path: str, data: bytes) -> None:
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.basename(path))
     try:
+        # mkstemp creates 0600; a run's files are for colleagues too, as the umask says.
+        os.fchmod(fd, _file_mode())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

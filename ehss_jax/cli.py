@@ -138,6 +138,10 @@ def cmd_show(args) -> int:
         print(f"  sine reference demand at no disturbance: peak load pressure {dem['peak_pressure_over_Pd']:.2f} Pd "
               f"({dem['peak_pressure_Pa'] / 1e5:.1f} bar), peak flow {1e3 * dem['peak_flow_m3_s']:.3g} L/s, "
               f"at least {1e3 * dem['current_lower_bound_A']:.3g} mA of current (u_max {1e3 * dem['u_max_A']:.3g} mA)")
+        verdict = "feasible" if dem["feasible"] else "INFEASIBLE"
+        print(f"  {verdict}: with the load pressure across the valve the sine needs {1e3 * dem['current_needed_A']:.3g} mA "
+              f"(u_max {1e3 * dem['u_max_A']:.3g} mA); the largest amplitude this frequency admits is "
+              f"{1e3 * dem['largest_amplitude_m']:.3g} mm (limited by the {dem['limited_by']})")
     return 0
 
 

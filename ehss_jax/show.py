@@ -70,7 +70,9 @@ def resolve(name: str, overrides: dict | None = None) -> dict:
 def demand(scn) -> dict | None:
     """What a sine reference ``A sin(w t)`` asks of the actuator, at no disturbance:
     peak load pressure ``A sqrt((kl + dkl - mt w^2)^2 + (b w)^2) / S`` (a fraction of Pd),
-    peak flow ``S A w``, and the current that flow needs at that pressure."""
+    peak flow ``S A w``, and the current that flow needs at that pressure. Infeasible when
+    either exceeds its limit (``Pd``, ``u_max``): ``largest_amplitude_m`` is the largest
+    amplitude both admit at this frequency, necessary conditions both (no disturbance)."""
     from .references import Sine
 
     ref = scn.reference
@@ -86,5 +88,31 @@ def demand(scn) -> dict | None:
     # Q = k u sqrt(Pd - sign(u) x1): with the whole supply difference across the valve
     # (no load pressure) the current is smallest, so this is a lower bound.
     u = Q / (float(p.k) * math.sqrt(Pd))
+    need, largest, limit = _sine_limits(A, w, beta, mt, b, S, float(p.k), Pd, float(p.u_max))
     return {"peak_pressure_over_Pd": P / Pd, "peak_pressure_Pa": P, "peak_flow_m3_s": Q,
-            "current_lower_bound_A": u, "u_max_A": float(p.u_max)}
+            "current_lower_bound_A": u, "current_needed_A": need, "u_max_A": float(p.u_max),
+            "feasible": bool(A <= largest), "largest_amplitude_m": largest, "limited_by": limit}
+
+
+def _sine_limits(A, w, beta, mt, b, S, k, Pd, u_max, n=4096):
+    """``(current needed [A], largest feasible amplitude [m], the limit that sets it)`` of
+    ``x3 = A sin(w t)`` on the rigid, leak-free cylinder: the load pressure
+    ``x1 = (beta x3 + b x3' + mt x3'') / S`` must stay within ``Pd``, and the valve must pass
+    the flow ``S x3'`` through ``k u sqrt(Pd - sign(u) x1)`` (4.1) with ``|u| <= u_max``. Both
+    are necessary conditions; the current needed grows with ``A``, so the largest amplitude
+    is found by bisection over one period sampled at ``n`` phases."""
+    th = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    p1 = (beta * np.sin(th) + b * w * np.cos(th) - mt * w * w * np.sin(th)) / S  # load pressure per metre
+    q1 = S * w * np.cos(th)  # flow per metre
+
+    def current(a):
+        drop = Pd - np.sign(q1) * a * p1
+        return np.inf if np.any(drop <= 0) else float(np.max(a * np.abs(q1) / (k * np.sqrt(drop))))
+
+    a_pressure = Pd / np.max(np.abs(p1)) if np.max(np.abs(p1)) > 0 else math.inf
+    lo, hi = 0.0, min(a_pressure, 1e3)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if current(mid) <= u_max else (lo, mid)
+    limit = "supply pressure" if hi >= a_pressure * (1 - 1e-9) else "valve current"
+    return current(A), lo, limit

@@ -23,7 +23,47 @@ FLAGS = ["--set", "--set-file", "--json", "--plot", "--save-trajectory", "--out"
 SWITCHES = ("--json", "--dry-run", "--no-progress")
 COMMANDS = ["sweep a\x00.toml", "tune a\x00b", "bench \x00", "simulate fig4.10", "show fig4.10", "list", "claims",
             "show", "simulate nope", "sweep sweeps/default.toml", "tune sweeps/tune-bs-tv.toml",
-            "bench sweeps/bench-smc-vs-backstepping.toml"]
+            "bench sweeps/bench-smc-vs-backstepping.toml", "tune tiny-tune.toml", "bench tiny-bench.toml",
+            "tune --resume tuned", "bench --resume benched", "tune tiny-tune.toml --resume tuned",
+            "tune mutated-tune.toml", "bench mutated-bench.toml"]
+# Small configs, so that a valid draw's dry run is quick; "mutated" ones get a random value in
+# one of their numeric fields per example.
+TINY_TUNE = """scenario = "fig4.10"
+n_train = 2
+n_test = 2
+[set]
+"sim.ts" = 1e-3
+"sim.t_final" = 0.02
+[sample."plant.dkl"]
+dist = "normal"
+mean = 0.0
+std = 1000.0
+low = -2000.0
+high = 2000.0
+[tune]
+steps = 2
+[tune.params."controller.lam_max"]
+low = 5.0
+high = 50.0
+[[tune.objective]]
+metric = "rms_error"
+weight = 1.0
+"""
+TINY_BENCH = """controllers = ["bs_tv", "smc"]
+n_samples = 2
+[[condition]]
+name = "c"
+scenario = "fig4.16-tv"
+[condition.set]
+"sim.ts" = 1e-3
+"sim.t_final" = 0.02
+[condition.sample."plant.dkl"]
+dist = "uniform"
+low = -2500.0
+high = 2500.0
+"""
+NUMBERS = st.sampled_from(["0", "-1", "1e308", "1e400", "nan", "inf", "-inf", "1.5", "2", "1e-300", "100000000",
+                           "\"x\"", "[1]", "true", "-0.0", "3"])
 VALUES = st.one_of(st.text(max_size=20), st.sampled_from([
     "plant.dkl=1e400", "sim.ts=0", "controller.kind=x", "/proc/x", "1e9", "-1", "0", "nan", "inf", "a=b=c",
     "sim.t_final=-1", "plant.mt=nan", "reference.frequency=1e9", "/dev/null", "", "x:y", "localhost:99999",
@@ -35,8 +75,16 @@ def run(n: int) -> list:
     bad = []
 
     @settings(max_examples=n, deadline=None, suppress_health_check=list(HealthCheck), database=None)
-    @given(st.sampled_from(COMMANDS), st.lists(st.tuples(st.sampled_from(FLAGS), VALUES), max_size=3))
-    def one(cmd, flag_values):
+    @given(st.sampled_from(COMMANDS), st.lists(st.tuples(st.sampled_from(FLAGS), VALUES), max_size=3),
+           st.integers(0, 10_000), NUMBERS)
+    def one(cmd, flag_values, where, number):
+        for name, text in (("mutated-tune.toml", TINY_TUNE), ("mutated-bench.toml", TINY_BENCH)):
+            lines = text.splitlines()
+            numeric = [i for i, line in enumerate(lines) if " = " in line and line.split(" = ")[1][:1] in "-0123456789"]
+            i = numeric[where % len(numeric)]
+            lines[i] = lines[i].split(" = ")[0] + " = " + number
+            with open(name, "w") as f:
+                f.write("\n".join(lines) + "\n")
         args = cmd.split(" ")
         for f, v in flag_values:
             args += [f] if f in SWITCHES else [f, v]
@@ -68,6 +116,17 @@ if __name__ == "__main__":
     with tempfile.TemporaryDirectory() as d:
         shutil.copytree(os.path.join(root, "sweeps"), os.path.join(d, "sweeps"))
         os.chdir(d)
+        for name, text in (("tiny-tune.toml", TINY_TUNE), ("tiny-bench.toml", TINY_BENCH)):
+            with open(name, "w") as f:
+                f.write(text)
+        # Folders to resume: a tuning run killed at its first checkpoint and a finished bench.
+        env = dict(os.environ, EHSS_TEST_KILL_AT="checkpoint")
+        import subprocess
+
+        subprocess.run([sys.executable, "-m", "ehss_jax.cli", "tune", "tiny-tune.toml", "--out", "tuned",
+                        "--no-progress"], env=env, capture_output=True)
+        subprocess.run([sys.executable, "-m", "ehss_jax.cli", "bench", "tiny-bench.toml", "--out", "benched",
+                        "--no-progress"], capture_output=True)
         failures = run(int(sys.argv[1]) if len(sys.argv) > 1 else 300)
     for args, why in failures:
         print(args, why)

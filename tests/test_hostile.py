@@ -248,15 +248,15 @@ def test_sigint_prints_one_line(tmp_path):
     import time
 
     p = tmp_path / "c.toml"
-    p.write_text(SMALL.replace('"sim.t_final" = 0.01', '"sim.t_final" = 5.0').replace("n_samples = 2",
-                                                                                        "n_samples = 64"))
+    p.write_text(SMALL)
     out = tmp_path / "o"
+    # Held after its first chunk by a test hook: the interrupt always lands mid-run.
     proc = subprocess.Popen([sys.executable, "-m", "ehss_jax.cli", "sweep", str(p), "--out", str(out),
-                             "--no-progress"], stderr=subprocess.PIPE, text=True)
-    t0 = time.time()
-    while not (out / "plan.json").exists() and time.time() - t0 < 120:
+                             "--no-progress"], stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, EHSS_TEST_HOLD_AT="chunk"))
+    while not (out / ".held-chunk").exists():
+        assert proc.poll() is None, "the sweep ended before its first chunk"
         time.sleep(0.05)
-    time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err

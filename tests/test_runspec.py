@@ -347,3 +347,56 @@ def test_kill_at_any_phase_resumes_to_the_uninterrupted_result(tmp_path, kill_re
         if key == "baseline":
             a[key].pop("wall_s", None), b[key].pop("wall_s", None)
         assert a[key] == b[key], key
+
+
+def test_output_files_follow_the_umask(tmp_path):
+    """Every output is written atomically through a temporary file; it ends with the mode an
+    ordinary write gives under the user's umask (before: 0600, unreadable to colleagues)."""
+    import stat
+
+    from ehss_jax._io import atomic_write_text
+
+    old = os.umask(0o022)
+    try:
+        atomic_write_text(str(tmp_path / "a.txt"), "x")
+        os.umask(0o077)
+        atomic_write_text(str(tmp_path / "b.txt"), "x")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(os.stat(tmp_path / "a.txt").st_mode) == 0o644
+    assert stat.S_IMODE(os.stat(tmp_path / "b.txt").st_mode) == 0o600
+
+
+def test_show_says_infeasible_with_the_largest_amplitude_that_fits(capsys):
+    """5 cm at 17 Hz: with the load pressure across the valve (4.1) the flow needs 35 mA, more
+    than a 20 mA valve gives, so 'INFEASIBLE', with the largest amplitude that fits; both checked here
+    by an independent root-find (scipy's brentq) on the same necessary conditions."""
+    from scipy.optimize import brentq
+
+    from ehss_jax.plant import PlantParams
+    from ehss_jax.scenarios import build
+    from ehss_jax.show import demand
+
+    p = PlantParams()
+    Pd, k, S, u_max = float(p.Pd), float(p.k), float(p.S), 0.02
+    beta, mt, b = 12500.0 + 2500.0, 70.0, 590.0
+    w = 2 * math.pi * 17.0
+
+    def needed(a):  # the current at each phase, its worst
+        import numpy as np
+
+        th = np.linspace(0, 2 * np.pi, 20001)
+        x1 = a * (beta * np.sin(th) + b * w * np.cos(th) - mt * w * w * np.sin(th)) / S
+        q = S * a * w * np.cos(th)
+        return np.max(np.abs(q) / (k * np.sqrt(Pd - np.sign(q) * x1)))
+
+    d = demand(build("fig4.13", {"plant.u_max": "0.02"}))
+    assert d["current_needed_A"] == pytest.approx(needed(0.05), rel=1e-3)
+    assert d["current_needed_A"] > u_max and not d["feasible"]
+    a_max = brentq(lambda a: needed(a) - u_max, 1e-4, 0.05)
+    assert d["largest_amplitude_m"] == pytest.approx(a_max, rel=1e-3)
+    assert main(["show", "fig4.13", "--set", "plant.u_max=0.02"]) == 0
+    out = capsys.readouterr().out
+    assert "INFEASIBLE" in out and f"{1e3 * d['largest_amplitude_m']:.3g} mm" in out
+    assert main(["show", "fig4.10", "--set", "reference.amplitude=0.005"]) == 0
+    assert "  feasible:" in capsys.readouterr().out

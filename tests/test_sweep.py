@@ -196,24 +196,24 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path):
     cfg = write(tmp_path, RESUME, "r.toml")
     out = tmp_path / "killed"
     for sig in (signal.SIGKILL, signal.SIGTERM, signal.SIGINT):
-        env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+        # The run holds after its first new chunk (a test hook), so the signal always lands
+        # part-way, however loaded the machine.
+        env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "EHSS_TEST_HOLD_AT": "chunk"}
         args = ["sweep", cfg, "--out", str(out), "--no-progress"]
         if out.exists():
             args.append("--resume")
+        held = out / ".held-chunk"
+        if held.exists():
+            held.unlink()
         p = subprocess.Popen([sys.executable, "-m", "ehss_jax.cli", *args], env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        chunks = out / "chunks"
-        start = len(list(chunks.glob("*.parquet"))) if chunks.exists() else 0
-        t0 = time.time()
-        while time.time() - t0 < 120:
-            n = len(list(chunks.glob("*.parquet"))) if chunks.exists() else 0
-            if n > start or p.poll() is not None:
-                break
+        while not held.exists():
+            assert p.poll() is None, "the sweep ended before its first chunk"
             time.sleep(0.05)
         p.send_signal(sig)
         p.wait(timeout=60)
     done = len(list((out / "chunks").glob("*.parquet")))
-    assert 0 < done < 24  # interrupted part-way
+    assert done == 3  # one chunk per interrupted run
     assert not (out / "results.parquet").exists()
     assert main(["sweep", "--resume", str(out), "--no-progress"]) == 0
     assert table(str(out)).equals(table(ref))

@@ -158,6 +158,7 @@ def execute(plan: Plan, out_dir: str, runner: Runner, process_index: int = 0, pr
     for c in todo:
         table = runner.run_chunk(c)
         R.write_table(chunk_path(out_dir, c), table)
+        R.test_hook("chunk", out_dir)
         if bar is not None:
             bar.update(len(c.rows))
     if bar is not None:

@@ -34,7 +34,7 @@ import numpy as np
 from .. import runspec as R
 from .._io import atomic_write_bytes
 from ..errors import ConfigError
-from ..runspec import scores, wins
+from ..runspec import scores, test_hook, wins
 from ..scenarios import getter
 from . import objective as O
 from .config import TEST, TRAIN, TuneConfig
@@ -254,16 +254,6 @@ def run_method(tuner: Tuner, method, out: str | None, progress: bool = True, sta
     if bar is not None:
         bar.close()
     return state
-
-
-def test_hook(phase: str) -> None:
-    """For the kill-and-resume tests: ``EHSS_TEST_KILL_AT=<phase>`` kills this process with
-    SIGKILL at that phase (``checkpoint``, ``baseline``, ``held_out``, ``outputs``), a
-    deterministic point instead of a sleep. Inert otherwise."""
-    if os.environ.get("EHSS_TEST_KILL_AT") == phase:
-        import signal
-
-        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _stats(m, i: int) -> dict:
