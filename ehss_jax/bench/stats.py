@@ -19,12 +19,11 @@ import itertools
 import numpy as np
 from scipy import stats
 
-from ..runspec import wins
+from ..runspec import paired
 
 ERRORS = ("max_abs_error_ss", "rms_error")
 EFFORTS = ("control_effort", "chattering", "saturation_fraction")
 PAIR_METRIC = "max_abs_error_ss"
-N_BOOT = 2000
 
 
 def wilson(k: int, n: int) -> tuple[float, float]:
@@ -58,26 +57,6 @@ def entry_stats(cols: dict, tol: float) -> dict:
 def scores(cols: dict) -> np.ndarray:
     """The pair metric per sample, ``inf`` where the rollout diverged."""
     return np.where(np.asarray(cols["diverged"], bool), np.inf, np.asarray(cols[PAIR_METRIC], float))
-
-
-def paired(a, b, seed: int = 0) -> dict:
-    """P(A beats B) with a bootstrap 95 % interval, and a Wilcoxon signed-rank p-value."""
-    w = wins(a, b)
-    p = float(w.mean())
-    if np.ptp(w) == 0:
-        lo = hi = p  # every resample has the same mean
-    else:
-        res = stats.bootstrap((w,), np.mean, confidence_level=0.95, n_resamples=N_BOOT, method="percentile",
-                              rng=np.random.default_rng(seed))
-        lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
-    finite = np.concatenate([a[np.isfinite(a)], b[np.isfinite(b)]])
-    big = (np.max(np.abs(finite)) if finite.size else 1.0) * 10.0 + 1.0
-    d = np.where(np.isfinite(a), a, big) - np.where(np.isfinite(b), b, big)
-    if np.all(d == 0):
-        pval = 1.0
-    else:
-        pval = float(stats.wilcoxon(d).pvalue)
-    return {"p_a_beats_b": p, "low": lo, "high": hi, "wilcoxon_p": pval, "n": int(len(w))}
 
 
 def group(table) -> dict:

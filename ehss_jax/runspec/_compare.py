@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+N_BOOT = 2000  # bootstrap resamples of a paired win fraction
+
 
 def scores(values, diverged=None) -> np.ndarray:
     """Per-draw values with a diverged draw (or a non-finite value) as ``+inf``."""
@@ -19,3 +21,25 @@ def wins(a, b) -> np.ndarray:
     :func:`scores`."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     return np.where(a < b, 1.0, np.where(a > b, 0.0, 0.5))
+
+
+def paired(a, b, seed: int = 0) -> dict:
+    """P(A beats B) with a bootstrap 95 % interval, and a Wilcoxon signed-rank p-value."""
+    from scipy import stats
+
+    w = wins(a, b)
+    p = float(w.mean())
+    if np.ptp(w) == 0:
+        lo = hi = p  # every resample has the same mean
+    else:
+        res = stats.bootstrap((w,), np.mean, confidence_level=0.95, n_resamples=N_BOOT, method="percentile",
+                              rng=np.random.default_rng(seed))
+        lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    finite = np.concatenate([a[np.isfinite(a)], b[np.isfinite(b)]])
+    big = (np.max(np.abs(finite)) if finite.size else 1.0) * 10.0 + 1.0
+    d = np.where(np.isfinite(a), a, big) - np.where(np.isfinite(b), b, big)
+    if np.all(d == 0):
+        pval = 1.0
+    else:
+        pval = float(stats.wilcoxon(d).pvalue)
+    return {"p_a_beats_b": p, "low": lo, "high": hi, "wilcoxon_p": pval, "n": int(len(w))}

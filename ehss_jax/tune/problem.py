@@ -156,7 +156,10 @@ class Problem:
         # objective's slope) shows as a contribution orders of magnitude above the rest:
         # left out, and counted, like a non-finite one.
         norms = jnp.sqrt(jnp.sum(jnp.where(used[:, None], C, 0.0) ** 2, axis=1))
-        used &= norms <= self.cfg.grad_outlier * O.quantile(norms, used, 0.5)
+        # Judged against the median of the nonzero contributions: a max or quantile term puts
+        # its gradient on one draw (or a few), so the median of all of them is 0 and would drop
+        # the very draw that carries the gradient. None nonzero: the scale is inf, none dropped.
+        used &= norms <= self.cfg.grad_outlier * O.quantile(norms, used & (norms > 0), 0.5)
         g = jnp.sum(jnp.where(used[:, None], C, 0.0), axis=0)
         # No valid rollout or no finite contribution: no gradient, and the step is skipped.
         g = jnp.where(jnp.isfinite(J) & jnp.any(used), g, jnp.nan)

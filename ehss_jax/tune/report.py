@@ -107,8 +107,26 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
           f"{_fmt(li['test'])} | {_fmt(b['test_final'])} |", ""]
     if cfg.phi_train:
         L += [f"Training surrogate at the last step (phi_train): {_fmt(o['train_surrogate_final'])}.", ""]
-    L += [f"Tuned beats initial on {100 * result['paired_win_fraction']:.1f} % of the held-out draws "
-          "(paired on the per-draw weighted metric sum; a diverged rollout loses its pair).", "",
+    v = result["verdict"]
+    pw = v["paired_win"]
+    if v["no_better_gains"]:
+        L += ["**No better gains were found**: no checkpoint improved the deployed training objective, so the "
+              "tuned gains are the initial ones.", ""]
+    else:
+        L += [f"Tuned beats initial on {100 * pw['fraction']:.1f} % of the held-out draws (95 % bootstrap interval "
+              f"{100 * pw['low']:.1f}-{100 * pw['high']:.1f} %; paired on the per-draw weighted metric sum; a "
+              "diverged rollout loses its pair, a tie counts one half).", ""]
+    cols = [c for c in ("initial", "tuned", "baseline") if c in v["terms"][0]]
+    L += ["Held-out objective per term (deployed law):", "", "| term | " + " | ".join(cols) + " |",
+          "|---|" + "---|" * len(cols)]
+    L += [f"| {t['term']} | " + " | ".join(_fmt(t[c]) for c in cols) + " |" for t in v["terms"]]
+    L += [""]
+    if b["train_final"] is not None:
+        L += [f"Baseline against tuner: training draws {_fmt(b['train_final'])} against {_fmt(o['train_final'])}, "
+              f"held out {_fmt(b['test_final'])} against {_fmt(o['test_final'])}"
+              + (" (**the baseline overfit**: better on the training draws, worse held out)." if v["baseline_overfit"]
+                 else "."), ""]
+    L += [
           f"Baseline: {b['method']}" + (f", population {b['population']} x {b['generations']} generations, "
                                         f"{b['rollouts']} rollouts" if b['method'] != "none" else "") + ".", "",
           f"Gradient check (central differences, step {gc['fd_step']:g} of the box): relative error "

@@ -34,7 +34,7 @@ import numpy as np
 from .. import runspec as R
 from .._io import atomic_write_bytes
 from ..errors import ConfigError
-from ..runspec import scores, test_hook, wins
+from ..runspec import paired, scores, test_hook, wins
 from ..scenarios import getter
 from . import objective as O
 from .config import TEST, TRAIN, TuneConfig
@@ -279,9 +279,52 @@ def _snr_summary(history: list) -> dict:
             "steps_below_1": int(np.sum(snr[ok] < 1.0)), "steps_with_value": int(ok.sum())}
 
 
+def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, result: dict) -> dict:
+    """Whether tuning found anything, with what certainty, and where: the paired win fraction
+    of the tuned gains over the initial ones on the held-out draws with its bootstrap 95 %
+    interval, the held-out change of each objective term, the pure-sign laws trained without a
+    boundary layer, and whether the baseline overfit (better on the training draws, worse held
+    out)."""
+    n = cfg.n_test
+    real = jnp.ones(n, bool)
+
+    def terms(i):
+        mi = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[i]), m)
+        return [float(v) for v in O.evaluate(cfg.objective, mi, real)[1]]
+
+    labels = [t.label for t in cfg.objective]
+    rows = {"initial": terms(0), "tuned": terms(1)}
+    if base["u"] is not None:
+        rows["baseline"] = terms(3)
+    pw = paired(scores(score[1]), scores(score[0]), seed=cfg.seed)
+    o, b = result["objective"], result["baseline"]
+    overfit = (b["train_final"] is not None and b["test_final"] is not None
+               and b["train_final"] < o["train_final"] and b["test_final"] > o["test_final"])
+    tuned = {p.key for p in cfg.params}
+    batch = tuner.problem.batch(TEST)[0]
+    pure = [k for k in ("controller.phi", "controller.phi1", "controller.phi2")
+            if hasattr(batch.controller, k.split(".")[1]) and k not in cfg.phi_train and k not in tuned
+            and float(getter(k)(batch)[0]) == 0.0]
+    return {"no_better_gains": bool(np.array_equal(np.asarray(us[1]), np.asarray(us[0]))),
+            "paired_win": {"fraction": pw["p_a_beats_b"], "low": pw["low"], "high": pw["high"], "n": pw["n"]},
+            "terms": [{"term": lab, **{k: v[i] for k, v in rows.items()}} for i, lab in enumerate(labels)],
+            "trained_on_pure_sign": pure, "baseline_overfit": bool(overfit)}
+
+
 def warnings(cfg: TuneConfig, r: dict) -> list[str]:
     """What a user must know before trusting the tuned gains, one line each."""
     w = []
+    v = r.get("verdict", {})
+    if v.get("no_better_gains"):
+        w.append("no better gains were found: no checkpoint improved the deployed training objective, so the tuned "
+                 "gains are the initial ones")
+    for key in v.get("trained_on_pure_sign", []):
+        w.append(f"{key} = 0 (the pure sign) was trained on as deployed: its gradient sees no switching; continue a "
+                 f"boundary layer with tune.phi_train, or tune {key} itself")
+    if v.get("baseline_overfit"):
+        o, b = r["objective"], r["baseline"]
+        w.append(f"the baseline ({b['method']}) overfit the training draws: {b['train_final']:.4g} there against the "
+                 f"tuner's {o['train_final']:.4g}, but {b['test_final']:.4g} held out against {o['test_final']:.4g}")
     gc = r["gradient_check"]
     for when in ("first", "last"):
         e = gc[f"rel_error_{when}"]
@@ -363,6 +406,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "wall_s": state.wall_s + (time.perf_counter() - t0),
         "devices": len(tuner.devices),
     }
+    result["verdict"] = _verdict(cfg, tuner, us, base, m, score, result)
     result["warnings"] = warnings(cfg, result)
     from .report import write_outputs
 
