@@ -276,6 +276,7 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
     t_final = scn.n_steps * ts
     t_ss = (1.0 - scn.sim.ss_fraction) * t_final
     band = scn.sim.settle_band
+    valve_a = jnp.exp(-2.0 * jnp.pi * p.valve_bandwidth * ts)  # the valve lag per period, once per rollout
     solver = get_solver(scn.solver)
     term = _vector_field(scn, lay, scn.disturbance.realize())
 
@@ -293,7 +294,7 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
     def run(c, acc, k0, n):
         ks = k0 + jnp.arange(n, dtype=jnp.int64)
         c, rows = jax.lax.scan(period, c, ks, unroll=min(unroll, n))
-        return c, _metrics.reduce_block(acc, rows, k0, ts, t_ss, band)
+        return c, _metrics.reduce_block(acc, rows, k0, ts, t_ss, band, valve_a)
 
     x0 = scn.x0
     z0 = () if obs is None else obs.init(x0[2], p)

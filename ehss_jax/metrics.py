@@ -27,6 +27,7 @@ METRIC_NAMES = (
     "control_effort",
     "max_abs_u",
     "chattering",
+    "chattering_valve",
     "saturation_fraction",
     "max_pressure_ratio",
     "settling_time",
@@ -43,7 +44,7 @@ ALL_METRIC_NAMES = METRIC_NAMES + OBSERVER_METRIC_NAMES + ADAPTIVE_METRIC_NAMES
 # in mm and currents in mA, the units a servo engineer reads them in.
 UNITS = {
     "rms_error": "m", "max_abs_error_ss": "m", "iae": "m s", "ise": "m^2 s", "control_effort": "A^2 s",
-    "max_abs_u": "A", "chattering": "A/s", "saturation_fraction": "-", "max_pressure_ratio": "-",
+    "max_abs_u": "A", "chattering": "A/s", "chattering_valve": "A/s", "saturation_fraction": "-", "max_pressure_ratio": "-",
     "settling_time": "s", "diverged": "", "diverged_time": "s", "diverged_cause": "",
     "est_rms_position": "m", "est_rms_velocity": "m/s", "est_rms_pressure": "Pa",
     "theta_final": "-", "theta_max_abs": "-",
@@ -84,12 +85,13 @@ class Accumulator(eqx.Module):
     sums: jnp.ndarray   # _SUMS
     maxes: jnp.ndarray  # _MAXES
     u_prev: jnp.ndarray  # the last live applied current [A]
+    iv: jnp.ndarray  # the valve spool's current at the end of the periods reduced so far [A]
     t_last_out: jnp.ndarray  # end of the last live sample period with |e| above the band [s]
     est2_ss: jnp.ndarray | None = None  # squared estimation errors (x1, x2, x3) in the window
     theta_max: jnp.ndarray | None = None  # running max |theta_hat|
 
 
-_SUMS = ("e2_ss", "n_ss", "abs_e", "e2", "u2", "du", "sat", "n")
+_SUMS = ("e2_ss", "n_ss", "abs_e", "e2", "u2", "du", "sat", "n", "dv")
 _MAXES = ("e_ss", "u", "p")
 _S = {k: i for i, k in enumerate(_SUMS)}
 _M = {k: i for i, k in enumerate(_MAXES)}
@@ -101,7 +103,11 @@ class Metrics(eqx.Module):
     ``rms_error``, ``max_abs_error_ss`` [m]: over the steady-state window
     ``t >= (1 - ss_fraction) t_final``; NaN when the rollout diverged before it. ``iae`` [m s], ``ise`` [m^2 s]: over the
     horizon. ``control_effort = int u^2 dt`` [A^2 s]; ``max_abs_u`` [A];
-    ``chattering = sum |u_{k+1} - u_k| / T`` [A/s]; ``saturation_fraction``: share
+    ``chattering = sum |u_{k+1} - u_k| / T`` [A/s], the applied current's total variation per
+    second: for a switching law it grows as ``Ts`` shrinks and has no converged value;
+    ``chattering_valve`` [A/s], the total variation per second of that current through the
+    valve spool's first-order lag (bandwidth ``plant.valve_bandwidth``, an assumption): what a
+    spool that cannot follow the sample rate sees, converged in ``Ts``; ``saturation_fraction``: share
     of samples whose commanded current exceeded ``u_max``; ``max_pressure_ratio =
     max |x1|/Pd``; ``settling_time`` [s]: the time after which ``|e|`` stays within
     ``settle_band`` (``t_final`` if it is outside at the end); ``diverged``,
@@ -117,6 +123,7 @@ class Metrics(eqx.Module):
     control_effort: jnp.ndarray
     max_abs_u: jnp.ndarray
     chattering: jnp.ndarray
+    chattering_valve: jnp.ndarray
     saturation_fraction: jnp.ndarray
     max_pressure_ratio: jnp.ndarray
     settling_time: jnp.ndarray
@@ -176,7 +183,7 @@ class Metrics(eqx.Module):
 def init(observer: bool = False, adaptive: bool = False) -> Accumulator:
     z = jnp.zeros((), jnp.float64)
     return Accumulator(
-        sums=jnp.zeros(len(_SUMS)), maxes=jnp.zeros(len(_MAXES)), u_prev=z, t_last_out=z,
+        sums=jnp.zeros(len(_SUMS)), maxes=jnp.zeros(len(_MAXES)), u_prev=z, iv=z, t_last_out=z,
         est2_ss=jnp.zeros(3) if observer else None, theta_max=z if adaptive else None,
     )
 
@@ -208,11 +215,30 @@ def _sums_and_maxes_jvp(primals, tangents):
     return out, (ds, dm)
 
 
-def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator:
+def _valve(acc: Accumulator, u, ok, k0, a):
+    """The spool current at each period's start and end, ``i_{j+1} = a i_j + (1 - a) u_j``
+    (``a = exp(-2 pi f_v Ts)``: the exact first-order lag under a held current), as one
+    associative scan of the affine steps; a period that does not count is the identity. The
+    spool starts at the first command."""
+    A = jnp.where(ok, a, 1.0)
+    B = jnp.where(ok, (1.0 - a) * u, 0.0)
+
+    def compose(f, g):  # f then g
+        return g[0] * f[0], g[0] * f[1] + g[1]
+
+    cA, cB = jax.lax.associative_scan(compose, (A, B))
+    i0 = jnp.where(k0 == 0, jnp.where(ok[0], u[0], 0.0), acc.iv)
+    after = cA * i0 + cB
+    before = jnp.concatenate([i0[None], after[:-1]])
+    return before, after
+
+
+def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band, valve_a) -> Accumulator:
     """Fold a block of per-period samples ``s`` (periods ``k0 .. k0 + n - 1``) into ``acc``.
 
     ``live`` is a prefix of ones (a diverged rollout stays diverged), so the last live
-    current is the one before the first zero, and only live periods count."""
+    current is the one before the first zero, and only live periods count. ``valve_a``:
+    the valve lag's factor per period (``exp(-2 pi f_v Ts)``)."""
     k = k0 + jnp.arange(s.e.shape[0])
     t = k * ts
     # Masks select with ``where``, never multiply: a state that grew huge before it
@@ -229,13 +255,16 @@ def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator
     du_ok = u_ok & jnp.isfinite(du)
     is_last = live & ~jnp.concatenate([live[1:], jnp.zeros(1, bool)])
     zero = jnp.zeros((), e.dtype)
+    iv0, iv1 = _valve(acc, jnp.where(u_ok, u, 0.0), u_ok, k0, valve_a)
+    dv = jnp.abs(iv1 - iv0)
 
     def on(mask, v):
         return jnp.where(mask, v, zero)
 
     # The _SUMS, then the last live current and the squared estimation errors.
     sum_terms = [on(in_ss, e2), on(in_ss, 1.0), on(live, ae), on(live, e2), on(u_ok, u * u),
-                 on(du_ok & (k > 0), du), on(live & s.saturated, 1.0), on(live, 1.0), on(is_last & u_ok, u)]
+                 on(du_ok & (k > 0), du), on(live & s.saturated, 1.0), on(live, 1.0), on(u_ok, dv),
+                 on(is_last & u_ok, u), on(is_last & u_ok, iv1)]
     if acc.est2_ss is not None:
         sum_terms += [on(in_ss, s.est_err[:, i] ** 2) for i in range(3)]
     # The _MAXES, then the end of the last period out of the band and the largest estimate.
@@ -246,11 +275,12 @@ def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator
     ns, nm = len(_SUMS), len(_MAXES)
     sums = acc.sums + jnp.stack(sm[:ns])
     u_prev = jnp.where(sm[_S["n"]] > 0, sm[ns], acc.u_prev)
-    est2 = None if acc.est2_ss is None else acc.est2_ss + jnp.stack(sm[ns + 1:ns + 4])
+    iv = jnp.where(sm[_S["n"]] > 0, sm[ns + 1], acc.iv)
+    est2 = None if acc.est2_ss is None else acc.est2_ss + jnp.stack(sm[ns + 2:ns + 5])
     maxes = jnp.maximum(acc.maxes, jnp.stack(mx[:nm]))
     t_last_out = jnp.maximum(acc.t_last_out, mx[nm])
     theta_max = None if acc.theta_max is None else jnp.maximum(acc.theta_max, mx[nm + 1])
-    return Accumulator(sums, maxes, u_prev, t_last_out, est2, theta_max)
+    return Accumulator(sums, maxes, u_prev, iv, t_last_out, est2, theta_max)
 
 
 def finalize(acc: Accumulator, cause, ts, t_final, theta_final=None) -> Metrics:
@@ -274,6 +304,7 @@ def finalize(acc: Accumulator, cause, ts, t_final, theta_final=None) -> Metrics:
         control_effort=S["u2"] * ts,
         max_abs_u=M["u"],
         chattering=S["du"] / t_final,
+        chattering_valve=S["dv"] / t_final,
         saturation_fraction=S["sat"] / jnp.maximum(S["n"], 1.0),
         max_pressure_ratio=M["p"],
         settling_time=settling,

@@ -46,6 +46,9 @@ class PlantParams(eqx.Module):
     stroke: Array = eqx.field(converter=f64, default=1.0)       # divergence limit on |x3| [m]
     db: Array = eqx.field(converter=f64, default=0.0)           # damping error [kg/s]
     dmt: Array = eqx.field(converter=f64, default=0.0)          # mass error [kg]
+    # The servo valve spool's bandwidth [Hz], an assumption (the thesis models the valve as
+    # static): only ``chattering_valve`` reads it, never the vector field.
+    valve_bandwidth: Array = eqx.field(converter=f64, default=100.0)
 
     @property
     def Pd(self) -> Array:

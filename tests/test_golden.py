@@ -1,6 +1,7 @@
 """Results reproduce across refactors: reduced sweep, tune and bench configs
 (``tests/golden/*.toml``) give the outputs the code gave before the shared run path
-(``tests/golden/expected/``, written by the pre-refactor main, commit bf05f35)."""
+(``tests/golden/expected/``, written by the pre-refactor main, commit bf05f35). Metrics added
+since (``ADDED``) are new columns; every column and number that existed is unchanged."""
 
 import json
 import os
@@ -16,9 +17,12 @@ HERE = os.path.join(os.path.dirname(__file__), "golden")
 EXPECTED = os.path.join(HERE, "expected")
 
 
+ADDED = ("chattering_valve",)
+
+
 def _tables_equal(a, b):
-    assert a.column_names == b.column_names
-    for name in a.column_names:
+    assert [c for c in a.column_names if c not in ADDED] == b.column_names
+    for name in b.column_names:
         x, y = a.column(name).to_pylist(), b.column(name).to_pylist()
         assert x == y, name
 
@@ -36,8 +40,10 @@ def test_sweep_rows_reproduce(runs):
                   pq.read_table(os.path.join(EXPECTED, "sweep-results.parquet")))
     got = json.load(open(runs / "sweep" / "summary.json"))
     want = json.load(open(os.path.join(EXPECTED, "sweep-summary.json")))
-    for key in ("groups", "paired"):
-        assert got[key] == want[key], key
+    assert got["paired"] == want["paired"]
+    for g, w in zip(got["groups"], want["groups"], strict=True):
+        assert {k: v for k, v in g["metrics"].items() if k not in ADDED} == w["metrics"]
+        assert {k: v for k, v in g.items() if k != "metrics"} == {k: v for k, v in w.items() if k != "metrics"}
 
 
 def test_tune_gains_and_objectives_reproduce(runs):
@@ -46,8 +52,10 @@ def test_tune_gains_and_objectives_reproduce(runs):
         assert got == tomllib.load(open(os.path.join(EXPECTED, want), "rb"))["set"], name
     got = json.load(open(runs / "tune" / "tune.json"))
     want = json.load(open(os.path.join(EXPECTED, "tune.json")))
-    for key in ("params", "objective", "selected_step", "paired_win_fraction", "test_metrics"):
+    for key in ("params", "objective", "selected_step", "paired_win_fraction"):
         assert got[key] == want[key], key
+    for which in ("initial", "final"):
+        assert {k: v for k, v in got["test_metrics"][which].items() if k not in ADDED} == want["test_metrics"][which]
     assert got["baseline"]["test_final"] == want["baseline"]["test_final"]
     h, hw = pq.read_table(runs / "tune" / "history.parquet"), pq.read_table(os.path.join(EXPECTED, "tune-history.parquet"))
     for col in hw.column_names:

@@ -11,6 +11,18 @@ from ehss_jax.metrics import ALIVE, STROKE
 from ehss_jax.scenarios import build
 
 
+def _valve_variation(u, ts, f_v):
+    """Total variation of the spool current, a first-order lag of the held current (exact per
+    period), started at the first command: one period at a time."""
+    a = np.exp(-2 * np.pi * f_v * ts)
+    i, tv = u[0], 0.0
+    for uk in u:
+        nxt = a * i + (1 - a) * uk
+        tv += abs(nxt - i)
+        i = nxt
+    return tv
+
+
 def numpy_metrics(scn, traj):
     ts = float(scn.sim.ts)
     n = scn.n_steps
@@ -36,6 +48,7 @@ def numpy_metrics(scn, traj):
         "control_effort": np.sum(u ** 2) * ts,
         "max_abs_u": np.max(np.abs(u)),
         "chattering": np.sum(np.abs(np.diff(u))) / T,
+        "chattering_valve": _valve_variation(u, ts, float(p.valve_bandwidth)) / T,
         # |u| sits at u_max exactly when the command exceeded it.
         "saturation_fraction": np.mean(np.abs(u) >= float(p.u_max)),
         "max_pressure_ratio": np.max(np.abs(x[:live, 0])) / float(p.Ps - p.Pr),

@@ -97,3 +97,20 @@ def test_the_verdict_has_an_interval_and_the_terms(stuck_run):
     assert t["term"] == "mean(max_abs_error_ss)" and t["initial"] == t["tuned"]
     assert np.isclose(t["initial"], r["objective"]["test_initial"])
     assert "| mean(max_abs_error_ss) |" in (out / "tune.md").read_text()
+
+
+def test_chattering_valve_converges_in_ts_where_raw_chattering_grows():
+    """A pure-sign law switches every period: the raw total variation doubles as Ts halves and
+    never converges; through the valve spool's lag it does (successive differences shrink)."""
+    from ehss_jax.closed_loop import simulate
+    from ehss_jax.scenarios import build
+
+    raw, valve = [], []
+    for ts in ("1e-4", "5e-5", "2.5e-5", "1.25e-5"):
+        m = simulate(build("fig4.16-tv", {"plant.dkl": "2000", "sim.t_final": "0.5", "sim.ts": ts}))
+        raw.append(float(m.chattering))
+        valve.append(float(m.chattering_valve))
+    assert all(b > 1.5 * a for a, b in zip(raw, raw[1:])), raw
+    d = np.abs(np.diff(valve))
+    assert d[1] < d[0] and d[2] < d[1] and d[2] < 0.5 * d[0], valve  # the differences shrink
+    assert valve[-1] < 0.05 * raw[-1]

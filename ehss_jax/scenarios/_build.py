@@ -163,8 +163,8 @@ def numerical_warnings(scn: Scenario) -> list[str]:
     - the steady-state window opens before the time-varying gain (4.30) has reached 95 %
       of ``lam_max`` (at ``ln(20) / eps1``), so the "steady-state" error still carries
       the start-up;
-    - a pure-sign law (``phi = 0``) at ``Ts >= 1e-4``: its chattering and control effort
-      are 10-100 times their converged values (README, convergence in Ts).
+    - a pure-sign law (``phi = 0``) at ``Ts >= 1e-4``: its control effort is 2-100 times its
+      converged value, and its raw chattering has none (README, convergence in Ts).
     """
     out = []
     ts = float(np.max(np.asarray(scn.sim.ts)))
@@ -178,6 +178,7 @@ def numerical_warnings(scn: Scenario) -> list[str]:
                        f"of lam_max ({t95:.3g} s = ln 20 / eps1): its errors include the start-up")
     phis = [np.asarray(getattr(c, f)) for f in ("phi", "phi1", "phi2") if hasattr(c, f)]
     if ts >= 1e-4 - 1e-12 and phis and any(np.any(p == 0) for p in phis):
-        out.append(f"Ts = {ts:g} s with a pure-sign law (phi = 0): chattering and control effort are 10-100x "
-                   "their converged values (README, convergence in Ts); the tracking errors are not")
+        out.append(f"Ts = {ts:g} s with a pure-sign law (phi = 0): the control effort is 2-100x its converged value "
+                   "(README, convergence in Ts) and raw chattering has none (it doubles as Ts halves; "
+                   "chattering_valve converges); the tracking errors are not affected")
     return out

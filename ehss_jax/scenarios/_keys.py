@@ -32,7 +32,7 @@ REAL = (None, False, None, False)
 RANGES: dict[str, tuple] = {
     "plant.B": POSITIVE, "plant.Vt": POSITIVE, "plant.gamma": NON_NEGATIVE, "plant.alpha": NON_NEGATIVE,
     "plant.k": POSITIVE, "plant.Ps": POSITIVE, "plant.Pr": NON_NEGATIVE, "plant.S": POSITIVE, "plant.b": NON_NEGATIVE,
-    "plant.kl": POSITIVE, "plant.dkl": REAL, "plant.db": REAL, "plant.dmt": REAL, "plant.mt": POSITIVE, "plant.u_max": POSITIVE, "plant.stroke": POSITIVE,
+    "plant.kl": POSITIVE, "plant.dkl": REAL, "plant.db": REAL, "plant.dmt": REAL, "plant.mt": POSITIVE, "plant.u_max": POSITIVE, "plant.stroke": POSITIVE, "plant.valve_bandwidth": POSITIVE,
     "controller.lam": POSITIVE, "controller.lam_max": POSITIVE, "controller.eps1": POSITIVE,
     "controller.ko": NON_NEGATIVE, "controller.d_max": NON_NEGATIVE, "controller.phi": NON_NEGATIVE,
     "controller.phi1": NON_NEGATIVE, "controller.phi2": NON_NEGATIVE, "controller.lam_s": POSITIVE,

@@ -20,6 +20,8 @@ META = {
     "plant.mt": ("kg", "moving mass (nominal: what the laws use)", T41),
     "plant.u_max": ("A", "valve current limit", "MODEL.md 1 (the thesis is silent)"),
     "plant.stroke": ("m", "|x3| beyond which a rollout counts as diverged", "MODEL.md 1"),
+    "plant.valve_bandwidth": ("Hz", "servo valve spool bandwidth, read by chattering_valve only",
+                              "ours, an assumption (the thesis's valve is static)"),
     "plant.db": ("kg/s", "damping error of the true plant, unknown to every law", "ours"),
     "plant.dmt": ("kg", "mass error of the true plant, unknown to every law", "ours"),
     "controller.lam": ("1/s", "backstepping gain lambda (4.12)", "thesis fig4.2-4.5"),

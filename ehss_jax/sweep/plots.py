@@ -15,10 +15,12 @@ import numpy as np
 
 from ..metrics import display
 from ..plotting import pyplot, save_figure
+from .config import grid_points
 from .summary import aggregate
 
 FORMATS = ("png", "svg", "pdf")
 MARKERS = (".", "x", "+", "^", "s", "v", "d", "*")
+LINESTYLES = ("-", "--", ":", "-.")
 
 
 def _safe(name: str) -> str:
@@ -103,8 +105,6 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
                     ax.plot(xs[sel], y_all[sel], MARKERS[gi % len(MARKERS)], ms=3,
                             alpha=0.6, color=colors[ctrl], label=f"{ctrl}{tag}" if gi == 0 else None)
                 if len(points) > 1 and ci == len(cfg.controllers) - 1:
-                    from .config import grid_points
-
                     for gi, pt in enumerate(grid_points(cfg)):
                         ax.plot([], [], MARKERS[gi % len(MARKERS)], color="grey",
                                 label=", ".join(f"{k}={v}" for k, v in pt.items()))
@@ -114,7 +114,7 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
             ax.set_yscale("log")
         ax.grid(alpha=0.3)
         band = "" if key not in cfg.grid else f" (median, band/bars q{min(cfg.quantiles):g}-q{max(cfg.quantiles):g})"
-        finish(fig, ax, f"map_{_safe(key)}", f"{cfg.name}: {m} against {key}{band}")
+        finish(fig, ax, f"map_{_safe(key)}", f"{m} against {key}{band}")
 
     if len(cfg.grid) == 2:
         kx, ky = list(cfg.grid)
@@ -153,43 +153,21 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
             if ax is axes[0][0]:
                 ax.set_ylabel(_label(ky))
             ax.set_title(f"{ctrl}: {cfg.aggregate} {m} [{unit}]")
-        fig.colorbar(im, ax=list(axes[0]), label=f"{cfg.aggregate} {m} [{unit}]" + (
+        cb = fig.colorbar(im, ax=list(axes[0]), label=f"{cfg.aggregate} {m} [{unit}]" + (
             " (div.: a rollout diverged)" if cfg.aggregate in ("max", "cvar") else ""))
+        if isinstance(norm, matplotlib.colors.LogNorm):
+            # Labels on the decades only: matplotlib labels every minor tick of a short log range,
+            # and they overlap.
+            import matplotlib.ticker as mticker
+
+            cb.ax.yaxis.set_minor_formatter(mticker.NullFormatter())
+            cb.ax.yaxis.set_major_formatter(mticker.LogFormatterSciNotation())
         path = os.path.join(d, f"heatmap.{fmt}")
         save_figure(fig, path)
         plt.close(fig)
         written.append(path)
 
-    # Trade-off: the error against the chattering, one point per grid point and law, Pareto front marked.
-    other = "chattering" if m != "chattering" else "control_effort"
-    if other in cols:
-        fig, ax = plt.subplots(figsize=(8, 4.8))
-        oscale, ounit = display(other)
-        yo = np.array([np.nan if v is None else v for v in cols[other]], float) * oscale
-        gp = cols["sample_id"] // cfg.n_samples
-        pts = []
-        for ctrl in cfg.controllers:
-            xs_, ys_ = [], []
-            for g in np.unique(gp):
-                sel = ok & (cols["controller"] == ctrl) & (gp == g)
-                if sel.any():
-                    xs_.append(np.median(yo[sel]))
-                    ys_.append(np.median(y_all[sel]))
-                    pts.append((xs_[-1], ys_[-1]))
-            ax.plot(xs_, ys_, "o", color=colors[ctrl], label=ctrl)
-        P = np.asarray(pts)
-        if P.size:
-            front = [p for p in P if not np.any((P[:, 0] <= p[0]) & (P[:, 1] <= p[1]) & np.any(P != p, axis=1))]
-            front = np.asarray(sorted(map(tuple, front)))
-            ax.plot(front[:, 0], front[:, 1], "k-", lw=1, alpha=0.6, label="Pareto front")
-        if _spans_decades(P[:, 0]) if P.size else False:
-            ax.set_xscale("log")
-        if log:
-            ax.set_yscale("log")
-        ax.set_xlabel(f"median {other} [{ounit}]")
-        ax.set_ylabel(f"median {m} [{unit}]")
-        ax.grid(alpha=0.3)
-        finish(fig, ax, "tradeoff", f"{cfg.name}: {m} against {other}, one point per grid point and law")
+    _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, finish)
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     vals = y_all[ok]
@@ -207,10 +185,63 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
     if tol is not None:
         ax.axvline(tol, color="k", ls="--", lw=0.8, label=f"tolerance {tol:g} {unit}")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
-    ax.set_title(f"{cfg.name}: distribution of {m} ({int(div.sum())} diverged, not shown)")
+    ax.set_title(f"distribution of {m} ({int(div.sum())} diverged, not shown)")
     fig.tight_layout()
     path = os.path.join(d, f"histogram.{fmt}")
     save_figure(fig, path)
     plt.close(fig)
     written.append(path)
     return written
+
+
+GAIN_SECTIONS = ("controller", "observer")
+
+
+def _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, finish) -> bool:
+    """The error against the chattering the valve sees (``chattering_valve``, raw ``chattering``
+    where a sweep lacks it): one point per grid point and law, each labelled with its gains
+    (the grid's controller and observer keys), and one Pareto front per condition (the grid's
+    other keys): points of different conditions are never joined."""
+    other = next((c for c in ("chattering_valve", "chattering") if c in cols and c != m), "control_effort")
+    if other not in cols:
+        return False
+    fig, ax = plt.subplots(figsize=(8.5, 5))
+    oscale, ounit = display(other)
+    yo = np.array([np.nan if v is None else v for v in cols[other]], float) * oscale
+    gp = cols["sample_id"] // cfg.n_samples
+    points = grid_points(cfg)
+    gains = [k for k in cfg.grid if k.split(".")[0] in GAIN_SECTIONS]
+    conds = [k for k in cfg.grid if k not in gains]
+    by_cond: dict = {}
+    for ctrl in cfg.controllers:
+        xs_, ys_ = [], []
+        for g in np.unique(gp):
+            sel = ok & (cols["controller"] == ctrl) & (gp == g)
+            if not sel.any():
+                continue
+            x, y = float(np.median(yo[sel])), float(np.median(y_all[sel]))
+            xs_.append(x)
+            ys_.append(y)
+            pt = points[int(g)] if points else {}
+            by_cond.setdefault(tuple(pt.get(k) for k in conds), []).append((x, y))
+            if gains:
+                ax.annotate(", ".join(f"{k.split('.')[1]}={pt[k]:g}" for k in gains), (x, y), fontsize=6,
+                            xytext=(3, 3), textcoords="offset points", color=colors[ctrl])
+        ax.plot(xs_, ys_, "o", color=colors[ctrl], label=ctrl)
+    for ci, (cond, pts) in enumerate(by_cond.items()):
+        P = np.asarray(pts)
+        front = [p for p in P if not np.any((P[:, 0] <= p[0]) & (P[:, 1] <= p[1]) & np.any(P != p, axis=1))]
+        front = np.asarray(sorted(map(tuple, front)))
+        label = "Pareto front" + (" (" + ", ".join(f"{k}={v}" for k, v in zip(conds, cond)) + ")" if conds else "")
+        ax.plot(front[:, 0], front[:, 1], ls=LINESTYLES[ci % len(LINESTYLES)], color="k", lw=1, alpha=0.6,
+                label=label)
+    allx = np.asarray([p[0] for pts in by_cond.values() for p in pts])
+    if allx.size and _spans_decades(allx):
+        ax.set_xscale("log")
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel(f"median {other} [{ounit}]")
+    ax.set_ylabel(f"median {m} [{unit}]")
+    ax.grid(alpha=0.3)
+    finish(fig, ax, "tradeoff", f"{m} against {other}: one point per grid point and law, a front per condition")
+    return True
