@@ -6,6 +6,7 @@ No jax is imported here: ``ehss --help`` builds every parser from this module.""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -20,6 +21,28 @@ def fail(message: str) -> int:
     """One line on stderr, exit status 2."""
     print(f"ehss: error: {one_line(str(message))}", file=sys.stderr)
     return EXIT_USAGE
+
+
+def warning(message: str) -> None:
+    """One warning line on stderr."""
+    print(f"ehss: warning: {one_line(str(message))}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def say_warnings():
+    """The API's ``EhssWarning``s raised inside, printed as the CLI's one-line warnings."""
+    import warnings
+
+    from .checks import EhssWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", EhssWarning)
+        yield
+    for w in caught:
+        if issubclass(w.category, EhssWarning):
+            warning(str(w.message))
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
 
 
 class Parser(argparse.ArgumentParser):

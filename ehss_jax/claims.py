@@ -48,11 +48,11 @@ def run_all(names=CHAPTER4 + CHAPTERS56, overrides=None, variants=VARIANTS) -> d
     for name in names:
         key = _same_run(name)
         if key not in done:
-            m = simulate(build(name, overrides or {}))
+            m = simulate(build(name, overrides or {}), warn=False)
             done[key] = {k: v.tolist() for k, v in m.as_dict().items()}
         out[name] = done[key]
     for label, (name, ov) in (variants or {}).items():
-        m = simulate(build(name, {**(overrides or {}), **ov}))
+        m = simulate(build(name, {**(overrides or {}), **ov}), warn=False)
         out[label] = {k: v.tolist() for k, v in m.as_dict().items()}
     return out
 

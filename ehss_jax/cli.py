@@ -12,7 +12,7 @@ import sys
 
 from .errors import ConfigError
 
-from ._runcli import Parser, check_out_path, fail, parse_sets
+from ._runcli import Parser, check_out_path, fail, parse_sets, say_warnings
 
 
 def cmd_list(args) -> int:
@@ -68,15 +68,12 @@ def cmd_simulate(args) -> int:
     from ._io import atomic_write_bytes, dumps
     from .closed_loop import simulate
 
-    from .scenarios import numerical_warnings
-
-    for w in numerical_warnings(scn):
-        print(f"ehss: warning: {w}", file=sys.stderr)
     want_traj = bool(args.plot or args.save_trajectory)
-    if want_traj:
-        metrics, traj = simulate(scn, save_every=max(1, scn.n_steps // 5000))
-    else:
-        metrics = simulate(scn)
+    with say_warnings():
+        if want_traj:
+            metrics, traj = simulate(scn, save_every=max(1, scn.n_steps // 5000))
+        else:
+            metrics = simulate(scn)
     result = {}
     for k, v in metrics.as_dict().items():
         v = v.tolist()

@@ -348,16 +348,33 @@ def _single(scn, save_every, block, unroll):
     return rollout(scn, save_every, block, unroll)
 
 
-def simulate_batch(scenarios: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1):
+def simulate_batch(scenarios: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1,
+                   warn: bool = True):
     """Batch API: a :class:`Scenario` whose leaves carry a leading batch axis in,
     batched ``Metrics`` (and ``Trajectory``) out. One compiled program per
-    structure; shard the leaves over devices and the computation follows."""
-    return _batch(canonical(scenarios), save_every, block, unroll)
+    structure; shard the leaves over devices and the computation follows.
+
+    With ``warn`` the CLI's checks (:mod:`ehss_jax.checks`) are raised as ``EhssWarning``:
+    misleading settings before the run, stuck equilibria after it."""
+    return _checked(_batch, scenarios, save_every, block, unroll, warn)
 
 
-def simulate(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1):
-    """One rollout, compiled: ``Metrics`` (and ``Trajectory`` if ``save_every > 0``)."""
-    return _single(canonical(scn), save_every, block, unroll)
+def simulate(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1, warn: bool = True):
+    """One rollout, compiled: ``Metrics`` (and ``Trajectory`` if ``save_every > 0``); ``warn``
+    as in :func:`simulate_batch`."""
+    return _checked(_single, scn, save_every, block, unroll, warn)
+
+
+def _checked(run, scn, save_every, block, unroll, warn):
+    if not warn:
+        return run(canonical(scn), save_every, block, unroll)
+    from . import checks
+
+    checks.warn(checks.numerical_warnings(scn))
+    out = run(canonical(scn), save_every, block, unroll)
+    m = out[0] if save_every > 0 else out
+    checks.warn(checks.result_warnings(m.as_dict(), checks.reference_amplitude(scn)))
+    return out
 
 
 def stack(scenarios) -> Scenario:

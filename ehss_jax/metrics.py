@@ -154,15 +154,20 @@ class Metrics(eqx.Module):
 
         return {k: plain(v) for k, v in self.as_dict().items()}
 
-    def to_table(self):
-        """A ``pyarrow.Table``, one row per rollout, the sweep's column names and types."""
+    def to_table(self, inputs=None):
+        """A ``pyarrow.Table``, one row per rollout, the sweep's column names and types.
+
+        ``inputs``: the (batched) :class:`~ehss_jax.closed_loop.Scenario` these metrics came
+        from; each of its numbers that varies across the rollouts becomes a column first
+        (``plant.dkl``, ``controller.lam_max``, ...), as a sweep's swept keys do."""
         import numpy as np
         import pyarrow as pa
 
         d = self.as_dict()
         n = int(np.size(d["diverged"]))
         m = self if np.ndim(d["diverged"]) else jax.tree.map(lambda a: jnp.asarray(a)[None], self)
-        return pa.table({k: pa.array(v) for k, v in to_columns(m, n).items()})
+        cols = {} if inputs is None else varying_inputs(inputs, n)
+        return pa.table({k: pa.array(v) for k, v in {**cols, **to_columns(m, n)}.items()})
 
     def __repr__(self) -> str:
         import numpy as np
@@ -338,4 +343,25 @@ def to_columns(m: Metrics, n: int) -> dict:
         else:
             out[name] = (v.astype(bool) if name == "diverged" else v.astype(np.int32) if name == "diverged_cause"
                          else v.astype(np.float64))
+    return out
+
+
+def varying_inputs(scn, n: int) -> dict:
+    """``section.param -> values`` of a batched scenario's numeric leaves that differ across
+    its ``n`` rollouts (a random disturbance's and the sensor's keys excluded)."""
+    import dataclasses
+
+    import numpy as np
+
+    out = {}
+    for section in ("plant", "controller", "observer", "sensor", "contact", "reference", "disturbance", "sim"):
+        mod = getattr(scn, section, None)
+        if mod is None:
+            continue
+        for f in dataclasses.fields(mod):
+            if f.metadata.get("static", False) or f.name == "key":
+                continue
+            v = np.asarray(getattr(mod, f.name))
+            if v.ndim == 1 and v.shape[0] == n and v.dtype.kind == "f" and np.ptp(v) > 0:
+                out[f"{section}.{f.name}"] = v.astype(np.float64)
     return out

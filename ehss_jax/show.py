@@ -116,3 +116,33 @@ def _sine_limits(A, w, beta, mt, b, S, k, Pd, u_max, n=4096):
         lo, hi = (mid, hi) if current(mid) <= u_max else (lo, mid)
     limit = "supply pressure" if hi >= a_pressure * (1 - 1e-9) else "valve current"
     return current(A), lo, limit
+
+
+def law_gains(scenario: str, law: str, fixed: dict | None = None, swept: tuple = ()) -> list[dict]:
+    """Each numeric ``controller.*`` value a law runs with on a scenario under ``fixed`` (a
+    config's ``[set]``, a gain file's values): ``{key, value, source, untuned}`` each; a key in
+    ``swept`` has no single value (``value`` None, source ``swept``)."""
+    from .scenarios import STRUCTURAL, STRUCTURAL_NUMERIC, known_keys, get_spec
+
+    spec = get_spec(scenario)
+    keys = known_keys(spec, law, (fixed or {}).get("disturbance.kind"), (fixed or {}).get("observer.kind"))
+    over = {k: v for k, v in (fixed or {}).items()
+            if k in keys and k not in swept and (k in STRUCTURAL or k in STRUCTURAL_NUMERIC or k.split(".")[0] in
+                                                  ("controller", "plant", "disturbance", "observer", "reference"))}
+    params, _ = resolve(scenario, {**over, "controller.kind": law})
+    out = []
+    for key, p in params.items():
+        if not key.startswith("controller.") or key == "controller.kind":
+            continue
+        if key in swept:
+            out.append({"key": key, "value": None, "source": "swept", "untuned": False})
+        else:
+            out.append({"key": key, "value": p["value"], "source": p["source"],
+                        "untuned": "untuned" in p["source"] and key not in (fixed or {})})
+    return out
+
+
+def gains_text(gains: list[dict]) -> str:
+    """``lam_s=20*, W=1e+07, ...`` (``*``: an untuned default; a swept key as ``swept``)."""
+    return ", ".join(f"{g['key'].split('.', 1)[1]}=" + ("swept" if g["value"] is None else f"{g['value']:.4g}")
+                     + ("*" if g["untuned"] else "") for g in gains)

@@ -114,3 +114,65 @@ def test_chattering_valve_converges_in_ts_where_raw_chattering_grows():
     d = np.abs(np.diff(valve))
     assert d[1] < d[0] and d[2] < d[1] and d[2] < 0.5 * d[0], valve  # the differences shrink
     assert valve[-1] < 0.05 * raw[-1]
+
+
+def test_the_python_api_warns_like_the_cli():
+    """simulate and simulate_batch raise the CLI's checks as EhssWarning: a misleading setting
+    (a pure-sign law at Ts = 1e-4) and a stuck equilibrium (a reaching gain too small to move)."""
+    from ehss_jax.checks import EhssWarning
+    from ehss_jax.closed_loop import simulate, simulate_batch
+    from ehss_jax.scenarios import build, build_batch
+
+    with pytest.warns(EhssWarning, match="pure-sign law"):
+        simulate(build("fig4.16-tv", {"sim.ts": "1e-4", "sim.t_final": "0.05"}))
+    with pytest.warns(EhssWarning, match="stuck"):
+        m = simulate_batch(build_batch("fig4.16-smc", {"controller.W": np.array([1e3, 1e7]), "sim.ts": 1e-4,
+                                                       "sim.t_final": 0.2}, 2))
+    assert float(m.rms_error[0]) > 0.15  # the stuck one: 0.3 m to go, the valve idle
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", EhssWarning)
+        simulate(build("fig4.16-smc", {"sim.ts": "1e-5", "sim.t_final": "0.05"}), warn=False)
+
+
+def test_a_sweep_checks_every_grid_value_and_its_results(tmp_path):
+    """The ramp-up check reads the grid's smallest eps1 (before, only [set] values), and a stuck
+    equilibrium among the results is recorded in the summary."""
+    import json
+
+    from ehss_jax.cli import main
+
+    cfg = tmp_path / "s.toml"
+    # The scenario's own eps1 (0.9) reaches 95 % of lam_max at 3.3 s, before the window opens at
+    # 14 s; the grid's 0.1 does not (30 s).
+    cfg.write_text('scenario = "fig4.16-tv"\ncontrollers = ["bs_tv", "smc"]\nn_samples = 1\n'
+                   '[set]\n"sim.ts" = 1e-3\n"sim.t_final" = 20.0\n"controller.phi" = 1e5\n"controller.W" = 1e3\n'
+                   '[grid]\n"controller.eps1" = [0.1, 3.0]\n')
+    out = tmp_path / "o"
+    assert main(["sweep", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    w = json.load(open(out / "summary.json"))["warnings"]
+    assert any(x.startswith("bs_tv: the steady-state window opens") for x in w), w
+    assert any(x.startswith("smc: 2 of 2 rollouts stayed") for x in w), w  # one draw per grid point
+    md = (out / "summary.md").read_text()
+    assert "stuck" in md
+    # Each law's gains, the untuned default marked and the swept one named.
+    assert "| smc | lam_s=20*, W=1000, phi=1e+05, eps=0.001 |" in md, md
+    assert "eps1=swept" in md
+
+
+def test_metrics_to_table_holds_the_inputs():
+    """The batch API's table carries what varied across the rollouts, next to the metrics, and
+    the values are the ones given (before, only the metrics)."""
+    from ehss_jax import build_batch, simulate_batch
+
+    dkl = np.linspace(-2500, 2500, 4)
+    amp = np.array([0.0, 0.1, 0.2, 0.3])
+    b = build_batch("fig4.10", {"plant.dkl": dkl, "disturbance.amplitude": amp, "sim.ts": 1e-4,
+                                "sim.t_final": 0.02}, 4)
+    t = simulate_batch(b, warn=False).to_table(b)
+    np.testing.assert_array_equal(t.column("plant.dkl").to_numpy(), dkl)
+    np.testing.assert_array_equal(t.column("disturbance.amplitude").to_numpy(), amp)
+    # d_max follows |amplitude| (a varying input too); a constant input is not a column.
+    np.testing.assert_array_equal(t.column("controller.d_max").to_numpy(), amp)
+    assert "plant.kl" not in t.column_names and t.column_names.index("plant.dkl") < t.column_names.index("rms_error")

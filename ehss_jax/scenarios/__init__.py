@@ -27,9 +27,16 @@ _EXPORTS = {
               "section_keys", "known_keys", "all_keys", "parse_value", "check_range", "split_overrides",
               "validate", "plant_violation", "getter"),
     "_meta": ("META",),
-    "_build": ("structure", "set_leaves", "build", "build_batch", "numerical_warnings"),
+    "_build": ("structure", "set_leaves", "build", "build_batch"),
 }
 _WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
 
-__all__ = ["ConfigError", "one_line", *_WHERE]
+__all__ = ["ConfigError", "one_line", "numerical_warnings", *_WHERE]
 __getattr__, __dir__ = exports(__name__, _WHERE)
+
+
+def numerical_warnings(scn) -> list[str]:
+    """Settings that run but mislead (:func:`ehss_jax.checks.numerical_warnings`)."""
+    from ..checks import numerical_warnings as check
+
+    return check(scn)

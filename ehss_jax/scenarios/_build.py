@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 
 import equinox as eqx
@@ -12,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..closed_loop import Scenario, SimParams, broadcast
-from ..controllers import BacksteppingTimeVarying
 from ..disturbances import RandomDisturbance
 from ..errors import ConfigError
 from ..observers import Sensor
@@ -155,30 +153,3 @@ def build_batch(name: str, values: Mapping[str, object] | None = None, n: int | 
     structural, numeric = split_overrides(parsed)
     numeric.pop("sim.t_final", None)
     return set_leaves(structure(name, structural), numeric, batch=n)
-
-
-def numerical_warnings(scn: Scenario) -> list[str]:
-    """Settings that run but mislead, one line each (printed once, never refused):
-
-    - the steady-state window opens before the time-varying gain (4.30) has reached 95 %
-      of ``lam_max`` (at ``ln(20) / eps1``), so the "steady-state" error still carries
-      the start-up;
-    - a pure-sign law (``phi = 0``) at ``Ts >= 1e-4``: its control effort is 2-100 times its
-      converged value, and its raw chattering has none (README, convergence in Ts).
-    """
-    out = []
-    ts = float(np.max(np.asarray(scn.sim.ts)))
-    tf = scn.n_steps * ts
-    start = (1.0 - float(np.min(np.asarray(scn.sim.ss_fraction)))) * tf
-    c = scn.controller
-    if isinstance(c, BacksteppingTimeVarying):
-        t95 = math.log(20.0) / float(np.min(np.asarray(c.eps1)))
-        if t95 > start:
-            out.append(f"the steady-state window opens at {start:g} s, before the time-varying gain reaches 95 % "
-                       f"of lam_max ({t95:.3g} s = ln 20 / eps1): its errors include the start-up")
-    phis = [np.asarray(getattr(c, f)) for f in ("phi", "phi1", "phi2") if hasattr(c, f)]
-    if ts >= 1e-4 - 1e-12 and phis and any(np.any(p == 0) for p in phis):
-        out.append(f"Ts = {ts:g} s with a pure-sign law (phi = 0): the control effort is 2-100x its converged value "
-                   "(README, convergence in Ts) and raw chattering has none (it doubles as Ts halves; "
-                   "chattering_valve converges); the tracking errors are not affected")
-    return out

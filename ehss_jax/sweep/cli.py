@@ -7,7 +7,7 @@ import os
 import sys
 import time
 
-from .._runcli import add_run_flags, default_out, fail, resolve_devices, wait_for
+from .._runcli import add_run_flags, default_out, fail, resolve_devices, wait_for, warning
 from .._validate import out_dir, sizes
 from ..errors import ConfigError
 
@@ -110,6 +110,8 @@ def cmd_sweep(args) -> int:
             prepare_dir(plan, out, True, runner.devices, owner=False)
     except ConfigError as e:
         return fail(str(e))
+    from .run import sweep_warnings
+
     warns = sweep_warnings(plan)
     if pi == 0:
         for w in warns:
@@ -129,33 +131,18 @@ def cmd_sweep(args) -> int:
     return rc
 
 
-def sweep_warnings(plan) -> list[str]:
-    """The numerical warnings of every structure of the plan, each once."""
-    from ..scenarios import numerical_warnings, set_leaves, split_overrides, structure
-
-    out = []
-    fixed_struct, numeric = split_overrides(plan.cfg.fixed)
-    numeric.pop("sim.t_final", None)
-    # Warnings depend on the structure only: one build per (law, structure), not per chunk.
-    for ctrl, st in dict.fromkeys((c.controller, c.structural) for c in plan.chunks):
-        scn = structure(plan.cfg.scenario, {**fixed_struct, **dict(st), "controller.kind": ctrl})
-        scn = set_leaves(scn, numeric, skip_missing=True)
-        for w in numerical_warnings(scn):
-            w = f"{ctrl}: {w}"
-            if w not in out:
-                out.append(w)
-    return out
-
-
 def _finish(plan, out, fmt: str = "png", warnings: list | None = None) -> int:
     from .._io import atomic_write_text, dumps
     from .plots import make_plots
-    from .run import merge
+    from .run import merge, result_warnings, sweep_warnings
     from .summary import summarize, to_markdown
 
     table = merge(plan, out)
     summary = summarize(plan.cfg, table)
-    summary["warnings"] = sweep_warnings(plan) if warnings is None else warnings
+    late = result_warnings(plan, table)
+    for w in late:
+        warning(w)
+    summary["warnings"] = (sweep_warnings(plan) if warnings is None else warnings) + late
     atomic_write_text(os.path.join(out, "summary.json"), dumps(summary, indent=1))
     atomic_write_text(os.path.join(out, "summary.md"), to_markdown(summary))
     make_plots(plan.cfg, table, out, fmt)

@@ -52,6 +52,7 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
     log = _spans_decades(y_all[ok])
     tol = cfg.tolerance * scale if m == "max_abs_error_ss" else None
     colors = {c: f"C{i}" for i, c in enumerate(cfg.controllers)}
+    names = legend_names(cfg)
     written = []
 
     def finish(fig, ax, name, title):
@@ -82,11 +83,11 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
                     # Markers side by side per category: categories have no order to draw a line along.
                     x = np.arange(len(levels)) + (ci - (len(cfg.controllers) - 1) / 2) * 0.12
                     ax.errorbar(x, q[:, 0], yerr=[q[:, 0] - q[:, 1], q[:, 2] - q[:, 0]], fmt="o",
-                                color=colors[ctrl], capsize=3, label=f"{ctrl}{tag}")
+                                color=colors[ctrl], capsize=3, label=f"{names[ctrl]}{tag}")
                     ax.set_xticks(range(len(levels)), levels)
                 else:
                     x = np.asarray(levels, float)
-                    ax.plot(x, q[:, 0], "o-", color=colors[ctrl], label=f"{ctrl} median{tag}")
+                    ax.plot(x, q[:, 0], "o-", color=colors[ctrl], label=f"{names[ctrl]} median{tag}")
                     ax.fill_between(x, q[:, 1], q[:, 2], color=colors[ctrl], alpha=0.15)
             else:
                 # Grid points marked by their own marker shape, so that they stay apart.
@@ -103,7 +104,7 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
                 for gi, g in enumerate(points):
                     sel = ok & mine & (gp == g)
                     ax.plot(xs[sel], y_all[sel], MARKERS[gi % len(MARKERS)], ms=3,
-                            alpha=0.6, color=colors[ctrl], label=f"{ctrl}{tag}" if gi == 0 else None)
+                            alpha=0.6, color=colors[ctrl], label=f"{names[ctrl]}{tag}" if gi == 0 else None)
                 if len(points) > 1 and ci == len(cfg.controllers) - 1:
                     for gi, pt in enumerate(grid_points(cfg)):
                         ax.plot([], [], MARKERS[gi % len(MARKERS)], color="grey",
@@ -156,18 +157,19 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
         cb = fig.colorbar(im, ax=list(axes[0]), label=f"{cfg.aggregate} {m} [{unit}]" + (
             " (div.: a rollout diverged)" if cfg.aggregate in ("max", "cvar") else ""))
         if isinstance(norm, matplotlib.colors.LogNorm):
-            # Labels on the decades only: matplotlib labels every minor tick of a short log range,
-            # and they overlap.
+            # Labels at 1, 2 and 5 of each decade, in plain numbers: matplotlib's own labels every
+            # minor tick of a short log range, and they overlap.
             import matplotlib.ticker as mticker
 
+            cb.ax.yaxis.set_major_locator(mticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+            cb.ax.yaxis.set_major_formatter(mticker.FuncFormatter(lambda v, _: f"{v:g}"))
             cb.ax.yaxis.set_minor_formatter(mticker.NullFormatter())
-            cb.ax.yaxis.set_major_formatter(mticker.LogFormatterSciNotation())
         path = os.path.join(d, f"heatmap.{fmt}")
         save_figure(fig, path)
         plt.close(fig)
         written.append(path)
 
-    _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, finish)
+    _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, names, finish)
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     vals = y_all[ok]
@@ -177,7 +179,7 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
     for ctrl in cfg.controllers:
         sel = ok & (cols["controller"] == ctrl)
         v = y_all[sel]
-        ax.hist(v[np.isfinite(v)], bins=bins, alpha=0.5, color=colors[ctrl], label=ctrl)
+        ax.hist(v[np.isfinite(v)], bins=bins, alpha=0.5, color=colors[ctrl], label=names[ctrl])
     if logx:
         ax.set_xscale("log")
     ax.set_xlabel(f"{m} [{unit}]")
@@ -197,7 +199,7 @@ def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
 GAIN_SECTIONS = ("controller", "observer")
 
 
-def _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, finish) -> bool:
+def _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, names, finish) -> bool:
     """The error against the chattering the valve sees (``chattering_valve``, raw ``chattering``
     where a sweep lacks it): one point per grid point and law, each labelled with its gains
     (the grid's controller and observer keys), and one Pareto front per condition (the grid's
@@ -227,7 +229,7 @@ def _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, finish) -> bool:
             if gains:
                 ax.annotate(", ".join(f"{k.split('.')[1]}={pt[k]:g}" for k in gains), (x, y), fontsize=6,
                             xytext=(3, 3), textcoords="offset points", color=colors[ctrl])
-        ax.plot(xs_, ys_, "o", color=colors[ctrl], label=ctrl)
+        ax.plot(xs_, ys_, "o", color=colors[ctrl], label=names[ctrl])
     for ci, (cond, pts) in enumerate(by_cond.items()):
         P = np.asarray(pts)
         front = [p for p in P if not np.any((P[:, 0] <= p[0]) & (P[:, 1] <= p[1]) & np.any(P != p, axis=1))]
@@ -245,3 +247,14 @@ def _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, finish) -> bool:
     ax.grid(alpha=0.3)
     finish(fig, ax, "tradeoff", f"{m} against {other}: one point per grid point and law, a front per condition")
     return True
+
+
+def legend_names(cfg) -> dict:
+    """Each law's legend entry: its name and the gains it ran with (``*``: untuned default)."""
+    from ..show import gains_text, law_gains
+
+    import textwrap
+
+    return {c: c + "\n" + textwrap.fill(f"({gains_text(law_gains(cfg.scenario, c, cfg.fixed, tuple(cfg.swept_keys)))})",
+                                        34, subsequent_indent=" ")
+            for c in cfg.controllers}

@@ -40,10 +40,10 @@ def calibrate(runner: "Runner") -> tuple[float, float]:
     scn = dataclasses.replace(runner.batch_for(chunk), n_steps=n_cal)
     b = jax.device_put(canonical(scn), runner.sharding)
     t0 = time.perf_counter()
-    jax.block_until_ready(simulate_batch(b))
+    jax.block_until_ready(simulate_batch(b, warn=False))
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    jax.block_until_ready(simulate_batch(b))
+    jax.block_until_ready(simulate_batch(b, warn=False))
     return runner.width * n_cal / (time.perf_counter() - t0), t_compile
 
 
@@ -91,7 +91,7 @@ class Runner:
         from ..closed_loop import canonical, simulate_batch
 
         batch = self.place.put(canonical(self.batch_for(chunk)))
-        m = simulate_batch(batch)
+        m = simulate_batch(batch, warn=False)  # the sweep checks once per structure and result
         n = len(chunk.rows)
         data = {"sample_id": pa.array(self.plan.columns["sample_id"][chunk.rows], pa.int64()),
                 "controller": pa.array([chunk.controller] * n, pa.string())}
@@ -207,3 +207,52 @@ def merge(plan: Plan, out_dir: str) -> pa.Table:
     table = table.take(pa.array(idx))
     R.write_table(os.path.join(out_dir, "results.parquet"), table)
     return table
+
+
+def sweep_warnings(plan: Plan) -> list[str]:
+    """The settings checks (:func:`ehss_jax.checks.numerical_warnings`) of every structure of
+    the plan over all its rows (a grid over ``eps1`` is checked at its smallest), each once."""
+    from ..checks import numerical_warnings
+
+    cfg, out = plan.cfg, []
+    groups: dict = {}
+    for c in plan.chunks:
+        groups.setdefault((c.controller, c.structural), []).append(c.rows)
+    keys = list(cfg.grid) + list(cfg.sample)
+    for (ctrl, st), rows in groups.items():
+        rows = np.concatenate(rows)
+        # The checks read extremes (the smallest eps1, the largest ts, any phi = 0): the rows at
+        # each swept number's least and greatest value stand for all of them.
+        pick = {int(rows[0])}
+        for k in keys:
+            v = plan.columns[k][rows]
+            if v.dtype != object:
+                pick |= {int(rows[np.argmin(v)]), int(rows[np.argmax(v)])}
+        rows = np.asarray(sorted(pick))
+        scn = R.make_batch(cfg.scenario, cfg.fixed, {**dict(st), "controller.kind": ctrl}, plan.columns, rows,
+                           len(rows), keys + ["disturbance.seed"], skip_missing=True)
+        for w in numerical_warnings(scn):
+            w = f"{ctrl}: {w}"
+            if w not in out:
+                out.append(w)
+    return out
+
+
+def result_warnings(plan: Plan, table: pa.Table) -> list[str]:
+    """The results checks (:func:`ehss_jax.checks.result_warnings`: stuck equilibria) per law."""
+    from ..checks import reference_amplitude, result_warnings as check
+    from ..scenarios import structure
+
+    cfg, out = plan.cfg, []
+    cols = table.to_pydict()
+    fixed_struct, numeric = split_overrides(cfg.fixed)
+    step = reference_amplitude(structure(cfg.scenario, fixed_struct))  # NaN unless a constant reference
+    amp = cols.get("reference.amplitude", numeric.get("reference.amplitude", step))
+    amp = np.where(np.isnan(step), np.nan, np.abs(np.asarray(amp, float)))
+    ctrl = np.asarray(cols["controller"])
+    for c in cfg.controllers:
+        sel = ctrl == c
+        m = {k: np.asarray(cols[k], dtype=object)[sel] for k in ("rms_error", "saturation_fraction", "diverged")}
+        a = np.broadcast_to(np.asarray(amp, float), ctrl.shape)[sel]
+        out += [f"{c}: {w}" for w in check(m, a)]
+    return out

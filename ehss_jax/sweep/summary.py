@@ -107,7 +107,15 @@ def summarize(cfg, table) -> dict:
             "quantiles": list(cfg.quantiles), "metric": cfg.metric, "metrics": list(cfg.table_metrics),
             "aggregate": cfg.aggregate,
             "grid": cfg.grid,
-            "sample": cfg.sample, "groups": groups, "paired": comparisons}
+            "sample": cfg.sample, "groups": groups, "paired": comparisons, "gains": law_gains_of(cfg)}
+
+
+def law_gains_of(cfg) -> dict:
+    """Each law's gains in this sweep (:func:`ehss_jax.show.law_gains`): the values it ran with,
+    the swept ones named, the untuned defaults marked."""
+    from ..show import law_gains
+
+    return {c: law_gains(cfg.scenario, c, cfg.fixed, tuple(cfg.swept_keys)) for c in cfg.controllers}
 
 
 def _point(point: dict) -> str:
@@ -134,6 +142,13 @@ def to_markdown(summary: dict) -> str:
     for w in summary.get("warnings", []):
         L.append(f"> warning: {w}")
     if summary.get("warnings"):
+        L.append("")
+    if summary.get("gains"):
+        from ..show import gains_text
+
+        L += ["Gains each law ran with (`*`: an untuned default, no source gives it; `swept`: see the grid or "
+              "the draws):", "", "| law | gains |", "|---|---|"]
+        L += [f"| {c} | {gains_text(summary['gains'][c])} |" for c in laws if c in summary["gains"]]
         L.append("")
     head = "| grid point | " + " | ".join(laws) + " |"
     rule = "|---|" + "---|" * len(laws)

@@ -1,0 +1,88 @@
+"""Checks of settings and of results that run but mislead: one line each, never refused.
+The CLI prints them (``ehss: warning: ...``), the Python API raises them as
+:class:`EhssWarning` through the :mod:`warnings` module, and every run command records them."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+
+from .controllers import BacksteppingTimeVarying
+
+# A steady-state RMS error above this fraction of a constant reference's step, with the valve
+# saturated on under STUCK_SATURATION of the periods: the law sits at an equilibrium of its own
+# away from the setpoint (it is not trying), which reads as a plain, bad, tracking result.
+STUCK_FRACTION = 0.5
+STUCK_SATURATION = 0.05
+
+
+class EhssWarning(UserWarning):
+    """A setting or a result that runs but misleads (see :mod:`ehss_jax.checks`)."""
+
+
+def numerical_warnings(scn) -> list[str]:
+    """Settings that run but mislead, one line each (printed once, never refused):
+
+    - the steady-state window opens before the time-varying gain (4.30) has reached 95 %
+      of ``lam_max`` (at ``ln(20) / eps1``), so the "steady-state" error still carries
+      the start-up;
+    - a pure-sign law (``phi = 0``) at ``Ts >= 1e-4``: its control effort is 2-100 times its
+      converged value, and its raw chattering has none (README, convergence in Ts).
+    """
+    out = []
+    ts = float(np.max(np.asarray(scn.sim.ts)))
+    tf = scn.n_steps * ts
+    start = (1.0 - float(np.min(np.asarray(scn.sim.ss_fraction)))) * tf
+    c = scn.controller
+    if isinstance(c, BacksteppingTimeVarying):
+        t95 = math.log(20.0) / float(np.min(np.asarray(c.eps1)))
+        if t95 > start:
+            out.append(f"the steady-state window opens at {start:g} s, before the time-varying gain reaches 95 % "
+                       f"of lam_max ({t95:.3g} s = ln 20 / eps1): its errors include the start-up")
+    phis = [np.asarray(getattr(c, f)) for f in ("phi", "phi1", "phi2") if hasattr(c, f)]
+    if ts >= 1e-4 - 1e-12 and phis and any(np.any(p == 0) for p in phis):
+        out.append(f"Ts = {ts:g} s with a pure-sign law (phi = 0): the control effort is 2-100x its converged value "
+                   "(README, convergence in Ts) and raw chattering has none (it doubles as Ts halves; "
+                   "chattering_valve converges); the tracking errors are not affected")
+    return out
+
+
+def stuck(metrics: dict, amplitude) -> np.ndarray:
+    """Per rollout: not diverged, a steady-state RMS error above ``STUCK_FRACTION`` of the
+    reference amplitude ``amplitude`` [m], and the valve saturated on under
+    ``STUCK_SATURATION`` of the periods. ``metrics``: per-rollout arrays by name."""
+    rms = np.asarray([np.nan if v is None else v for v in np.atleast_1d(metrics["rms_error"])], float)
+    sat = np.asarray(np.atleast_1d(metrics["saturation_fraction"]), float)
+    div = np.asarray(np.atleast_1d(metrics["diverged"]), bool)
+    amp = np.abs(np.broadcast_to(np.asarray(amplitude, float), rms.shape))
+    with np.errstate(invalid="ignore"):
+        return ~div & (rms > STUCK_FRACTION * amp) & (amp > 0) & (sat < STUCK_SATURATION)
+
+
+def result_warnings(metrics: dict, amplitude) -> list[str]:
+    """The results that read as valid but are not tracking: stuck equilibria."""
+    s = stuck(metrics, amplitude)
+    if not s.any():
+        return []
+    rms = np.asarray([np.nan if v is None else v for v in np.atleast_1d(metrics["rms_error"])], float)[s]
+    return [f"{int(s.sum())} of {s.size} rollouts stayed {1e3 * float(np.median(rms)):.3g} mm (median RMS over the "
+            "steady-state window) from the reference with the valve unsaturated: the law's gains hold an equilibrium "
+            "of their own (stuck), not tracking"]
+
+
+def warn(lines: list[str]) -> None:
+    """Raise each line as an :class:`EhssWarning` (the Python API's way of saying it)."""
+    for line in lines:
+        warnings.warn(line, EhssWarning, stacklevel=3)
+
+
+def reference_amplitude(scn) -> np.ndarray:
+    """The step [m] of a constant reference per rollout; NaN for a moving one, which the stuck
+    check leaves alone (a law that lags a sine is not at an equilibrium of its own)."""
+    from .references import Constant
+
+    if not isinstance(scn.reference, Constant):
+        return np.asarray(np.nan)
+    return np.abs(np.asarray(scn.reference.amplitude, float))
