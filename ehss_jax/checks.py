@@ -68,8 +68,8 @@ def result_warnings(metrics: dict, amplitude) -> list[str]:
         return []
     rms = np.asarray([np.nan if v is None else v for v in np.atleast_1d(metrics["rms_error"])], float)[s]
     return [f"{int(s.sum())} of {s.size} rollouts stayed {1e3 * float(np.median(rms)):.3g} mm (median RMS over the "
-            "steady-state window) from the reference with the valve unsaturated: the law's gains hold an equilibrium "
-            "of their own (stuck), not tracking"]
+            "steady-state window) from the step with the valve unsaturated: not tracking there (stuck at an "
+            "equilibrium of the law's gains, or still on its way: a longer horizon tells which)"]
 
 
 def warn(lines: list[str]) -> None:

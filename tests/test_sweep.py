@@ -118,7 +118,9 @@ def test_summary_statistics_against_numpy(small_run):
         a = sorted((r for r in t if r["controller"] == c["a"]), key=lambda r: r["sample_id"])
         b = sorted((r for r in t if r["controller"] == c["b"]), key=lambda r: r["sample_id"])
         pts = [(x, y) for x, y in zip(a, b) if x["sample_id"] // 3 == c["grid_point"]]
-        assert c["fraction_a_beats_b"] == pytest.approx(np.mean([x["rms_error"] < y["rms_error"] for x, y in pts]))
+        m = c["metric"]  # unset in SMALL: the default, the metric success is judged on
+        assert m == "max_abs_error_ss"
+        assert c["fraction_a_beats_b"] == pytest.approx(np.mean([x[m] < y[m] for x, y in pts]))
 
 
 def test_determinism_by_seed(small_run, tmp_path):

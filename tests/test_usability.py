@@ -176,3 +176,51 @@ def test_metrics_to_table_holds_the_inputs():
     # d_max follows |amplitude| (a varying input too); a constant input is not a column.
     np.testing.assert_array_equal(t.column("controller.d_max").to_numpy(), amp)
     assert "plant.kl" not in t.column_names and t.column_names.index("plant.dkl") < t.column_names.index("rms_error")
+
+
+@pytest.fixture(scope="module")
+def bench_run(tmp_path_factory):
+    import os
+
+    from ehss_jax.cli import main
+
+    golden = os.path.join(os.path.dirname(__file__), "golden")
+    out = tmp_path_factory.mktemp("bench") / "b"
+    assert main(["bench", os.path.join(golden, "bench.toml"), "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_bench_tex_has_a_labelled_compact_table_per_condition(bench_run):
+    tex = (bench_run / "bench.tex").read_text()
+    for cond in ("nominal", "stiffness"):
+        assert r"\label{tab:golden-bench-" + cond + "}" in tex
+    assert r"\label{tab:golden-bench-ranks}" in tex
+    assert r"\resizebox{\textwidth}" not in tex  # shrinks a wide table only, never stretches a narrow one
+    assert "Effort & Chattering" in tex and "chattering\\_valve" in tex
+    assert tex.count(r"\begin{table}") == tex.count(r"\end{table}") == 3
+
+
+def test_best_set_pairs_against_an_independent_count(bench_run):
+    """Law against law with each law's best gain set per condition, recomputed here from
+    results.parquet: the best set by median error (diverged infinite), then the paired share."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(bench_run / "results.parquet").to_pydict()
+    S = json.load(open(bench_run / "bench.json"))
+    rows = {}
+    for i in range(len(t["sample_id"])):
+        v = np.inf if t["diverged"][i] else t["max_abs_error_ss"][i]
+        rows.setdefault((t["condition"][i], f"{t['controller'][i]}/{t['gains'][i]}"), {})[t["sample_id"][i]] = v
+    assert S["best_pairs"]
+    for p in S["best_pairs"]:
+        c = p["condition"]
+        for side, law in (("a", p["a"].split("/")[0]), ("b", p["b"].split("/")[0])):
+            sets = [e for (cc, e) in rows if cc == c and e.split("/")[0] == law]
+            assert p[side] == min(sets, key=lambda e: np.median(list(rows[(c, e)].values())))
+        a, b = rows[(c, p["a"])], rows[(c, p["b"])]
+        w = [1.0 if a[k] < b[k] else 0.0 if a[k] > b[k] else 0.5 for k in a]
+        assert p["p_a_beats_b"] == pytest.approx(np.mean(w))
+    md = (bench_run / "bench.md").read_text()
+    assert "best gain set" in md and "## Gain sets" in md and "| bs_tv/tuned | lam_max=60, eps1=2.5" in md

@@ -6,7 +6,7 @@ import json
 import sys
 import time
 
-from .._runcli import add_run_flags, default_out, fail, resolve_devices, run_folder
+from .._runcli import add_run_flags, default_out, fail, resolve_devices, run_folder, warning
 from ..errors import ConfigError
 
 
@@ -79,7 +79,41 @@ def cmd_bench(args) -> int:
     if pi != 0:
         return 0
     S = summarize(cfg, table)
+    S["gains"] = entry_gains(cfg)
+    S["warnings"] = bench_warnings(out, ps)
+    for w in S["warnings"]:
+        warning(w)
     S["wall_s"] = time.perf_counter() - t0
     write_outputs(cfg, S, table, out, args.format)
     print(f"done in {S['wall_s']:.1f} s: {out}/bench.md", file=sys.stderr)
     return 0
+
+
+def entry_gains(cfg) -> dict:
+    """``entry -> gains text`` (:func:`ehss_jax.show.gains_text`) on the first condition."""
+    from ..show import gains_text, law_gains
+
+    cond = cfg.conditions[0]
+    return {f"{law}/{g}": gains_text(law_gains(cond.scenario, law, {**cond.fixed, **cfg.gains[law][g]}))
+            for law, g in cfg.entries}
+
+
+def bench_warnings(out: str, ps: list) -> list[str]:
+    """The sweep's checks (settings and results) of every sweep of the bench, each message once
+    with the conditions it came from."""
+    import os
+
+    import pyarrow.parquet as pq
+
+    from ..sweep.run import result_warnings, sweep_warnings
+    from .run import sub_dir
+
+    where: dict = {}
+    for cond, g, sid, plan in ps:
+        table = pq.read_table(os.path.join(sub_dir(out, cond, sid), "results.parquet"))
+        for w in sweep_warnings(plan) + result_warnings(plan, table):
+            law, _, msg = w.partition(": ")
+            where.setdefault((f"{law}/{g}", msg), []).append(cond.name)
+    n = len({cond.name for cond, *_ in ps})
+    return [f"{entry}: {msg} ({'every condition' if len(set(cs)) == n else ', '.join(dict.fromkeys(cs))})"
+            for (entry, msg), cs in where.items()]

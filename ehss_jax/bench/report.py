@@ -76,6 +76,19 @@ def markdown(cfg, S: dict) -> str:
         if ga == gb or la == lb:
             L.append(f"| {p['condition']} | {p['a']} | {p['b']} | {p['p_a_beats_b']:.2f} | "
                      f"[{p['low']:.2f}, {p['high']:.2f}] | {p['wilcoxon_p']:.2g} |")
+    if S.get("best_pairs"):
+        L += ["", "Law against law, each with its best gain set on the condition (the lowest median error, chosen "
+              "on these same draws, so the comparison favours the law with more sets a little):", "",
+              "| condition | A | B | P(A beats B) | 95 % interval | Wilcoxon p |", "|---|---|---|---|---|---|"]
+        for p in S["best_pairs"]:
+            L.append(f"| {p['condition']} | {p['a']} | {p['b']} | {p['p_a_beats_b']:.2f} | "
+                     f"[{p['low']:.2f}, {p['high']:.2f}] | {p['wilcoxon_p']:.2g} |")
+    if S.get("gains"):
+        L += ["", "## Gain sets", "", "What each entry ran with on the first condition's scenario (`*`: an untuned "
+              "default, no source gives it).", "", "| entry | gains |", "|---|---|"]
+        L += [f"| {e} | {S['gains'][e]} |" for e in entries]
+    if S.get("warnings"):
+        L += ["", "## Warnings", "", *[f"- {w}" for w in S["warnings"]]]
     return "\n".join(L) + "\n"
 
 
@@ -102,33 +115,46 @@ def _tex(s: str) -> str:
     return s.replace("_", r"\_").replace("%", r"\%")
 
 
+def _label(*parts) -> str:
+    return "tab:" + "-".join("".join(ch if ch.isalnum() else "-" for ch in p) for p in parts)
+
+
 def latex(cfg, S: dict) -> str:
-    """Two booktabs tables: the headline ranks, and max-error median / p95 and success per condition."""
+    r"""Booktabs tables: the headline ranks, then one compact table per condition (max error
+    median / p95 / worst [mm], success with its Wilson interval, effort, the chattering the
+    valve sees), each with its ``\label``; a table wider than the text shrinks to it, a
+    narrower one keeps its size."""
     conds, entries = S["conditions"], S["entries"]
+    fit = r"\resizebox{\ifdim\width>\linewidth\linewidth\else\width\fi}{!}{%"
     L = [r"% ehss bench " + cfg.name + r" -- needs \usepackage{booktabs} and \usepackage{graphicx}",
          r"\begin{table}[t]", r"\centering",
          r"\caption{Rank per condition (1: lowest median steady-state max error; diverged counts as infinite).}",
-         # One column per condition: scaled to the text width so that a dozen conditions fit.
-         r"\resizebox{\textwidth}{!}{%", r"\begin{tabular}{l" + "c" * len(conds) + "cl}", r"\toprule",
+         r"\label{" + _label(cfg.name, "ranks") + "}",
+         fit, r"\begin{tabular}{l" + "c" * len(conds) + "cl}", r"\toprule",
          "Entry & " + " & ".join(_tex(c) for c in conds) + r" & Mean & Worst \\", r"\midrule"]
     for e in sorted(entries, key=lambda e: S["headline"][e]["mean_rank"]):
         h = S["headline"][e]
         L.append(_tex(e) + " & " + " & ".join(str(h["ranks"][c]) for c in conds)
                  + f" & {h['mean_rank']:.2f} & {_tex(h['worst_condition'])} \\\\")
-    L += [r"\bottomrule", r"\end{tabular}}", r"\end{table}", "",
-          r"\begin{table}[t]", r"\centering",
-          r"\caption{Steady-state max error, median and p95 [mm], and success probability [\%] with its "
-          r"Wilson 95\,\% interval, per condition.}",
-          r"\begin{tabular}{ll" + "r" * 3 + "}", r"\toprule",
-          r"Condition & Entry & Median & p95 & Success \\", r"\midrule"]
+    L += [r"\bottomrule", r"\end{tabular}}", r"\end{table}"]
     for c in conds:
-        for i, e in enumerate(entries):
-            s = S["per_condition"][c][e]
-            m, su = s["max_abs_error_ss"], s["success"]
-            L.append(f"{_tex(c) if i == 0 else ''} & {_tex(e)} & {_mm(m['median'])} & {_mm(m['p95'])} & "
-                     f"{100 * su['p']:.0f} [{100 * su['low']:.0f}, {100 * su['high']:.0f}] \\\\")
-        L.append(r"\midrule" if c != conds[-1] else r"\bottomrule")
-    L += [r"\end{tabular}", r"\end{table}"]
+        chat = "chattering_valve" if all("chattering_valve" in S["per_condition"][c][e] for e in entries) \
+            else "chattering"
+        L += ["", r"\begin{table}[t]", r"\centering",
+              r"\caption{Condition " + _tex(c) + r": steady-state max error [mm] (median, p95, worst; div.: a draw "
+              r"diverged), success [\%] with its Wilson 95\,\% interval, median control effort [A$^2$\,s] and "
+              r"median " + _tex(chat) + r" [A/s].}",
+              r"\label{" + _label(cfg.name, c) + "}",
+              fit, r"\begin{tabular}{lrrrrrr}", r"\toprule",
+              r"Entry & Median & p95 & Worst & Success & Effort & Chattering \\", r"\midrule"]
+        for e in entries:
+            s_ = S["per_condition"][c][e]
+            m, su = s_["max_abs_error_ss"], s_["success"]
+            worst = "div." if s_.get("worst") is None else _mm(s_["worst"])
+            L.append(f"{_tex(e)} & {_mm(m['median'])} & {_mm(m['p95'])} & {worst} & "
+                     f"{100 * su['p']:.0f} [{100 * su['low']:.0f}, {100 * su['high']:.0f}] & "
+                     f"{_g(s_['control_effort'])} & {_g(s_[chat])} \\\\")
+        L += [r"\bottomrule", r"\end{tabular}}", r"\end{table}"]
     return "\n".join(L) + "\n"
 
 

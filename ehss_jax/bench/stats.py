@@ -22,7 +22,7 @@ from scipy import stats
 from ..runspec import paired
 
 ERRORS = ("max_abs_error_ss", "rms_error")
-EFFORTS = ("control_effort", "chattering", "saturation_fraction")
+EFFORTS = ("control_effort", "chattering", "chattering_valve", "saturation_fraction")
 PAIR_METRIC = "max_abs_error_ss"
 
 
@@ -49,8 +49,12 @@ def entry_stats(cols: dict, tol: float) -> dict:
     lo, hi = wilson(k, len(div))
     out["success"] = {"p": k / len(div), "low": lo, "high": hi, "k": k}
     for m in EFFORTS:
+        if m not in cols:  # a results table written before the metric existed
+            continue
         v = np.asarray(cols[m], float)[ok]
         out[m] = float(np.median(v)) if v.size else None
+    e = np.asarray(cols["max_abs_error_ss"], float)
+    out["worst"] = float(np.max(e)) if ok.all() and e.size else None  # None: a draw diverged
     return out
 
 
@@ -69,7 +73,8 @@ def group(table) -> dict:
         k = keys[i]
         g = out.setdefault(k, {})
         for m in ("sample_id", "diverged", *ERRORS, *EFFORTS):
-            g.setdefault(m, []).append(d[m][i])
+            if m in d:
+                g.setdefault(m, []).append(d[m][i])
     return {k: {m: np.asarray(v) for m, v in g.items()} for k, g in out.items()}
 
 
@@ -103,4 +108,26 @@ def summarize(cfg, table) -> dict:
     return {"entries": [f"{a}/{b}" for a, b in entries], "conditions": [c.name for c in cfg.conditions],
             "tolerance": cfg.tolerance, "n_samples": cfg.n_samples, "per_condition": per,
             "pairs": [{"condition": c, "a": a, "b": b, **v} for (c, a, b), v in pairs.items()],
-            "headline": headline}
+            "best_pairs": best_pairs(cfg, per, pairs), "headline": headline}
+
+
+def best_pairs(cfg, per: dict, pairs: dict) -> list:
+    """Law against law on each condition, each with its best gain set there (the lowest median
+    error, a diverged draw infinite, chosen on these same draws): ``P(A beats B)`` from the
+    pair already computed, turned round when it was computed the other way."""
+    out = []
+    for cond in cfg.conditions:
+        c = cond.name
+        best = {law: min((f"{law}/{g}" for g in cfg.gains[law]), key=lambda e: per[c][e]["median_all"])
+                for law in cfg.controllers}
+        for la, lb in itertools.combinations(cfg.controllers, 2):
+            a, b = best[la], best[lb]
+            if (c, a, b) in pairs:
+                v = pairs[(c, a, b)]
+                p, lo, hi = v["p_a_beats_b"], v["low"], v["high"]
+            else:
+                v = pairs[(c, b, a)]
+                p, lo, hi = 1.0 - v["p_a_beats_b"], 1.0 - v["high"], 1.0 - v["low"]
+            out.append({"condition": c, "a": a, "b": b, "p_a_beats_b": p, "low": lo, "high": hi,
+                        "wilcoxon_p": v["wilcoxon_p"], "n": v["n"]})
+    return out

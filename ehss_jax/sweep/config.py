@@ -108,7 +108,9 @@ def _summary_options(raw: dict) -> tuple:
     qs = tuple(R.number("quantiles", q) for q in qs)
     if any(not 0 <= q <= 1 for q in qs):
         raise ConfigError("quantiles: every quantile must lie in [0, 1]")
-    metric = raw.get("metric", "rms_error")
+    # The default is the metric that success is judged on, so that an unset metric means one
+    # metric everywhere in a summary (the worst case, the paired line, the plots and success).
+    metric = raw.get("metric", "max_abs_error_ss")
     if not isinstance(metric, str):
         raise ConfigError(f"metric: {metric!r}; allowed: a metric name")
     if metric not in TABLE_METRICS:
