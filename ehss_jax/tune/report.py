@@ -156,56 +156,84 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
     return "\n".join(L) + "\n"
 
 
+def _log_panel(ax, series: list, empty: str) -> None:
+    """A log y axis over the finite positive values of ``series`` (``(x, y)`` lists), with plain
+    labels at 1-2-5: a flat series gets a decade around it instead of one repeated label, and
+    a panel with nothing to show says why."""
+    import matplotlib.ticker as mticker
+
+    ys = [y for xs_ys in series for _, y in xs_ys if y is not None and np.isfinite(y) and y > 0]
+    if not ys:
+        ax.text(0.5, 0.5, empty, transform=ax.transAxes, ha="center", va="center", fontsize=9, wrap=True)
+        ax.set_yticks([])
+        return
+    ax.set_yscale("log")
+    lo, hi = min(ys), max(ys)
+    if hi < 3 * lo:
+        mid = np.sqrt(lo * hi)
+        lo, hi = mid / 3, mid * 3
+    ax.set_ylim(lo / 1.3, hi * 1.3)
+    ax.yaxis.set_major_locator(mticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(mticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(mticker.NullFormatter())
+
+
+def _finite(pts: list) -> list:
+    return [(x, y) for x, y in pts if y is not None and np.isfinite(y)]
+
+
 def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, fmt: str = "png") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    steps = [r["step"] + 1 for r in history]
     fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(16, 4.4), constrained_layout=True)
-    a1.plot(steps, [r["objective"] for r in history], "-", label="surrogate (phi_train), training draws"
-            if cfg.phi_train else "training draws")
-    pts = [(r["step"] + 1, r["train_deployed_after"]) for r in history if "train_deployed_after" in r]
-    a1.plot(*zip(*pts), "o", label="deployed law, training draws")
+    sur = _finite([(r["step"] + 1, r["objective"]) for r in history])
+    dep = _finite([(r["step"] + 1, r["train_deployed_after"]) for r in history if "train_deployed_after" in r])
+    if sur:
+        a1.plot(*zip(*sur), "-", label="surrogate (phi_train), training draws" if cfg.phi_train else "training draws")
+    if dep:
+        a1.plot(*zip(*dep), "o", label="deployed law, training draws")
+    _log_panel(a1, [sur, dep], "no finite objective: every training rollout diverged")
     a1.set_xlabel("gradient step")
-    a1.set_yscale("log")
     a1.set_ylabel("objective")
     a1.set_title("gradient tuner")
-    a1.legend(fontsize=8)
-    rpts = [(r["rollouts"], r["train_deployed_after"]) for r in history if "train_deployed_after" in r]
-    a2.plot([0] + [p[0] for p in rpts], [result["objective"]["train_initial"]] + [p[1] for p in rpts], "o-",
-            label=f"gradient ({result['gradient_mode']} mode)")
-    if curve:
-        a2.plot([0] + [c["rollouts"] for c in curve], [result["objective"]["train_initial"]]
-                + [c["best_train"] for c in curve], "s-", label=f"{result['baseline']['method']} (best so far)")
-    a2.set_xlabel("training rollouts spent")
-    a2.set_yscale("log")
+    if sur or dep:
+        a1.legend(fontsize=8)
+    J0 = result["objective"]["train_initial"]
+    grad = _finite([(0, J0)] + [(r["rollouts"], r["train_deployed_after"]) for r in history
+                                 if "train_deployed_after" in r])
+    base = _finite([(0, J0)] + [(c["rollouts"], c["best_train"]) for c in curve]) if curve else []
+    if grad:
+        a2.plot(*zip(*grad), "o-", label=f"gradient ({result['gradient_mode']} mode)")
+    if base:
+        a2.plot(*zip(*base), "s-", label=f"{result['baseline']['method']} (best so far)")
     sel = result["selected_step"]
-    if sel:
-        a2.plot([sel * cfg.n_train], [result["objective"]["train_final"]], "*", ms=14, color="C2",
-                label=f"tuned (step {sel})")
+    tuned = _finite([(sel * cfg.n_train, result["objective"]["train_final"])]) if sel else []
+    if tuned:
+        a2.plot(*zip(*tuned), "*", ms=14, color="C2", label=f"tuned (step {sel})")
+    _log_panel(a2, [grad, base, tuned], "no finite objective on the deployed law")
+    a2.set_xlabel("training rollouts spent")
     a2.set_ylabel("objective (deployed, training draws)")
     a2.set_title("objective reached per rollout spent")
-    a2.legend(fontsize=8)
-    snr = [(r["step"] + 1, r["grad_snr"]) for r in history if np.isfinite(r.get("grad_snr", np.nan))]
+    if grad or base:
+        a2.legend(fontsize=8)
+    snr = _finite([(r["step"] + 1, r.get("grad_snr", np.nan)) for r in history])
     if snr:
         a3.plot(*zip(*snr), ".-")
-        a3.set_yscale("log")
-        lo, hi = min(v for _, v in snr), max(v for _, v in snr)
-        a3.set_ylim(min(lo, 1.0) / 2, max(hi, 1.0) * 2)  # the reference line inside the frame
-        a3.yaxis.set_major_locator(matplotlib.ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
-        a3.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-        a3.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-    a3.axhline(1.0, color="grey", lw=0.8, ls="--", label="1: noise as large as the mean")
+        a3.axhline(1.0, color="grey", lw=0.8, ls="--", label="1: noise as large as the mean")
+        a3.legend(fontsize=8)
+    _log_panel(a3, [snr, [(0, 1.0)] if snr else []],
+               "no signal-to-noise ratio: fewer than two training rollouts gave a gradient on every step")
     a3.set_xlabel("gradient step")
     a3.set_ylabel("|mean| / standard error")
     a3.set_title("gradient agreement across training draws")
-    a3.legend(fontsize=8)
-    fig.suptitle(f"{cfg.name}: {cfg.controller} on {cfg.scenario}")
+    fig.suptitle(f"{cfg.controller} on {cfg.scenario}")
     save_figure(fig, os.path.join(out, "plots", f"convergence.{fmt}"))
     plt.close(fig)
 
+    steps = [r["step"] + 1 for r in history]
     P = len(cfg.params)
     cols = min(P, 2)
     rows = -(-P // cols)
@@ -220,7 +248,7 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, f
             ax.set_yscale("log")
         ax.set_xlabel("gradient step")
         ax.set_title(p.key)
-    fig.suptitle(f"{cfg.name}: parameters per step (bounds dashed)")
+    fig.suptitle("parameters per step (bounds dashed)")
     fig.tight_layout()
     save_figure(fig, os.path.join(out, "plots", f"params.{fmt}"))
     plt.close(fig)

@@ -305,7 +305,16 @@ def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, resu
     pure = [k for k in ("controller.phi", "controller.phi1", "controller.phi2")
             if hasattr(batch.controller, k.split(".")[1]) and k not in cfg.phi_train and k not in tuned
             and float(getter(k)(batch)[0]) == 0.0]
+    # The settings and results checks every run command applies, at the tuned gains as deployed.
+    from .. import checks
+
+    d = tuner.problem.batch(TEST)[2]
+    scn = R.make_batch(cfg.scenario, cfg.fixed, {"controller.kind": cfg.controller}, d, np.arange(n), n, list(d),
+                       extra=dict(zip(cfg.keys, tuner.values(us[1]))))
+    row = {k: np.asarray(v)[1] for k, v in m.as_dict().items()}
+    found = checks.numerical_warnings(scn) + checks.result_warnings(row, checks.reference_amplitude(scn))
     return {"no_better_gains": bool(np.array_equal(np.asarray(us[1]), np.asarray(us[0]))),
+            "checks_at_tuned_gains": found,
             "paired_win": {"fraction": pw["p_a_beats_b"], "low": pw["low"], "high": pw["high"], "n": pw["n"]},
             "terms": [{"term": lab, **{k: v[i] for k, v in rows.items()}} for i, lab in enumerate(labels)],
             "trained_on_pure_sign": pure, "baseline_overfit": bool(overfit)}
@@ -315,6 +324,7 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
     """What a user must know before trusting the tuned gains, one line each."""
     w = []
     v = r.get("verdict", {})
+    w += [f"at the tuned gains: {c}" for c in v.get("checks_at_tuned_gains", [])]
     if v.get("no_better_gains"):
         w.append("no better gains were found: no checkpoint improved the deployed training objective, so the tuned "
                  "gains are the initial ones")
