@@ -40,170 +40,189 @@ def _label(key: str) -> str:
     return f"{key} [{unit}]" if unit not in ("-", "") else key
 
 
-def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
-    plt = pyplot()
-    d = os.path.join(out_dir, "plots")
-    cols = {n: np.asarray(table.column(n).to_pylist()) for n in table.column_names}
-    m = cfg.metric
-    scale, unit = display(m)
-    div = cols["diverged"].astype(bool)
-    ok = ~div
-    y_all = np.array([np.nan if v is None else v for v in cols[m]], float) * scale
-    log = _spans_decades(y_all[ok])
-    tol = cfg.tolerance * scale if m == "max_abs_error_ss" else None
-    colors = {c: f"C{i}" for i, c in enumerate(cfg.controllers)}
-    names = legend_names(cfg)
-    written = []
+class _Plot:
+    """What every figure of a sweep reads: the config, the results' columns, the metric with its
+    display scale and unit, the masks, the colours and legend names, and where figures go."""
 
-    def finish(fig, ax, name, title):
+    def __init__(self, cfg, table, out_dir: str, fmt: str):
+        self.plt, self.cfg, self.fmt = pyplot(), cfg, fmt
+        self.d = os.path.join(out_dir, "plots")
+        self.cols = {n: np.asarray(table.column(n).to_pylist()) for n in table.column_names}
+        self.m = cfg.metric
+        self.scale, self.unit = display(self.m)
+        self.div = self.cols["diverged"].astype(bool)
+        self.ok = ~self.div
+        self.y_all = np.array([np.nan if v is None else v for v in self.cols[self.m]], float) * self.scale
+        self.log = _spans_decades(self.y_all[self.ok])
+        self.tol = cfg.tolerance * self.scale if self.m == "max_abs_error_ss" else None
+        self.colors = {c: f"C{i}" for i, c in enumerate(cfg.controllers)}
+        self.names = legend_names(cfg)
+        self.written = []
+
+    def finish(self, fig, ax, name, title):
         ax.set_title(title)
-        if tol is not None:
-            ax.axhline(tol, color="k", ls="--", lw=0.8, label=f"tolerance {tol:g} {unit}")
+        if self.tol is not None:
+            ax.axhline(self.tol, color="k", ls="--", lw=0.8, label=f"tolerance {self.tol:g} {self.unit}")
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
         fig.tight_layout()
-        path = os.path.join(d, f"{name}.{fmt}")
-        save_figure(fig, path)
-        plt.close(fig)
-        written.append(path)
+        self.save(fig, name)
 
+    def save(self, fig, name):
+        path = os.path.join(self.d, f"{name}.{self.fmt}")
+        save_figure(fig, path)
+        self.plt.close(fig)
+        self.written.append(path)
+
+
+def make_plots(cfg, table, out_dir: str, fmt: str = "png") -> list[str]:
+    """Every figure of a sweep (the README lists them); returns their paths."""
+    P = _Plot(cfg, table, out_dir, fmt)
     for key in cfg.swept_keys:
-        fig, ax = plt.subplots(figsize=(8, 4.5))
-        categorical = not np.issubdtype(cols[key].dtype, np.number)
-        for ci, ctrl in enumerate(cfg.controllers):
-            mine = cols["controller"] == ctrl
-            nd = int(np.sum(div & mine))
-            tag = f" ({nd} diverged)" if nd else ""
-            if key in cfg.grid:
-                levels = list(dict.fromkeys(cols[key][mine].tolist()))
-                q = [np.nanquantile(y_all[ok & mine & (cols[key] == lv)], [0.5, min(cfg.quantiles),
-                                                                           max(cfg.quantiles)])
-                     if np.any(ok & mine & (cols[key] == lv)) else [np.nan] * 3 for lv in levels]
-                q = np.asarray(q)
-                if categorical:
-                    # Markers side by side per category: categories have no order to draw a line along.
-                    x = np.arange(len(levels)) + (ci - (len(cfg.controllers) - 1) / 2) * 0.12
-                    ax.errorbar(x, q[:, 0], yerr=[q[:, 0] - q[:, 1], q[:, 2] - q[:, 0]], fmt="o",
-                                color=colors[ctrl], capsize=3, label=f"{names[ctrl]}{tag}")
-                    ax.set_xticks(range(len(levels)), levels)
-                else:
-                    x = np.asarray(levels, float)
-                    ax.plot(x, q[:, 0], "o-", color=colors[ctrl], label=f"{names[ctrl]} median{tag}")
-                    ax.fill_between(x, q[:, 1], q[:, 2], color=colors[ctrl], alpha=0.15)
-            else:
-                # Grid points marked by their own marker shape, so that they stay apart.
-                gp = cols["sample_id"] // cfg.n_samples
-                points = np.unique(gp)
-                if categorical:
-                    # A drawn category (a choice of disturbance.kind) sits at its index, each law beside the others.
-                    levels = sorted(set(cols[key].tolist()))
-                    xs = np.array([levels.index(v) for v in cols[key].tolist()], float) + \
-                        (ci - (len(cfg.controllers) - 1) / 2) * 0.12
-                    ax.set_xticks(range(len(levels)), levels)
-                else:
-                    xs = cols[key].astype(float)
-                for gi, g in enumerate(points):
-                    sel = ok & mine & (gp == g)
-                    ax.plot(xs[sel], y_all[sel], MARKERS[gi % len(MARKERS)], ms=3,
-                            alpha=0.6, color=colors[ctrl], label=f"{names[ctrl]}{tag}" if gi == 0 else None)
-                if len(points) > 1 and ci == len(cfg.controllers) - 1:
-                    for gi, pt in enumerate(grid_points(cfg)):
-                        ax.plot([], [], MARKERS[gi % len(MARKERS)], color="grey",
-                                label=", ".join(f"{k}={v}" for k, v in pt.items()))
-        ax.set_xlabel(_label(key))
-        ax.set_ylabel(f"{m} [{unit}]")
-        if log:
-            ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        band = "" if key not in cfg.grid else f" (median, band/bars q{min(cfg.quantiles):g}-q{max(cfg.quantiles):g})"
-        finish(fig, ax, f"map_{_safe(key)}", f"{m} against {key}{band}")
-
+        _map(P, key)
     if len(cfg.grid) == 2:
-        kx, ky = list(cfg.grid)
-        xs, ys = cfg.grid[kx], cfg.grid[ky]
-        n = len(cfg.controllers)
-        fig, axes = plt.subplots(1, n, figsize=(4.8 * n + 1, 4.4), squeeze=False)
-        Zs = []
-        for ctrl in cfg.controllers:
-            Z = np.full((len(ys), len(xs)), np.nan)
-            for i, yv in enumerate(ys):
-                for j, xv in enumerate(xs):
-                    sel = (cols["controller"] == ctrl) & (cols[kx] == xv) & (cols[ky] == yv)
-                    if sel.any():
-                        Z[i, j] = aggregate(y_all[sel], div[sel], cfg.aggregate)
-            Zs.append(Z)
-        fin = np.concatenate([Z[np.isfinite(Z)] for Z in Zs]) if Zs else np.array([])
-        # One colour scale for every panel, log when the maps span decades.
-        if fin.size:
-            norm = (matplotlib.colors.LogNorm(fin.min(), fin.max()) if _spans_decades(fin)
-                    else matplotlib.colors.Normalize(fin.min(), fin.max()))
+        _heatmap(P)
+    _tradeoff(P)
+    _histogram(P)
+    return P.written
+
+
+def _map(P, key: str) -> None:
+    """``map_<key>``: the metric against one swept key, per law."""
+    fig, ax = P.plt.subplots(figsize=(8, 4.5))
+    categorical = not np.issubdtype(P.cols[key].dtype, np.number)
+    for ci, ctrl in enumerate(P.cfg.controllers):
+        mine = P.cols["controller"] == ctrl
+        nd = int(np.sum(P.div & mine))
+        tag = f" ({nd} diverged)" if nd else ""
+        if key in P.cfg.grid:
+            levels = list(dict.fromkeys(P.cols[key][mine].tolist()))
+            q = [np.nanquantile(P.y_all[P.ok & mine & (P.cols[key] == lv)], [0.5, min(P.cfg.quantiles),
+                                                                       max(P.cfg.quantiles)])
+                 if np.any(P.ok & mine & (P.cols[key] == lv)) else [np.nan] * 3 for lv in levels]
+            q = np.asarray(q)
+            if categorical:
+                # Markers side by side per category: categories have no order to draw a line along.
+                x = np.arange(len(levels)) + (ci - (len(P.cfg.controllers) - 1) / 2) * 0.12
+                ax.errorbar(x, q[:, 0], yerr=[q[:, 0] - q[:, 1], q[:, 2] - q[:, 0]], fmt="o",
+                            color=P.colors[ctrl], capsize=3, label=f"{P.names[ctrl]}{tag}")
+                ax.set_xticks(range(len(levels)), levels)
+            else:
+                x = np.asarray(levels, float)
+                ax.plot(x, q[:, 0], "o-", color=P.colors[ctrl], label=f"{P.names[ctrl]} median{tag}")
+                ax.fill_between(x, q[:, 1], q[:, 2], color=P.colors[ctrl], alpha=0.15)
         else:
-            norm = None
-        for ax, ctrl, Z in zip(axes[0], cfg.controllers, Zs):
-            im = ax.imshow(np.ma.masked_invalid(Z), origin="lower", aspect="auto", cmap="viridis", norm=norm)
-            for i in range(len(ys)):
-                for j in range(len(xs)):
-                    if np.isfinite(Z[i, j]):
-                        rgb = im.cmap(im.norm(Z[i, j]))[:3]
-                        ax.text(j, i, f"{Z[i, j]:.3g}", ha="center", va="center", fontsize=7,
-                                color="k" if sum(rgb) > 1.5 else "w")
-                    elif Z[i, j] == np.inf:
-                        ax.text(j, i, "div.", ha="center", va="center", fontsize=7, color="r")
-            ax.set_xticks(range(len(xs)), [f"{v:g}" if not isinstance(v, str) else v for v in xs], rotation=45)
-            ax.set_yticks(range(len(ys)), [f"{v:g}" if not isinstance(v, str) else v for v in ys])
-            ax.set_xlabel(_label(kx))
-            if ax is axes[0][0]:
-                ax.set_ylabel(_label(ky))
-            ax.set_title(f"{ctrl}: {cfg.aggregate} {m} [{unit}]")
-        cb = fig.colorbar(im, ax=list(axes[0]), label=f"{cfg.aggregate} {m} [{unit}]" + (
-            " (div.: a rollout diverged)" if cfg.aggregate in ("max", "cvar") else ""))
-        if isinstance(norm, matplotlib.colors.LogNorm):
-            # Labels at 1, 2 and 5 of each decade, in plain numbers: matplotlib's own labels every
-            # minor tick of a short log range, and they overlap.
-            import matplotlib.ticker as mticker
+            # Grid points marked by their own marker shape, so that they stay apart.
+            gp = P.cols["sample_id"] // P.cfg.n_samples
+            points = np.unique(gp)
+            if categorical:
+                # A drawn category (a choice of disturbance.kind) sits at its index, each law beside the others.
+                levels = sorted(set(P.cols[key].tolist()))
+                xs = np.array([levels.index(v) for v in P.cols[key].tolist()], float) + \
+                    (ci - (len(P.cfg.controllers) - 1) / 2) * 0.12
+                ax.set_xticks(range(len(levels)), levels)
+            else:
+                xs = P.cols[key].astype(float)
+            for gi, g in enumerate(points):
+                sel = P.ok & mine & (gp == g)
+                ax.plot(xs[sel], P.y_all[sel], MARKERS[gi % len(MARKERS)], ms=3,
+                        alpha=0.6, color=P.colors[ctrl], label=f"{P.names[ctrl]}{tag}" if gi == 0 else None)
+            if len(points) > 1 and ci == len(P.cfg.controllers) - 1:
+                for gi, pt in enumerate(grid_points(P.cfg)):
+                    ax.plot([], [], MARKERS[gi % len(MARKERS)], color="grey",
+                            label=", ".join(f"{k}={v}" for k, v in pt.items()))
+    ax.set_xlabel(_label(key))
+    ax.set_ylabel(f"{P.m} [{P.unit}]")
+    if P.log:
+        ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    band = "" if key not in P.cfg.grid else f" (median, band/bars q{min(P.cfg.quantiles):g}-q{max(P.cfg.quantiles):g})"
+    P.finish(fig, ax, f"map_{_safe(key)}", f"{P.m} against {key}{band}")
 
-            cb.ax.yaxis.set_major_locator(mticker.LogLocator(subs=(1.0, 2.0, 5.0)))
-            cb.ax.yaxis.set_major_formatter(mticker.FuncFormatter(lambda v, _: f"{v:g}"))
-            cb.ax.yaxis.set_minor_formatter(mticker.NullFormatter())
-        path = os.path.join(d, f"heatmap.{fmt}")
-        save_figure(fig, path)
-        plt.close(fig)
-        written.append(path)
 
-    _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, names, finish)
+def _heatmap(P) -> None:
+    """``heatmap``: a 2-D grid's aggregate per cell, one panel per law on one colour scale."""
+    kx, ky = list(P.cfg.grid)
+    xs, ys = P.cfg.grid[kx], P.cfg.grid[ky]
+    n = len(P.cfg.controllers)
+    fig, axes = P.plt.subplots(1, n, figsize=(4.8 * n + 1, 4.4), squeeze=False)
+    Zs = []
+    for ctrl in P.cfg.controllers:
+        Z = np.full((len(ys), len(xs)), np.nan)
+        for i, yv in enumerate(ys):
+            for j, xv in enumerate(xs):
+                sel = (P.cols["controller"] == ctrl) & (P.cols[kx] == xv) & (P.cols[ky] == yv)
+                if sel.any():
+                    Z[i, j] = aggregate(P.y_all[sel], P.div[sel], P.cfg.aggregate)
+        Zs.append(Z)
+    fin = np.concatenate([Z[np.isfinite(Z)] for Z in Zs]) if Zs else np.array([])
+    # One colour scale for every panel, P.log when the maps span decades.
+    if fin.size:
+        norm = (matplotlib.colors.LogNorm(fin.min(), fin.max()) if _spans_decades(fin)
+                else matplotlib.colors.Normalize(fin.min(), fin.max()))
+    else:
+        norm = None
+    for ax, ctrl, Z in zip(axes[0], P.cfg.controllers, Zs):
+        im = ax.imshow(np.ma.masked_invalid(Z), origin="lower", aspect="auto", cmap="viridis", norm=norm)
+        for i in range(len(ys)):
+            for j in range(len(xs)):
+                if np.isfinite(Z[i, j]):
+                    rgb = im.cmap(im.norm(Z[i, j]))[:3]
+                    ax.text(j, i, f"{Z[i, j]:.3g}", ha="center", va="center", fontsize=7,
+                            color="k" if sum(rgb) > 1.5 else "w")
+                elif Z[i, j] == np.inf:
+                    ax.text(j, i, "div.", ha="center", va="center", fontsize=7, color="r")
+        ax.set_xticks(range(len(xs)), [f"{v:g}" if not isinstance(v, str) else v for v in xs], rotation=45)
+        ax.set_yticks(range(len(ys)), [f"{v:g}" if not isinstance(v, str) else v for v in ys])
+        ax.set_xlabel(_label(kx))
+        if ax is axes[0][0]:
+            ax.set_ylabel(_label(ky))
+        ax.set_title(f"{ctrl}: {P.cfg.aggregate} {P.m} [{P.unit}]")
+    cb = fig.colorbar(im, ax=list(axes[0]), label=f"{P.cfg.aggregate} {P.m} [{P.unit}]" + (
+        " (div.: a rollout diverged)" if P.cfg.aggregate in ("max", "cvar") else ""))
+    if isinstance(norm, matplotlib.colors.LogNorm):
+        # Labels at 1, 2 and 5 of each decade, in plain numbers: matplotlib's own labels every
+        # minor tick of a short log range, and they overlap.
+        import matplotlib.ticker as mticker
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    vals = y_all[ok]
+        cb.ax.yaxis.set_major_locator(mticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+        cb.ax.yaxis.set_major_formatter(mticker.FuncFormatter(lambda v, _: f"{v:g}"))
+        cb.ax.yaxis.set_minor_formatter(mticker.NullFormatter())
+    P.save(fig, "heatmap")
+
+
+def _histogram(P) -> None:
+    """``histogram``: the metric's distribution per law."""
+    fig, ax = P.plt.subplots(figsize=(8, 4.5))
+    vals = P.y_all[P.ok]
     vals = vals[np.isfinite(vals)]
     logx = _spans_decades(vals)
     bins = np.geomspace(vals.min(), vals.max() * 1.0001, 40) if logx else 40
-    for ctrl in cfg.controllers:
-        sel = ok & (cols["controller"] == ctrl)
-        v = y_all[sel]
-        ax.hist(v[np.isfinite(v)], bins=bins, alpha=0.5, color=colors[ctrl], label=names[ctrl])
+    for ctrl in P.cfg.controllers:
+        sel = P.ok & (P.cols["controller"] == ctrl)
+        v = P.y_all[sel]
+        ax.hist(v[np.isfinite(v)], bins=bins, alpha=0.5, color=P.colors[ctrl], label=P.names[ctrl])
     if logx:
         ax.set_xscale("log")
-    ax.set_xlabel(f"{m} [{unit}]")
+    ax.set_xlabel(f"{P.m} [{P.unit}]")
     ax.set_ylabel("rollouts")
-    if tol is not None:
-        ax.axvline(tol, color="k", ls="--", lw=0.8, label=f"tolerance {tol:g} {unit}")
+    if P.tol is not None:
+        ax.axvline(P.tol, color="k", ls="--", lw=0.8, label=f"tolerance {P.tol:g} {P.unit}")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
-    ax.set_title(f"distribution of {m} ({int(div.sum())} diverged, not shown)")
+    ax.set_title(f"distribution of {P.m} ({int(P.div.sum())} diverged, not shown)")
     fig.tight_layout()
-    path = os.path.join(d, f"histogram.{fmt}")
-    save_figure(fig, path)
-    plt.close(fig)
-    written.append(path)
-    return written
+    P.save(fig, "histogram")
 
 
 GAIN_SECTIONS = ("controller", "observer")
 
 
-def _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, names, finish) -> bool:
+def _tradeoff(P) -> bool:
     """The error against the chattering the valve sees (``chattering_valve``, raw ``chattering``
     where a sweep lacks it): one point per grid point and law, each labelled with its gains
     (the grid's controller and observer keys), and one Pareto front per condition (the grid's
     other keys): points of different conditions are never joined."""
+    plt, cfg, cols, ok, y_all, m, unit, log = P.plt, P.cfg, P.cols, P.ok, P.y_all, P.m, P.unit, P.log
+    colors, names = P.colors, P.names
     other = next((c for c in ("chattering_valve", "chattering") if c in cols and c != m), "control_effort")
     if other not in cols:
         return False
@@ -231,8 +250,8 @@ def _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, names, finish) ->
                             xytext=(3, 3), textcoords="offset points", color=colors[ctrl])
         ax.plot(xs_, ys_, "o", color=colors[ctrl], label=names[ctrl])
     for ci, (cond, pts) in enumerate(by_cond.items()):
-        P = np.asarray(pts)
-        front = [p for p in P if not np.any((P[:, 0] <= p[0]) & (P[:, 1] <= p[1]) & np.any(P != p, axis=1))]
+        F = np.asarray(pts)
+        front = [p for p in F if not np.any((F[:, 0] <= p[0]) & (F[:, 1] <= p[1]) & np.any(F != p, axis=1))]
         front = np.asarray(sorted(map(tuple, front)))
         label = "Pareto front" + (" (" + ", ".join(f"{k}={v}" for k, v in zip(conds, cond)) + ")" if conds else "")
         ax.plot(front[:, 0], front[:, 1], ls=LINESTYLES[ci % len(LINESTYLES)], color="k", lw=1, alpha=0.6,
@@ -245,7 +264,7 @@ def _tradeoff(plt, cfg, cols, ok, y_all, m, unit, log, colors, names, finish) ->
     ax.set_xlabel(f"median {other} [{ounit}]")
     ax.set_ylabel(f"median {m} [{unit}]")
     ax.grid(alpha=0.3)
-    finish(fig, ax, "tradeoff", f"{m} against {other}: one point per grid point and law, a front per condition")
+    P.finish(fig, ax, "tradeoff", f"{m} against {other}: one point per grid point and law, a front per condition")
     return True
 
 
