@@ -122,111 +122,147 @@ def _point(point: dict) -> str:
     return ", ".join(f"{k}={v:g}" if not isinstance(v, str) else f"{k}={v}" for k, v in point.items()) or "all"
 
 
+def _cell(v, scale):
+    if isinstance(v, str):
+        return v
+    return "-" if v is None else f"{v * scale:.3g}"
+
+
+class _View:
+    """What every section of ``summary.md`` reads from a summary."""
+
+    def __init__(self, summary: dict):
+        self.s = summary
+        self.m0 = summary["metric"]
+        self.laws = summary["controllers"]
+        qs = summary["quantiles"]
+        self.lo, self.hi = (min(qs), max(qs)) if qs else (None, None)
+        self.single = summary["n_samples"] == 1
+        self.by = {(g["grid_point"], g["controller"]): g for g in summary["groups"]}
+        self.points = {g["grid_point"]: g["point"] for g in summary["groups"]}
+        self.head = "| grid point | " + " | ".join(self.laws) + " |"
+        self.rule = "|---|" + "---|" * len(self.laws)
+
+
 def to_markdown(summary: dict) -> str:
-    """A compact report: per metric one pivot (grid points x laws) of the median and the
-    outer quantiles, the worst case with divergence counted, success, and one paired
-    line per pair of laws."""
-    m0 = summary["metric"]
-    laws = summary["controllers"]
-    qs = summary["quantiles"]
-    lo, hi = (min(qs), max(qs)) if qs else (None, None)
-    single = summary["n_samples"] == 1
-    by = {(g["grid_point"], g["controller"]): g for g in summary["groups"]}
-    points = {g["grid_point"]: g["point"] for g in summary["groups"]}
+    """A compact report: the warnings and each law's gains, per metric one pivot (grid points x
+    laws) of the median and the outer quantiles, the worst case with divergence counted, success,
+    one paired line per pair of laws, a 2-D grid's aggregate and the estimation errors."""
+    v = _View(summary)
+    L = (_head(v) + [line for m in summary["metrics"] for line in _pivot(v, m)] + _worst(v) + _paired(v)
+         + _grids(v) + _estimation(v))
+    return "\n".join(L) + "\n"
+
+
+def _head(v: _View) -> list:
+    s = v.s
     tol_scale, tol_unit = display("max_abs_error_ss")
-    L = [f"# Sweep {summary['name']}", "",
-         f"Scenario `{summary['scenario']}`, laws {', '.join(laws)}, {summary['n_samples']} paired draws per grid "
-         f"point, seed {summary['seed']}. Success: not diverged and `max_abs_error_ss` <= "
-         f"{summary['tolerance'] * tol_scale:g} {tol_unit}. Statistics over the non-diverged rollouts; the worst "
+    L = [f"# Sweep {s['name']}", "",
+         f"Scenario `{s['scenario']}`, laws {', '.join(v.laws)}, {s['n_samples']} paired draws per grid "
+         f"point, seed {s['seed']}. Success: not diverged and `max_abs_error_ss` <= "
+         f"{s['tolerance'] * tol_scale:g} {tol_unit}. Statistics over the non-diverged rollouts; the worst "
          "case counts a divergence as the worst.", ""]
-    for w in summary.get("warnings", []):
-        L.append(f"> warning: {w}")
-    if summary.get("warnings"):
-        L.append("")
-    if summary.get("gains"):
+    L += [f"> warning: {w}" for w in s.get("warnings", [])] + ([""] if s.get("warnings") else [])
+    if s.get("gains"):
         from ..show import gains_text
 
         L += ["Gains each law ran with (`*`: an untuned default, no source gives it; `swept`: see the grid or "
               "the draws):", "", "| law | gains |", "|---|---|"]
-        L += [f"| {c} | {gains_text(summary['gains'][c])} |" for c in laws if c in summary["gains"]]
-        L.append("")
-    head = "| grid point | " + " | ".join(laws) + " |"
-    rule = "|---|" + "---|" * len(laws)
+        L += [f"| {c} | {gains_text(s['gains'][c])} |" for c in v.laws if c in s["gains"]] + [""]
+    return L
 
-    def cell(v, scale):
-        if isinstance(v, str):
-            return v
-        return "-" if v is None else f"{v * scale:.3g}"
 
-    for m in summary["metrics"]:
-        scale, unit = display(m)
-        what = "value" if single else f"median [q{lo:g}, q{hi:g}]"
-        L += [f"## `{m}` [{unit}]: {what}", "", head, rule]
-        for gp in sorted(points):
-            row = []
-            for law in laws:
-                g = by.get((gp, law))
-                st = g["metrics"].get(m) if g else None
-                if not st or st["mean"] is None:
-                    row.append("-" if not g or not g["diverged"] else "diverged")
-                    continue
-                if single:
-                    row.append(cell(st["median"], scale))
-                else:
-                    row.append(f"{cell(st['median'], scale)} [{cell(st[f'q{lo:g}'], scale)}, {cell(st[f'q{hi:g}'], scale)}]")
-            L.append(f"| {_point(points[gp])} | " + " | ".join(row) + " |")
-        L.append("")
-    scale, unit = display(m0)
-    L += [f"## Worst case of `{m0}` [{unit}] and success", "",
-          "Cells: the worst rollout (`diverged` if any did), then P(success) and the diverged count.", "", head, rule]
-    for gp in sorted(points):
+def _pivot(v: _View, m: str) -> list:
+    scale, unit = display(m)
+    what = "value" if v.single else f"median [q{v.lo:g}, q{v.hi:g}]"
+    L = [f"## `{m}` [{unit}]: {what}", "", v.head, v.rule]
+    for gp in sorted(v.points):
         row = []
-        for law in laws:
-            g = by.get((gp, law))
+        for law in v.laws:
+            g = v.by.get((gp, law))
+            st = g["metrics"].get(m) if g else None
+            if not st or st["mean"] is None:
+                row.append("-" if not g or not g["diverged"] else "diverged")
+            elif v.single:
+                row.append(_cell(st["median"], scale))
+            else:
+                row.append(f"{_cell(st['median'], scale)} [{_cell(st[f'q{v.lo:g}'], scale)}, "
+                           f"{_cell(st[f'q{v.hi:g}'], scale)}]")
+        L.append(f"| {_point(v.points[gp])} | " + " | ".join(row) + " |")
+    return L + [""]
+
+
+def _worst(v: _View) -> list:
+    scale, unit = display(v.m0)
+    L = [f"## Worst case of `{v.m0}` [{unit}] and success", "",
+         "Cells: the worst rollout (`diverged` if any did), then P(success) and the diverged count.", "", v.head,
+         v.rule]
+    for gp in sorted(v.points):
+        row = []
+        for law in v.laws:
+            g = v.by.get((gp, law))
             if not g:
                 row.append("-")
                 continue
-            wv = g["metrics"][m0]["worst"]
-            wtxt = "diverged" if wv == "diverged" else cell(wv, scale)
+            wv = g["metrics"][v.m0]["worst"]
+            wtxt = "diverged" if wv == "diverged" else _cell(wv, scale)
             row.append(f"{wtxt}; {100 * g['success_probability']:.0f} % ({g['diverged']} div.)")
-        L.append(f"| {_point(points[gp])} | " + " | ".join(row) + " |")
-    if summary["paired"]:
-        L += ["", f"## Paired: share of draws where A beats B on `{m0}`", "",
-              "A diverged rollout loses its pair. Pooled over the grid points; the range is over the points "
-              "(per point in `summary.json`).", "",
-              "| A | B | A beats B | range over grid points |", "|---|---|---|---|"]
-        seen = set()
-        for c in summary["paired"]:
-            key = (c["a"], c["b"])
-            if key in seen or (c["b"], c["a"]) in seen:
-                continue
-            seen.add(key)
-            rows = [x for x in summary["paired"] if (x["a"], x["b"]) == key]
-            n = sum(x["pairs"] for x in rows)
-            pooled = sum(x["fraction_a_beats_b"] * x["pairs"] for x in rows) / max(n, 1)
-            fr = [x["fraction_a_beats_b"] for x in rows]
-            L.append(f"| {c['a']} | {c['b']} | {pooled:.2f} | {min(fr):.2f}-{max(fr):.2f} |")
-    grid = summary["grid"]
-    if len(grid) == 2:
-        kx, ky = list(grid)
-        for law in laws:
-            agg = summary.get("aggregate", "mean")
-            field = {"mean": "mean", "median": "median", "max": "worst", "cvar": "cvar10"}[agg]
-            cellv = {(g["point"][kx], g["point"][ky]): g["metrics"][m0].get(field)
-                     for g in summary["groups"] if g["controller"] == law}
-            L += ["", f"## {agg.capitalize()} `{m0}` [{unit}], {law}: `{kx}` (rows) x `{ky}` (columns)", "",
-                  f"| {kx} \\ {ky} | " + " | ".join(f"{v:g}" if not isinstance(v, str) else v for v in grid[ky]) + " |",
-                  "|---|" + "---|" * len(grid[ky])]
-            for xv in grid[kx]:
-                L.append((f"| {xv:g} | " if not isinstance(xv, str) else f"| {xv} | ")
-                         + " | ".join(cell(cellv.get((xv, yv)), scale) for yv in grid[ky]) + " |")
-    est = [n for n in OBSERVER_METRIC_NAMES if n not in summary["metrics"]
-           and any(g["metrics"].get(n, {}).get("mean") is not None for g in summary["groups"])]
-    if est:
-        L += ["", "## Estimation error (mean over non-diverged rollouts)", "",
-              "| law | grid point | " + " | ".join(f"`{n}` [{display(n)[1]}]" for n in est) + " |",
-              "|---|---|" + "---|" * len(est)]
-        for g in summary["groups"]:
-            L.append(f"| {g['controller']} | {_point(g['point'])} | "
-                     + " | ".join(cell(g["metrics"].get(n, {}).get("mean"), display(n)[0]) for n in est) + " |")
-    return "\n".join(L) + "\n"
+        L.append(f"| {_point(v.points[gp])} | " + " | ".join(row) + " |")
+    return L
+
+
+def _paired(v: _View) -> list:
+    paired = v.s["paired"]
+    if not paired:
+        return []
+    L = ["", f"## Paired: share of draws where A beats B on `{v.m0}`", "",
+         "A diverged rollout loses its pair (two divergences tie, one half each). Pooled over the grid points; the "
+         "range is over the points (per point in `summary.json`).", "",
+         "| A | B | A beats B | range over grid points |", "|---|---|---|---|"]
+    seen = set()
+    for c in paired:
+        key = (c["a"], c["b"])
+        if key in seen or (c["b"], c["a"]) in seen:
+            continue
+        seen.add(key)
+        rows = [x for x in paired if (x["a"], x["b"]) == key]
+        n = sum(x["pairs"] for x in rows)
+        pooled = sum(x["fraction_a_beats_b"] * x["pairs"] for x in rows) / max(n, 1)
+        fr = [x["fraction_a_beats_b"] for x in rows]
+        L.append(f"| {c['a']} | {c['b']} | {pooled:.2f} | {min(fr):.2f}-{max(fr):.2f} |")
+    return L
+
+
+def _grids(v: _View) -> list:
+    grid = v.s["grid"]
+    if len(grid) != 2:
+        return []
+    scale, unit = display(v.m0)
+    kx, ky = list(grid)
+    agg = v.s.get("aggregate", "mean")
+    field = {"mean": "mean", "median": "median", "max": "worst", "cvar": "cvar10"}[agg]
+    L = []
+    for law in v.laws:
+        cellv = {(g["point"][kx], g["point"][ky]): g["metrics"][v.m0].get(field)
+                 for g in v.s["groups"] if g["controller"] == law}
+        L += ["", f"## {agg.capitalize()} `{v.m0}` [{unit}], {law}: `{kx}` (rows) x `{ky}` (columns)", "",
+              f"| {kx} \\ {ky} | " + " | ".join(f"{y:g}" if not isinstance(y, str) else y for y in grid[ky]) + " |",
+              "|---|" + "---|" * len(grid[ky])]
+        for xv in grid[kx]:
+            L.append((f"| {xv:g} | " if not isinstance(xv, str) else f"| {xv} | ")
+                     + " | ".join(_cell(cellv.get((xv, yv)), scale) for yv in grid[ky]) + " |")
+    return L
+
+
+def _estimation(v: _View) -> list:
+    est = [n for n in OBSERVER_METRIC_NAMES if n not in v.s["metrics"]
+           and any(g["metrics"].get(n, {}).get("mean") is not None for g in v.s["groups"])]
+    if not est:
+        return []
+    L = ["", "## Estimation error (mean over non-diverged rollouts)", "",
+         "| law | grid point | " + " | ".join(f"`{n}` [{display(n)[1]}]" for n in est) + " |",
+         "|---|---|" + "---|" * len(est)]
+    for g in v.s["groups"]:
+        L.append(f"| {g['controller']} | {_point(g['point'])} | "
+                 + " | ".join(_cell(g["metrics"].get(n, {}).get("mean"), display(n)[0]) for n in est) + " |")
+    return L
