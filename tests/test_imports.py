@@ -100,3 +100,19 @@ def test_help_and_list_import_no_jax(argv):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "usage: ehss" in r.stdout or "fig4.2" in r.stdout
+
+
+def test_the_readme_layout_names_every_module():
+    """The README's layout table names each package and each top-level module of ehss_jax,
+    and each private module of a package (scenarios/_keys.py ...) in its row."""
+    readme = open(os.path.join(ROOT, "..", "README.md")).read()
+    layout = readme[readme.index("## Layout"):readme.index("Batch API:")]
+    for name, path in modules().items():
+        parts = name.split(".")
+        if len(parts) == 1:
+            continue
+        if len(parts) == 2:
+            base = parts[1] + ("/" if path.endswith("__init__.py") else ".py")
+            assert base in layout, base
+        else:
+            assert f"`{parts[-1]}`" in layout, name
