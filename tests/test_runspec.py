@@ -400,3 +400,58 @@ def test_show_says_infeasible_with_the_largest_amplitude_that_fits(capsys):
     assert "INFEASIBLE" in out and f"{1e3 * d['largest_amplitude_m']:.3g} mm" in out
     assert main(["show", "fig4.10", "--set", "reference.amplitude=0.005"]) == 0
     assert "  feasible:" in capsys.readouterr().out
+
+
+def test_a_second_resume_of_a_running_tune_is_refused(tmp_path, kill_refs):
+    """One writer per tuning folder: while a run holds its lock (held after its first checkpoint
+    by a test hook), a second 'ehss tune --resume' of the folder is refused in one line."""
+    cfg, _ = kill_refs["finite"]
+    out = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-m", "ehss_jax.cli", "tune", str(cfg), "--out", str(out),
+                               "--no-progress"], env=dict(os.environ, EHSS_TEST_HOLD_AT="checkpoint"),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        import time
+
+        while not (out / ".held-checkpoint").exists():
+            assert holder.poll() is None, "the run ended before its first checkpoint"
+            time.sleep(0.05)
+        r = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "tune", "--resume", str(out), "--no-progress"],
+                           capture_output=True, text=True)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert "another ehss process" in r.stderr
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_sweep_folder_of_other_code_is_not_resumed(tmp_path, capsys):
+    """A folder written by another version (here: before the code version was recorded) would mix
+    two versions' results in one table; it is refused."""
+    import json
+
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('scenario = "fig4.10"\nn_samples = 2\n[set]\n"sim.ts" = 1e-3\n"sim.t_final" = 0.02\n')
+    out = tmp_path / "o"
+    assert main(["sweep", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    meta = json.load(open(out / "plan.json"))
+    meta.pop("code")
+    (out / "plan.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert main(["sweep", "--resume", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "another version of ehss" in err and len(err.strip().splitlines()) == 1
+
+
+def test_bench_resume_checks_its_sweep_folders_first(tmp_path, capsys):
+    import os as _os
+
+    golden = _os.path.join(_os.path.dirname(__file__), "golden", "bench.toml")
+    out = tmp_path / "b"
+    assert main(["bench", golden, "--out", str(out), "--no-progress"]) == 0
+    plan = next((out / "sweeps").rglob("plan.json"))
+    plan.write_text("{corrupt")
+    capsys.readouterr()
+    assert main(["bench", golden, "--resume", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "plan.json is corrupt" in err[0] and "Traceback" not in err[0]

@@ -56,13 +56,20 @@ def cmd_tune(args) -> int:
             return fail(str(e))
         return 0
     from .._io import RUN
+    from .run import prepare_dir, run_devices
 
+    try:
+        # The folder is taken (locked, its config written) before the banner, so that a refusal
+        # (another process holds it) is the only line.
+        prepare_dir(cfg, out, args.resume is not None, run_devices(args.devices))
+    except ConfigError as e:
+        return fail(str(e))
     RUN[0] = ("tune", out)
     print(f"tune {cfg.name}: {cfg.controller} on {cfg.scenario}, {len(cfg.params)} gains, {cfg.steps} steps "
           f"x {cfg.n_train} draws -> {out}", file=sys.stderr)
     try:
         result = tune(cfg, out, resume=args.resume is not None, n_devices=args.devices,
-                      progress=not args.no_progress, fmt=args.format)
+                      progress=not args.no_progress, fmt=args.format, prepared=True)
     except ConfigError as e:
         return fail(str(e))
     if args.gains:

@@ -178,7 +178,8 @@ class _Population:
         spent = state.rollouts + state.population * tuner.cfg.n_train
         i = int(np.argmin(fit))
         best_u, best_J = state.best_u, state.best_J
-        if fit[i] < best_J:
+        # 1e300 ranks a candidate whose objective is not finite for the strategy; it is never a best.
+        if np.isfinite(J[i]) and fit[i] < best_J:
             best_J, best_u = float(fit[i]), np.asarray(x[i])
         return dataclasses.replace(state, generation=state.generation + 1, key=key, es_state=es_state,
                                    best_u=best_u, best_J=best_J, rollouts=spent,

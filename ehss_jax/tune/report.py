@@ -162,7 +162,7 @@ def _log_panel(ax, series: list, empty: str) -> None:
     a panel with nothing to show says why."""
     import matplotlib.ticker as mticker
 
-    ys = [y for xs_ys in series for _, y in xs_ys if y is not None and np.isfinite(y) and y > 0]
+    ys = [y for xs_ys in series for _, y in xs_ys if y is not None and 0 < y < 1e300]
     if not ys:
         ax.text(0.5, 0.5, empty, transform=ax.transAxes, ha="center", va="center", fontsize=9, wrap=True)
         ax.set_yticks([])
@@ -179,7 +179,7 @@ def _log_panel(ax, series: list, empty: str) -> None:
 
 
 def _finite(pts: list) -> list:
-    return [(x, y) for x, y in pts if y is not None and np.isfinite(y)]
+    return [(x, y) for x, y in pts if y is not None and np.isfinite(y) and abs(y) < 1e300]
 
 
 def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, fmt: str = "png") -> None:

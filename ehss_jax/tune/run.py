@@ -139,6 +139,11 @@ def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> GradientState
     return GradientState.from_meta(meta, jnp.asarray(arrays["u"]), jax.tree.unflatten(treedef, leaves))
 
 
+def run_devices(n_devices: int | None = None) -> list:
+    """The devices of one optimisation: under jax.distributed every process's, else the local ones."""
+    return jax.devices() if jax.process_count() > 1 else jax.local_devices()[: n_devices or None]
+
+
 def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:
     """Create (or, resuming, check) the run folder and lock it: one writer at a time."""
     R.claim(out, resume, "config.toml", "tuning run")
@@ -153,7 +158,7 @@ class Tuner:
         self.cfg = cfg
         # One optimisation: under jax.distributed every process runs it on one mesh of
         # all devices, and process 0 writes.
-        self.devices = jax.devices() if jax.process_count() > 1 else jax.local_devices()[: n_devices or None]
+        self.devices = run_devices(n_devices)
         self.writer = jax.process_index() == 0
         self.problem = Problem(cfg, self.devices)
         self.opt = build_optimizer(cfg)
@@ -250,7 +255,7 @@ def run_method(tuner: Tuner, method, out: str | None, progress: bool = True, sta
             bar.update(1)
         if method.checkpointed and method.checkpoint_due(tuner, state) and tuner.writer and out is not None:
             _save_checkpoint(out, cfg, state)
-            test_hook("checkpoint")
+            test_hook("checkpoint", out)
     if bar is not None:
         bar.close()
     return state
@@ -365,18 +370,19 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
 
 
 def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None = None,
-         progress: bool = True, fmt: str = "png") -> dict:
-    """Run (or resume) a tuning config into ``out``; returns ``tune.json``'s content."""
+         progress: bool = True, fmt: str = "png", prepared: bool = False) -> dict:
+    """Run (or resume) a tuning config into ``out``; returns ``tune.json``'s content.
+    ``prepared``: the caller has taken the folder already (:func:`prepare_dir`)."""
     tuner = Tuner(cfg, n_devices)
-    if tuner.writer:
+    if tuner.writer and not prepared:
         prepare_dir(cfg, out, resume, tuner.devices)
     state = _load_checkpoint(out, cfg, tuner.opt.init(tuner.u0)) if resume else None
     state = tuner.run_steps(out, progress, state)
     u_final, u_last = np.asarray(state.best_u), np.asarray(state.u)
     t0 = time.perf_counter()
-    test_hook("baseline")
+    test_hook("baseline", out)
     base = tuner.baseline(state.rollouts)
-    test_hook("held_out")
+    test_hook("held_out", out)
     us = [np.asarray(tuner.u0), u_final, u_last] + ([base["u"]] if base["u"] is not None else [])
     J_test, m = tuner.held_out(us)
     score = np.asarray(O.per_sample_score(cfg.objective, m))
@@ -421,6 +427,6 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
     from .report import write_outputs
 
     if tuner.writer:
-        test_hook("outputs")
+        test_hook("outputs", out)
         write_outputs(cfg, out, result, list(state.history), base["curve"], tuner, m, us, fmt)
     return result
