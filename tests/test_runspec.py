@@ -137,16 +137,18 @@ def test_more_devices_than_cores_is_refused(tmp_path):
 
 
 def _checkpoint_state(cfg, **over):
+    import dataclasses
+
     import jax.numpy as jnp
 
+    from ehss_jax.tune.methods import GradientState
     from ehss_jax.tune.run import build_optimizer
 
     u = jnp.full(len(cfg.params), 0.5)
-    state = {"step": 1, "u": u, "opt_state": build_optimizer(cfg).init(u), "history": [{"grad_norm": math.inf}],
-             "wall_s": 1.0, "train_initial": 0.1, "rollouts": 4, "best_J": 0.1, "best_u": [0.5], "best_step": 0,
-             "fd_first": math.inf}
-    state.update(over)
-    return state
+    state = GradientState(step=1, u=u, opt_state=build_optimizer(cfg).init(u), history=({"grad_norm": math.inf},),
+                          wall_s=1.0, train_initial=0.1, rollouts=4, best_J=0.1, best_u=(0.5,), best_step=0,
+                          fd_first=math.inf)
+    return dataclasses.replace(state, **over)
 
 
 def _tune_cfg(tmp_path, steps=1):
@@ -168,14 +170,16 @@ def test_a_checkpoint_keeps_non_finite_numbers(tmp_path):
 
     cfg = _tune_cfg(tmp_path)
     _save_checkpoint(str(tmp_path), cfg, _checkpoint_state(cfg, fd_last=math.nan))
-    back = _load_checkpoint(str(tmp_path), cfg, _checkpoint_state(cfg)["opt_state"])
-    assert back["fd_first"] == math.inf and math.isnan(back["fd_last"])
-    assert back["history"][0]["grad_norm"] == math.inf
-    assert jnp.allclose(back["u"], 0.5)
+    back = _load_checkpoint(str(tmp_path), cfg, _checkpoint_state(cfg).opt_state)
+    assert back.fd_first == math.inf and math.isnan(back.fd_last)
+    assert back.history[0]["grad_norm"] == math.inf
+    assert jnp.allclose(back.u, 0.5)
 
 
 @pytest.mark.parametrize("damage", ["no wall_s", "u shape", "u outside the box", "history length", "other code"])
 def test_a_damaged_checkpoint_is_refused_in_one_line(tmp_path, capsys, damage):
+    import dataclasses
+
     import numpy as np
 
     from ehss_jax.tune.run import _save_checkpoint
@@ -188,22 +192,23 @@ def test_a_damaged_checkpoint_is_refused_in_one_line(tmp_path, capsys, damage):
 
     write_config(str(out), "tune", cfg.text, cfg.seed, cfg.fingerprint(), [])
     state = _checkpoint_state(cfg)
-    if damage == "no wall_s":
-        state.pop("wall_s")
-    elif damage == "u shape":
-        state["u"] = np.full(3, 0.5)
+    if damage == "u shape":
+        state = dataclasses.replace(state, u=np.full(3, 0.5))
     elif damage == "u outside the box":
-        state["u"] = np.full(1, 7.0)
+        state = dataclasses.replace(state, u=np.full(1, 7.0))
     elif damage == "history length":
-        state["history"] = []
+        state = dataclasses.replace(state, history=())
     _save_checkpoint(str(out), cfg, state)
-    if damage == "other code":
+    if damage in ("other code", "no wall_s"):
         import io
         import json
 
         z = dict(np.load(out / "checkpoint.npz"))
         meta = json.loads(bytes(z["meta"]).decode())
-        meta["code"] = "0.0.1+mold"
+        if damage == "other code":
+            meta["code"] = "0.0.1+mold"
+        else:
+            meta.pop("wall_s")
         z["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
         buf = io.BytesIO()
         np.savez(buf, **z)

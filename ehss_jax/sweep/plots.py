@@ -246,7 +246,8 @@ def _tradeoff(P) -> bool:
             pt = points[int(g)] if points else {}
             by_cond.setdefault(tuple(pt.get(k) for k in conds), []).append((x, y))
             if gains:
-                ax.annotate(", ".join(f"{k.split('.')[1]}={pt[k]:g}" for k in gains), (x, y), fontsize=6,
+                ax.annotate(", ".join(f"{k.split('.')[1]}=" + (pt[k] if isinstance(pt[k], str) else f"{pt[k]:g}")
+                                      for k in gains), (x, y), fontsize=6,
                             xytext=(3, 3), textcoords="offset points", color=colors[ctrl])
         ax.plot(xs_, ys_, "o", color=colors[ctrl], label=names[ctrl])
     for ci, (cond, pts) in enumerate(by_cond.items()):

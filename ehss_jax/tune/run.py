@@ -122,11 +122,12 @@ def check_resume(out: str, cfg: TuneConfig) -> None:
     foreign or written by other code."""
     from .._validate import read_toml
 
+    if _read_checkpoint(out, cfg) is not None:
+        return  # the checkpoint's own fingerprint binds the folder to its config
     prov = (read_toml(os.path.join(out, "config.toml"), "--resume ")[0].get("provenance") or {})
     if prov.get("fingerprint") != cfg.fingerprint():
         raise ConfigError(f"--resume {out}: its config.toml is of another config; allowed: the same config "
                           f"('ehss tune --resume {out}' alone resumes the folder's own)")
-    _read_checkpoint(out, cfg)
 
 
 def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> GradientState | None:
