@@ -224,3 +224,80 @@ def test_best_set_pairs_against_an_independent_count(bench_run):
         assert p["p_a_beats_b"] == pytest.approx(np.mean(w))
     md = (bench_run / "bench.md").read_text()
     assert "best gain set" in md and "## Gain sets" in md and "| bs_tv/tuned | lam_max=60, eps1=2.5" in md
+
+
+def test_baseline_overfit_is_named_only_when_train_and_held_out_part():
+    from ehss_jax.tune.run import baseline_overfit
+
+    o = {"train_final": 0.10, "test_final": 0.20}
+    assert baseline_overfit(o, {"train_final": 0.05, "test_final": 0.30})        # better there, worse here
+    assert not baseline_overfit(o, {"train_final": 0.05, "test_final": 0.15})    # better on both: it won
+    assert not baseline_overfit(o, {"train_final": 0.15, "test_final": 0.30})    # worse on both: it lost
+    assert not baseline_overfit(o, {"train_final": None, "test_final": None})    # no baseline
+
+
+def test_tune_and_bench_apply_the_checks(stuck_run, bench_run):
+    r, _ = stuck_run
+    assert any(w.startswith("at the tuned gains: Ts = 0.0001 s with a pure-sign law") for w in r["warnings"])
+    md = (bench_run / "bench.md").read_text()
+    warn = md[md.index("## Warnings"):]
+    assert "bs_tv/thesis: the steady-state window opens" in warn and "(every condition)" in warn
+
+
+def _captured_figures(monkeypatch):
+    import ehss_jax.sweep.plots as plots
+
+    figs = {}
+
+    def keep(fig, path):
+        import os
+
+        figs[os.path.basename(path).rsplit(".", 1)[0]] = fig
+
+    monkeypatch.setattr(plots, "save_figure", keep)
+    monkeypatch.setattr(plots._Plot, "save", lambda self, fig, name: (keep(fig, f"{name}.png"),
+                                                                      self.written.append(name)))
+    return figs
+
+
+def test_sweep_figures_name_no_run_label_gains_and_keep_fronts_apart(tmp_path, monkeypatch):
+    """Titles without the run name; trade-off points labelled with their gains and one front per
+    condition; a log colour bar labelled at 1-2-5 in plain numbers."""
+    from ehss_jax.cli import main
+
+    figs = _captured_figures(monkeypatch)
+    cfg = tmp_path / "runname-xyz.toml"
+    cfg.write_text('scenario = "fig4.10"\ncontrollers = ["bs_tv"]\nn_samples = 2\nmetric = "rms_error"\n'
+                   '[set]\n"sim.ts" = 1e-3\n"sim.t_final" = 0.3\n'
+                   '[grid]\n"controller.lam_max" = [5.0, 80.0]\n"disturbance.kind" = ["constant", "sine"]\n')
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    for name, fig in figs.items():
+        for ax in fig.axes:
+            assert "runname-xyz" not in ax.get_title(), name
+    ax = figs["tradeoff"].axes[0]
+    labels = [t.get_text() for t in ax.texts]
+    assert any("lam_max=5" in t for t in labels) and any("lam_max=80" in t for t in labels)
+    fronts = [t.get_text() for t in ax.get_legend().get_texts() if t.get_text().startswith("Pareto front")]
+    assert sorted(fronts) == ["Pareto front (disturbance.kind=constant)", "Pareto front (disturbance.kind=sine)"]
+    assert ax.get_xlabel().startswith("median chattering_valve")
+
+
+def test_a_flat_or_empty_log_panel_reads(monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ehss_jax.tune.report import _log_panel
+
+    fig, (a, b) = plt.subplots(1, 2)
+    a.plot([1, 2, 3], [0.05, 0.05, 0.05])
+    _log_panel(a, [[(1, 0.05), (2, 0.05), (3, 0.05)]], "unused")
+    lo, hi = a.get_ylim()
+    assert lo < 0.05 / 2 and hi > 0.05 * 2  # a decade around a flat series, not one repeated label
+    fig.canvas.draw()
+    ticks = [t.get_text() for t in a.get_yticklabels() if t.get_text()]
+    assert len(ticks) == len(set(ticks)) >= 2
+    _log_panel(b, [[(1, float("inf"))]], "no finite objective: every training rollout diverged")
+    assert [t.get_text() for t in b.texts] == ["no finite objective: every training rollout diverged"]
+    plt.close(fig)

@@ -285,6 +285,13 @@ def _snr_summary(history: list) -> dict:
             "steps_below_1": int(np.sum(snr[ok] < 1.0)), "steps_with_value": int(ok.sum())}
 
 
+def baseline_overfit(objective: dict, baseline: dict) -> bool:
+    """The baseline beat the tuner on the training draws and lost to it on the held-out ones."""
+    b_train, b_test = baseline.get("train_final"), baseline.get("test_final")
+    return (b_train is not None and b_test is not None and b_train < objective["train_final"]
+            and b_test > objective["test_final"])
+
+
 def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, result: dict) -> dict:
     """Whether tuning found anything, with what certainty, and where: the paired win fraction
     of the tuned gains over the initial ones on the held-out draws with its bootstrap 95 %
@@ -303,9 +310,7 @@ def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, resu
     if base["u"] is not None:
         rows["baseline"] = terms(3)
     pw = paired(scores(score[1]), scores(score[0]), seed=cfg.seed)
-    o, b = result["objective"], result["baseline"]
-    overfit = (b["train_final"] is not None and b["test_final"] is not None
-               and b["train_final"] < o["train_final"] and b["test_final"] > o["test_final"])
+    overfit = baseline_overfit(result["objective"], result["baseline"])
     tuned = {p.key for p in cfg.params}
     batch = tuner.problem.batch(TEST)[0]
     pure = [k for k in ("controller.phi", "controller.phi1", "controller.phi2")
