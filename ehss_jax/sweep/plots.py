@@ -255,8 +255,9 @@ def _tradeoff(P) -> bool:
         front = [p for p in F if not np.any((F[:, 0] <= p[0]) & (F[:, 1] <= p[1]) & np.any(F != p, axis=1))]
         front = np.asarray(sorted(map(tuple, front)))
         label = "Pareto front" + (" (" + ", ".join(f"{k}={v}" for k, v in zip(conds, cond)) + ")" if conds else "")
+        # Rings on the front's points, so that a front of one point (one law dominating) shows too.
         ax.plot(front[:, 0], front[:, 1], ls=LINESTYLES[ci % len(LINESTYLES)], color="k", lw=1, alpha=0.6,
-                label=label)
+                marker="o", mfc="none", ms=10, label=label)
     allx = np.asarray([p[0] for pts in by_cond.values() for p in pts])
     if allx.size and _spans_decades(allx):
         ax.set_xscale("log")
