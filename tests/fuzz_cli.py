@@ -114,6 +114,10 @@ def run(n: int) -> list:
 if __name__ == "__main__":
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     with tempfile.TemporaryDirectory() as d:
+        # XLA's persistent cache: a valid draw's dry run compiles the same tiny programs as the
+        # last one did, and reads them back instead (jax reads these before its first import).
+        os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(d, "xla-cache"))
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
         shutil.copytree(os.path.join(root, "sweeps"), os.path.join(d, "sweeps"))
         os.chdir(d)
         for name, text in (("tiny-tune.toml", TINY_TUNE), ("tiny-bench.toml", TINY_BENCH)):
