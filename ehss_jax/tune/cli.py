@@ -18,6 +18,9 @@ def add_parser(sub):
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     p.add_argument("--set-file", metavar="FILE.toml", help="a [set] table (e.g. gains.toml) under the config's [set]")
     p.add_argument("--gains", metavar="FILE.toml", help="also write the tuned gains.toml to FILE.toml")
+    p.add_argument("--compare", action="store_true",
+                   help="run every method (gradient, guided_es, alpha, cmaes, random; 3 seeds for the stochastic "
+                        "ones) on the same draws and budget: compare.md, compare.json, plots/compare.png")
     add_run_flags(p, devices_help="local devices to shard the draws over (CPU: host devices)")
     p.set_defaults(func=cmd_tune)
 
@@ -26,6 +29,9 @@ def cmd_tune(args) -> int:
     try:
         out, cfg_path = run_folder(args, "tune")
         check_out_path(args.gains, ".toml", "--gains")
+        if args.compare and args.gains:
+            raise ConfigError("--gains: not with --compare; allowed: --compare alone (it writes gains-<method>.toml "
+                              "per method)")
         resolve_devices(args)
         from .config import load
 
@@ -65,7 +71,22 @@ def cmd_tune(args) -> int:
     except ConfigError as e:
         return fail(str(e))
     RUN[0] = ("tune", out)
-    print(f"tune {cfg.name}: {cfg.controller} on {cfg.scenario}, {len(cfg.params)} gains, {cfg.steps} steps "
+    if args.compare:
+        from .compare import compare
+
+        print(f"tune {cfg.name} --compare: {cfg.controller} on {cfg.scenario}, every method on the same draws and "
+              f"budget -> {out}", file=sys.stderr)
+        try:
+            summary = compare(cfg, out, resume=args.resume is not None, n_devices=args.devices,
+                              progress=not args.no_progress, fmt=args.format, prepared=True)
+        except ConfigError as e:
+            return fail(str(e))
+        for name, m in summary["methods"].items():
+            print(f"  {name:10s} held-out {m['test_final_median']:.5g} at {m['fpe']:.0f} fpe", file=sys.stderr)
+        print(f"{out}/compare.md", file=sys.stderr)
+        return 0
+    plan = f"{cfg.steps} steps" if cfg.budget is None else f"a budget of {cfg.budget} forward-pass equivalents"
+    print(f"tune {cfg.name}: {cfg.controller} on {cfg.scenario} by {cfg.method}, {len(cfg.params)} gains, {plan} "
           f"x {cfg.n_train} draws -> {out}", file=sys.stderr)
     try:
         result = tune(cfg, out, resume=args.resume is not None, n_devices=args.devices,
@@ -100,19 +121,24 @@ def _dry_run(cfg, n_devices) -> int:
     h_cal = min(spec_tf, 2000 * ts)
     tuner = Tuner(dataclasses.replace(cfg, curriculum=()), n_devices)
     b, real, _ = tuner.problem.batch(TRAIN, h_cal)
-    st = tuner.opt.init(tuner.u0)
+    u = tuner.place(jax.numpy.asarray(tuner.u0))
     phis = tuner.phis(0)
     t0 = time.perf_counter()
-    jax.block_until_ready(tuner.step_fn(tuner.u0, st, b, real, phis))
+    jax.block_until_ready(tuner.grad_fn(u, b, real, phis).g)
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    jax.block_until_ready(tuner.step_fn(tuner.u0, st, b, real, phis))
-    t_step = (time.perf_counter() - t0) * spec_tf / h_cal
-    info = {"controller": cfg.controller, "scenario": cfg.scenario, "params": cfg.keys,
-            "gradient_mode": tuner.problem.mode, "steps": cfg.steps, "n_train": cfg.n_train, "n_test": cfg.n_test,
-            "sample_periods": int(round(spec_tf / ts)), "training_rollouts": cfg.steps * cfg.n_train,
-            "baseline": cfg.baseline, "devices": len(tuner.devices),
-            "calibration_s_per_step": t_step, "calibration_compile_s": t_compile,
-            "estimated_s": cfg.steps * t_step * 1.3 + 4 * t_compile}
+    jax.block_until_ready(tuner.grad_fn(u, b, real, phis).g)
+    t_grad = (time.perf_counter() - t0) * spec_tf / h_cal
+    # A line-searched step is one gradient and one deployed evaluation; the deployed one
+    # costs about a quarter of the gradient's (the run measures it).
+    t_step = 1.25 * t_grad
+    steps = cfg.steps if cfg.budget is None else None
+    info = {"controller": cfg.controller, "scenario": cfg.scenario, "method": cfg.method, "params": cfg.keys,
+            "gradient_mode": tuner.problem.mode, "steps": steps, "budget_fpe": cfg.budget, "n_train": cfg.n_train,
+            "n_test": cfg.n_test, "sample_periods": int(round(spec_tf / ts)), "baseline": cfg.baseline,
+            "devices": len(tuner.devices), "calibration_s_per_gradient": t_grad,
+            "calibration_compile_s": t_compile,
+            "estimated_s": (cfg.steps * t_step if steps else cfg.budget * t_grad / 4 / cfg.n_train) * 2.3
+            + 6 * t_compile}
     print(json.dumps(info, indent=1))
     return 0

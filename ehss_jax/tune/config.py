@@ -35,11 +35,14 @@ TRAIN, TEST = "train/", "test/"
 TOP_KEYS = ("name", "scenario", "controller", "seed", "set", "set_file", "sample", "n_train", "n_test", "tune",
             "provenance")
 TUNE_KEYS = ("steps", "optimizer", "learning_rate", "schedule", "clip", "gradient", "phi_train", "curriculum",
-             "checkpoint_every", "baseline", "fd_step", "grad_outlier", "params", "objective")
+             "checkpoint_every", "baseline", "fd_step", "grad_outlier", "params", "objective", "method", "budget",
+             "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos")
 # optax optimisers that take a learning rate as their first argument.
 OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb")
 REDUCES = ("mean", "max", "quantile", "cvar")
 BASELINES = ("cmaes", "random", "none")
+# The tuner's own methods (``ehss_jax.tune.methods``): gradient-informed, on the law as deployed.
+TUNERS = ("gradient", "guided_es", "alpha")
 GRADIENTS = ("forward", "reverse", "auto")
 SCHEDULES = ("constant", "cosine")
 # Metrics with no useful gradient: settling_time is a last-crossing time (piecewise
@@ -106,6 +109,12 @@ class TuneConfig:
     objective: tuple  # Term, ...
     text: str
     set_file: dict = dataclasses.field(default_factory=dict)  # the values a set file contributed
+    method: str = "gradient"  # one of TUNERS
+    budget: int | None = None  # forward-pass equivalents for every method; None: the gradient's steps set it
+    fpe_per_grad_rollout: float | None = None  # None: measured in the run
+    zo_pairs: int = 4  # antithetic pairs of the zeroth-order estimates (alpha; guided_es's population / 2)
+    sigma: float = 0.05  # their perturbation, a fraction of the normalised box
+    chaos: bool = True  # measure the gradient's growth with the horizon at the initial gains
 
     @property
     def keys(self) -> list[str]:
@@ -118,16 +127,17 @@ class TuneConfig:
     def t_final(self) -> float:
         return float(self.fixed.get("sim.t_final", get_spec(self.scenario).t_final))
 
-    def horizon_at(self, step: int) -> float:
-        """The curriculum's horizon [s] at a step: equal shares of the steps per horizon."""
+    def horizon_at(self, step: int, steps: int | None = None) -> float:
+        """The curriculum's horizon [s] at a step of ``steps`` (default ``self.steps``): equal
+        shares of the steps per horizon."""
         if not self.curriculum:
             return self.t_final()
-        i = min(step * len(self.curriculum) // self.steps, len(self.curriculum) - 1)
+        i = min(step * len(self.curriculum) // (steps or self.steps), len(self.curriculum) - 1)
         return self.curriculum[i]
 
-    def phi_at(self, step: int) -> dict:
-        """The training boundary layers at a step: geometric from start to end."""
-        frac = step / max(self.steps - 1, 1)
+    def phi_at(self, step: int, steps: int | None = None) -> dict:
+        """The training boundary layers at a step of ``steps``: geometric from start to end."""
+        frac = min(step / max((steps or self.steps) - 1, 1), 1.0)
         return {k: s * (e / s) ** frac for k, (s, e) in self.phi_train.items()}
 
 
@@ -236,8 +246,28 @@ def _options(tune: dict) -> dict:
     if outlier < 1:
         raise ConfigError(f"tune.grad_outlier: {outlier:g}; allowed: >= 1 (a multiple of the median rollout's "
                           "gradient norm)")
+    method = _choice("tune.method", tune.get("method", "gradient"), TUNERS)
+    budget = tune.get("budget")
+    if budget is not None:
+        budget = _int("tune.budget", budget)
+    ratio = tune.get("fpe_per_grad_rollout")
+    if ratio is not None:
+        ratio = number("tune.fpe_per_grad_rollout", ratio)
+        if not 1 <= ratio <= 1e3:
+            raise ConfigError(f"tune.fpe_per_grad_rollout: {ratio:g}; allowed: 1 to 1000 (a gradient rollout's cost "
+                              "in forward rollouts; omit it to measure it in the run)")
+    pairs = _int("tune.zo_pairs", tune.get("zo_pairs", 4))
+    if pairs > 256:
+        raise ConfigError(f"tune.zo_pairs: {pairs}; allowed: 1 to 256")
+    sigma = number("tune.sigma", tune.get("sigma", 0.05))
+    if not 0 < sigma <= 0.5:
+        raise ConfigError(f"tune.sigma: {sigma:g}; allowed: 0 < sigma <= 0.5 (of the normalised box)")
+    chaos = tune.get("chaos", True)
+    if not isinstance(chaos, bool):
+        raise ConfigError(f"tune.chaos: {chaos!r}; allowed: true or false")
     return dict(steps=steps, optimizer=optimizer, learning_rate=lr, schedule=schedule, clip=clip, gradient=gradient,
-                checkpoint_every=ckpt, baseline=baseline, fd_step=fd_step, grad_outlier=outlier)
+                checkpoint_every=ckpt, baseline=baseline, fd_step=fd_step, grad_outlier=outlier, method=method,
+                budget=budget, fpe_per_grad_rollout=ratio, zo_pairs=pairs, sigma=sigma, chaos=chaos)
 
 
 def _params(params_raw, known, fixed, sample, explicit, scn, controller, scenario) -> list:

@@ -1,14 +1,29 @@
 """Tuning methods as strategies with one interface, each with a typed state (after evosax's
 ``init``/``ask``/``tell`` and optax's typed states):
 
-    state = method.init(tuner, budget)        # the state at the initial gains
-    state = method.step(tuner, state, clock)  # one iteration: a gradient step, one generation
-    method.done(tuner, state)                 # spent its steps or its budget
-    method.best(state)                        # (u, training objective) of the law as deployed
+    state = method.init(oracle, budget, seed)  # the state at the initial gains
+    state = method.step(oracle, state, clock)  # one iteration: a line-searched step, one generation
+    method.done(oracle, state)                 # spent its steps or its budget
+    method.best(state)                         # (u, training objective) of the law as deployed
 
-Every state carries ``rollouts``, what the method evaluated. The loop
-(:func:`ehss_jax.tune.run.run_method`) is the same for every method: it steps, checkpoints
-the methods that can be checkpointed, and shows progress. A new method is one more class here.
+A method sees the problem only through an *oracle* (:class:`ehss_jax.tune.run.Tuner`, or a
+synthetic one in the tests), in the normalised box ``u in [0, 1]^P``:
+
+- ``oracle.deployed(us)``: the training objective of the law as deployed at each row of
+  ``us``; costs ``len(us) * oracle.n`` rollouts;
+- ``oracle.surrogate(u, step, steps)``: a :class:`~ehss_jax.tune.problem.GradEval` of the
+  surrogate (the training boundary layers and horizon of that step); costs ``oracle.n``
+  gradient rollouts;
+- ``oracle.fd_check(u, g, step, steps)``: ``(relative error, rollouts)`` of ``g`` against
+  central differences;
+- ``oracle.fpe_per_grad``: what a gradient rollout costs in forward rollouts, measured;
+- ``oracle.cfg`` (the :class:`~ehss_jax.tune.config.TuneConfig`), ``oracle.n``, ``oracle.u0``.
+
+Every state counts what its method evaluated: ``rollouts`` of the deployed law and
+``grad_rollouts`` of the surrogate, so that ``fpe = rollouts + fpe_per_grad * grad_rollouts``
+(forward-pass equivalents) is the cost every comparison is matched on; finite-difference
+checks are counted apart (``fd_rollouts``). Every state's ``curve`` holds, per iteration,
+the fpe spent and the best deployed training objective so far with its gains.
 """
 
 from __future__ import annotations
@@ -20,7 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import TRAIN
+# Halvings of the step a line search tries before it moves anyway (to the last finite trial).
+MAX_TRIES = 4
+# The bias guard of the alpha-order estimator: the first-order gradient is rejected when it
+# lies this many standard errors from the zeroth-order one (Suh et al. 2022, section 4).
+BIAS_GUARD = 3.0
 
 
 def norm(g) -> float:
@@ -32,19 +51,92 @@ def norm(g) -> float:
     return float(s * np.linalg.norm(g / s)) if s > 0 else 0.0
 
 
+def fpe(oracle, state) -> float:
+    """Forward-pass equivalents a state has spent."""
+    return state.rollouts + oracle.fpe_per_grad * state.grad_rollouts
+
+
+def default_budget(oracle) -> float:
+    """The budget [fpe] when a config names none: what ``steps`` unbacktracked gradient steps cost."""
+    return oracle.n + oracle.cfg.steps * oracle.n * (1 + oracle.fpe_per_grad)
+
+
+def trusted(oracle, ev) -> bool:
+    """A surrogate gradient a step may follow: finite, from at least half the training rollouts."""
+    return bool(np.all(np.isfinite(np.asarray(ev.g))) and int(ev.n_used) >= oracle.n / 2)
+
+
+def zeroth_order(oracle, u, pairs: int, sigma: float, rng) -> tuple[np.ndarray, np.ndarray, int]:
+    """Antithetic zeroth-order estimate of the deployed objective's gradient at ``u``:
+    ``(mean estimate, the per-pair estimates (pairs, P), rollouts spent)``. Each pair
+    ``x+- = clip(u +- sigma e)`` gives ``(J(x+) - J(x-)) d / (2 sigma^2)`` with the half
+    displacement ``d = (x+ - x-) / 2`` (``sigma e`` inside the box): the gradient of the
+    Gaussian-smoothed objective, defined where the loop is not smooth. A pair with a
+    non-finite objective counts zero."""
+    P = np.asarray(u).shape[0]
+    e = rng.standard_normal((pairs, P))
+    up = np.clip(u[None] + sigma * e, 0.0, 1.0)
+    dn = np.clip(u[None] - sigma * e, 0.0, 1.0)
+    J = np.asarray(oracle.deployed(np.concatenate([up, dn])), float)
+    dJ = J[:pairs] - J[pairs:]
+    dJ = np.where(np.isfinite(dJ), dJ, 0.0)
+    G = dJ[:, None] * (up - dn) / 2 / (2 * sigma**2)
+    return G.mean(axis=0), G, 2 * pairs * oracle.n
+
+
+def alpha_weight(g1, C, G0) -> tuple[float, bool]:
+    """``(alpha, biased)`` of the alpha-order estimator (Suh, Simchowitz, Zhang and Tedrake,
+    ICML 2022): the weight of the first-order gradient ``g1 = sum_i c_i`` (rows of ``C``, one
+    per training draw) against the zeroth-order one (mean of the rows of ``G0``), by inverse
+    variance, ``alpha = var0 / (var0 + var1)`` with ``var1 = n tr Cov(c)`` and ``var0 = tr
+    Cov(G0) / M``; and 0 when the two differ by more than :data:`BIAS_GUARD` standard errors
+    ``sqrt(var0 + var1)`` (the first-order one is biased: a discontinuity, or a tangent that
+    chaos blew up)."""
+    g1 = np.asarray(g1, float)
+    if not np.all(np.isfinite(g1)):
+        return 0.0, True
+    G0 = np.asarray(G0, float)
+    M = G0.shape[0]
+    g0 = G0.mean(axis=0)
+    S0 = np.cov(G0, rowvar=False).reshape(g1.size, g1.size) if M > 1 else np.zeros((g1.size, g1.size))
+    rows = np.asarray(C, float)
+    rows = rows[np.any(rows != 0, axis=1)]
+    n = rows.shape[0]
+    S1 = np.cov(rows, rowvar=False).reshape(g1.size, g1.size) * n if n > 1 else np.zeros_like(S0)
+    var0, var1 = np.trace(S0) / M, np.trace(S1)
+    if norm(g1 - g0) > BIAS_GUARD * math.sqrt(var0 + var1):
+        return 0.0, True
+    return (1.0 if var0 + var1 == 0 else float(var0 / (var0 + var1))), False
+
+
+# ------------------------------------------------------------------ line-searched descent
+
 @dataclasses.dataclass(frozen=True)
 class GradientState:
-    """The gradient tuner's state after ``step`` steps: the normalised gains ``u`` and the
-    optimiser's state, the history (one row per step), the best deployed training objective
-    met at a checkpoint and its gains, and the gradient checks at the first and last step."""
+    """A descent method's state after ``step`` of its ``steps`` steps: the accepted gains
+    ``u`` with their deployed training objective ``J`` and the direction estimate ``g`` there
+    (with ``info``, what the estimate saw), the optimiser's state, the step scale of the line
+    search, the history (one row per step), the best deployed training objective over all
+    accepted points and its gains, the costs, and the gradient checks at the first and last
+    step."""
 
     step: int
+    steps: int
+    budget: float | None
+    seed: int
     u: object
+    g: tuple
+    info: dict
     opt_state: object
+    J: float
+    scale: float
     history: tuple
+    curve: tuple
     wall_s: float
     train_initial: float
     rollouts: int
+    grad_rollouts: int
+    fd_rollouts: int
     best_J: float
     best_u: tuple
     best_step: int
@@ -55,81 +147,189 @@ class GradientState:
 
     def meta(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in self.ARRAYS}
-        return {**d, "history": list(self.history), "best_u": list(self.best_u)}
+        return {**d, "history": list(self.history), "curve": list(self.curve), "best_u": list(self.best_u),
+                "g": list(self.g)}
 
     @classmethod
     def from_meta(cls, meta: dict, u, opt_state) -> "GradientState":
         names = {f.name for f in dataclasses.fields(cls)} - set(cls.ARRAYS)
         kw = {k: v for k, v in meta.items() if k in names}
-        return cls(u=u, opt_state=opt_state, **{**kw, "history": tuple(kw["history"]), "best_u": tuple(kw["best_u"])})
+        return cls(u=u, opt_state=opt_state, **{**kw, "history": tuple(kw["history"]), "curve": tuple(kw["curve"]),
+                                                "best_u": tuple(kw["best_u"]), "g": tuple(kw["g"])})
 
 
 class Gradient:
-    """Projected optax steps on the surrogate (the training boundary layers, the curriculum's
-    horizon), on the fixed training draws; every ``checkpoint_every`` steps the deployed law's
-    training objective, and the best gains seen there are the result."""
+    """Projected optax steps along the surrogate's gradient (the training boundary layers,
+    the curriculum's horizon) on the fixed training draws, each step a backtracking line
+    search on the law as deployed: a trial point is accepted when its deployed training
+    objective is no worse and the gradient there can be trusted (:func:`trusted`); else the
+    step is halved, back from the last accepted point. After :data:`MAX_TRIES` halvings it
+    moves to the last trial with a trusted gradient anyway, so that no point is repeated
+    for more than a step (a non-monotone search: the selected gains are the best deployed
+    training objective over every accepted point). A successful first try doubles the
+    scale back towards 1."""
 
     name = "gradient"
     checkpointed = True
 
-    def init(self, tuner, budget=None) -> GradientState:
-        J0 = tuner.deployed_train(tuner.u0)
-        return GradientState(step=0, u=tuner.u0, opt_state=tuner.place(tuner.opt.init(tuner.u0)), history=(),
-                             wall_s=0.0, train_initial=J0, rollouts=0, best_J=J0,
-                             best_u=tuple(np.asarray(tuner.u0).tolist()), best_step=0)
+    # -- what the descent methods differ in: the direction estimate at a point
 
-    def done(self, tuner, state: GradientState) -> bool:
-        return state.step >= tuner.cfg.steps
+    def estimate(self, oracle, u, step, steps, seed) -> tuple[np.ndarray, dict, int, int, bool]:
+        """``(g, info, rollouts, grad_rollouts, ok)`` of the direction estimate at ``u``."""
+        ev = oracle.surrogate(u, step, steps)
+        return np.asarray(ev.g, float), self._info(oracle, ev), 0, oracle.n, trusted(oracle, ev)
 
-    def checkpoint_due(self, tuner, state: GradientState) -> bool:
-        return state.step % tuner.cfg.checkpoint_every == 0 or state.step == tuner.cfg.steps
+    def step_cost(self, oracle) -> float:
+        """A step's cost in fpe when its first trial is accepted."""
+        return oracle.n * (1 + oracle.fpe_per_grad)
+
+    @staticmethod
+    def _info(oracle, ev) -> dict:
+        vals = [float(v) for v in np.asarray(ev.vals).ravel()]
+        return {"objective": float(ev.J), **{f"term_{i}": v for i, v in enumerate(vals)},
+                "grad_norm": norm(ev.g), "grad_snr": float(ev.snr),
+                "n_masked": int(oracle.n - int(ev.n_valid)), "n_grad_dropped": int(int(ev.n_valid) - int(ev.n_used))}
+
+    # -- the loop's interface
+
+    def init(self, oracle, budget=None, seed=None) -> GradientState:
+        cfg = oracle.cfg
+        seed = cfg.seed if seed is None else seed
+        u0 = np.asarray(oracle.u0, float)
+        J0 = float(np.asarray(oracle.deployed([u0]))[0])
+        steps = cfg.steps if budget is None else max(1, int((budget - oracle.n) // self.step_cost(oracle)))
+        g, info, r, gr, ok = self.estimate(oracle, u0, 0, steps, seed)
+        if not ok:
+            # No trusted gradient at the start and no earlier point to back off to: the
+            # zeroth-order estimate on the deployed law gives the first direction.
+            g, _, r0 = zeroth_order(oracle, u0, cfg.zo_pairs, cfg.sigma, np.random.default_rng([seed, 0]))
+            info, r = {**info, "fallback": "zeroth-order"}, r + r0
+        fd, fd_r = oracle.fd_check(u0, np.asarray(info.get("g1", g)), 0, steps)
+        st = GradientState(step=0, steps=steps, budget=budget, seed=seed, u=oracle.place(jnp.asarray(u0)),
+                           g=tuple(g.tolist()), info=info, opt_state=oracle.place(oracle.opt(steps).init(jnp.asarray(u0))),
+                           J=J0, scale=1.0, history=(), curve=(), wall_s=0.0, train_initial=J0, rollouts=oracle.n + r,
+                           grad_rollouts=gr, fd_rollouts=fd_r, best_J=J0, best_u=tuple(u0.tolist()), best_step=0,
+                           fd_first=fd)
+        return dataclasses.replace(st, curve=({"fpe": fpe(oracle, st), "best_train": J0, "best_u": list(st.best_u)},))
+
+    def done(self, oracle, state: GradientState) -> bool:
+        if state.budget is None:
+            return state.step >= state.steps
+        if fpe(oracle, state) + self.step_cost(oracle) > state.budget:
+            return True
+        # A budget plans its steps at full cost; rejected trials cost less, so a constant
+        # learning rate steps on (to a cap) until the budget is spent. A cosine one has
+        # decayed to zero by then.
+        return state.step >= state.steps * (1 if oracle.cfg.schedule == "cosine" else 4)
+
+    def checkpoint_due(self, oracle, state: GradientState) -> bool:
+        return state.step % oracle.cfg.checkpoint_every == 0 or self.done(oracle, state)
 
     def best(self, state: GradientState):
         return np.asarray(state.best_u), state.best_J
 
     def progress(self, state: GradientState) -> str:
-        row = state.history[-1]
-        return f"J={row['objective']:.4g} |g|={row['grad_norm']:.3g}"
+        return f"J={state.J:.4g} best={state.best_J:.4g} scale={state.scale:.2g}"
 
-    def step(self, tuner, state: GradientState, clock) -> GradientState:
-        cfg, k = tuner.cfg, state.step
-        b, real, _ = tuner.problem.batch(TRAIN, cfg.horizon_at(k))
-        phis = tuner.phis(k)
-        u = state.u
-        u_new, opt_state, J, vals, n_valid, n_used, g, snr = tuner.step_fn(u, state.opt_state, b, real, phis)
-        g = np.asarray(g)
-        row = {"step": k, "objective": float(J), **{f"term_{i}": float(v) for i, v in enumerate(vals)},
-               "grad_norm": norm(g), "grad_snr": float(snr),
-               "skipped": bool(not np.all(np.isfinite(g))), "n_masked": int(cfg.n_train - int(n_valid)),
-               "n_grad_dropped": int(int(n_valid) - int(n_used)),
-               "horizon": cfg.horizon_at(k),
-               **{f"param:{key}": float(v) for key, v in zip(cfg.keys, tuner.values(u))},
-               **{f"phi_train:{key}": float(v) for key, v in phis.items()},
-               "grad": g.tolist()}
-        checks = {}
-        if k == 0:
-            checks["fd_first"] = tuner.gradient_check(u, g, 0)
-        if k == cfg.steps - 1:
-            checks["fd_last"] = tuner.gradient_check(u, g, k)
-        rollouts = state.rollouts + cfg.n_train
-        row["rollouts"] = rollouts
-        best = {}
-        if (k + 1) % cfg.checkpoint_every == 0 or k + 1 == cfg.steps:
-            row["train_deployed_after"] = Jd = tuner.deployed_train(u_new)
-            # The deployed law's objective is not the surrogate's: keep the best gains seen
-            # on the training draws (never the held-out ones).
-            if Jd < state.best_J:
-                best = dict(best_J=Jd, best_u=tuple(np.asarray(u_new).tolist()), best_step=k + 1)
-        row["wall_s"] = clock()
-        return dataclasses.replace(state, step=k + 1, u=u_new, opt_state=opt_state, history=state.history + (row,),
-                                   wall_s=row["wall_s"], rollouts=rollouts, **checks, **best)
+    def step(self, oracle, state: GradientState, clock) -> GradientState:
+        cfg, k, n = oracle.cfg, state.step, oracle.n
+        u = np.asarray(state.u, float)
+        g = jnp.asarray(state.g)
+        updates, opt_new = oracle.update(state.steps)(g, state.opt_state, jnp.asarray(u))
+        updates = np.asarray(updates, float)
+        rollouts, grad_rollouts, scale, moved, tries, improved = 0, 0, state.scale, None, 0, None
+        for tries in range(1, MAX_TRIES + 1):
+            trial = np.clip(u + scale * updates, 0.0, 1.0)
+            if np.array_equal(trial, u):
+                moved = (trial, state.J, np.asarray(state.g), state.info)  # on the box's edge: nothing to try
+                break
+            Jt = float(np.asarray(oracle.deployed([trial]))[0])
+            rollouts += n
+            if math.isfinite(Jt) and (Jt <= state.J or tries == MAX_TRIES):
+                gt, info, r, gr, ok = self.estimate(oracle, trial, k + 1, state.steps, state.seed)
+                rollouts, grad_rollouts = rollouts + r, grad_rollouts + gr
+                if ok:
+                    moved = (trial, Jt, gt, info)
+                    break
+                if Jt <= state.J:
+                    # Better, but its gradient cannot be trusted: one half step back, where it
+                    # may be; the second such trial ends the search.
+                    if improved is not None:
+                        improved = min(improved, (Jt, tuple(trial), info), key=lambda c: c[0])
+                        break
+                    improved = (Jt, tuple(trial), info)
+            scale *= 0.5
+        if moved is None and improved is not None:
+            # The deployed law improved, but its gradient there cannot be trusted (tangents that
+            # blew up, too few rollouts): move there anyway, on the zeroth-order estimate of the
+            # deployed objective, rather than stand still at a wall.
+            Jt, trial, info = improved
+            trial = np.asarray(trial)
+            g0, _, r = zeroth_order(oracle, trial, cfg.zo_pairs, cfg.sigma, np.random.default_rng([state.seed, k + 1]))
+            rollouts += r
+            moved = (trial, Jt, g0, {**info, "fallback": "zeroth-order"})
+        cost = dict(rollouts=state.rollouts + rollouts, grad_rollouts=state.grad_rollouts + grad_rollouts)
+        new = {}
+        if moved is not None:
+            trial, Jt, gt, info = moved
+            new = dict(u=oracle.place(jnp.asarray(trial)), g=tuple(gt.tolist()), info=info, opt_state=opt_new, J=Jt,
+                       # A first try that held doubles the scale back towards 1; a step shortened
+                       # for an untrusted gradient (not a worse objective) keeps the old one.
+                       scale=(min(1.0, 2 * scale) if tries == 1 else
+                              state.scale if improved is not None else scale))
+            if Jt < state.best_J:
+                new.update(best_J=Jt, best_u=tuple(trial.tolist()), best_step=k + 1)
+        else:
+            new = dict(scale=scale)
+        st = dataclasses.replace(state, step=k + 1, **cost, **new)
+        if st.step == st.steps:
+            fd, fd_r = oracle.fd_check(np.asarray(st.u), np.asarray(st.info.get("g1", st.g)), k, st.steps)
+            st = dataclasses.replace(st, fd_last=fd, fd_rollouts=st.fd_rollouts + fd_r)
+        vals = oracle.values(np.asarray(st.u))
+        row = {"step": k, **state.info, "grad": list(state.g), "skipped": moved is None, "tries": tries,
+               "scale": scale, "horizon": cfg.horizon_at(k, state.steps),
+               **{f"param:{key}": float(v) for key, v in zip(cfg.keys, vals)},
+               **{f"phi_train:{key}": float(v) for key, v in cfg.phi_at(k, state.steps).items()},
+               "rollouts": st.rollouts, "grad_rollouts": st.grad_rollouts, "fpe": fpe(oracle, st),
+               "train_deployed_after": st.J, "wall_s": clock()}
+        row["zeroth_order"] = row.pop("fallback", None) is not None
+        row.pop("g1", None)
+        return dataclasses.replace(st, history=state.history + (row,), wall_s=row["wall_s"],
+                                   curve=state.curve + ({"fpe": row["fpe"], "best_train": st.best_J,
+                                                         "best_u": list(st.best_u)},))
 
+
+class Alpha(Gradient):
+    """The alpha-order estimator (Suh et al., ICML 2022) in the same line-searched descent:
+    at each point, the surrogate's first-order gradient and an antithetic zeroth-order
+    estimate on the law as deployed, on the same training draws, mixed by inverse variance
+    with the bias guard (:func:`alpha_weight`)."""
+
+    name = "alpha"
+
+    def step_cost(self, oracle) -> float:
+        return oracle.n * (1 + oracle.fpe_per_grad + 2 * oracle.cfg.zo_pairs)
+
+    def estimate(self, oracle, u, step, steps, seed):
+        cfg = oracle.cfg
+        ev = oracle.surrogate(u, step, steps)
+        g0, G0, r = zeroth_order(oracle, u, cfg.zo_pairs, cfg.sigma, np.random.default_rng([seed, step]))
+        g1 = np.asarray(ev.g, float)
+        a, biased = alpha_weight(g1, ev.C, G0) if trusted(oracle, ev) else (0.0, True)
+        g = a * g1 + (1 - a) * g0 if a > 0 else g0
+        # g1: the first-order gradient, the one the finite-difference checks judge.
+        info = {**self._info(oracle, ev), "alpha": a, "bias_guard": biased, "g1": g1.tolist()}
+        return g, info, r, oracle.n, bool(np.all(np.isfinite(g)))
+
+
+# ------------------------------------------------------------------ populations
 
 @dataclasses.dataclass(frozen=True)
 class SearchState:
-    """A population method's state after ``generation`` generations: its PRNG key, the
-    strategy's own state (CMA-ES's mean and covariance; none for random search), the best
-    deployed training objective and its gains, and the best-so-far curve."""
+    """A population method's state after ``generation`` of its ``generations``: its PRNG
+    key, the strategy's own state (CMA-ES's mean and covariance; none for random search),
+    the best deployed training objective and its gains, the costs and the best-so-far
+    curve."""
 
     generation: int
     generations: int
@@ -139,25 +339,33 @@ class SearchState:
     best_u: object
     best_J: float
     rollouts: int
+    grad_rollouts: int
     curve: tuple
 
 
 class _Population:
     """Generations of one population each (a vmapped batch of rollouts) on the law as
-    deployed and the training draws, within a budget of rollouts; candidates are repaired
-    onto the box, the bounds the gradient tuner has too."""
+    deployed and the training draws, within a budget in fpe; candidates are repaired onto
+    the box, the bounds the gradient tuner has too."""
 
     checkpointed = False
 
-    def init(self, tuner, budget: int) -> SearchState:
-        cfg, P = tuner.cfg, len(tuner.cfg.params)
-        pop = 4 + int(3 * math.log(P))  # CMA-ES's default population size
-        gens = max(1, budget // (pop * cfg.n_train))
-        key = jax.random.PRNGKey(cfg.seed)
-        key, es_state = self._init(tuner, key, pop, P)
-        return SearchState(0, gens, pop, key, es_state, np.asarray(tuner.u0), math.inf, 0, ())
+    def population(self, P: int, cfg) -> int:
+        return 4 + int(3 * math.log(P))  # CMA-ES's default population size
 
-    def done(self, tuner, state: SearchState) -> bool:
+    def generation_cost(self, oracle, pop: int) -> float:
+        return pop * oracle.n
+
+    def init(self, oracle, budget: float, seed=None) -> SearchState:
+        cfg, P = oracle.cfg, len(oracle.cfg.params)
+        pop = self.population(P, cfg)
+        budget = default_budget(oracle) if budget is None else budget
+        gens = max(1, int(budget // self.generation_cost(oracle, pop)))
+        key = jax.random.PRNGKey(cfg.seed if seed is None else seed)
+        key, es_state = self._init(oracle, key, pop, P)
+        return SearchState(0, gens, pop, key, es_state, np.asarray(oracle.u0), math.inf, 0, 0, ())
+
+    def done(self, oracle, state: SearchState) -> bool:
         return state.generation >= state.generations
 
     def best(self, state: SearchState):
@@ -166,24 +374,25 @@ class _Population:
     def progress(self, state: SearchState) -> str:
         return f"best J={state.best_J:.4g}"
 
-    def step(self, tuner, state: SearchState, clock=None) -> SearchState:
-        b, real, _ = tuner.problem.batch(TRAIN)
+    def step(self, oracle, state: SearchState, clock=None) -> SearchState:
         key, ka, kt = jax.random.split(state.key, 3)
-        x, es_state = self._ask(ka, state, len(tuner.cfg.params))
+        x, es_state, grad_rollouts = self._ask(ka, state, oracle)
         x = jnp.clip(x, 0.0, 1.0)
-        J, _ = tuner.evaluate(np.asarray(x), b, real)
-        J = np.asarray(J)
+        J = np.asarray(oracle.deployed(np.asarray(x)), float)
         fit = np.where(np.isfinite(J), J, 1e300)
         es_state = self._tell(kt, x, fit, es_state)
-        spent = state.rollouts + state.population * tuner.cfg.n_train
+        spent = state.rollouts + state.population * oracle.n
         i = int(np.argmin(fit))
         best_u, best_J = state.best_u, state.best_J
         # 1e300 ranks a candidate whose objective is not finite for the strategy; it is never a best.
         if np.isfinite(J[i]) and fit[i] < best_J:
             best_J, best_u = float(fit[i]), np.asarray(x[i])
-        return dataclasses.replace(state, generation=state.generation + 1, key=key, es_state=es_state,
-                                   best_u=best_u, best_J=best_J, rollouts=spent,
-                                   curve=state.curve + ({"rollouts": spent, "best_train": best_J},))
+        st = dataclasses.replace(state, generation=state.generation + 1, key=key, es_state=es_state,
+                                 best_u=best_u, best_J=best_J, rollouts=spent,
+                                 grad_rollouts=state.grad_rollouts + grad_rollouts)
+        return dataclasses.replace(st, curve=state.curve + ({"rollouts": spent, "fpe": fpe(oracle, st),
+                                                             "best_train": best_J,
+                                                             "best_u": np.asarray(best_u).tolist()},))
 
 
 class CMAES(_Population):
@@ -191,16 +400,57 @@ class CMAES(_Population):
 
     name = "cmaes"
 
-    def _init(self, tuner, key, pop, P):
+    def _init(self, oracle, key, pop, P):
         from evosax.algorithms import CMA_ES
 
         self._es = CMA_ES(population_size=pop, solution=jnp.zeros(P))
         self._params = self._es.default_params.replace(std_init=0.25)  # a quarter of the box
         key, k0 = jax.random.split(key)
-        return key, self._es.init(k0, jnp.asarray(np.asarray(tuner.u0)), self._params)
+        return key, self._es.init(k0, jnp.asarray(np.asarray(oracle.u0)), self._params)
 
-    def _ask(self, key, state, P):
-        return self._es.ask(key, state.es_state, self._params)
+    def _ask(self, key, state, oracle):
+        return (*self._es.ask(key, state.es_state, self._params), 0)
+
+    def _tell(self, key, x, fit, es_state):
+        return self._es.tell(key, x, jnp.asarray(fit), es_state, self._params)[0]
+
+
+class GuidedES(_Population):
+    """Guided ES (Maheswaranathan et al., ICML 2019; evosax's ``GuidedES``): antithetic pairs
+    drawn from a Gaussian stretched along the surrogate's gradient at the mean (half the
+    variance in that one-dimensional subspace, half in the full space), evaluated on the law
+    as deployed; the mean follows their antithetic estimate with optax's Adam at the
+    config's learning rate. A gradient that is not finite leaves the subspace to the full
+    space."""
+
+    name = "guided_es"
+
+    def population(self, P, cfg):
+        return 2 * cfg.zo_pairs
+
+    def generation_cost(self, oracle, pop):
+        return oracle.n * (pop + oracle.fpe_per_grad)
+
+    def _init(self, oracle, key, pop, P):
+        import optax
+        from evosax.algorithms import GuidedES as _GES
+
+        cfg = oracle.cfg
+        self._es = _GES(population_size=pop, solution=jnp.zeros(P), subspace_dims=1,
+                        optimizer=optax.adam(cfg.learning_rate), std_schedule=optax.constant_schedule(cfg.sigma))
+        self._params = self._es.default_params
+        key, k0 = jax.random.split(key)
+        return key, self._es.init(k0, jnp.asarray(np.asarray(oracle.u0)), self._params)
+
+    def _ask(self, key, state, oracle):
+        mean = np.clip(np.asarray(state.es_state.mean, float), 0.0, 1.0)
+        ev = oracle.surrogate(mean, state.generation, state.generations)
+        g = np.asarray(ev.g, float)
+        if not np.all(np.isfinite(g)) or not np.any(g):
+            g = np.random.default_rng([int(state.generation), 1]).standard_normal(g.shape)  # no guide: any direction
+        es = state.es_state.replace(mean=jnp.asarray(mean), grad=jnp.asarray(g / norm(g)))
+        x, es = self._es.ask(key, es, self._params)
+        return x, es, oracle.n
 
     def _tell(self, key, x, fit, es_state):
         return self._es.tell(key, x, jnp.asarray(fit), es_state, self._params)[0]
@@ -211,14 +461,16 @@ class RandomSearch(_Population):
 
     name = "random"
 
-    def _init(self, tuner, key, pop, P):
+    def _init(self, oracle, key, pop, P):
         return key, None
 
-    def _ask(self, key, state, P):
-        return jax.random.uniform(key, (state.population, P), jnp.float64), None
+    def _ask(self, key, state, oracle):
+        return jax.random.uniform(key, (state.population, len(oracle.cfg.params)), jnp.float64), None, 0
 
     def _tell(self, key, x, fit, es_state):
         return None
 
 
-METHODS = {"gradient": Gradient, "cmaes": CMAES, "random": RandomSearch}
+METHODS = {"gradient": Gradient, "guided_es": GuidedES, "alpha": Alpha, "cmaes": CMAES, "random": RandomSearch}
+# Methods whose runs differ by seed (compare runs three seeds of each).
+STOCHASTIC = ("guided_es", "alpha", "cmaes", "random")

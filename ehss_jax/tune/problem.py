@@ -115,8 +115,8 @@ class Problem:
     def metrics(self, V, batch, phis=None):
         return jax.vmap(rollout)(self._apply(batch, V, phis))
 
-    def value_and_grad(self, u, batch, real, phis):
-        """``(J, term values, valid, dJ/du, rollouts used, gradient SNR)`` of the surrogate at ``u``.
+    def value_and_grad(self, u, batch, real, phis) -> "GradEval":
+        """The surrogate's objective and gradient at ``u`` (:class:`GradEval`).
 
         By the chain rule ``dJ/du = sum_i c_i``, with ``c_i = (dJ/dX_i)(dX_i/du)`` the
         contribution of rollout ``i`` (``X_i``: its terms' metrics). A rollout whose
@@ -155,15 +155,18 @@ class Problem:
         # A tangent that grew exponentially (the sampled loop's sensitivity, not the
         # objective's slope) shows as a contribution orders of magnitude above the rest:
         # left out, and counted, like a non-finite one.
-        norms = jnp.sqrt(jnp.sum(jnp.where(used[:, None], C, 0.0) ** 2, axis=1))
+        raw = jnp.where(used, jnp.sqrt(jnp.sum(jnp.where(used[:, None], C, 0.0) ** 2, axis=1)), jnp.inf)
+        norms = jnp.where(used, raw, 0.0)
         # Judged against the median of the nonzero contributions: a max or quantile term puts
         # its gradient on one draw (or a few), so the median of all of them is 0 and would drop
         # the very draw that carries the gradient. None nonzero: the scale is inf, none dropped.
         used &= norms <= self.cfg.grad_outlier * O.quantile(norms, used & (norms > 0), 0.5)
-        g = jnp.sum(jnp.where(used[:, None], C, 0.0), axis=0)
+        Cu = jnp.where(used[:, None], C, 0.0)
+        g = jnp.sum(Cu, axis=0)
         # No valid rollout or no finite contribution: no gradient, and the step is skipped.
         g = jnp.where(jnp.isfinite(J) & jnp.any(used), g, jnp.nan)
-        return J, vals, valid, g, used, gradient_snr(C, used)
+        return GradEval(J, vals, jnp.sum(valid), g, jnp.sum(used), gradient_snr(C, used), Cu,
+                        jnp.where(valid, raw, jnp.nan))
 
     def objective_many(self, V, batch, real, phis=None):
         """``J`` of each candidate row of values ``V`` (``(C, P)``), with its per-rollout ``Metrics``."""
@@ -195,19 +198,27 @@ def gradient_snr(C, used):
     return jnp.where(n >= 2, snr, jnp.nan)
 
 
-def make_train_step(problem: Problem, opt):
-    """One projected optimiser step, compiled; returns the new ``u`` and optimiser
-    state and the objective, terms, valid count and gradient at the old ``u``."""
-    import optax
+class GradEval(eqx.Module):
+    """One surrogate gradient evaluation on a batch: the objective ``J``, its term values,
+    the valid rollouts' count, ``g = dJ/du`` (NaN when no rollout gave a finite
+    contribution), the count of rollouts the gradient used, its SNR across them
+    (:func:`gradient_snr`), the used per-rollout contributions ``C`` (``(n, P)``, zero rows
+    for the rest) and every valid rollout's contribution norm (inf when not finite, NaN
+    when the rollout is not valid)."""
 
-    @eqx.filter_jit
-    def step(u, opt_state, batch, real, phis):
-        J, vals, valid, g, used, snr = problem.value_and_grad(u, batch, real, phis)
-        updates, opt_state = opt.update(g, opt_state, u)
-        u_new = optax.projections.projection_box(optax.apply_updates(u, updates), 0.0, 1.0)
-        return u_new, opt_state, J, vals, jnp.sum(valid), jnp.sum(used), g, snr
+    J: jax.Array
+    vals: jax.Array
+    n_valid: jax.Array
+    g: jax.Array
+    n_used: jax.Array
+    snr: jax.Array
+    C: jax.Array
+    norms: jax.Array
 
-    return step
+
+def make_grad_fn(problem: Problem):
+    """``(u, batch, real, phis) -> GradEval``, compiled once per batch shape."""
+    return eqx.filter_jit(problem.value_and_grad)
 
 
 def make_objective_many(problem: Problem):

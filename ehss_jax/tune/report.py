@@ -55,16 +55,20 @@ def heldout_table(cfg: TuneConfig, tuner, m, n_rows: int):
 
 
 def gains_toml(cfg: TuneConfig, result: dict, baseline: bool = False) -> str:
-    """``gains.toml`` (the gradient tuner's gains), or with ``baseline`` the gradient-free
+    """``gains.toml`` (the tuner's gains), or with ``baseline`` the gradient-free
     baseline's best training candidate, for ``--set-file``."""
     o, b = result["objective"], result["baseline"]
     what = (f"{b['method']} baseline, held-out objective {o['test_initial']:.6g} -> {b['test_final']:.6g}"
             if baseline else f"held-out objective {o['test_initial']:.6g} -> {o['test_final']:.6g}")
+    values = b["params"] if baseline else {key: p["final"] for key, p in result["params"].items()}
+    return gains_text(cfg, b["method"] if baseline else result["method"], values, what)
+
+
+def gains_text(cfg: TuneConfig, method: str, values: dict, what: str) -> str:
+    """A ``--set-file`` of tuned ``values`` with a comment line saying ``what`` they reached."""
     lines = [f"# ehss tune {cfg.name}: {cfg.controller} on {cfg.scenario}, {what}",
              "[tuned]", f"controller = {json.dumps(cfg.controller)}", f"scenario = {json.dumps(cfg.scenario)}",
-             f"method = {json.dumps(b['method'] if baseline else 'gradient')}",
-             f"fingerprint = {json.dumps(cfg.fingerprint())}", "", "[set]"]
-    values = b["params"] if baseline else {key: p["final"] for key, p in result["params"].items()}
+             f"method = {json.dumps(method)}", f"fingerprint = {json.dumps(cfg.fingerprint())}", "", "[set]"]
     for key, v in values.items():
         lines.append(f"{json.dumps(key)} = {toml_value(v)}")
     return "\n".join(lines) + "\n"
@@ -81,11 +85,17 @@ def _fmt(v, digits=4):
 def to_markdown(cfg: TuneConfig, result: dict) -> str:
     o, b, gc = result["objective"], result["baseline"], result["gradient_check"]
     terms = " + ".join(result["objective"]["terms"])
+    cost = result["cost"]
+    mc = cost[result["method"]]
+    how = (f"{result['steps']} line-searched {cfg.optimizer} steps ({result['method']}), learning rate "
+           f"{cfg.learning_rate:g} of the normalised box, {result['gradient_mode']}-mode gradients"
+           if result["method"] != "guided_es" else
+           f"{result['steps']} generations of guided ES ({2 * cfg.zo_pairs} candidates each, sigma {cfg.sigma:g})")
     L = [f"# Tuning `{cfg.name}`: {cfg.controller} on {cfg.scenario}", "",
          f"Objective (minimised): {terms}. Training draws: {cfg.n_train}, held-out draws: {cfg.n_test} "
-         f"(another stream of seed {cfg.seed}). {cfg.steps} {cfg.optimizer} steps, learning rate "
-         f"{cfg.learning_rate:g} of the normalised box, {result['gradient_mode']}-mode gradients, "
-         f"{result['rollouts']} training rollouts, {result['wall_s']:.1f} s.", ""]
+         f"(another stream of seed {cfg.seed}). {how}; {mc['fpe']:.0f} forward-pass equivalents "
+         f"({result['rollouts']} deployed rollouts, {result['grad_rollouts']} gradient rollouts at "
+         f"{mc['fpe_per_grad_rollout']:g} each), {result['wall_s']:.1f} s.", ""]
     if cfg.phi_train:
         pt = ", ".join(f"`{k}` {s:g} -> {e:g}" for k, (s, e) in cfg.phi_train.items())
         dep = ", ".join(f"`{k}` = {v:g}" for k, v in result["phi_deployed"].items())
@@ -98,8 +108,9 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
                  f"[{p['low']:g}, {p['high']:g}] | {p['scale']} |")
     li = result["last_iterate"]
     sn = result["gradient_snr"]
-    L += ["", f"Tuned: the gains after step {result['selected_step']}, the best of the checkpoints on the training "
-          "draws with the law as deployed; the last iterate is its own column.", "",
+    L += ["", (f"Tuned: the gains after step {result['selected_step']}, the best deployed training objective over "
+                "every accepted point; the last iterate is its own column." if result["selected_step"] is not None
+                else "Tuned: the best evaluated candidate on the training draws, the law as deployed."), "",
           "## Objective", "", "| | initial | tuned | last iterate | baseline |", "|---|---|---|---|---|",
           f"| training draws, deployed law | {_fmt(o['train_initial'])} | {_fmt(o['train_final'])} | "
           f"{_fmt(li['train'])} | {_fmt(b['train_final'])} |",
@@ -139,6 +150,7 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
           f"per-draw contributions; above 1: the draws agree on its direction): median "
           f"{_fmt(sn['median'], 2)}, lowest {_fmt(sn['min'], 2)}, below 1 on {sn['steps_below_1']} of "
           f"{sn['steps_with_value']} steps.", "",
+          *_cost_lines(cfg, result), *_chaos_lines(result),
           *(["## Warnings", "", *[f"- {w}" for w in result["warnings"]], ""] if result["warnings"] else []),
           "## Held-out metrics (median / p95 over non-diverged rollouts)", "",
           "| metric | unit | initial | tuned |", "|---|---|---|---|"]
@@ -154,6 +166,47 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
         L.append(f"| {name} | {unit} | {_fmt(sc(ti[name]['median']))} / {_fmt(sc(ti[name]['p95']))} | "
                  f"{_fmt(sc(tf[name]['median']))} / {_fmt(sc(tf[name]['p95']))} |")
     return "\n".join(L) + "\n"
+
+
+def _cost_lines(cfg: TuneConfig, result: dict) -> list:
+    """The cost table: every method's evaluations in forward-pass equivalents (fpe)."""
+    cost = result["cost"]
+    meas = cost["measured"]
+    how = ("pinned by the config" if meas.get("pinned") else
+           f"measured in this run: gradient call {meas['gradient_s']:.3g} s against forward call "
+           f"{meas['forward_s']:.3g} s, ratio {meas['ratio']:.3g}, rounded up to a quarter")
+    L = ["## Cost", "", f"One deployed rollout is 1 fpe; one gradient rollout {result['cost'][result['method']]['fpe_per_grad_rollout']:g} "
+         f"fpe ({how}). " + (f"Budget: {cost['budget_fpe']} fpe for every method." if cost["budget_fpe"] else
+                             "The baseline gets what the tuner spent."), "",
+         "| method | fpe | deployed rollouts | gradient rollouts | wall [s] |", "|---|---|---|---|---|"]
+    for name, c in cost.items():
+        if isinstance(c, dict) and "fpe" in c:
+            L.append(f"| {name} | {c['fpe']:.0f} | {c['rollouts']} | {c['grad_rollouts']} | {c['wall_s']:.1f} |")
+    gc = result["gradient_check"]
+    L += ["", f"Not in the budget: the gradient checks ({gc['rollouts']} rollouts)"
+          + (f", the cost measurement ({meas['rollouts']} + {meas['grad_rollouts']} gradient rollouts)"
+             if not meas.get("pinned") else "")
+          + (f", the chaos measurement ({result['chaos']['grad_rollouts']} gradient rollouts)" if result["chaos"] else "")
+          + f". Line searches backtracked on {result['backtracked_steps']} steps; {result['skipped_steps']} did not move.",
+          ""]
+    return L
+
+
+def _chaos_lines(result: dict) -> list:
+    ch = result["chaos"]
+    if not ch:
+        return []
+    L = ["## Chaos at the initial gains", "",
+         "Per-draw gradient contribution |c_i| of the surrogate against the horizon (Metz et al. 2021: a chaotic "
+         "loop's tangents grow exponentially with it).", "",
+         "| horizon [s] | median |c_i| | largest | not finite |", "|---|---|---|---|"]
+    L += [f"| {r['horizon_s']:g} | {_fmt(r['median'])} | {_fmt(r['max'])} | {r['not_finite']} |" for r in ch["horizons"]]
+    rate = ch["growth_rate_per_s"]
+    L += ["", f"Fitted growth rate of the median: {_fmt(rate, 3)} 1/s"
+          + (f", {ch['e_folds_over_horizon']:.3g} e-folds over the {ch['horizon_s']:g} s horizon" if rate is not None else "")
+          + (". **The horizon exceeds what the gradient can see**" if ch["horizon_exceeds_gradient"] else "")
+          + ".", ""]
+    return L
 
 
 def _log_panel(ax, series: list, empty: str) -> None:
@@ -195,28 +248,24 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, f
         a1.plot(*zip(*sur), "-", label="surrogate (phi_train), training draws" if cfg.phi_train else "training draws")
     if dep:
         a1.plot(*zip(*dep), "o", label="deployed law, training draws")
-    _log_panel(a1, [sur, dep], "no finite objective: every training rollout diverged")
-    a1.set_xlabel("gradient step")
+    _log_panel(a1, [sur, dep], "no steps: a population method" if not history else
+               "no finite objective: every training rollout diverged")
+    a1.set_xlabel("step")
     a1.set_ylabel("objective")
-    a1.set_title("gradient tuner")
+    a1.set_title(f"{result['method']} tuner")
     if sur or dep:
         a1.legend(fontsize=8)
     J0 = result["objective"]["train_initial"]
-    grad = _finite([(0, J0)] + [(r["rollouts"], r["train_deployed_after"]) for r in history
-                                 if "train_deployed_after" in r])
-    base = _finite([(0, J0)] + [(c["rollouts"], c["best_train"]) for c in curve]) if curve else []
+    grad = _finite([(c["fpe"], c["best_train"]) for c in result["curve"]])
+    base = _finite([(0, J0)] + [(c["fpe"], c["best_train"]) for c in curve]) if curve else []
     if grad:
-        a2.plot(*zip(*grad), "o-", label=f"gradient ({result['gradient_mode']} mode)")
+        a2.plot(*zip(*grad), ".-", label=f"{result['method']} (best so far)")
     if base:
-        a2.plot(*zip(*base), "s-", label=f"{result['baseline']['method']} (best so far)")
-    sel = result["selected_step"]
-    tuned = _finite([(sel * cfg.n_train, result["objective"]["train_final"])]) if sel else []
-    if tuned:
-        a2.plot(*zip(*tuned), "*", ms=14, color="C2", label=f"tuned (step {sel})")
-    _log_panel(a2, [grad, base, tuned], "no finite objective on the deployed law")
-    a2.set_xlabel("training rollouts spent")
+        a2.plot(*zip(*base), "s-", ms=3, label=f"{result['baseline']['method']} (best so far)")
+    _log_panel(a2, [grad, base], "no finite objective on the deployed law")
+    a2.set_xlabel("forward-pass equivalents spent")
     a2.set_ylabel("objective (deployed, training draws)")
-    a2.set_title("objective reached per rollout spent")
+    a2.set_title("objective reached per cost")
     if grad or base:
         a2.legend(fontsize=8)
     snr = _finite([(r["step"] + 1, r.get("grad_snr", np.nan)) for r in history])

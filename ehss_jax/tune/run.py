@@ -38,30 +38,33 @@ from ..runspec import paired, scores, test_hook, wins
 from ..scenarios import getter
 from . import objective as O
 from .config import TEST, TRAIN, TuneConfig
-from .methods import METHODS, Gradient, GradientState, norm
-from .problem import Problem, make_objective_many, make_train_step
+from .methods import METHODS, GradientState, fpe, norm
+from .problem import Problem, make_grad_fn, make_objective_many
 
 CHECKPOINT = "checkpoint.npz"
 
 
-def build_optimizer(cfg: TuneConfig):
+def build_optimizer(cfg: TuneConfig, steps: int | None = None):
+    """The descent's optax transform over ``steps`` steps (default ``cfg.steps``)."""
     import optax
 
-    lr = (optax.cosine_decay_schedule(cfg.learning_rate, cfg.steps) if cfg.schedule == "cosine"
+    steps = steps or cfg.steps
+    lr = (optax.cosine_decay_schedule(cfg.learning_rate, steps) if cfg.schedule == "cosine"
           else cfg.learning_rate)
     inner = optax.chain(optax.clip_by_global_norm(cfg.clip), getattr(optax, cfg.optimizer)(lr))
-    # A non-finite gradient (a surrogate too sharp for the sample period) skips the
-    # step instead of poisoning the moments; the count is reported per step.
-    return optax.apply_if_finite(inner, max_consecutive_errors=cfg.steps + 1)
+    # The line search follows only trusted gradients; this guard keeps the moments clean
+    # should a non-finite one ever reach the optimiser.
+    return optax.apply_if_finite(inner, max_consecutive_errors=steps + 1)
 
 
 # ------------------------------------------------------------------ checkpoints
 
-def _save_checkpoint(out: str, cfg: TuneConfig, state: GradientState) -> None:
+def _save_checkpoint(out: str, cfg: TuneConfig, state: GradientState, fpe_per_grad: float) -> None:
     leaves = jax.tree.leaves(state.opt_state)
     arrays = {"u": np.asarray(state.u)}
     arrays.update({f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)})
-    meta = {**state.meta(), "fingerprint": cfg.fingerprint(), "code": R.code_version()}
+    meta = {**state.meta(), "fingerprint": cfg.fingerprint(), "code": R.code_version(),
+            "fpe_per_grad": fpe_per_grad}
     # Python's JSON writes inf and NaN as Infinity and NaN and reads them back exactly; the
     # outputs' null (``dumps``) would lose a non-finite gradient check and break the resume.
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
@@ -72,9 +75,10 @@ def _save_checkpoint(out: str, cfg: TuneConfig, state: GradientState) -> None:
 
 _NUMBER = (int, float)
 # What a checkpoint's meta must hold, and of which type (fd_last only after the last step).
-_META_FIELDS = {"step": int, "history": list, "wall_s": _NUMBER, "train_initial": _NUMBER, "rollouts": int,
-                "best_J": _NUMBER, "best_u": list, "best_step": int, "fingerprint": str, "code": str,
-                "fd_first": _NUMBER}
+_META_FIELDS = {"step": int, "steps": int, "seed": int, "history": list, "curve": list, "g": list, "info": dict,
+                "J": _NUMBER, "scale": _NUMBER, "wall_s": _NUMBER, "train_initial": _NUMBER, "rollouts": int,
+                "grad_rollouts": int, "fd_rollouts": int, "best_J": _NUMBER, "best_u": list, "best_step": int,
+                "fingerprint": str, "code": str, "fd_first": _NUMBER, "fpe_per_grad": _NUMBER}
 
 
 def _read_checkpoint(out: str, cfg: TuneConfig) -> tuple[dict, dict] | None:
@@ -100,12 +104,13 @@ def _read_checkpoint(out: str, cfg: TuneConfig) -> tuple[dict, dict] | None:
     R.check_code(meta, out, "--resume", CHECKPOINT)
     P = len(cfg.params)
     bad_field = [k for k, t in _META_FIELDS.items() if not isinstance(meta.get(k), t) or isinstance(meta.get(k), bool)]
-    if bad_field or not 0 < meta["step"] <= cfg.steps or len(meta["history"]) != meta["step"] \
-            or len(meta["best_u"]) != P:
+    if bad_field or not 0 < meta["step"] <= meta["steps"] or len(meta["history"]) != meta["step"] \
+            or len(meta["best_u"]) != P or len(meta["g"]) != P or not 1 <= meta["fpe_per_grad"] <= 1e3 \
+            or (cfg.budget is None and meta["steps"] != cfg.steps):
         raise corrupt
     if u.shape != (P,) or u.dtype.kind != "f" or not np.all((u >= 0) & (u <= 1)):
         raise corrupt
-    like = build_optimizer(cfg).init(jnp.zeros(P))
+    like = build_optimizer(cfg, meta["steps"]).init(jnp.zeros(P))
     leaves = jax.tree.leaves(like)
     try:
         opt = [arrays[f"opt_{i}"] for i in range(len(leaves))]
@@ -130,14 +135,16 @@ def check_resume(out: str, cfg: TuneConfig) -> None:
                           f"('ehss tune --resume {out}' alone resumes the folder's own)")
 
 
-def _load_checkpoint(out: str, cfg: TuneConfig, opt_state_like) -> GradientState | None:
+def _load_checkpoint(out: str, cfg: TuneConfig) -> tuple[GradientState, float] | None:
+    """``(state, fpe_per_grad)`` of the checkpoint in ``out``, or ``None``."""
     read = _read_checkpoint(out, cfg)
     if read is None:
         return None
     meta, arrays = read
-    treedef = jax.tree.structure(opt_state_like)
+    treedef = jax.tree.structure(build_optimizer(cfg, meta["steps"]).init(jnp.zeros(len(cfg.params))))
     leaves = [jnp.asarray(arrays[f"opt_{i}"]) for i in range(treedef.num_leaves)]
-    return GradientState.from_meta(meta, jnp.asarray(arrays["u"]), jax.tree.unflatten(treedef, leaves))
+    return (GradientState.from_meta(meta, jnp.asarray(arrays["u"]), jax.tree.unflatten(treedef, leaves)),
+            float(meta["fpe_per_grad"]))
 
 
 def run_devices(n_devices: int | None = None) -> list:
@@ -155,6 +162,10 @@ def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:
 # ------------------------------------------------------------------ the run
 
 class Tuner:
+    """A tuning config's problem on its devices, and the oracle every method sees
+    (:mod:`ehss_jax.tune.methods`): the deployed law's training objective, the surrogate's
+    gradient, finite-difference checks, and what a gradient rollout costs."""
+
     def __init__(self, cfg: TuneConfig, n_devices: int | None = None):
         self.cfg = cfg
         # One optimisation: under jax.distributed every process runs it on one mesh of
@@ -162,19 +173,33 @@ class Tuner:
         self.devices = run_devices(n_devices)
         self.writer = jax.process_index() == 0
         self.problem = Problem(cfg, self.devices)
-        self.opt = build_optimizer(cfg)
-        self.step_fn = make_train_step(self.problem, self.opt)
+        self.grad_fn = make_grad_fn(self.problem)
         self.many = make_objective_many(self.problem)
-        self.u0 = self.place(jnp.asarray(self.problem.box.encode([p.init for p in cfg.params])))
+        self.u0 = np.asarray(self.problem.box.encode([p.init for p in cfg.params]))
+        self.n = cfg.n_train
+        self.fpe_per_grad = cfg.fpe_per_grad_rollout
+        self.cost_probe = None  # what measuring fpe_per_grad found, when it was measured
+        self._opts = {}
 
     def place(self, tree):
         return self.problem.put(tree, self.problem.replicated)
+
+    def opt(self, steps: int):
+        if steps not in self._opts:
+            o = build_optimizer(self.cfg, steps)
+            self._opts[steps] = (o, jax.jit(o.update))
+        return self._opts[steps][0]
+
+    def update(self, steps: int):
+        """The optimiser's compiled ``update`` for a descent of ``steps`` steps."""
+        self.opt(steps)
+        return self._opts[steps][1]
 
     def values(self, u) -> np.ndarray:
         """The gains at ``u``, computed on the host (see ``Box.decode``); at the start,
         the configured initial values themselves, not their round trip through the box."""
         u = np.asarray(u, float)
-        if np.array_equal(u, np.asarray(self.u0)):
+        if np.array_equal(u, self.u0):
             return np.array([p.init for p in self.cfg.params], float)
         return self.problem.box.decode(u, np)
 
@@ -182,44 +207,83 @@ class Tuner:
         """``(J, Metrics)`` of the gains at each ``u`` (rows)."""
         return self.many(jnp.asarray(np.stack([self.values(u) for u in us])), batch, real, phis)
 
-    def phis(self, step: int):
-        return {k: jnp.asarray(v, jnp.float64) for k, v in self.cfg.phi_at(step).items()}
+    def phis(self, step: int, steps: int | None = None):
+        return {k: jnp.asarray(v, jnp.float64) for k, v in self.cfg.phi_at(step, steps).items()}
+
+    # ------------------------------------------------------------ the oracle
+
+    def deployed(self, us) -> np.ndarray:
+        """The deployed law's training objective at each row of ``us``."""
+        b, real, _ = self.problem.batch(TRAIN)
+        return np.asarray(self.evaluate(list(us), b, real)[0], float)
 
     def deployed_train(self, u) -> float:
-        b, real, _ = self.problem.batch(TRAIN)
-        J, _ = self.evaluate([u], b, real)
-        return float(J[0])
+        return float(self.deployed([u])[0])
 
-    def gradient_check(self, u, g, step: int) -> float:
-        """Relative error ``|g - g_fd| / |g_fd|`` of the gradient a step followed,
-        against central differences of the same surrogate (boundary layers, horizon)."""
+    def surrogate(self, u, step: int, steps: int | None = None):
+        """The surrogate's :class:`~ehss_jax.tune.problem.GradEval` at ``u`` at a step."""
+        b, real, _ = self.problem.batch(TRAIN, self.cfg.horizon_at(step, steps))
+        return self.grad_fn(self.place(jnp.asarray(np.asarray(u, float))), b, real, self.phis(step, steps))
+
+    def fd_check(self, u, g, step: int, steps: int | None = None) -> tuple[float, int]:
+        """``(relative error, rollouts)``: ``|g - g_fd| / |g_fd|`` of the gradient a step
+        followed, against central differences of the same surrogate (boundary layers,
+        horizon)."""
         cfg, P = self.cfg, len(self.cfg.params)
-        b, real, _ = self.problem.batch(TRAIN, cfg.horizon_at(step))
+        b, real, _ = self.problem.batch(TRAIN, cfg.horizon_at(step, steps))
         h = cfg.fd_step
         E = np.eye(P)
         # One-sided near a bound: the box is where the objective is defined.
         up = np.minimum(np.asarray(u)[None] + h * E, 1.0)
         dn = np.maximum(np.asarray(u)[None] - h * E, 0.0)
-        J, _ = self.evaluate(np.concatenate([up, dn]), b, real, self.phis(step))
+        J, _ = self.evaluate(np.concatenate([up, dn]), b, real, self.phis(step, steps))
         J = np.asarray(J)
         g_fd = (J[:P] - J[P:]) / (up - dn).diagonal()
         g = np.asarray(g)
         if not (np.all(np.isfinite(g_fd)) and np.all(np.isfinite(g))):
-            return math.inf
-        return norm(g - g_fd) / max(norm(g_fd), 1e-300)
+            return math.inf, 2 * P * self.n
+        return norm(g - g_fd) / max(norm(g_fd), 1e-300), 2 * P * self.n
 
-    def run_steps(self, out: str, progress: bool = True, state: GradientState | None = None) -> GradientState:
-        """The gradient steps, checkpointed (``state``: a resumed checkpoint's)."""
-        return run_method(self, Gradient(), out, progress, state)
+    def gradient_check(self, u, g, step: int) -> float:
+        return self.fd_check(u, g, step)[0]
 
-    def baseline(self, budget: int) -> dict:
-        """The gradient-free baseline on the deployed law and the training draws, with
-        ``budget`` rollouts: generations of one population each, a vmapped batch."""
+    def measure_cost(self, repeats: int = 3) -> None:
+        """``fpe_per_grad``: the surrogate's gradient call against the deployed law's forward
+        call on the training batch, after compile, the best of ``repeats`` each; rounded up
+        to a quarter, so that a rerun's split of a budget rarely changes with the machine's
+        noise. A config's ``fpe_per_grad_rollout`` pins it instead."""
+        if self.fpe_per_grad is not None:
+            return
+        u = self.u0
+        best = {}
+        for name, f in (("forward", lambda: self.deployed([u])), ("gradient", lambda: self.surrogate(u, 0).g)):
+            jax.block_until_ready(f())
+            ts = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(f())
+                ts.append(time.perf_counter() - t0)
+            best[name] = min(ts)
+        raw = best["gradient"] / best["forward"]
+        self.fpe_per_grad = max(1.0, math.ceil(4 * raw) / 4)
+        self.cost_probe = {"forward_s": best["forward"], "gradient_s": best["gradient"], "ratio": raw,
+                           "rollouts": (repeats + 1) * self.n, "grad_rollouts": (repeats + 1) * self.n}
+
+    # ------------------------------------------------------------ phases
+
+    def run_steps(self, out: str, progress: bool = True, state: GradientState | None = None):
+        """The configured method's run, checkpointed (``state``: a resumed checkpoint's)."""
+        return run_method(self, METHODS[self.cfg.method](), out, progress, state, budget=self.cfg.budget)
+
+    def baseline(self, budget: float) -> dict:
+        """The gradient-free baseline on the deployed law and the training draws, within
+        ``budget`` fpe: generations of one population each, a vmapped batch."""
         if self.cfg.baseline == "none":
             return {"method": "none", "rollouts": 0, "u": None, "curve": []}
         st = run_method(self, METHODS[self.cfg.baseline](), None, False, budget=budget)
         return {"method": self.cfg.baseline, "rollouts": st.rollouts, "u": st.best_u, "train_final": st.best_J,
-                "curve": list(st.curve), "population": st.population, "generations": st.generations}
+                "curve": list(st.curve), "population": st.population, "generations": st.generations,
+                "fpe": fpe(self, st)}
 
     def held_out(self, us: list) -> tuple[np.ndarray, dict]:
         """Objective and per-rollout metrics of each ``u`` on the held-out draws, deployed."""
@@ -234,13 +298,47 @@ class Tuner:
         m = jax.tree.map(lambda *a: np.concatenate([np.asarray(x)[:, :n] for x in a]), *[o[1] for o in out])
         return J, m
 
+    def held_out_many(self, us: list, chunk: int = 12) -> np.ndarray:
+        """Held-out objective of many gain sets (a method's curve), ``chunk`` a compiled call."""
+        b, real, _ = self.problem.batch(TEST)
+        out = []
+        for i in range(0, len(us), chunk):
+            part = list(us[i:i + chunk])
+            part += [part[-1]] * (chunk - len(part))  # one compiled shape
+            out.append(np.asarray(self.evaluate(part, b, real)[0], float)[: len(us) - i])
+        return np.concatenate(out) if out else np.zeros(0)
 
-def run_method(tuner: Tuner, method, out: str | None, progress: bool = True, state=None, budget: int | None = None):
+    def chaos(self, horizons=(0.1, 0.25, 0.5, 1.0, 2.0)) -> dict:
+        """How the surrogate's per-draw gradient grows with the horizon at the initial gains:
+        per horizon [s] (those within ``sim.t_final``), the median and largest norm of the
+        per-draw contributions ``|c_i|`` and how many were not finite; and the growth rate
+        [1/s] of the median norm, a least-squares fit of its log against the horizon."""
+        T = self.cfg.t_final()
+        hs = [h for h in horizons if h < T - 1e-12] + [T]
+        rows = []
+        for h in hs:
+            b, real, _ = self.problem.batch(TRAIN, h)
+            ev = self.grad_fn(self.place(jnp.asarray(self.u0)), b, real, self.phis(0))
+            v = np.asarray(ev.norms, float)[: self.n]
+            fin = v[np.isfinite(v)]
+            rows.append({"horizon_s": h, "median": float(np.median(fin)) if fin.size else None,
+                         "max": float(fin.max()) if fin.size else None, "not_finite": int(np.sum(~np.isfinite(v)))})
+        pts = [(r["horizon_s"], math.log(r["median"])) for r in rows if r["median"] and r["median"] > 0]
+        rate = float(np.polyfit(*zip(*pts), 1)[0]) if len(pts) >= 2 else None
+        growth = None if rate is None else rate * T
+        blind = any(r["not_finite"] > self.n / 2 for r in rows) or (growth is not None and growth > math.log(1e6))
+        return {"horizons": rows, "growth_rate_per_s": rate, "e_folds_over_horizon": growth,
+                "horizon_exceeds_gradient": bool(blind), "grad_rollouts": len(hs) * self.n,
+                "horizon_s": T}
+
+
+def run_method(tuner: Tuner, method, out: str | None, progress: bool = True, state=None, budget: float | None = None,
+               seed: int | None = None):
     """Run a method (:mod:`~ehss_jax.tune.methods`) to its end from ``state`` (a resumed
     checkpoint's) or its start; a checkpointed method's state goes to ``out`` whenever it is
     due, atomically, so a killed run resumes to the uninterrupted result."""
     cfg = tuner.cfg
-    state = method.init(tuner, budget) if state is None else state
+    state = method.init(tuner, budget, seed) if state is None else state
     if isinstance(state, GradientState):
         state = dataclasses.replace(state, u=tuner.place(state.u), opt_state=tuner.place(state.opt_state))
     t_start = time.perf_counter() - getattr(state, "wall_s", 0.0)
@@ -248,14 +346,17 @@ def run_method(tuner: Tuner, method, out: str | None, progress: bool = True, sta
     if progress and tuner.writer:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, initial=state.step, unit="step", desc=f"tune {cfg.name}", dynamic_ncols=True)
+        total, done = ((state.steps, state.step) if isinstance(state, GradientState)
+                       else (state.generations, state.generation))
+        bar = tqdm(total=total, initial=done, unit="step", desc=f"tune {cfg.name} ({method.name})",
+                   dynamic_ncols=True)
     while not method.done(tuner, state):
         state = method.step(tuner, state, lambda: time.perf_counter() - t_start)
         if bar is not None:
             bar.set_postfix_str(method.progress(state))
             bar.update(1)
         if method.checkpointed and method.checkpoint_due(tuner, state) and tuner.writer and out is not None:
-            _save_checkpoint(out, cfg, state)
+            _save_checkpoint(out, cfg, state, tuner.fpe_per_grad)
             test_hook("checkpoint", out)
     if bar is not None:
         bar.close()
@@ -337,8 +438,8 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
     v = r.get("verdict", {})
     w += [f"at the tuned gains: {c}" for c in v.get("checks_at_tuned_gains", [])]
     if v.get("no_better_gains"):
-        w.append("no better gains were found: no checkpoint improved the deployed training objective, so the tuned "
-                 "gains are the initial ones")
+        w.append("no better gains were found: no evaluated point improved the deployed training objective, so the "
+                 "tuned gains are the initial ones")
     for key in v.get("trained_on_pure_sign", []):
         w.append(f"{key} = 0 (the pure sign) was trained on as deployed: its gradient sees no switching; continue a "
                  f"boundary layer with tune.phi_train, or tune {key} itself")
@@ -349,13 +450,20 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
     gc = r["gradient_check"]
     for when in ("first", "last"):
         e = gc[f"rel_error_{when}"]
-        if not e < 0.1:
+        if not math.isnan(e) and not e < 0.1:  # NaN: no check (a population method)
             w.append(f"the gradient at the {when} step disagrees with central differences (relative error "
                      f"{'not finite' if not math.isfinite(e) else f'{e:.2g}'})")
     if r["skipped_steps"]:
-        w.append(f"{r['skipped_steps']} of {cfg.steps} steps were skipped: no finite gradient")
+        w.append(f"{r['skipped_steps']} of {r['steps']} steps did not move: no trial of their line search had a "
+                 "finite deployed objective and a trusted gradient")
+    ch = r.get("chaos")
+    if ch and ch["horizon_exceeds_gradient"]:
+        rate = ch["growth_rate_per_s"]
+        w.append(f"the horizon ({ch['horizon_s']:g} s) exceeds what the gradient can see: at the initial gains the "
+                 "per-draw gradient grows " + (f"e-fold every {1 / rate:.2g} s" if rate and rate > 0 else "past finite")
+                 + " (chaos.horizons in tune.json); trust gradient-free or guided methods more than the plain gradient")
     if r["steps_on_few_rollouts"]:
-        w.append(f"{r['steps_on_few_rollouts']} of {cfg.steps} steps took their gradient from under half the "
+        w.append(f"{r['steps_on_few_rollouts']} of {r['steps']} steps took their gradient from under half the "
                  "training rollouts (the rest diverged or their tangents blew up)")
     snr = r["gradient_snr"]
     if snr["steps_with_value"] and snr["steps_below_1"] > snr["steps_with_value"] / 2:
@@ -367,12 +475,18 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
         w.append("tuning did not improve the held-out objective")
     b = r["baseline"]
     if b["test_final"] is not None and b["test_final"] < o["test_final"]:
-        w.append(f"the gradient-free baseline ({b['method']}) beat the gradient tuner on the held-out draws; "
+        w.append(f"the gradient-free baseline ({b['method']}) beat the tuner ({r['method']}) on the held-out draws "
+                 "at equal cost in forward-pass equivalents; "
                  "its gains are in gains-baseline.toml (apply with --set-file)")
     for key, p in r["params"].items():
         if np.isclose(p["final"], p["low"]) or np.isclose(p["final"], p["high"]):
             w.append(f"{key} ended on a bound ({p['final']:.4g}): widen [low, high] to see beyond it")
     return w
+
+
+def _cost(tuner: Tuner, state, wall_s: float) -> dict:
+    return {"fpe": fpe(tuner, state), "rollouts": int(state.rollouts), "grad_rollouts": int(state.grad_rollouts),
+            "wall_s": wall_s, "fpe_per_grad_rollout": tuner.fpe_per_grad}
 
 
 def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None = None,
@@ -382,50 +496,74 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
     tuner = Tuner(cfg, n_devices)
     if tuner.writer and not prepared:
         prepare_dir(cfg, out, resume, tuner.devices)
-    state = _load_checkpoint(out, cfg, tuner.opt.init(tuner.u0)) if resume else None
+    loaded = _load_checkpoint(out, cfg) if resume else None
+    state = None
+    if loaded is not None:
+        state, tuner.fpe_per_grad = loaded
+    tuner.measure_cost()
+    chaos = tuner.chaos() if cfg.chaos else None
     state = tuner.run_steps(out, progress, state)
-    u_final, u_last = np.asarray(state.best_u), np.asarray(state.u)
+    history = list(getattr(state, "history", ()))
+    descent = isinstance(state, GradientState)
+    u_final, J_train_final = METHODS[cfg.method]().best(state)
+    u_last = np.asarray(state.u) if descent else np.asarray(u_final)
+    method_wall = state.wall_s if descent else 0.0
     t0 = time.perf_counter()
     test_hook("baseline", out)
-    base = tuner.baseline(state.rollouts)
+    # Every method gets the same budget in forward-pass equivalents: the configured one, or
+    # what the tuner spent.
+    base = tuner.baseline(cfg.budget if cfg.budget is not None else fpe(tuner, state))
+    base_wall = time.perf_counter() - t0
     test_hook("held_out", out)
-    us = [np.asarray(tuner.u0), u_final, u_last] + ([base["u"]] if base["u"] is not None else [])
+    us = [np.asarray(tuner.u0), np.asarray(u_final), u_last] + ([base["u"]] if base["u"] is not None else [])
     J_test, m = tuner.held_out(us)
     score = np.asarray(O.per_sample_score(cfg.objective, m))
     # One rule for every paired table: a diverged rollout scores worst, a tie counts one half.
     won = wins(scores(score[1]), scores(score[0]))
     cfg_vals = {"initial": [p.init for p in cfg.params], "final": tuner.values(u_final).tolist()}
+    train_initial = state.train_initial if descent else tuner.deployed_train(tuner.u0)
+    probe = tuner.cost_probe or {}
     result = {
-        "name": cfg.name, "scenario": cfg.scenario, "controller": cfg.controller,
+        "name": cfg.name, "scenario": cfg.scenario, "controller": cfg.controller, "method": cfg.method,
         "params": {p.key: {"initial": cfg_vals["initial"][i], "final": cfg_vals["final"][i], "low": p.low,
                            "high": p.high, "scale": p.scale} for i, p in enumerate(cfg.params)},
         "objective": {"terms": [t.label + (f" x {t.weight:g}" if t.weight != 1 else "") for t in cfg.objective],
-                      "train_initial": state.train_initial, "train_final": state.best_J,
-                      "train_surrogate_final": state.history[-1]["objective"],
+                      "train_initial": train_initial, "train_final": J_train_final,
+                      "train_surrogate_final": history[-1]["objective"] if history else None,
                       "test_initial": float(J_test[0]), "test_final": float(J_test[1])},
-        "selected_step": state.best_step,
+        "selected_step": state.best_step if descent else None,
         "last_iterate": {"params": dict(zip(cfg.keys, tuner.values(u_last).tolist())),
-                         "train": state.history[-1].get("train_deployed_after"), "test": float(J_test[2])},
+                         "train": state.J if descent else J_train_final, "test": float(J_test[2])},
         "test_metrics": {"initial": _stats(m, 0), "final": _stats(m, 1)},
         "paired_win_fraction": float(won.mean()),
-        "gradient_check": {"rel_error_first": state.fd_first, "rel_error_last": state.fd_last,
-                           "fd_step": cfg.fd_step},
+        "gradient_check": {"rel_error_first": state.fd_first if descent else math.nan,
+                           "rel_error_last": state.fd_last if descent else math.nan, "fd_step": cfg.fd_step,
+                           "rollouts": state.fd_rollouts if descent else 0},
         "gradient_mode": tuner.problem.mode,
-        "baseline": {"method": base["method"], "rollouts": base["rollouts"],
+        "cost": {cfg.method: _cost(tuner, state, method_wall),
+                 **({base["method"]: {"fpe": base["fpe"], "rollouts": base["rollouts"], "grad_rollouts": 0,
+                                      "wall_s": base_wall, "fpe_per_grad_rollout": tuner.fpe_per_grad}}
+                    if base["u"] is not None else {}),
+                 "budget_fpe": cfg.budget,
+                 "measured": {**probe, "pinned": cfg.fpe_per_grad_rollout is not None}},
+        "curve": list(state.curve),
+        "chaos": chaos,
+        "baseline": {"method": base["method"], "rollouts": base["rollouts"], "fpe": base.get("fpe"),
                      "train_final": base.get("train_final"),
                      "test_final": float(J_test[3]) if base["u"] is not None else None,
                      "params": dict(zip(cfg.keys, tuner.values(base["u"]).tolist())) if base["u"] is not None else None,
                      "population": base.get("population"), "generations": base.get("generations")},
-        "masked_rollouts": int(sum(r["n_masked"] for r in state.history)),
-        "gradient_dropped_rollouts": int(sum(r["n_grad_dropped"] for r in state.history)),
-        "steps_on_few_rollouts": int(sum(r["n_grad_dropped"] + r["n_masked"] > cfg.n_train / 2
-                                         for r in state.history)),
-        "skipped_steps": int(sum(r["skipped"] for r in state.history)),
-        "gradient_snr": _snr_summary(state.history),
-        "rollouts": state.rollouts, "steps": cfg.steps,
+        "masked_rollouts": int(sum(r["n_masked"] for r in history)),
+        "gradient_dropped_rollouts": int(sum(r["n_grad_dropped"] for r in history)),
+        "steps_on_few_rollouts": int(sum(r["n_grad_dropped"] + r["n_masked"] > cfg.n_train / 2 for r in history)),
+        "skipped_steps": int(sum(r["skipped"] for r in history)),
+        "backtracked_steps": int(sum(r["tries"] > 1 for r in history)),
+        "gradient_snr": _snr_summary(history),
+        "rollouts": int(state.rollouts), "grad_rollouts": int(state.grad_rollouts),
+        "steps": state.steps if descent else state.generations,
         "n_train": cfg.n_train, "n_test": cfg.n_test,
         "phi_deployed": {k: float(getter(k)(tuner.problem.batch(TEST)[0])[0]) for k in cfg.phi_train},
-        "wall_s": state.wall_s + (time.perf_counter() - t0),
+        "wall_s": method_wall + (time.perf_counter() - t0),
         "devices": len(tuner.devices),
     }
     result["verdict"] = _verdict(cfg, tuner, us, base, m, score, result)
@@ -434,5 +572,5 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
 
     if tuner.writer:
         test_hook("outputs", out)
-        write_outputs(cfg, out, result, list(state.history), base["curve"], tuner, m, us, fmt)
+        write_outputs(cfg, out, result, history, base["curve"], tuner, m, us, fmt)
     return result

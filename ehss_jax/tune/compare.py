@@ -1,0 +1,194 @@
+"""``ehss tune CONFIG --compare``: every method on the same draws, objective and budget.
+
+Every method (:data:`~ehss_jax.tune.methods.METHODS`) runs within the same budget in
+forward-pass equivalents (fpe: the config's ``budget``, else what ``steps`` plain gradient
+steps cost), on the same training draws, three seeds for the stochastic ones. Each run's
+best-so-far gains are then judged on the held-out draws along its curve, so that the
+table says what each method reached and how much it spent to reach CMA-ES's final
+held-out objective. A finished run is written to ``compare-runs/`` at once, atomically;
+``--resume`` skips it.
+
+Outputs: ``compare.json``, ``compare.md``, ``plots/compare.png`` and one
+``gains-<method>.toml`` per method (its first seed's gains, for ``--set-file``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+
+import numpy as np
+
+from .._io import atomic_write_text, dumps
+from .config import TuneConfig
+from .methods import METHODS, STOCHASTIC, default_budget, fpe
+from .report import gains_text
+
+SEEDS = 3
+GRADIENT_INFORMED = ("gradient", "guided_es", "alpha")
+CURVE_POINTS = 16  # held-out evaluations along a run's best-so-far curve
+RUNS = "compare-runs"
+
+
+def _curve_points(curve: list) -> list:
+    """The curve's entries where the best gains changed, at most :data:`CURVE_POINTS` of them
+    (evenly spaced, the last always in)."""
+    pts, last = [], None
+    for c in curve:
+        if c["best_u"] != last:
+            pts.append(c)
+            last = c["best_u"]
+    if len(pts) > CURVE_POINTS:
+        idx = np.unique(np.linspace(0, len(pts) - 1, CURVE_POINTS).round().astype(int))
+        pts = [pts[i] for i in idx]
+    return pts
+
+
+def _one(tuner, name: str, seed: int, budget: float, progress: bool) -> dict:
+    from .run import run_method
+
+    t0 = time.perf_counter()
+    method = METHODS[name]()
+    st = run_method(tuner, method, None, progress, budget=budget, seed=seed)
+    wall = time.perf_counter() - t0
+    u, J = method.best(st)
+    pts = _curve_points(list(st.curve))
+    test = tuner.held_out_many([np.asarray(c["best_u"]) for c in pts]) if pts else np.zeros(0)
+    final = float(tuner.held_out([np.asarray(u)])[0][0])
+    return {"method": name, "seed": seed, "fpe": fpe(tuner, st), "rollouts": int(st.rollouts),
+            "grad_rollouts": int(st.grad_rollouts), "wall_s": wall, "train_final": J,
+            "test_final": final, "u": np.asarray(u).tolist(),
+            "params": dict(zip(tuner.cfg.keys, tuner.values(u).tolist())),
+            "curve": [{"fpe": c["fpe"], "test": float(t)} for c, t in zip(pts, test)],
+            "skipped": int(sum(r["skipped"] for r in getattr(st, "history", ()))),
+            "steps": int(getattr(st, "steps", getattr(st, "generations", 0)))}
+
+
+def _fpe_to(run: dict, target: float) -> float:
+    """The fpe at which a run's held-out best-so-far first reached ``target`` (inf: never)."""
+    for c in run["curve"]:
+        if c["test"] <= target:
+            return c["fpe"]
+    return math.inf
+
+
+def summarise(runs: dict, budget: float) -> dict:
+    """``compare.json``'s content from every run (``{method: [run, ...]}``)."""
+    cm = runs.get("cmaes")
+    target = float(np.median([r["test_final"] for r in cm])) if cm else None
+    out = {}
+    for name, rs in runs.items():
+        t = np.array([r["test_final"] for r in rs], float)
+        f = np.array([_fpe_to(r, target) for r in rs]) if target is not None else None
+        med = None if f is None else float(np.median(f))
+        out[name] = {"test_final_median": float(np.median(t)), "test_final_min": float(t.min()),
+                     "test_final_max": float(t.max()), "fpe": float(np.median([r["fpe"] for r in rs])),
+                     "fpe_to_cmaes": med if med is not None and math.isfinite(med) else None,
+                     "wall_s": float(np.median([r["wall_s"] for r in rs])), "seeds": len(rs),
+                     "skipped_steps": int(max(r["skipped"] for r in rs)), "steps": int(rs[0]["steps"])}
+    return {"budget_fpe": budget, "cmaes_target": target, "methods": out}
+
+
+def to_markdown(cfg: TuneConfig, summary: dict, fpe_per_grad: float) -> str:
+    ms = summary["methods"]
+    L = [f"# Tuning methods compared on `{cfg.name}`: {cfg.controller} on {cfg.scenario}", "",
+         f"Every method within {summary['budget_fpe']:.0f} forward-pass equivalents (fpe: one deployed rollout is 1, "
+         f"one gradient rollout {fpe_per_grad:g}, measured in this run), on the same {cfg.n_train} training draws; "
+         f"judged on {cfg.n_test} held-out draws with the law as deployed. Stochastic methods: {SEEDS} seeds "
+         "(median, and range in brackets).", "",
+         "| method | seeds | held-out objective | fpe spent | fpe to reach CMA-ES's final | wall [s] |",
+         "|---|---|---|---|---|---|"]
+    for name, m in ms.items():
+        rng = f" [{m['test_final_min']:.4g}, {m['test_final_max']:.4g}]" if m["seeds"] > 1 else ""
+        to = "never" if m["fpe_to_cmaes"] is None else f"{m['fpe_to_cmaes']:.0f}"
+        L.append(f"| {name} | {m['seeds']} | {m['test_final_median']:.4g}{rng} | {m['fpe']:.0f} | {to} | "
+                 f"{m['wall_s']:.1f} |")
+    L.append("")
+    gi = {k: v for k, v in ms.items() if k in GRADIENT_INFORMED}
+    if gi and "cmaes" in ms:
+        best = min(gi, key=lambda k: gi[k]["test_final_median"])
+        b, c = gi[best], ms["cmaes"]
+        verdict = "no worse than" if b["test_final_median"] <= c["test_final_median"] else "worse than"
+        L.append(f"The best gradient-informed method, {best}, ends {verdict} CMA-ES on the held-out draws at equal fpe "
+                 f"({b['test_final_median']:.4g} against {c['test_final_median']:.4g})"
+                 + (f", and reached CMA-ES's final value after {b['fpe_to_cmaes'] / summary['budget_fpe']:.2f} of the "
+                    "budget." if b["fpe_to_cmaes"] is not None else "; it never reached CMA-ES's final value."))
+        L.append("")
+    return "\n".join(L) + "\n"
+
+
+def plot(cfg: TuneConfig, out: str, runs: dict, budget: float, fmt: str = "png") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..plotting import save_figure
+    from .report import _log_panel
+
+    x = np.linspace(0, budget, 80)
+    fig, ax = plt.subplots(figsize=(7.5, 4.6), constrained_layout=True)
+    series = []
+    for i, (name, rs) in enumerate(runs.items()):
+        ys = []
+        for r in rs:
+            f = np.array([c["fpe"] for c in r["curve"]])
+            t = np.array([c["test"] for c in r["curve"]])
+            k = np.searchsorted(f, x, side="right") - 1
+            ys.append(np.where(k >= 0, t[np.maximum(k, 0)], np.nan))
+        Y = np.array(ys)
+        ok = ~np.all(np.isnan(Y), axis=0)
+        if not ok.any():
+            continue
+        med = np.nanmedian(Y[:, ok], axis=0)
+        ax.plot(x[ok], med, color=f"C{i}", label=f"{name} ({len(rs)} seed{'s' if len(rs) > 1 else ''})")
+        if len(rs) > 1:
+            ax.fill_between(x[ok], np.nanmin(Y[:, ok], axis=0), np.nanmax(Y[:, ok], axis=0), color=f"C{i}", alpha=0.2)
+        series.append(list(zip(x[ok], med)))
+    _log_panel(ax, series, "no finite held-out objective")
+    ax.set_xlabel("forward-pass equivalents spent (training)")
+    ax.set_ylabel("held-out objective of the best-so-far gains")
+    ax.set_title(f"{cfg.controller} on {cfg.scenario}: methods at equal cost")
+    ax.legend(fontsize=8)
+    save_figure(fig, os.path.join(out, "plots", f"compare.{fmt}"))
+    plt.close(fig)
+
+
+def compare(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None = None, progress: bool = True,
+            fmt: str = "png", prepared: bool = False, methods=tuple(METHODS), seeds: int = SEEDS) -> dict:
+    """Run every method on ``cfg`` into ``out``; returns ``compare.json``'s content."""
+    from .run import Tuner, prepare_dir
+
+    tuner = Tuner(cfg, n_devices)
+    if tuner.writer and not prepared:
+        prepare_dir(cfg, out, resume, tuner.devices)
+    os.makedirs(os.path.join(out, RUNS), exist_ok=True)
+    ratio_file = os.path.join(out, RUNS, "fpe_per_grad.json")
+    if resume and os.path.exists(ratio_file):
+        tuner.fpe_per_grad = json.load(open(ratio_file))["fpe_per_grad"]
+    tuner.measure_cost()
+    atomic_write_text(ratio_file, json.dumps({"fpe_per_grad": tuner.fpe_per_grad}))
+    budget = cfg.budget if cfg.budget is not None else default_budget(tuner)
+    runs = {}
+    for name in methods:
+        for s in range(seeds if name in STOCHASTIC else 1):
+            path = os.path.join(out, RUNS, f"{name}-{s}.json")
+            if resume and os.path.exists(path):
+                run = json.load(open(path))
+            else:
+                run = _one(tuner, name, cfg.seed + s, budget, progress)
+                atomic_write_text(path, dumps(run, indent=1))
+            runs.setdefault(name, []).append(run)
+    summary = summarise(runs, budget)
+    summary["fpe_per_grad_rollout"] = tuner.fpe_per_grad
+    if tuner.writer:
+        J0 = float(tuner.held_out([tuner.u0])[0][0])
+        for name, rs in runs.items():
+            what = f"{name} (seed {rs[0]['seed']}), held-out objective {J0:.6g} -> {rs[0]['test_final']:.6g}"
+            atomic_write_text(os.path.join(out, f"gains-{name}.toml"), gains_text(cfg, name, rs[0]["params"], what))
+        plot(cfg, out, runs, budget, fmt)
+        atomic_write_text(os.path.join(out, "compare.md"), to_markdown(cfg, summary, tuner.fpe_per_grad))
+        atomic_write_text(os.path.join(out, "compare.json"), dumps(summary, indent=1))
+    return summary

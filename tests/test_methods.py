@@ -1,0 +1,162 @@
+"""Tuning methods on synthetic oracles (``ehss_jax.tune.methods``): cost accounting, budget
+parity, the line search's back-off, guided ES against a biased gradient, the alpha-order
+weight. The oracle counts its own evaluations, independently of the methods' states."""
+
+import itertools
+import math
+import types
+
+import jax
+import numpy as np
+import pytest
+
+from ehss_jax.tune.methods import METHODS, MAX_TRIES, Alpha, alpha_weight, fpe
+from ehss_jax.tune.run import build_optimizer, run_method
+
+
+def config(P=2, steps=40, **kw):
+    cfg = dict(steps=steps, checkpoint_every=5, seed=0, zo_pairs=4, sigma=0.05, learning_rate=0.05, optimizer="adam",
+               schedule="constant", clip=1.0, params=[None] * P, keys=[f"k{i}" for i in range(P)], n_train=4)
+    cfg.update(kw)
+    ns = types.SimpleNamespace(**cfg)
+    ns.phi_at = lambda step, steps=None: {}
+    ns.horizon_at = lambda step, steps=None: 1.0
+    return ns
+
+
+class Oracle:
+    """``f`` on the box, with a surrogate gradient ``grad`` (NaN where it is not defined) split
+    over ``n`` draws; every evaluation counted."""
+
+    def __init__(self, cfg, f, grad, u0, ratio=3.0, spread=0.0):
+        self.cfg, self.f, self.grad, self.n = cfg, f, grad, cfg.n_train
+        self.u0 = np.asarray(u0, float)
+        self.fpe_per_grad = ratio
+        self.writer = False
+        self.spread = spread
+        self.count = {"deployed": 0, "grad": 0, "fd": 0}
+        self._opt = {}
+
+    def deployed(self, us):
+        us = np.atleast_2d(np.asarray(us, float))
+        self.count["deployed"] += len(us) * self.n
+        return np.array([self.f(u) for u in us])
+
+    def surrogate(self, u, step, steps=None):
+        self.count["grad"] += self.n
+        g = np.asarray(self.grad(np.asarray(u, float)), float)
+        rng = np.random.default_rng(step)
+        noise = self.spread * rng.standard_normal((self.n, g.size))
+        C = g / self.n + noise - noise.mean(axis=0)  # rows sum to g
+        ok = np.all(np.isfinite(g))
+        return types.SimpleNamespace(J=self.f(u), vals=np.array([self.f(u)]), n_valid=self.n, g=g,
+                                     n_used=self.n if ok else 0, snr=1.0, C=C if ok else np.zeros_like(C),
+                                     norms=np.zeros(self.n))
+
+    def fd_check(self, u, g, step, steps=None):
+        r = 2 * len(self.u0) * self.n
+        self.count["fd"] += r
+        return math.nan, r
+
+    def place(self, x):
+        return x
+
+    def opt(self, steps):
+        return build_optimizer(self.cfg, steps)
+
+    def update(self, steps):
+        if steps not in self._opt:
+            self._opt[steps] = jax.jit(self.opt(steps).update)
+        return self._opt[steps]
+
+    def values(self, u):
+        return np.asarray(u, float)
+
+
+def quad(c):
+    c = np.asarray(c, float)
+    return (lambda u: float(np.sum((np.asarray(u) - c) ** 2))), (lambda u: 2 * (np.asarray(u) - c))
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_fpe_is_the_sum_of_what_the_oracle_evaluated(name):
+    f, g = quad([0.6, 0.4])
+    o = Oracle(config(), f, g, [0.2, 0.8])
+    st = run_method(o, METHODS[name](), None, False, budget=3000, seed=1)
+    want = o.count["deployed"] + o.fpe_per_grad * o.count["grad"]
+    assert fpe(o, st) == pytest.approx(want, rel=1e-12)
+    assert st.rollouts == o.count["deployed"] and st.grad_rollouts == o.count["grad"]
+    # Finite-difference checks are counted apart, never in the budget.
+    assert getattr(st, "fd_rollouts", 0) == o.count["fd"]
+
+
+def test_every_method_spends_the_same_budget():
+    f, g = quad([0.6, 0.4])
+    budget = 4000
+    spent = {}
+    for name, M in METHODS.items():
+        o = Oracle(config(steps=10_000), f, g, [0.2, 0.8])
+        method = M()
+        st = run_method(o, method, None, False, budget=budget, seed=0)
+        spent[name] = fpe(o, st)
+        # Within the budget, and short of it by less than one iteration's cost (a line search
+        # that backtracked spends more per step).
+        one = (method.step_cost(o) + MAX_TRIES * o.n if hasattr(method, "step_cost")
+               else method.generation_cost(o, st.population))
+        assert spent[name] <= budget and spent[name] > budget - one, (name, spent[name])
+
+
+def test_the_line_search_backs_off_a_wall_where_the_gradient_is_not_finite():
+    """Past u0 > 0.6 the surrogate's gradient is NaN (tangents that blew up) while the deployed
+    objective is defined; its optimum (0.9, 0.3) lies beyond, and the best point short of the
+    wall has f = 0.09. The descent shrinks its step at the wall, then crosses on the
+    zeroth-order estimate instead of repeating the point (the old tuner skipped 55 of 60)."""
+    fq, gq = quad([0.9, 0.3])
+    g = lambda u: gq(u) if u[0] <= 0.6 else np.full(2, np.nan)  # noqa: E731
+    o = Oracle(config(steps=60), fq, g, [0.1, 0.9])
+    st = run_method(o, METHODS["gradient"](), None, False)
+    h = st.history
+    assert sum(r["skipped"] for r in h) <= 0.1 * len(h)
+    assert any(r["tries"] > 1 for r in h)  # it backed off at the wall
+    assert any(r["zeroth_order"] for r in h)
+    pts = [tuple(round(r[f"param:k{i}"], 12) for i in range(2)) for r in h]
+    assert max(sum(1 for _ in grp) for _, grp in itertools.groupby(pts)) <= 2
+    assert st.best_J < 0.02
+
+
+def test_guided_es_converges_where_a_biased_gradient_stalls():
+    c = np.array([0.5, 0.5, 0.5])
+    u0 = np.array([0.2, 0.2, 0.2])
+    f, gf = quad(c)
+    bias = np.linalg.norm(gf(u0)) * np.array([1.0, -1.0, 0.0]) / np.sqrt(2)  # fixed, of the gradient's norm
+    res = {}
+    for name in ("gradient", "guided_es"):
+        o = Oracle(config(P=3, steps=10_000, n_train=1, learning_rate=0.02), f, lambda u: gf(u) + bias, u0)
+        st = run_method(o, METHODS[name](), None, False, budget=3000, seed=0)
+        res[name] = st.best_J
+    # Plain descent on the biased gradient stops near c - bias / 2, where f = |bias|^2 / 4 = 0.27.
+    assert res["gradient"] > 0.05
+    assert res["guided_es"] < 0.01 and res["guided_es"] < res["gradient"] / 10
+
+
+def test_alpha_weights_a_smooth_problem_near_one_and_a_step_near_zero():
+    cfg = config(zo_pairs=64, n_train=32)
+    f, g = quad([0.6, 0.4])
+    o = Oracle(cfg, f, g, [0.2, 0.8], spread=1e-4)
+    _, info, *_ = Alpha().estimate(o, np.array([0.2, 0.8]), 0, 10, 0)
+    assert info["alpha"] > 0.95 and not info["bias_guard"]
+    step = lambda u: float(u[0] > 0.5)  # noqa: E731
+    o = Oracle(cfg, step, lambda u: np.zeros(2), [0.4999, 0.5])
+    _, info, *_ = Alpha().estimate(o, np.array([0.4999, 0.5]), 0, 10, 0)
+    assert info["alpha"] < 0.05 and info["bias_guard"]
+
+
+def test_alpha_weight_is_the_inverse_variance_share():
+    rng = np.random.default_rng(0)
+    C = 0.1 + rng.normal(0, 0.02, (50, 2))
+    G0 = C.sum(0) + rng.normal(0, 1.0, (8, 2))
+    a, biased = alpha_weight(C.sum(0), C, G0)
+    var1 = 50 * np.trace(np.cov(C, rowvar=False))
+    var0 = np.trace(np.cov(G0, rowvar=False)) / 8
+    assert not biased and a == pytest.approx(var0 / (var0 + var1), rel=1e-12)
+    assert alpha_weight(np.array([np.nan, 0.0]), C, G0) == (0.0, True)
