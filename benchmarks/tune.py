@@ -52,8 +52,8 @@ def main(a):
 
     calls = {"forward_pass": fwd}
     for m, tu in tuners.items():
-        st = tu.place(tu.opt.init(tu.u0))
-        calls[f"step_{m}"] = (lambda tu=tu, st=st: tu.step_fn(tu.u0, st, b, real, tu.phis(0)))
+        u = tu.place(jax.numpy.asarray(tu.u0))
+        calls[f"step_{m}"] = (lambda tu=tu, u=u: tu.grad_fn(u, b, real, tu.phis(0)).g)
     compile_s = {}
     for name, f in calls.items():
         t0 = time.perf_counter()

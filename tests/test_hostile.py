@@ -361,8 +361,9 @@ META_VALUES = st.one_of(numbers, st.booleans(), st.none(), st.text(max_size=5), 
 
 
 @SETTINGS
-@given(st.dictionaries(st.sampled_from(["step", "history", "wall_s", "train_initial", "rollouts", "best_J",
-                                        "best_u", "best_step", "fd_first", "fd_last", "fingerprint", "code"]),
+@given(st.dictionaries(st.sampled_from(["step", "steps", "history", "g", "info", "J", "scale", "wall_s",
+                                        "train_initial", "rollouts", "grad_rollouts", "best_J", "best_u", "best_step",
+                                        "fd_first", "fd_last", "fingerprint", "code", "fpe_per_grad"]),
                        META_VALUES, max_size=3),
        st.one_of(st.none(), st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=3)))
 def test_checkpoint_contents_resume_or_refuse_in_one_line(tmp_path_factory, meta, u):
@@ -383,8 +384,10 @@ def test_checkpoint_contents_resume_or_refuse_in_one_line(tmp_path_factory, meta
     cfg = parse(raw)
     d = tmp_path_factory.mktemp("ckpt")
     write_config(str(d), "tune", "", cfg.seed, cfg.fingerprint(), [])
-    good = {"step": 1, "history": [{}], "wall_s": 1.0, "train_initial": 0.1, "rollouts": 2, "best_J": 0.1,
-            "best_u": [0.5], "best_step": 0, "fd_first": 0.01, "fingerprint": cfg.fingerprint(), "code": code_version()}
+    good = {"step": 1, "steps": 3, "seed": 0, "history": [{}], "curve": [], "g": [0.1], "info": {}, "J": 0.1,
+            "scale": 1.0, "wall_s": 1.0, "train_initial": 0.1, "rollouts": 2, "grad_rollouts": 2, "fd_rollouts": 0,
+            "best_J": 0.1, "best_u": [0.5], "best_step": 0, "fd_first": 0.01, "fingerprint": cfg.fingerprint(),
+            "code": code_version(), "fpe_per_grad": 4.0, "budget": None}
     arrays = {"u": np.full(1, 0.5) if u is None else np.asarray(u, float)}
     import jax.numpy as jnp
 

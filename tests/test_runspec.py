@@ -145,9 +145,10 @@ def _checkpoint_state(cfg, **over):
     from ehss_jax.tune.run import build_optimizer
 
     u = jnp.full(len(cfg.params), 0.5)
-    state = GradientState(step=1, u=u, opt_state=build_optimizer(cfg).init(u), history=({"grad_norm": math.inf},),
-                          wall_s=1.0, train_initial=0.1, rollouts=4, best_J=0.1, best_u=(0.5,), best_step=0,
-                          fd_first=math.inf)
+    state = GradientState(step=1, steps=cfg.steps, budget=None, seed=0, u=u, g=(0.1,), info={"objective": 0.1},
+                          opt_state=build_optimizer(cfg).init(u), J=0.1, scale=1.0,
+                          history=({"grad_norm": math.inf},), curve=(), wall_s=1.0, train_initial=0.1, rollouts=4,
+                          grad_rollouts=4, fd_rollouts=0, best_J=0.1, best_u=(0.5,), best_step=0, fd_first=math.inf)
     return dataclasses.replace(state, **over)
 
 
@@ -169,8 +170,9 @@ def test_a_checkpoint_keeps_non_finite_numbers(tmp_path):
     from ehss_jax.tune.run import _load_checkpoint, _save_checkpoint
 
     cfg = _tune_cfg(tmp_path)
-    _save_checkpoint(str(tmp_path), cfg, _checkpoint_state(cfg, fd_last=math.nan))
-    back = _load_checkpoint(str(tmp_path), cfg, _checkpoint_state(cfg).opt_state)
+    _save_checkpoint(str(tmp_path), cfg, _checkpoint_state(cfg, fd_last=math.nan), 4.5)
+    back, ratio, _ = _load_checkpoint(str(tmp_path), cfg)
+    assert ratio == 4.5
     assert back.fd_first == math.inf and math.isnan(back.fd_last)
     assert back.history[0]["grad_norm"] == math.inf
     assert jnp.allclose(back.u, 0.5)
@@ -198,7 +200,7 @@ def test_a_damaged_checkpoint_is_refused_in_one_line(tmp_path, capsys, damage):
         state = dataclasses.replace(state, u=np.full(1, 7.0))
     elif damage == "history length":
         state = dataclasses.replace(state, history=())
-    _save_checkpoint(str(out), cfg, state)
+    _save_checkpoint(str(out), cfg, state, 4.0)
     if damage in ("other code", "no wall_s"):
         import io
         import json

@@ -124,8 +124,9 @@ def test_gradient_matches_central_differences(mode):
     b, real, _ = tu.problem.batch(TRAIN)
     phis = tu.phis(0)
     u = jnp.asarray([0.4, 0.3])
-    J, _, valid, g, used, _ = jax.jit(tu.problem.value_and_grad)(u, b, real, phis)
-    assert int(used.sum()) == cfg.n_train
+    ev = jax.jit(tu.problem.value_and_grad)(u, b, real, phis)
+    J, g = ev.J, ev.g
+    assert int(ev.n_used) == cfg.n_train
     h = 1e-5
     E = np.eye(2)
     Jm, _ = tu.evaluate(np.concatenate([u + h * E, u - h * E]), b, real, phis)
@@ -143,12 +144,11 @@ def test_forward_and_reverse_agree_and_values_do_not_retrace():
         real_metrics = tu.problem.metrics
         tu.problem.metrics = lambda *a, **k: (traces.append(1), real_metrics(*a, **k))[1]
         b, real, _ = tu.problem.batch(TRAIN)
-        st = tu.place(tu.opt.init(tu.u0))
-        out = tu.step_fn(tu.u0, st, b, real, tu.phis(0))
-        grads[mode] = np.asarray(out[-1])
+        ev = tu.grad_fn(tu.place(jnp.asarray(tu.u0)), b, real, tu.phis(0))
+        grads[mode] = np.asarray(ev.g)
         n = len(traces)
-        # New gains, optimiser state and boundary layer: the same compiled step.
-        tu.step_fn(out[0], out[1], b, real, tu.phis(3))
+        # New gains and boundary layer: the same compiled gradient.
+        tu.grad_fn(tu.place(jnp.asarray(tu.u0 * 0.9)), b, real, tu.phis(3))
         assert len(traces) == n
     assert np.allclose(grads["forward"], grads["reverse"], rtol=1e-8)
 
@@ -196,8 +196,13 @@ def test_run_writes_every_output(small_run):
     for k in ("train_initial", "train_final", "test_initial", "test_final"):
         assert np.isfinite(j["objective"][k])
     assert set(j["gradient_check"]) >= {"rel_error_first", "rel_error_last"}
-    assert j["baseline"]["method"] == "cmaes" and 0 < j["baseline"]["rollouts"] <= j["rollouts"]
-    assert j["rollouts"] == cfg.steps * cfg.n_train and j["steps"] == cfg.steps
+    # The baseline had the tuner's cost in forward-pass equivalents (less one generation at most).
+    c = j["cost"]
+    assert j["baseline"]["method"] == "cmaes" and j["steps"] == cfg.steps
+    assert c["gradient"]["fpe"] - j["baseline"]["population"] * cfg.n_train < c["cmaes"]["fpe"] <= c["gradient"]["fpe"]
+    # A step spends at least one deployed and one gradient evaluation of the training draws.
+    assert j["rollouts"] >= (cfg.steps + 1) * cfg.n_train and j["grad_rollouts"] >= (cfg.steps + 1) * cfg.n_train
+    assert c["gradient"]["fpe"] == j["rollouts"] + c["gradient"]["fpe_per_grad_rollout"] * j["grad_rollouts"]
     assert set(j["test_metrics"]["final"]["rms_error"]) == {"median", "p95"}
     # The gradient at the first step agrees with central differences on this smooth surrogate.
     assert j["gradient_check"]["rel_error_first"] < 1e-3

@@ -53,7 +53,7 @@ def test_a_worst_case_objective_keeps_its_gradient():
     b, real, _ = tu.problem.batch(TRAIN)
     phis = tu.phis(0)
     u = jnp.asarray([0.4, 0.5])
-    J, _, valid, g, used, _ = jax.jit(tu.problem.value_and_grad)(u, b, real, phis)
+    g = jax.jit(tu.problem.value_and_grad)(u, b, real, phis).g
     assert np.linalg.norm(g) > 0
     h = 1e-5
     E = np.eye(2)

@@ -165,8 +165,10 @@ class Problem:
         g = jnp.sum(Cu, axis=0)
         # No valid rollout or no finite contribution: no gradient, and the step is skipped.
         g = jnp.where(jnp.isfinite(J) & jnp.any(used), g, jnp.nan)
-        return GradEval(J, vals, jnp.sum(valid), g, jnp.sum(used), gradient_snr(C, used), Cu,
-                        jnp.where(valid, raw, jnp.nan))
+        # The per-rollout rows gathered onto every device: the host reads them whole, in every
+        # process of a distributed run.
+        Cu, norms = jax.lax.with_sharding_constraint((Cu, jnp.where(valid, raw, jnp.nan)), self.replicated)
+        return GradEval(J, vals, jnp.sum(valid), g, jnp.sum(used), gradient_snr(C, used), Cu, norms)
 
     def objective_many(self, V, batch, real, phis=None):
         """``J`` of each candidate row of values ``V`` (``(C, P)``), with its per-rollout ``Metrics``."""

@@ -173,6 +173,7 @@ def _cost_lines(cfg: TuneConfig, result: dict) -> list:
     cost = result["cost"]
     meas = cost["measured"]
     how = ("pinned by the config" if meas.get("pinned") else
+           "measured by the interrupted run this one resumed" if "ratio" not in meas else
            f"measured in this run: gradient call {meas['gradient_s']:.3g} s against forward call "
            f"{meas['forward_s']:.3g} s, ratio {meas['ratio']:.3g}, rounded up to a quarter")
     L = ["## Cost", "", f"One deployed rollout is 1 fpe; one gradient rollout {result['cost'][result['method']]['fpe_per_grad_rollout']:g} "
@@ -185,7 +186,7 @@ def _cost_lines(cfg: TuneConfig, result: dict) -> list:
     gc = result["gradient_check"]
     L += ["", f"Not in the budget: the gradient checks ({gc['rollouts']} rollouts)"
           + (f", the cost measurement ({meas['rollouts']} + {meas['grad_rollouts']} gradient rollouts)"
-             if not meas.get("pinned") else "")
+             if "rollouts" in meas else "")
           + (f", the chaos measurement ({result['chaos']['grad_rollouts']} gradient rollouts)" if result["chaos"] else "")
           + f". Line searches backtracked on {result['backtracked_steps']} steps; {result['skipped_steps']} did not move.",
           ""]

@@ -59,12 +59,13 @@ def build_optimizer(cfg: TuneConfig, steps: int | None = None):
 
 # ------------------------------------------------------------------ checkpoints
 
-def _save_checkpoint(out: str, cfg: TuneConfig, state: GradientState, fpe_per_grad: float) -> None:
+def _save_checkpoint(out: str, cfg: TuneConfig, state: GradientState, fpe_per_grad: float,
+                     cost_probe: dict | None = None) -> None:
     leaves = jax.tree.leaves(state.opt_state)
     arrays = {"u": np.asarray(state.u)}
     arrays.update({f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)})
     meta = {**state.meta(), "fingerprint": cfg.fingerprint(), "code": R.code_version(),
-            "fpe_per_grad": fpe_per_grad}
+            "fpe_per_grad": fpe_per_grad, "cost_probe": cost_probe}
     # Python's JSON writes inf and NaN as Infinity and NaN and reads them back exactly; the
     # outputs' null (``dumps``) would lose a non-finite gradient check and break the resume.
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
@@ -106,7 +107,9 @@ def _read_checkpoint(out: str, cfg: TuneConfig) -> tuple[dict, dict] | None:
     bad_field = [k for k, t in _META_FIELDS.items() if not isinstance(meta.get(k), t) or isinstance(meta.get(k), bool)]
     if bad_field or not 0 < meta["step"] <= meta["steps"] or len(meta["history"]) != meta["step"] \
             or len(meta["best_u"]) != P or len(meta["g"]) != P or not 1 <= meta["fpe_per_grad"] <= 1e3 \
-            or (cfg.budget is None and meta["steps"] != cfg.steps):
+            or (cfg.budget is None and meta["steps"] != cfg.steps) \
+            or not all(isinstance(x, _NUMBER) and not isinstance(x, bool) for x in meta["g"] + meta["best_u"]) \
+            or not all(0 <= x <= 1 for x in meta["best_u"]) or meta["scale"] <= 0:
         raise corrupt
     if u.shape != (P,) or u.dtype.kind != "f" or not np.all((u >= 0) & (u <= 1)):
         raise corrupt
@@ -135,16 +138,25 @@ def check_resume(out: str, cfg: TuneConfig) -> None:
                           f"('ehss tune --resume {out}' alone resumes the folder's own)")
 
 
-def _load_checkpoint(out: str, cfg: TuneConfig) -> tuple[GradientState, float] | None:
-    """``(state, fpe_per_grad)`` of the checkpoint in ``out``, or ``None``."""
+def _load_checkpoint(out: str, cfg: TuneConfig) -> tuple[GradientState, float, dict | None] | None:
+    """``(state, fpe_per_grad, its measurement)`` of the checkpoint in ``out``, or ``None``."""
     read = _read_checkpoint(out, cfg)
     if read is None:
         return None
     meta, arrays = read
+    meta["budget"] = cfg.budget  # the config's (its fingerprint binds the checkpoint), not the file's
     treedef = jax.tree.structure(build_optimizer(cfg, meta["steps"]).init(jnp.zeros(len(cfg.params))))
     leaves = [jnp.asarray(arrays[f"opt_{i}"]) for i in range(treedef.num_leaves)]
     return (GradientState.from_meta(meta, jnp.asarray(arrays["u"]), jax.tree.unflatten(treedef, leaves)),
-            float(meta["fpe_per_grad"]))
+            float(meta["fpe_per_grad"]), _probe(meta.get("cost_probe")))
+
+
+def _probe(p) -> dict | None:
+    """A checkpoint's record of the cost measurement, if it is whole."""
+    keys = ("forward_s", "gradient_s", "ratio", "rollouts", "grad_rollouts")
+    if isinstance(p, dict) and all(isinstance(p.get(k), _NUMBER) and not isinstance(p.get(k), bool) for k in keys):
+        return {k: p[k] for k in keys}
+    return None
 
 
 def run_devices(n_devices: int | None = None) -> list:
@@ -265,6 +277,11 @@ class Tuner:
                 ts.append(time.perf_counter() - t0)
             best[name] = min(ts)
         raw = best["gradient"] / best["forward"]
+        if jax.process_count() > 1:
+            # Every process must plan the same steps and generations: process 0's measurement.
+            from jax.experimental import multihost_utils
+
+            raw = float(multihost_utils.broadcast_one_to_all(np.float64(raw)))
         self.fpe_per_grad = max(1.0, math.ceil(4 * raw) / 4)
         self.cost_probe = {"forward_s": best["forward"], "gradient_s": best["gradient"], "ratio": raw,
                            "rollouts": (repeats + 1) * self.n, "grad_rollouts": (repeats + 1) * self.n}
@@ -356,7 +373,7 @@ def run_method(tuner: Tuner, method, out: str | None, progress: bool = True, sta
             bar.set_postfix_str(method.progress(state))
             bar.update(1)
         if method.checkpointed and method.checkpoint_due(tuner, state) and tuner.writer and out is not None:
-            _save_checkpoint(out, cfg, state, tuner.fpe_per_grad)
+            _save_checkpoint(out, cfg, state, tuner.fpe_per_grad, tuner.cost_probe)
             test_hook("checkpoint", out)
     if bar is not None:
         bar.close()
@@ -499,7 +516,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
     loaded = _load_checkpoint(out, cfg) if resume else None
     state = None
     if loaded is not None:
-        state, tuner.fpe_per_grad = loaded
+        state, tuner.fpe_per_grad, tuner.cost_probe = loaded
     tuner.measure_cost()
     chaos = tuner.chaos() if cfg.chaos else None
     state = tuner.run_steps(out, progress, state)
