@@ -47,15 +47,22 @@ def test_sweep_rows_reproduce(runs):
 
 
 def test_tune_gains_and_objectives_reproduce(runs):
+    """The tuner changed on purpose after bf05f35 (a line search on the deployed law, budgets in
+    forward-pass equivalents), so its expected files were rewritten by the commit that changed
+    it; what the old code computed the same way (the initial gains' numbers, and the tuned
+    gains' objective, which took the same steps here) still equals the old files."""
     for name, want in (("gains.toml", "tune-gains.toml"), ("gains-baseline.toml", "tune-gains-baseline.toml")):
         got = tomllib.load(open(runs / "tune" / name, "rb"))["set"]
         assert got == tomllib.load(open(os.path.join(EXPECTED, want), "rb"))["set"], name
     got = json.load(open(runs / "tune" / "tune.json"))
     want = json.load(open(os.path.join(EXPECTED, "tune.json")))
+    old = json.load(open(os.path.join(EXPECTED, "tune-bf05f35.json")))
     for key in ("params", "objective", "selected_step", "paired_win_fraction"):
         assert got[key] == want[key], key
+    assert got["objective"] == old["objective"] and got["params"] == old["params"]
     for which in ("initial", "final"):
-        assert {k: v for k, v in got["test_metrics"][which].items() if k not in ADDED} == want["test_metrics"][which]
+        assert got["test_metrics"][which] == want["test_metrics"][which]
+        assert {k: v for k, v in got["test_metrics"][which].items() if k not in ADDED} == old["test_metrics"][which]
     assert got["baseline"]["test_final"] == want["baseline"]["test_final"]
     h, hw = pq.read_table(runs / "tune" / "history.parquet"), pq.read_table(os.path.join(EXPECTED, "tune-history.parquet"))
     for col in hw.column_names:
