@@ -103,7 +103,7 @@ def test_every_method_spends_the_same_budget():
         # that backtracked spends more per step).
         one = (method.step_cost(o) + MAX_TRIES * o.n if hasattr(method, "step_cost")
                else method.generation_cost(o, st.population))
-        assert spent[name] <= budget and spent[name] > budget - one, (name, spent[name])
+        assert budget - one < spent[name] <= budget, (name, spent[name])
 
 
 def test_the_line_search_backs_off_a_wall_where_the_gradient_is_not_finite():

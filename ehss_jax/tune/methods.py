@@ -238,7 +238,11 @@ class Gradient:
         updates, opt_new = oracle.update(state.steps)(g, state.opt_state, jnp.asarray(u))
         updates = np.asarray(updates, float)
         rollouts, grad_rollouts, scale, moved, tries, improved = 0, 0, state.scale, None, 0, None
+        left = math.inf if state.budget is None else state.budget - fpe(oracle, state)
+        spent = lambda: rollouts + oracle.fpe_per_grad * grad_rollouts  # noqa: E731
         for tries in range(1, MAX_TRIES + 1):
+            if spent() + self.step_cost(oracle) > left:
+                break  # no budget for another trial and its estimate
             trial = np.clip(u + scale * updates, 0.0, 1.0)
             if np.array_equal(trial, u):
                 moved = (trial, state.J, np.asarray(state.g), state.info)  # on the box's edge: nothing to try
@@ -259,7 +263,7 @@ class Gradient:
                         break
                     improved = (Jt, tuple(trial), info)
             scale *= 0.5
-        if moved is None and improved is not None:
+        if moved is None and improved is not None and spent() + 2 * cfg.zo_pairs * n <= left:
             # The deployed law improved, but its gradient there cannot be trusted (tangents that
             # blew up, too few rollouts): move there anyway, on the zeroth-order estimate of the
             # deployed objective, rather than stand still at a wall.
