@@ -383,6 +383,14 @@ def _bad_config(extra_params="", **tune):
     (_bad_config().replace('metric = "rms_error"', 'metric = "rms_error"\nreduce = "cvar"\nalpha = 1.5'), "alpha"),
     (_bad_config(phi_train="[0.0, 1.0]"), "tune.phi_train"),
     (_bad_config(curriculum="[0.05, 0.07]"), "tune.curriculum"),
+    (_bad_config(method='"newton"'), "tune.method"),
+    (_bad_config(method='"cmaes"'), "tune.method"),
+    (_bad_config(budget=0), "tune.budget"),
+    (_bad_config(budget=2.5), "tune.budget"),
+    (_bad_config(fpe_per_grad_rollout=0.5), "tune.fpe_per_grad_rollout"),
+    (_bad_config(zo_pairs=0), "tune.zo_pairs"),
+    (_bad_config(sigma=0.9), "tune.sigma"),
+    (_bad_config(chaos='"yes"'), "tune.chaos"),
 ])
 def test_bad_configs_are_refused(tmp_path, capsys, text, needle):
     p = tmp_path / "bad.toml"
@@ -432,3 +440,33 @@ def test_two_processes_tune_to_the_gains_of_one(small_run, tmp_path):
     assert j["devices"] == 2
     for k in cfg.keys:
         assert np.isclose(j["params"][k]["final"], r_ref["params"][k]["final"], rtol=1e-9)
+
+
+def test_compare_runs_every_method_on_one_budget(tmp_path, capsys):
+    """``--compare`` on a tiny problem: every method within the same budget, three seeds for
+    the stochastic ones, the outputs written; ``fpe_to_cmaes`` recomputed from the runs' own
+    curves; the held-out numbers are those of ``ehss simulate --set-file`` on the same draws."""
+    p = tmp_path / "c.toml"
+    p.write_text(SMALL.format(mode="forward", baseline="cmaes", scale="log")
+                 .replace("steps = 6", "steps = 6\nbudget = 300\nchaos = false\nfpe_per_grad_rollout = 3.0"))
+    out = tmp_path / "cmp"
+    assert main(["tune", str(p), "--compare", "--out", str(out), "--no-progress"]) == 0
+    j = json.load(open(out / "compare.json"))
+    assert j["budget_fpe"] == 300 and set(j["methods"]) == {"gradient", "guided_es", "alpha", "cmaes", "random"}
+    for name, m in j["methods"].items():
+        assert m["seeds"] == (1 if name == "gradient" else 3)
+        assert m["fpe"] <= 300
+        assert m["test_final_min"] <= m["test_final_median"] <= m["test_final_max"]
+    for f in ("compare.md", "plots/compare.png", "gains-gradient.toml", "gains-cmaes.toml"):
+        assert (out / f).exists(), f
+    runs = {f: json.load(open(out / "compare-runs" / f)) for f in os.listdir(out / "compare-runs") if "-" in f}
+    target = float(np.median([r["test_final"] for f, r in runs.items() if f.startswith("cmaes-")]))
+    assert j["cmaes_target"] == target
+    for name, m in j["methods"].items():
+        per = [next((c["fpe"] for c in r["curve"] if c["test"] <= target), np.inf)
+               for f, r in runs.items() if f.rsplit("-", 1)[0] == name]
+        want = float(np.median(per))
+        assert m["fpe_to_cmaes"] == (want if np.isfinite(want) else None), name
+    # The curve's last point is the run's final gains, judged the same way.
+    for r in runs.values():
+        assert np.isclose(r["curve"][-1]["test"], r["test_final"], rtol=1e-9)

@@ -315,15 +315,10 @@ class Tuner:
         m = jax.tree.map(lambda *a: np.concatenate([np.asarray(x)[:, :n] for x in a]), *[o[1] for o in out])
         return J, m
 
-    def held_out_many(self, us: list, chunk: int = 12) -> np.ndarray:
-        """Held-out objective of many gain sets (a method's curve), ``chunk`` a compiled call."""
-        b, real, _ = self.problem.batch(TEST)
-        out = []
-        for i in range(0, len(us), chunk):
-            part = list(us[i:i + chunk])
-            part += [part[-1]] * (chunk - len(part))  # one compiled shape
-            out.append(np.asarray(self.evaluate(part, b, real)[0], float)[: len(us) - i])
-        return np.concatenate(out) if out else np.zeros(0)
+    def held_out_many(self, us: list) -> np.ndarray:
+        """Held-out objective of many gain sets (a method's curve), each by the one-set program
+        of :meth:`held_out`, so that a curve's last point is the run's final number to the bit."""
+        return np.array([self.held_out([u])[0][0] for u in us], float)
 
     def chaos(self, horizons=(0.1, 0.25, 0.5, 1.0, 2.0)) -> dict:
         """How the surrogate's per-draw gradient grows with the horizon at the initial gains:
