@@ -1,21 +1,22 @@
-"""Run a tuning config: projected optax steps on the surrogate, checks, a
-gradient-free baseline on the same rollout budget, held-out evaluation, outputs.
+"""Run a tuning config: the configured method on the law as deployed, checks, a
+gradient-free baseline at the same cost in forward-pass equivalents, held-out
+evaluation, outputs.
 
 Phases, in order:
 
-1. the gradient steps, each on the fixed training draws with the step's boundary
-   layers ``phi_train`` and horizon; every ``checkpoint_every`` steps the
-   parameters, the optimiser state and the history go to ``checkpoint.npz``
-   (atomically), and the deployed law's training objective is measured for the
-   convergence plot;
-2. central finite differences of the surrogate at the first and the last step's
-   ``u``, against the gradient that step followed;
-3. the baseline (CMA-ES from evosax, or random search) on the deployed law, with
-   as many training rollouts as the gradient steps spent;
-4. the held-out draws: initial, tuned and baseline gains, the law as deployed.
+1. the cost of a gradient rollout in forward rollouts, measured (unless pinned), and
+   the gradient's growth with the horizon at the initial gains (``chaos``);
+2. the method (:mod:`~ehss_jax.tune.methods`): for the descents, line-searched steps,
+   each on the fixed training draws with the step's boundary layers ``phi_train`` and
+   horizon; every ``checkpoint_every`` steps the state goes to ``checkpoint.npz``
+   (atomically); central finite differences of the surrogate at the first and the
+   last point;
+3. the baseline (CMA-ES from evosax, or random search) on the deployed law, with the
+   budget, or what the method spent;
+4. the held-out draws: initial, tuned, last and baseline gains, the law as deployed.
 
-Every phase is deterministic, so ``--resume`` from a checkpoint reaches the gains
-of an uninterrupted run.
+Every phase but the cost measurement is deterministic, and a checkpoint keeps the
+measured cost, so ``--resume`` reaches the gains of an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -255,9 +256,6 @@ class Tuner:
         if not (np.all(np.isfinite(g_fd)) and np.all(np.isfinite(g))):
             return math.inf, 2 * P * self.n
         return norm(g - g_fd) / max(norm(g_fd), 1e-300), 2 * P * self.n
-
-    def gradient_check(self, u, g, step: int) -> float:
-        return self.fd_check(u, g, step)[0]
 
     def measure_cost(self, repeats: int = 3) -> None:
         """``fpe_per_grad``: the surrogate's gradient call against the deployed law's forward
