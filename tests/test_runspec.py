@@ -303,6 +303,9 @@ n_test = 2
 [tune]
 steps = 4
 checkpoint_every = 2
+# Pinned: the measured cost of a gradient rollout is timing, which sets the baseline's share
+# of the budget; a resume keeps its run's measurement, the uninterrupted reference has its own.
+fpe_per_grad_rollout = 4.0
 [tune.params."controller.lam_max"]
 low = 5.0
 high = 200.0

@@ -282,22 +282,22 @@ def test_sweep_figures_name_no_run_label_gains_and_keep_fronts_apart(tmp_path, m
     assert ax.get_xlabel().startswith("median chattering_valve")
 
 
-def test_a_flat_or_empty_log_panel_reads(monkeypatch):
+def test_a_flat_or_emptylog_panel_reads(monkeypatch):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ehss_jax.tune.report import _log_panel
+    from ehss_jax.tune.report import log_panel
 
     fig, (a, b) = plt.subplots(1, 2)
     a.plot([1, 2, 3], [0.05, 0.05, 0.05])
-    _log_panel(a, [[(1, 0.05), (2, 0.05), (3, 0.05)]], "unused")
+    log_panel(a, [[(1, 0.05), (2, 0.05), (3, 0.05)]], "unused")
     lo, hi = a.get_ylim()
     assert lo < 0.05 / 2 and hi > 0.05 * 2  # a decade around a flat series, not one repeated label
     fig.canvas.draw()
     ticks = [t.get_text() for t in a.get_yticklabels() if t.get_text()]
     assert len(ticks) == len(set(ticks)) >= 2
-    _log_panel(b, [[(1, float("inf"))]], "no finite objective: every training rollout diverged")
+    log_panel(b, [[(1, float("inf"))]], "no finite objective: every training rollout diverged")
     assert [t.get_text() for t in b.texts] == ["no finite objective: every training rollout diverged"]
     plt.close(fig)

@@ -126,7 +126,7 @@ def plot(cfg: TuneConfig, out: str, runs: dict, budget: float, fmt: str = "png")
     import matplotlib.pyplot as plt
 
     from ..plotting import save_figure
-    from .report import _log_panel
+    from .report import log_panel
 
     x = np.linspace(0, budget, 80)
     fig, ax = plt.subplots(figsize=(7.5, 4.6), constrained_layout=True)
@@ -147,7 +147,7 @@ def plot(cfg: TuneConfig, out: str, runs: dict, budget: float, fmt: str = "png")
         if len(rs) > 1:
             ax.fill_between(x[ok], np.nanmin(Y[:, ok], axis=0), np.nanmax(Y[:, ok], axis=0), color=f"C{i}", alpha=0.2)
         series.append(list(zip(x[ok], med)))
-    _log_panel(ax, series, "no finite held-out objective")
+    log_panel(ax, series, "no finite held-out objective")
     ax.set_xlabel("forward-pass equivalents spent (training)")
     ax.set_ylabel("held-out objective of the best-so-far gains")
     ax.set_title(f"{cfg.controller} on {cfg.scenario}: methods at equal cost")

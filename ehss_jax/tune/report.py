@@ -210,7 +210,7 @@ def _chaos_lines(result: dict) -> list:
     return L
 
 
-def _log_panel(ax, series: list, empty: str) -> None:
+def log_panel(ax, series: list, empty: str) -> None:
     """A log y axis over the finite positive values of ``series`` (``(x, y)`` lists), with plain
     labels at 1-2-5: a flat series gets a decade around it instead of one repeated label, and
     a panel with nothing to show says why."""
@@ -249,7 +249,7 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, f
         a1.plot(*zip(*sur), "-", label="surrogate (phi_train), training draws" if cfg.phi_train else "training draws")
     if dep:
         a1.plot(*zip(*dep), "o", label="deployed law, training draws")
-    _log_panel(a1, [sur, dep], "no steps: a population method" if not history else
+    log_panel(a1, [sur, dep], "no steps: a population method" if not history else
                "no finite objective: every training rollout diverged")
     a1.set_xlabel("step")
     a1.set_ylabel("objective")
@@ -263,7 +263,7 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, f
         a2.plot(*zip(*grad), ".-", label=f"{result['method']} (best so far)")
     if base:
         a2.plot(*zip(*base), "s-", ms=3, label=f"{result['baseline']['method']} (best so far)")
-    _log_panel(a2, [grad, base], "no finite objective on the deployed law")
+    log_panel(a2, [grad, base], "no finite objective on the deployed law")
     a2.set_xlabel("forward-pass equivalents spent")
     a2.set_ylabel("objective (deployed, training draws)")
     a2.set_title("objective reached per cost")
@@ -274,7 +274,7 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, f
         a3.plot(*zip(*snr), ".-")
         a3.axhline(1.0, color="grey", lw=0.8, ls="--", label="1: noise as large as the mean")
         a3.legend(fontsize=8)
-    _log_panel(a3, [snr, [(0, 1.0)] if snr else []],
+    log_panel(a3, [snr, [(0, 1.0)] if snr else []],
                "no signal-to-noise ratio: fewer than two training rollouts gave a gradient on every step")
     a3.set_xlabel("gradient step")
     a3.set_ylabel("|mean| / standard error")
