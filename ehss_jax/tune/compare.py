@@ -97,7 +97,7 @@ def to_markdown(cfg: TuneConfig, summary: dict, fpe_per_grad: float) -> str:
          f"Every method within {summary['budget_fpe']:.0f} forward-pass equivalents (fpe: one deployed rollout is 1, "
          f"one gradient rollout {fpe_per_grad:g}, measured in this run), on the same {cfg.n_train} training draws; "
          f"judged on {cfg.n_test} held-out draws with the law as deployed. Stochastic methods: {SEEDS} seeds "
-         "(median, and range in brackets).", "",
+         f"(median, and range in brackets). The initial gains: {summary['test_initial']:.4g}.", "",
          "| method | seeds | held-out objective | fpe spent | fpe to reach CMA-ES's final | wall [s] |",
          "|---|---|---|---|---|---|"]
     for name, m in ms.items():
@@ -182,9 +182,9 @@ def compare(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | No
                 atomic_write_text(path, dumps(run, indent=1))
             runs.setdefault(name, []).append(run)
     summary = summarise(runs, budget)
-    summary["fpe_per_grad_rollout"] = tuner.fpe_per_grad
+    J0 = float(tuner.held_out([tuner.u0])[0][0])
+    summary.update(fpe_per_grad_rollout=tuner.fpe_per_grad, test_initial=J0)
     if tuner.writer:
-        J0 = float(tuner.held_out([tuner.u0])[0][0])
         for name, rs in runs.items():
             what = f"{name} (seed {rs[0]['seed']}), held-out objective {J0:.6g} -> {rs[0]['test_final']:.6g}"
             atomic_write_text(os.path.join(out, f"gains-{name}.toml"), gains_text(cfg, name, rs[0]["params"], what))
