@@ -296,8 +296,10 @@ class Gradient:
                **{f"phi_train:{key}": float(v) for key, v in cfg.phi_at(k, state.steps).items()},
                "rollouts": st.rollouts, "grad_rollouts": st.grad_rollouts, "fpe": fpe(oracle, st),
                "train_deployed_after": st.J, "wall_s": clock()}
-        row["zeroth_order"] = row.pop("fallback", None) is not None
+        row.pop("fallback", None)
         row.pop("g1", None)
+        # Moved to a point whose gradient could not be trusted, on the zeroth-order estimate.
+        row["zeroth_order"] = moved is not None and "fallback" in moved[3]
         return dataclasses.replace(st, history=state.history + (row,), wall_s=row["wall_s"],
                                    curve=state.curve + ({"fpe": row["fpe"], "best_train": st.best_J,
                                                          "best_u": list(st.best_u)},))
