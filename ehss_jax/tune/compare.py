@@ -144,9 +144,11 @@ def plot(cfg: TuneConfig, out: str, runs: dict, budget: float, fmt: str = "png")
             continue
         med = np.nanmedian(Y[:, ok], axis=0)
         ax.plot(x[ok], med, color=f"C{i}", label=f"{name} ({len(rs)} seed{'s' if len(rs) > 1 else ''})")
-        if len(rs) > 1:
-            ax.fill_between(x[ok], np.nanmin(Y[:, ok], axis=0), np.nanmax(Y[:, ok], axis=0), color=f"C{i}", alpha=0.2)
         series.append(list(zip(x[ok], med)))
+        if len(rs) > 1:
+            lo, hi = np.nanmin(Y[:, ok], axis=0), np.nanmax(Y[:, ok], axis=0)
+            ax.fill_between(x[ok], lo, hi, color=f"C{i}", alpha=0.2)
+            series += [list(zip(x[ok], lo)), list(zip(x[ok], hi))]  # the axis holds the bands too
     log_panel(ax, series, "no finite held-out objective")
     ax.set_xlabel("forward-pass equivalents spent (training)")
     ax.set_ylabel("held-out objective of the best-so-far gains")
