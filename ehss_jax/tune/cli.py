@@ -71,28 +71,26 @@ def cmd_tune(args) -> int:
     except ConfigError as e:
         return fail(str(e))
     RUN[0] = ("tune", out)
+    run = tune
     if args.compare:
-        from .compare import compare
+        from .compare import compare as run
 
-        print(f"tune {cfg.name} --compare: {cfg.controller} on {cfg.scenario}, every method on the same draws and "
-              f"budget -> {out}", file=sys.stderr)
-        try:
-            summary = compare(cfg, out, resume=args.resume is not None, n_devices=args.devices,
-                              progress=not args.no_progress, fmt=args.format, prepared=True)
-        except ConfigError as e:
-            return fail(str(e))
-        for name, m in summary["methods"].items():
+        banner = "every method on the same draws and budget"
+    else:
+        plan = f"{cfg.steps} steps" if cfg.budget is None else f"a budget of {cfg.budget} forward-pass equivalents"
+        banner = f"by {cfg.method}, {len(cfg.params)} gains, {plan} x {cfg.n_train} draws"
+    print(f"tune {cfg.name}{' --compare' if args.compare else ''}: {cfg.controller} on {cfg.scenario}, {banner} "
+          f"-> {out}", file=sys.stderr)
+    try:
+        result = run(cfg, out, resume=args.resume is not None, n_devices=args.devices,
+                     progress=not args.no_progress, fmt=args.format, prepared=True)
+    except ConfigError as e:
+        return fail(str(e))
+    if args.compare:
+        for name, m in result["methods"].items():
             print(f"  {name:10s} held-out {m['test_final_median']:.5g} at {m['fpe']:.0f} fpe", file=sys.stderr)
         print(f"{out}/compare.md", file=sys.stderr)
         return 0
-    plan = f"{cfg.steps} steps" if cfg.budget is None else f"a budget of {cfg.budget} forward-pass equivalents"
-    print(f"tune {cfg.name}: {cfg.controller} on {cfg.scenario} by {cfg.method}, {len(cfg.params)} gains, {plan} "
-          f"x {cfg.n_train} draws -> {out}", file=sys.stderr)
-    try:
-        result = tune(cfg, out, resume=args.resume is not None, n_devices=args.devices,
-                      progress=not args.no_progress, fmt=args.format, prepared=True)
-    except ConfigError as e:
-        return fail(str(e))
     if args.gains:
         from .._io import atomic_write_text
 
