@@ -151,24 +151,24 @@ class Problem:
             (J, (vals, valid)), gV = jax.value_and_grad(J_of_rows, has_aux=True)(
                 jnp.broadcast_to(v, (real.shape[0], v.shape[0])))
             C = gV * dv_du
-        used = valid & jnp.all(jnp.isfinite(C), axis=1)
+        finite = valid & jnp.all(jnp.isfinite(C), axis=1)
         # A tangent that grew exponentially (the sampled loop's sensitivity, not the
         # objective's slope) shows as a contribution orders of magnitude above the rest:
         # left out, and counted, like a non-finite one.
-        raw = jnp.where(used, jnp.sqrt(jnp.sum(jnp.where(used[:, None], C, 0.0) ** 2, axis=1)), jnp.inf)
-        norms = jnp.where(used, raw, 0.0)
+        norms = jnp.sqrt(jnp.sum(jnp.where(finite[:, None], C, 0.0) ** 2, axis=1))  # 0 where not finite
         # Judged against the median of the nonzero contributions: a max or quantile term puts
         # its gradient on one draw (or a few), so the median of all of them is 0 and would drop
         # the very draw that carries the gradient. None nonzero: the scale is inf, none dropped.
-        used &= norms <= self.cfg.grad_outlier * O.quantile(norms, used & (norms > 0), 0.5)
+        used = finite & (norms <= self.cfg.grad_outlier * O.quantile(norms, finite & (norms > 0), 0.5))
         Cu = jnp.where(used[:, None], C, 0.0)
         g = jnp.sum(Cu, axis=0)
         # No valid rollout or no finite contribution: no gradient, and the step is skipped.
         g = jnp.where(jnp.isfinite(J) & jnp.any(used), g, jnp.nan)
-        # The per-rollout rows gathered onto every device: the host reads them whole, in every
-        # process of a distributed run.
-        Cu, norms = jax.lax.with_sharding_constraint((Cu, jnp.where(valid, raw, jnp.nan)), self.replicated)
-        return GradEval(J, vals, jnp.sum(valid), g, jnp.sum(used), gradient_snr(C, used), Cu, norms)
+        # A valid rollout's norm, inf where its contribution was not finite; these per-rollout
+        # rows are gathered onto every device, for the host to read whole in every process.
+        per_draw = jnp.where(valid, jnp.where(finite, norms, jnp.inf), jnp.nan)
+        Cu, per_draw = jax.lax.with_sharding_constraint((Cu, per_draw), self.replicated)
+        return GradEval(J, vals, jnp.sum(valid), g, jnp.sum(used), gradient_snr(C, used), Cu, per_draw)
 
     def objective_many(self, V, batch, real, phis=None):
         """``J`` of each candidate row of values ``V`` (``(C, P)``), with its per-rollout ``Metrics``."""

@@ -286,9 +286,6 @@ class Tuner:
 
     # ------------------------------------------------------------ phases
 
-    def run_steps(self, out: str, progress: bool = True, state: GradientState | None = None):
-        """The configured method's run, checkpointed (``state``: a resumed checkpoint's)."""
-        return run_method(self, METHODS[self.cfg.method](), out, progress, state, budget=self.cfg.budget)
 
     def baseline(self, budget: float) -> dict:
         """The gradient-free baseline on the deployed law and the training draws, within
@@ -512,10 +509,11 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         state, tuner.fpe_per_grad, tuner.cost_probe = loaded
     tuner.measure_cost()
     chaos = tuner.chaos() if cfg.chaos else None
-    state = tuner.run_steps(out, progress, state)
+    method = METHODS[cfg.method]()
+    state = run_method(tuner, method, out, progress, state, budget=cfg.budget)
     history = list(getattr(state, "history", ()))
     descent = isinstance(state, GradientState)
-    u_final, J_train_final = METHODS[cfg.method]().best(state)
+    u_final, J_train_final = method.best(state)
     u_last = np.asarray(state.u) if descent else np.asarray(u_final)
     method_wall = state.wall_s if descent else 0.0
     t0 = time.perf_counter()
