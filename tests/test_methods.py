@@ -10,13 +10,13 @@ import jax
 import numpy as np
 import pytest
 
-from ehss_jax.tune.methods import METHODS, MAX_TRIES, Alpha, alpha_weight, fpe
+from ehss_jax.tune.methods import METHODS, MAX_TRIES, Alpha, alpha_weight, explore, fpe
 from ehss_jax.tune.run import build_optimizer, run_method
 
 
 def config(P=2, steps=40, **kw):
     cfg = dict(steps=steps, checkpoint_every=5, seed=0, zo_pairs=4, sigma=0.05, learning_rate=0.05, optimizer="adam",
-               schedule="constant", clip=1.0, params=[None] * P, keys=[f"k{i}" for i in range(P)], n_train=4)
+               schedule="constant", clip=1.0, starts=0, params=[None] * P, keys=[f"k{i}" for i in range(P)], n_train=4)
     cfg.update(kw)
     ns = types.SimpleNamespace(**cfg)
     ns.phi_at = lambda step, steps=None: {}
@@ -78,10 +78,11 @@ def quad(c):
     return (lambda u: float(np.sum((np.asarray(u) - c) ** 2))), (lambda u: 2 * (np.asarray(u) - c))
 
 
+@pytest.mark.parametrize("starts", [0, 8])
 @pytest.mark.parametrize("name", list(METHODS))
-def test_fpe_is_the_sum_of_what_the_oracle_evaluated(name):
+def test_fpe_is_the_sum_of_what_the_oracle_evaluated(name, starts):
     f, g = quad([0.6, 0.4])
-    o = Oracle(config(), f, g, [0.2, 0.8])
+    o = Oracle(config(starts=starts), f, g, [0.2, 0.8])
     st = run_method(o, METHODS[name](), None, False, budget=3000, seed=1)
     want = o.count["deployed"] + o.fpe_per_grad * o.count["grad"]
     assert fpe(o, st) == pytest.approx(want, rel=1e-12)
@@ -90,12 +91,13 @@ def test_fpe_is_the_sum_of_what_the_oracle_evaluated(name):
     assert getattr(st, "fd_rollouts", 0) == o.count["fd"]
 
 
-def test_every_method_spends_the_same_budget():
+@pytest.mark.parametrize("starts", [0, 16])
+def test_every_method_spends_the_same_budget(starts):
     f, g = quad([0.6, 0.4])
     budget = 4000
     spent = {}
     for name, M in METHODS.items():
-        o = Oracle(config(steps=10_000), f, g, [0.2, 0.8])
+        o = Oracle(config(steps=10_000, starts=starts), f, g, [0.2, 0.8])
         method = M()
         st = run_method(o, method, None, False, budget=budget, seed=0)
         spent[name] = fpe(o, st)
@@ -160,3 +162,46 @@ def test_alpha_weight_is_the_inverse_variance_share():
     var0 = np.trace(np.cov(G0, rowvar=False)) / 8
     assert not biased and a == pytest.approx(var0 / (var0 + var1), rel=1e-12)
     assert alpha_weight(np.array([np.nan, 0.0]), C, G0) == (0.0, True)
+
+
+def two_basins():
+    """A shallow basin at (0.2, 0.2), f = 0.5 there, and the global one at (0.8, 0.7), f = 0:
+    from u0 = (0.25, 0.3) the local slope leads to the shallow one."""
+    a, b = np.array([0.2, 0.2]), np.array([0.8, 0.7])
+
+    def f(u):
+        u = np.asarray(u, float)
+        return float(min(0.5 + 4 * np.sum((u - a) ** 2), 6 * np.sum((u - b) ** 2)))
+
+    def g(u):
+        u = np.asarray(u, float)
+        la, lb = 0.5 + 4 * np.sum((u - a) ** 2), 6 * np.sum((u - b) ** 2)
+        return 8 * (u - a) if la < lb else 12 * (u - b)
+
+    return f, g
+
+
+@pytest.mark.parametrize("name", ["gradient", "alpha", "guided_es"])
+def test_starts_find_the_basin_a_local_method_misses(name):
+    f, g = two_basins()
+    got = {}
+    for starts in (0, 16):
+        o = Oracle(config(steps=10_000, starts=starts), f, g, [0.25, 0.3])
+        st = run_method(o, METHODS[name](), None, False, budget=3000, seed=3)
+        u, J = METHODS[name]().best(st)
+        got[starts] = (np.asarray(u), J)
+        assert J == pytest.approx(f(u))  # the reported best is the objective at its gains
+    assert got[0][1] > 0.45  # without starts: the shallow basin
+    assert got[16][1] < 0.01 and np.allclose(got[16][0], [0.8, 0.7], atol=0.05)
+
+
+def test_explore_keeps_the_initial_gains_when_they_are_best_and_counts_each_point():
+    f, g = quad([0.3, 0.6])
+    o = Oracle(config(starts=12), f, g, [0.3, 0.6])
+    u, J, J0, r = explore(o, 12, seed=0)
+    assert np.array_equal(u, [0.3, 0.6]) and J == J0 == 0.0
+    assert r == 13 * o.n == o.count["deployed"]
+    # A non-finite objective is never chosen, even where it is the only other point.
+    o = Oracle(config(starts=4), lambda u: math.nan if u[0] > 0.5 else float(u[1]), g, [0.4, 0.9])
+    u, J, _, _ = explore(o, 4, seed=1)
+    assert math.isfinite(J) and J <= 0.9 and u[0] <= 0.5 and J == u[1]

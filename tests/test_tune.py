@@ -391,6 +391,8 @@ def _bad_config(extra_params="", **tune):
     (_bad_config(zo_pairs=0), "tune.zo_pairs"),
     (_bad_config(sigma=0.9), "tune.sigma"),
     (_bad_config(chaos='"yes"'), "tune.chaos"),
+    (_bad_config(starts=-1), "tune.starts"),
+    (_bad_config(starts=2.0), "tune.starts"),
 ])
 def test_bad_configs_are_refused(tmp_path, capsys, text, needle):
     p = tmp_path / "bad.toml"

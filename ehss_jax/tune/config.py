@@ -36,7 +36,7 @@ TOP_KEYS = ("name", "scenario", "controller", "seed", "set", "set_file", "sample
             "provenance")
 TUNE_KEYS = ("steps", "optimizer", "learning_rate", "schedule", "clip", "gradient", "phi_train", "curriculum",
              "checkpoint_every", "baseline", "fd_step", "grad_outlier", "params", "objective", "method", "budget",
-             "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos")
+             "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos", "starts")
 # optax optimisers that take a learning rate as their first argument.
 OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb")
 REDUCES = ("mean", "max", "quantile", "cvar")
@@ -115,6 +115,7 @@ class TuneConfig:
     zo_pairs: int = 4  # antithetic pairs of the zeroth-order estimates (alpha; guided_es's population / 2)
     sigma: float = 0.05  # their perturbation, a fraction of the normalised box
     chaos: bool = True  # measure the gradient's growth with the horizon at the initial gains
+    starts: int = 0  # Sobol points of the box a gradient-informed method starts from the best of
 
     @property
     def keys(self) -> list[str]:
@@ -265,9 +266,13 @@ def _options(tune: dict) -> dict:
     chaos = tune.get("chaos", True)
     if not isinstance(chaos, bool):
         raise ConfigError(f"tune.chaos: {chaos!r}; allowed: true or false")
+    starts = tune.get("starts", 0)
+    if isinstance(starts, bool) or not isinstance(starts, int) or not 0 <= starts <= 4096:
+        raise ConfigError(f"tune.starts: {starts!r}; allowed: an integer from 0 to 4096 (Sobol points of the box "
+                          "the gradient-informed methods start from the best of)")
     return dict(steps=steps, optimizer=optimizer, learning_rate=lr, schedule=schedule, clip=clip, gradient=gradient,
                 checkpoint_every=ckpt, baseline=baseline, fd_step=fd_step, grad_outlier=outlier, method=method,
-                budget=budget, fpe_per_grad_rollout=ratio, zo_pairs=pairs, sigma=sigma, chaos=chaos)
+                budget=budget, fpe_per_grad_rollout=ratio, zo_pairs=pairs, sigma=sigma, chaos=chaos, starts=starts)
 
 
 def _params(params_raw, known, fixed, sample, explicit, scn, controller, scenario) -> list:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -82,6 +83,29 @@ def zeroth_order(oracle, u, pairs: int, sigma: float, rng) -> tuple[np.ndarray, 
     dJ = np.where(np.isfinite(dJ), dJ, 0.0)
     G = dJ[:, None] * (up - dn) / 2 / (2 * sigma**2)
     return G.mean(axis=0), G, 2 * pairs * oracle.n
+
+
+def explore(oracle, starts: int, seed: int) -> tuple[np.ndarray, float, float, int]:
+    """The start of a gradient-informed method: the initial gains and ``starts`` scrambled
+    Sobol points of the normalised box, each evaluated on the law as deployed and the
+    training draws; ``(u, J)`` of the best finite one, the initial gains' ``J0`` and the
+    rollouts spent (``(starts + 1) * n``). A local method started at the thesis's gains
+    finds the basin nearest them; the optima of the shipped configs lie elsewhere (README,
+    "Tuning methods at equal cost"). With ``starts = 0`` it is the initial gains."""
+    u0 = np.asarray(oracle.u0, float)
+    us = [u0]
+    if starts > 0:
+        from scipy.stats import qmc
+
+        sob = qmc.Sobol(d=u0.size, scramble=True, seed=np.random.default_rng([seed, 2]))
+        with warnings.catch_warnings():
+            # Sobol is balanced at powers of two; any count is still a low-discrepancy prefix.
+            warnings.simplefilter("ignore", UserWarning)
+            us += list(sob.random(starts))
+    J = np.asarray(oracle.deployed(np.asarray(us)), float)
+    Jr = np.where(np.isfinite(J), J, np.inf)
+    i = int(np.argmin(Jr)) if np.isfinite(Jr).any() else 0
+    return np.asarray(us[i], float), float(J[i]), float(J[0]), len(us) * oracle.n
 
 
 def alpha_weight(g1, C, G0) -> tuple[float, bool]:
@@ -195,9 +219,8 @@ class Gradient:
     def init(self, oracle, budget=None, seed=None) -> GradientState:
         cfg = oracle.cfg
         seed = cfg.seed if seed is None else seed
-        u0 = np.asarray(oracle.u0, float)
-        J0 = float(np.asarray(oracle.deployed([u0]))[0])
-        steps = cfg.steps if budget is None else max(1, int((budget - oracle.n) // self.step_cost(oracle)))
+        u0, J, J0, r_start = explore(oracle, cfg.starts, seed)
+        steps = cfg.steps if budget is None else max(1, int((budget - r_start) // self.step_cost(oracle)))
         g, info, r, gr, ok = self.estimate(oracle, u0, 0, steps, seed)
         if not ok:
             # No trusted gradient at the start and no earlier point to back off to: the
@@ -207,10 +230,10 @@ class Gradient:
         fd, fd_r = oracle.fd_check(u0, np.asarray(info.get("g1", g)), 0, steps)
         st = GradientState(step=0, steps=steps, budget=budget, seed=seed, u=oracle.place(jnp.asarray(u0)),
                            g=tuple(g.tolist()), info=info, opt_state=oracle.place(oracle.opt(steps).init(jnp.asarray(u0))),
-                           J=J0, scale=1.0, history=(), curve=(), wall_s=0.0, train_initial=J0, rollouts=oracle.n + r,
-                           grad_rollouts=gr, fd_rollouts=fd_r, best_J=J0, best_u=tuple(u0.tolist()), best_step=0,
+                           J=J, scale=1.0, history=(), curve=(), wall_s=0.0, train_initial=J0, rollouts=r_start + r,
+                           grad_rollouts=gr, fd_rollouts=fd_r, best_J=J, best_u=tuple(u0.tolist()), best_step=0,
                            fd_first=fd)
-        return dataclasses.replace(st, curve=({"fpe": fpe(oracle, st), "best_train": J0, "best_u": list(st.best_u)},))
+        return dataclasses.replace(st, curve=({"fpe": fpe(oracle, st), "best_train": J, "best_u": list(st.best_u)},))
 
     def done(self, oracle, state: GradientState) -> bool:
         if state.budget is None:
@@ -365,11 +388,19 @@ class _Population:
     def init(self, oracle, budget: float, seed=None) -> SearchState:
         cfg, P = oracle.cfg, len(oracle.cfg.params)
         pop = self.population(P, cfg)
+        seed = cfg.seed if seed is None else seed
         budget = default_budget(oracle) if budget is None else budget
-        gens = max(1, int(budget // self.generation_cost(oracle, pop)))
-        key = jax.random.PRNGKey(cfg.seed if seed is None else seed)
-        key, es_state = self._init(oracle, key, pop, P)
-        return SearchState(0, gens, pop, key, es_state, np.asarray(oracle.u0), math.inf, 0, 0, ())
+        u, J, r = self.start(oracle, seed)
+        gens = max(1, int((budget - r) // self.generation_cost(oracle, pop)))
+        key = jax.random.PRNGKey(seed)
+        key, es_state = self._init(oracle, key, pop, P, u)
+        curve = ({"rollouts": r, "fpe": float(r), "best_train": J, "best_u": u.tolist()},) if r else ()
+        return SearchState(0, gens, pop, key, es_state, u, J, r, 0, curve)
+
+    def start(self, oracle, seed) -> tuple[np.ndarray, float, int]:
+        """``(u, J, rollouts)``: where the search starts; a baseline starts at the initial gains
+        unevaluated."""
+        return np.asarray(oracle.u0, float), math.inf, 0
 
     def done(self, oracle, state: SearchState) -> bool:
         return state.generation >= state.generations
@@ -406,13 +437,13 @@ class CMAES(_Population):
 
     name = "cmaes"
 
-    def _init(self, oracle, key, pop, P):
+    def _init(self, oracle, key, pop, P, u):
         from evosax.algorithms import CMA_ES
 
         self._es = CMA_ES(population_size=pop, solution=jnp.zeros(P))
         self._params = self._es.default_params.replace(std_init=0.25)  # a quarter of the box
         key, k0 = jax.random.split(key)
-        return key, self._es.init(k0, jnp.asarray(np.asarray(oracle.u0)), self._params)
+        return key, self._es.init(k0, jnp.asarray(u), self._params)
 
     def _ask(self, key, state, oracle):
         return (*self._es.ask(key, state.es_state, self._params), 0)
@@ -437,7 +468,13 @@ class GuidedES(_Population):
     def generation_cost(self, oracle, pop):
         return oracle.n * (pop + oracle.fpe_per_grad)
 
-    def _init(self, oracle, key, pop, P):
+    def start(self, oracle, seed):
+        if not oracle.cfg.starts:
+            return super().start(oracle, seed)
+        u, J, _, r = explore(oracle, oracle.cfg.starts, seed)
+        return u, J, r
+
+    def _init(self, oracle, key, pop, P, u):
         import optax
         from evosax.algorithms import GuidedES as _GES
 
@@ -446,7 +483,7 @@ class GuidedES(_Population):
                         optimizer=optax.adam(cfg.learning_rate), std_schedule=optax.constant_schedule(cfg.sigma))
         self._params = self._es.default_params
         key, k0 = jax.random.split(key)
-        return key, self._es.init(k0, jnp.asarray(np.asarray(oracle.u0)), self._params)
+        return key, self._es.init(k0, jnp.asarray(u), self._params)
 
     def _ask(self, key, state, oracle):
         mean = np.clip(np.asarray(state.es_state.mean, float), 0.0, 1.0)
@@ -467,7 +504,7 @@ class RandomSearch(_Population):
 
     name = "random"
 
-    def _init(self, oracle, key, pop, P):
+    def _init(self, oracle, key, pop, P, u):
         return key, None
 
     def _ask(self, key, state, oracle):
