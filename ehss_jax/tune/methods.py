@@ -306,6 +306,14 @@ class Gradient:
                               state.scale if improved is not None else scale))
             if Jt < state.best_J:
                 new.update(best_J=Jt, best_u=tuple(trial.tolist()), best_step=k + 1)
+        elif "fallback" not in state.info and spent() + 2 * cfg.zo_pairs * n <= left:
+            # Every trial along the surrogate's direction failed on the deployed law: that
+            # direction does not descend here (a tangent grown with the horizon can be finite
+            # and wrong). The next step follows the zeroth-order estimate at this point.
+            g0, _, r = zeroth_order(oracle, u, cfg.zo_pairs, cfg.sigma, np.random.default_rng([state.seed, k + 1, 1]))
+            rollouts += r
+            cost = dict(rollouts=state.rollouts + rollouts, grad_rollouts=state.grad_rollouts + grad_rollouts)
+            new = dict(scale=state.scale, g=tuple(g0.tolist()), info={**state.info, "fallback": "zeroth-order"})
         else:
             new = dict(scale=scale)
         st = dataclasses.replace(state, step=k + 1, **cost, **new)
