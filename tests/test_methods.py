@@ -136,9 +136,19 @@ def test_guided_es_converges_where_a_biased_gradient_stalls():
         o = Oracle(config(P=3, steps=10_000, n_train=1, learning_rate=0.02), f, lambda u: gf(u) + bias, u0)
         st = run_method(o, METHODS[name](), None, False, budget=3000, seed=0)
         res[name] = st.best_J
-    # Plain descent on the biased gradient stops near c - bias / 2, where f = |bias|^2 / 4 = 0.27.
-    assert res["gradient"] > 0.05
-    assert res["guided_es"] < 0.01 and res["guided_es"] < res["gradient"] / 10
+    # Plain descent on the biased gradient (Adam, no line search on the true objective) stops
+    # near c - bias / 2, where f = |bias|^2 / 4 = 0.27.
+    opt = build_optimizer(config(P=3, learning_rate=0.02), 1000)
+    update = jax.jit(opt.update)
+    u, s = jax.numpy.asarray(u0), opt.init(jax.numpy.asarray(u0))
+    for _ in range(1000):
+        d, s = update(jax.numpy.asarray(gf(np.asarray(u)) + bias), s, u)
+        u = jax.numpy.clip(u + d, 0.0, 1.0)
+    assert f(np.asarray(u)) > 0.05
+    assert res["guided_es"] < 0.01 and res["guided_es"] < f(np.asarray(u)) / 10
+    # The line-searched descent replaces the direction that fails on the true objective by the
+    # zeroth-order estimate there, so it converges too.
+    assert res["gradient"] < 0.01
 
 
 def test_alpha_weights_a_smooth_problem_near_one_and_a_step_near_zero():

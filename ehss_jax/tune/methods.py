@@ -254,14 +254,13 @@ class Gradient:
     def progress(self, state: GradientState) -> str:
         return f"J={state.J:.4g} best={state.best_J:.4g} scale={state.scale:.2g}"
 
-    def step(self, oracle, state: GradientState, clock) -> GradientState:
-        cfg, k, n = oracle.cfg, state.step, oracle.n
-        u = np.asarray(state.u, float)
-        g = jnp.asarray(state.g)
-        updates, opt_new = oracle.update(state.steps)(g, state.opt_state, jnp.asarray(u))
-        updates = np.asarray(updates, float)
+    def _search(self, oracle, state: GradientState, u, updates, left: float, force: bool):
+        """The backtracking line search along ``updates`` from ``u``: ``(moved, improved,
+        tries, scale, rollouts, grad_rollouts)``. ``moved`` is ``(trial, J, g, info)`` of the
+        accepted trial (or None); ``improved``, a better trial whose gradient could not be
+        trusted. ``force`` takes the last trial even if worse (a non-monotone search)."""
+        k, n = state.step, oracle.n
         rollouts, grad_rollouts, scale, moved, tries, improved = 0, 0, state.scale, None, 0, None
-        left = math.inf if state.budget is None else state.budget - fpe(oracle, state)
         spent = lambda: rollouts + oracle.fpe_per_grad * grad_rollouts  # noqa: E731
         for tries in range(1, MAX_TRIES + 1):
             if spent() + self.step_cost(oracle) > left:
@@ -272,7 +271,7 @@ class Gradient:
                 break
             Jt = float(np.asarray(oracle.deployed([trial]))[0])
             rollouts += n
-            if math.isfinite(Jt) and (Jt <= state.J or tries == MAX_TRIES):
+            if math.isfinite(Jt) and (Jt <= state.J or (tries == MAX_TRIES and force)):
                 gt, info, r, gr, ok = self.estimate(oracle, trial, k + 1, state.steps, state.seed)
                 rollouts, grad_rollouts = rollouts + r, grad_rollouts + gr
                 if ok:
@@ -286,7 +285,33 @@ class Gradient:
                         break
                     improved = (Jt, tuple(trial), info)
             scale *= 0.5
-        if moved is None and improved is not None and spent() + 2 * cfg.zo_pairs * n <= left:
+        return moved, improved, tries, scale, rollouts, grad_rollouts
+
+    def step(self, oracle, state: GradientState, clock) -> GradientState:
+        cfg, k, n = oracle.cfg, state.step, oracle.n
+        u = np.asarray(state.u, float)
+        zo_cost = 2 * cfg.zo_pairs * n
+        left = math.inf if state.budget is None else state.budget - fpe(oracle, state)
+        updates, opt_new = oracle.update(state.steps)(jnp.asarray(state.g), state.opt_state, jnp.asarray(u))
+        # The last trial is taken even if worse only along a zeroth-order direction, or when no
+        # budget is left for one.
+        zo_next = "fallback" not in state.info and self.step_cost(oracle) + zo_cost <= left
+        moved, improved, tries, scale, rollouts, grad_rollouts = self._search(
+            oracle, state, u, np.asarray(updates, float), left, force=not zo_next)
+        spent = lambda: rollouts + oracle.fpe_per_grad * grad_rollouts  # noqa: E731
+        zo_search = False
+        if moved is None and improved is None and zo_next and spent() + zo_cost + self.step_cost(oracle) <= left:
+            # Every trial along the surrogate's direction failed on the deployed law: that
+            # direction does not descend here (a tangent grown with the horizon can be finite
+            # and wrong; benchmarks/gradient_horizon.py). The same step searches along the
+            # zeroth-order estimate of the deployed objective at this point instead.
+            g0, _, r = zeroth_order(oracle, u, cfg.zo_pairs, cfg.sigma, np.random.default_rng([state.seed, k + 1, 1]))
+            updates, opt_new = oracle.update(state.steps)(jnp.asarray(g0), state.opt_state, jnp.asarray(u))
+            m2, improved, tries2, scale, r2, gr2 = self._search(oracle, state, u, np.asarray(updates, float),
+                                                                left - spent() - r, force=True)
+            rollouts, grad_rollouts, tries = rollouts + r + r2, grad_rollouts + gr2, tries + tries2
+            moved, zo_search = m2, m2 is not None
+        if moved is None and improved is not None and spent() + zo_cost <= left:
             # The deployed law improved, but its gradient there cannot be trusted (tangents that
             # blew up, too few rollouts): move there anyway, on the zeroth-order estimate of the
             # deployed objective, rather than stand still at a wall.
@@ -306,14 +331,6 @@ class Gradient:
                               state.scale if improved is not None else scale))
             if Jt < state.best_J:
                 new.update(best_J=Jt, best_u=tuple(trial.tolist()), best_step=k + 1)
-        elif "fallback" not in state.info and spent() + 2 * cfg.zo_pairs * n <= left:
-            # Every trial along the surrogate's direction failed on the deployed law: that
-            # direction does not descend here (a tangent grown with the horizon can be finite
-            # and wrong). The next step follows the zeroth-order estimate at this point.
-            g0, _, r = zeroth_order(oracle, u, cfg.zo_pairs, cfg.sigma, np.random.default_rng([state.seed, k + 1, 1]))
-            rollouts += r
-            cost = dict(rollouts=state.rollouts + rollouts, grad_rollouts=state.grad_rollouts + grad_rollouts)
-            new = dict(scale=state.scale, g=tuple(g0.tolist()), info={**state.info, "fallback": "zeroth-order"})
         else:
             new = dict(scale=scale)
         st = dataclasses.replace(state, step=k + 1, **cost, **new)
@@ -331,6 +348,8 @@ class Gradient:
         row.pop("g1", None)
         # Moved to a point whose gradient could not be trusted, on the zeroth-order estimate.
         row["zeroth_order"] = moved is not None and "fallback" in moved[3]
+        # Moved along the zeroth-order estimate after the surrogate's direction failed.
+        row["zeroth_order_search"] = zo_search
         return dataclasses.replace(st, history=state.history + (row,), wall_s=row["wall_s"],
                                    curve=state.curve + ({"fpe": row["fpe"], "best_train": st.best_J,
                                                          "best_u": list(st.best_u)},))
