@@ -258,8 +258,9 @@ def test_shipped_bench_config_loads():
     from ehss_jax.bench.run import plans
 
     cfg = load(os.path.join(SWEEPS, "bench-smc-vs-backstepping.toml"))
-    assert len(cfg.conditions) == 12 and len(cfg.entries) == 12  # 4 laws x (thesis, tuned, cmaes)
-    assert sum(p.rollouts for *_, p in plans(cfg)) == 12 * 12 * cfg.n_samples
+    # 4 laws x (thesis, tuned, cmaes, smooth, smooth-cmaes)
+    assert len(cfg.conditions) == 12 and len(cfg.entries) == 20
+    assert sum(p.rollouts for *_, p in plans(cfg)) == 12 * 20 * cfg.n_samples
 
 
 def test_dry_run_plans_and_estimates_and_writes_nothing(tmp_path, capsys):
