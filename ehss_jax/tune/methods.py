@@ -277,6 +277,15 @@ class Gradient:
                 if ok:
                     moved = (trial, Jt, gt, info)
                     break
+                cfg = oracle.cfg
+                if Jt > state.J and spent() + 2 * cfg.zo_pairs * n <= left:
+                    # The forced last trial, its gradient not to be trusted either: move there on
+                    # the zeroth-order estimate rather than repeat this point.
+                    g0, _, r = zeroth_order(oracle, trial, cfg.zo_pairs, cfg.sigma,
+                                            np.random.default_rng([state.seed, k + 1, 2]))
+                    rollouts += r
+                    moved = (trial, Jt, g0, {**info, "fallback": "zeroth-order"})
+                    break
                 if Jt <= state.J:
                     # Better, but its gradient cannot be trusted: one half step back, where it
                     # may be; the second such trial ends the search.
