@@ -75,9 +75,14 @@ def main(a) -> int:
             print(f"{cfg.name}: {json.dumps(criteria(s))}", file=sys.stderr)
     smooth = [r for n, r in rows.items() if n.endswith("-smooth")]
     fr = [r["fpe_fraction_to_cmaes"] for r in smooth]
+    # The criterion's five law configs; any other config run (the pure-sign bs_const, smc,
+    # smcd, the observer) is reported beside them.
+    five = {n: r for n, r in rows.items() if n + ".toml" in DEFAULT}
     result = {
         "configs": rows,
-        "no_worse_count": sum(r["no_worse"] for r in rows.values()), "configs_run": len(rows),
+        "no_worse_count": sum(r["no_worse"] for r in five.values()), "criterion_configs": sorted(five),
+        "no_worse_other": {n: r["no_worse"] for n, r in rows.items() if n not in five},
+        "configs_run": len(rows),
         "target_no_worse": "4 of 5",
         "smooth_fpe_fraction_to_cmaes": fr,
         "smooth_within_one_third": sum(f is not None and f <= 1 / 3 for f in fr),
