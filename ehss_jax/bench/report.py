@@ -172,7 +172,7 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     # each further set its own hatch and line style.
     sets = list(dict.fromkeys(["thesis"] + [gs for _, gs in entries if gs != "thesis"]))
     hatch = {gs: ["", "", "//", "..", "xx"][min(i, 4)] for i, gs in enumerate(sets)}
-    line = {gs: ["--", "-", ":", "-.", (0, (5, 1, 1, 1))][min(i, 4)] for i, gs in enumerate(sets)}
+    line = {gs: ["--", "-", ":", "-.", (0, (6, 1.5, 1, 1.5, 1, 1.5))][min(i, 4)] for i, gs in enumerate(sets)}
     for c in S["conditions"]:
         fig, ax = plt.subplots(figsize=(1.1 * len(entries) + 2, 4))
         data, names = [], []
