@@ -4,16 +4,18 @@ differences of the same objective, per horizon.
 At the given gains (a ``gains.toml``; default: the config's initial gains), on the config's
 training draws, for each horizon ``H`` (the objective's steady-state windows scaled with it)
 it prints the gradient, the
-central differences at ``--fd-step`` of the normalised box, their relative error
+central differences (``Tuner.central_differences``, one-sided at a bound of the box) at
+``--fd-step`` of the normalised box (default the config's ``fd_step``), their relative error
 ``|g - fd| / |fd|`` and their cosine. A cosine near 1 is a gradient a descent can follow;
 near 0 or negative, the tangents' growth with the horizon has taken over (Metz et al. 2021).
 
     python benchmarks/gradient_horizon.py CONFIG.toml [--gains FILE.toml] [--horizons 0.25 0.5 1 2]
-        [--fd-step 1e-3] [--json]
+        [--fd-step H] [--json]
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 
@@ -24,7 +26,7 @@ def _options(p):
     p.add_argument("config")
     p.add_argument("--gains", default=None, help="a gains.toml whose [set] holds the tuned keys (default: init)")
     p.add_argument("--horizons", type=float, nargs="*", default=[0.25, 0.5, 1.0, 2.0])
-    p.add_argument("--fd-step", type=float, default=1e-3)
+    p.add_argument("--fd-step", type=float, default=None, help="of the normalised box (default: the config's)")
 
 
 ARGS = parse_args(__doc__, _options) if __name__ == "__main__" else None
@@ -37,16 +39,11 @@ from ehss_jax.tune.config import TRAIN, load  # noqa: E402
 from ehss_jax.tune.run import Tuner  # noqa: E402
 
 
-def compare(tu: Tuner, u, horizon: float | None, h: float) -> dict:
+def compare(tu: Tuner, u, horizon: float) -> dict:
     b, real, _ = tu.problem.batch(TRAIN, horizon)
     ev = tu.grad_fn(tu.place(np.asarray(u)), b, real, tu.phis(0))
     g = np.asarray(ev.g, float)
-    fd = np.empty_like(g)
-    for i in range(g.size):
-        e = np.zeros_like(g)
-        e[i] = h
-        Jp, Jm = np.asarray(tu.evaluate([u + e, u - e], b, real)[0], float)
-        fd[i] = (Jp - Jm) / (2 * h)
+    fd = tu.central_differences(u, horizon, tu.phis(0))
     nf = float(np.linalg.norm(fd))
     return {"grad": g.tolist(), "fd": fd.tolist(), "rel_error": float(np.linalg.norm(g - fd) / nf),
             "cosine": float(g @ fd / (np.linalg.norm(g) * nf)), "snr": float(ev.snr)}
@@ -54,14 +51,16 @@ def compare(tu: Tuner, u, horizon: float | None, h: float) -> dict:
 
 def main(a) -> int:
     cfg = load(a.config)
+    if a.fd_step is not None:
+        cfg = dataclasses.replace(cfg, fd_step=a.fd_step)
     tu = Tuner(cfg)
     values = [p.init for p in cfg.params]
     if a.gains:
         got = tomllib.load(open(a.gains, "rb")).get("set", {})
         values = [got.get(p.key, p.init) for p in cfg.params]
     u = np.asarray(tu.problem.box.encode(values), float)
-    rows = [{"horizon_s": H, **compare(tu, u, H, a.fd_step)} for H in a.horizons]
-    out = {"config": cfg.name, "gains": dict(zip(cfg.keys, values)), "fd_step": a.fd_step, "rows": rows}
+    rows = [{"horizon_s": H, **compare(tu, u, H)} for H in a.horizons]
+    out = {"config": cfg.name, "gains": dict(zip(cfg.keys, values)), "fd_step": cfg.fd_step, "rows": rows}
     if a.json:
         print(json.dumps(out, indent=1))
     else:

@@ -187,11 +187,13 @@ class Gradient:
     the curriculum's horizon) on the fixed training draws, each step a backtracking line
     search on the law as deployed: a trial point is accepted when its deployed training
     objective is no worse and the gradient there can be trusted (:func:`trusted`); else the
-    step is halved, back from the last accepted point. After :data:`MAX_TRIES` halvings it
-    moves to the last trial with a trusted gradient anyway, so that no point is repeated
-    for more than a step (a non-monotone search: the selected gains are the best deployed
-    training objective over every accepted point). A successful first try doubles the
-    scale back towards 1."""
+    step is halved, back from the last accepted point. When :data:`MAX_TRIES` trials along
+    the surrogate's direction all fail, the same step searches along the zeroth-order
+    estimate of the deployed objective instead, and its last trial is taken anyway (on the
+    zeroth-order estimate there if its gradient cannot be trusted), so that no point is
+    repeated for more than a step (a non-monotone search: the selected gains are the best
+    deployed training objective over every accepted point). A successful first try doubles
+    the scale back towards 1."""
 
     name = "gradient"
     checkpointed = True
@@ -254,12 +256,21 @@ class Gradient:
     def progress(self, state: GradientState) -> str:
         return f"J={state.J:.4g} best={state.best_J:.4g} scale={state.scale:.2g}"
 
+    @staticmethod
+    def _zo_move(oracle, trial, Jt, info, seed: list):
+        """``(moved, rollouts)``: a move to ``trial`` whose surrogate gradient cannot be
+        trusted, on the zeroth-order estimate of the deployed objective there (its pairs
+        drawn from ``seed``)."""
+        cfg, trial = oracle.cfg, np.asarray(trial, float)
+        g0, _, r = zeroth_order(oracle, trial, cfg.zo_pairs, cfg.sigma, np.random.default_rng(seed))
+        return (trial, Jt, g0, {**info, "fallback": "zeroth-order"}), r
+
     def _search(self, oracle, state: GradientState, u, updates, left: float, force: bool):
         """The backtracking line search along ``updates`` from ``u``: ``(moved, improved,
         tries, scale, rollouts, grad_rollouts)``. ``moved`` is ``(trial, J, g, info)`` of the
         accepted trial (or None); ``improved``, a better trial whose gradient could not be
         trusted. ``force`` takes the last trial even if worse (a non-monotone search)."""
-        k, n = state.step, oracle.n
+        k, n, zo_cost = state.step, oracle.n, 2 * oracle.cfg.zo_pairs * oracle.n
         rollouts, grad_rollouts, scale, moved, tries, improved = 0, 0, state.scale, None, 0, None
         spent = lambda: rollouts + oracle.fpe_per_grad * grad_rollouts  # noqa: E731
         for tries in range(1, MAX_TRIES + 1):
@@ -277,14 +288,11 @@ class Gradient:
                 if ok:
                     moved = (trial, Jt, gt, info)
                     break
-                cfg = oracle.cfg
-                if Jt > state.J and spent() + 2 * cfg.zo_pairs * n <= left:
+                if Jt > state.J and spent() + zo_cost <= left:
                     # The forced last trial, its gradient not to be trusted either: move there on
                     # the zeroth-order estimate rather than repeat this point.
-                    g0, _, r = zeroth_order(oracle, trial, cfg.zo_pairs, cfg.sigma,
-                                            np.random.default_rng([state.seed, k + 1, 2]))
+                    moved, r = self._zo_move(oracle, trial, Jt, info, [state.seed, k + 1, 2])
                     rollouts += r
-                    moved = (trial, Jt, g0, {**info, "fallback": "zeroth-order"})
                     break
                 if Jt <= state.J:
                     # Better, but its gradient cannot be trusted: one half step back, where it
@@ -325,10 +333,8 @@ class Gradient:
             # blew up, too few rollouts): move there anyway, on the zeroth-order estimate of the
             # deployed objective, rather than stand still at a wall.
             Jt, trial, info = improved
-            trial = np.asarray(trial)
-            g0, _, r = zeroth_order(oracle, trial, cfg.zo_pairs, cfg.sigma, np.random.default_rng([state.seed, k + 1]))
+            moved, r = self._zo_move(oracle, trial, Jt, info, [state.seed, k + 1])
             rollouts += r
-            moved = (trial, Jt, g0, {**info, "fallback": "zeroth-order"})
         cost = dict(rollouts=state.rollouts + rollouts, grad_rollouts=state.grad_rollouts + grad_rollouts)
         new = {}
         if moved is not None:

@@ -238,24 +238,29 @@ class Tuner:
         b, real, _ = self.problem.batch(TRAIN, self.cfg.horizon_at(step, steps))
         return self.grad_fn(self.place(jnp.asarray(np.asarray(u, float))), b, real, self.phis(step, steps))
 
+    def central_differences(self, u, horizon: float | None = None, phis=None) -> np.ndarray:
+        """Central differences at ``fd_step`` of the surrogate's training objective at ``u``
+        (over ``horizon`` [s], default the full one; boundary layers ``phis``), one-sided
+        near a bound: the box is where the objective is defined."""
+        P = len(self.cfg.params)
+        b, real, _ = self.problem.batch(TRAIN, horizon)
+        h = self.cfg.fd_step
+        E = np.eye(P)
+        up = np.minimum(np.asarray(u)[None] + h * E, 1.0)
+        dn = np.maximum(np.asarray(u)[None] - h * E, 0.0)
+        J = np.asarray(self.evaluate(np.concatenate([up, dn]), b, real, phis)[0])
+        return (J[:P] - J[P:]) / (up - dn).diagonal()
+
     def fd_check(self, u, g, step: int, steps: int | None = None) -> tuple[float, int]:
         """``(relative error, rollouts)``: ``|g - g_fd| / |g_fd|`` of the gradient a step
         followed, against central differences of the same surrogate (boundary layers,
         horizon)."""
-        cfg, P = self.cfg, len(self.cfg.params)
-        b, real, _ = self.problem.batch(TRAIN, cfg.horizon_at(step, steps))
-        h = cfg.fd_step
-        E = np.eye(P)
-        # One-sided near a bound: the box is where the objective is defined.
-        up = np.minimum(np.asarray(u)[None] + h * E, 1.0)
-        dn = np.maximum(np.asarray(u)[None] - h * E, 0.0)
-        J, _ = self.evaluate(np.concatenate([up, dn]), b, real, self.phis(step, steps))
-        J = np.asarray(J)
-        g_fd = (J[:P] - J[P:]) / (up - dn).diagonal()
+        rollouts = 2 * len(self.cfg.params) * self.n
+        g_fd = self.central_differences(u, self.cfg.horizon_at(step, steps), self.phis(step, steps))
         g = np.asarray(g)
         if not (np.all(np.isfinite(g_fd)) and np.all(np.isfinite(g))):
-            return math.inf, 2 * P * self.n
-        return norm(g - g_fd) / max(norm(g_fd), 1e-300), 2 * P * self.n
+            return math.inf, rollouts
+        return norm(g - g_fd) / max(norm(g_fd), 1e-300), rollouts
 
     def measure_cost(self, repeats: int = 3) -> None:
         """``fpe_per_grad``: the surrogate's gradient call against the deployed law's forward
