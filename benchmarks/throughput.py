@@ -100,7 +100,7 @@ def fused_rollout(s, block=DEFAULT_BLOCK):
     def outer(ca, k0):
         c, acc = ca
         c, rows = jax.lax.scan(step, c, k0 + jnp.arange(block))
-        return (c, M.reduce_block(acc, rows, k0, ts, t_ss, s.sim.settle_band)), None
+        return (c, M.reduce_block(acc, rows, k0, ts, t_ss, s.sim.settle_band, jnp.exp(-2.0 * jnp.pi * p.valve_bandwidth * ts))), None
 
     assert s.n_steps % block == 0, "the yardstick runs whole blocks only"
     n_blocks = s.n_steps // block
@@ -193,7 +193,7 @@ def main(a):
     n_steps = int(round(a.t_final / a.ts))
     work = a.batch * n_steps
     block = a.block or DEFAULT_BLOCK
-    api = eqx.filter_jit(lambda b: simulate_batch(b, block=block))
+    api = eqx.filter_jit(lambda b: simulate_batch(b, block=block, warn=False))
     compile_api, api_s = timed(api, batch, a.repeats)
     fused = eqx.filter_jit(jax.vmap(lambda s: fused_rollout(s, block)))
     compile_fused, fused_s = timed(fused, batch, a.repeats)

@@ -25,6 +25,7 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from . import metrics as _metrics
@@ -33,12 +34,11 @@ from .disturbances import AbstractDisturbance
 from .observers import AbstractObserver, Sensor
 from .plant import Contact, PlantParams, f64, project_pressure, saturate, vector_field
 from .references import AbstractReference, derivatives
-from .solvers import DEFAULT_SOLVER, get_solver
+from .solvers import DEFAULT_SOLVER, RK4, get_solver
 
 
-# Periods per block. The block's samples (a few columns x block x rollouts) should
-# stay in cache: on the 2-core CPU, 100 ran 1.2x faster than 1000 and 1.6x faster
-# than 5000 (benchmarks/throughput.py --t-final 0.5 --block N).
+# Periods per block: the unit of jax.checkpoint, so reverse mode keeps one carry per block
+# (n_steps / DEFAULT_BLOCK carries, each recomputed once), not one per period.
 DEFAULT_BLOCK = 100
 # Substeps up to this many are unrolled (fastest); more run in a loop (compile time).
 _UNROLL_SUBSTEPS = 4
@@ -200,6 +200,8 @@ def integrate(scn: Scenario, lay: _Layout, solver, term, t, X, u, noise, solver_
 
     def sub(i, carry):
         X, solver_state = carry
+        if isinstance(solver, RK4):
+            return solver.advance(term, t + i * h, h, X, (u, noise)), solver_state
         X, _, _, solver_state, _ = solver.step(term, t + i * h, t + (i + 1) * h, X, (u, noise), solver_state, True)
         return X, solver_state
 
@@ -266,9 +268,9 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
 
     An outer scan runs over blocks of ``block`` periods (``save_every`` when a
     trajectory is kept), each an inner scan of the stages measure, control,
-    integrate, guard and record that emits one sample row per period; the block's
-    rows are then reduced into the metrics at once. ``jax.checkpoint`` on each block
-    keeps reverse-mode memory at one carry per block, not per period.
+    integrate, guard and record; each period's sample is accumulated into the metrics
+    in the carry (:func:`~ehss_jax.metrics.accumulate`). ``jax.checkpoint`` on each
+    block keeps reverse-mode memory at one carry per block, not per period.
     """
     p, ctrl, obs, ref = scn.plant, scn.controller, scn.observer, scn.reference
     lay = _layout(scn)
@@ -280,7 +282,8 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
     solver = get_solver(scn.solver)
     term = _vector_field(scn, lay, scn.disturbance.realize())
 
-    def period(c: _Carry, k):
+    def period(ca, k):
+        c, acc = ca
         t = k * ts
         rd = derivatives(ref, t)
         x = c.X[:3]
@@ -289,12 +292,12 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
         Xn, sstate = integrate(scn, lay, solver, term, t, X, u, noise, c.solver_state)
         Xn, cause = guard(scn, X, Xn, c.cause)
         row = record(scn, lay, x, xh, rd, u_cmd, u, X, cd, c.cause == _metrics.ALIVE)
-        return _Carry(Xn, cd, sstate, cause), row
+        return (_Carry(Xn, cd, sstate, cause), _metrics.accumulate(acc, row, k, ts, t_ss, band, valve_a)), None
 
     def run(c, acc, k0, n):
         ks = k0 + jnp.arange(n, dtype=jnp.int64)
-        c, rows = jax.lax.scan(period, c, ks, unroll=min(unroll, n))
-        return c, _metrics.reduce_block(acc, rows, k0, ts, t_ss, band, valve_a)
+        (c, acc), _ = jax.lax.scan(period, (c, acc), ks, unroll=min(unroll, n))
+        return c, acc
 
     x0 = scn.x0
     z0 = () if obs is None else obs.init(x0[2], p)
@@ -308,7 +311,8 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
     def sample(c, acc, k):
         t = k * ts
         x, z, _ = lay.split(c.X)
-        return Trajectory(t, x, ref(t), acc.u_prev, None if obs is None else obs.estimate(z), lay.thetas(scn, c.X, c.cd))
+        u = jnp.where(jnp.isfinite(acc.u_prev), acc.u_prev, 0.0)
+        return Trajectory(t, x, ref(t), u, None if obs is None else obs.estimate(z), lay.thetas(scn, c.X, c.cd))
 
     @jax.checkpoint
     def outer(ca, k0):
@@ -338,9 +342,68 @@ def canonical(tree):
     return jax.tree.map(fix, tree)
 
 
+def leaf_keys(scn: Scenario) -> Scenario:
+    """The same pytree with each numeric leaf replaced by its key (``"plant.dkl"``,
+    ``"controller.lam_max"``, ``"disturbance.key"``, ``"x0"``)."""
+
+    def key(path, _):
+        return ".".join(str(getattr(p, "name", p)) for p in path[:2])
+
+    return jax.tree_util.tree_map_with_path(key, scn)
+
+
+def _varies(a) -> bool:
+    if isinstance(a, jax.core.Tracer):
+        return True
+    a = np.asarray(a)
+    return a.ndim > 0 and a.shape[0] > 1 and not bool(np.all(a == a[:1]))
+
+
+class SplitBatch(eqx.Module):
+    """A batch as :func:`split_batch` leaves it: ``per`` holds the leaves that differ across
+    the rollouts (leading axis; ``None`` elsewhere), ``shared`` those every rollout shares
+    (one value, no batch axis; ``None`` elsewhere)."""
+
+    per: Scenario
+    shared: Scenario
+
+    @property
+    def size(self) -> int:
+        return jax.tree.leaves(self.per)[0].shape[0]
+
+    def whole(self) -> Scenario:
+        """One :class:`Scenario` whose leaves are per-rollout arrays or shared values."""
+        return eqx.combine(self.per, self.shared)
+
+    def map(self, fn):
+        """``fn`` (of one :class:`Scenario`) vmapped over the rollouts."""
+        return jax.vmap(lambda s: fn(eqx.combine(s, self.shared)))(self.per)
+
+
+def split_batch(scenarios: Scenario, batched=()) -> SplitBatch:
+    """The batch split into the leaves that differ across its rollouts and those every
+    rollout shares (:class:`SplitBatch`).
+
+    A shared leaf is a scalar in the compiled loop, so the algebra on it (``4 B / Vt``, ...)
+    is done once per period, not once per rollout and period: a batch of 512 whose plant
+    constants were per-rollout copies ran at 0.4x the speed of the same batch with them
+    shared (benchmarks/throughput.py). The split is part of the compiled program's structure:
+    the keys in ``batched`` are per-rollout whatever their values (a sweep names its swept
+    keys, so that every chunk compiles one program). Traced leaves (under ``jit``) are
+    per-rollout. At least one leaf stays per-rollout, so that the batch keeps its size."""
+    if isinstance(scenarios, SplitBatch):
+        return scenarios
+    batched = set(batched)
+    mask = jax.tree.map(lambda a, k: k in batched or _varies(a), scenarios, leaf_keys(scenarios))
+    if not any(jax.tree.leaves(mask)):
+        mask = eqx.tree_at(lambda s: s.sim.ts, mask, True)
+    per, shared = eqx.partition(scenarios, mask)
+    return SplitBatch(per, jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[0]), shared))
+
+
 @eqx.filter_jit
-def _batch(scenarios, save_every, block, unroll):
-    return jax.vmap(lambda s: rollout(s, save_every, block, unroll))(scenarios)
+def _batch(b: SplitBatch, save_every, block, unroll):
+    return b.map(lambda s: rollout(s, save_every, block, unroll))
 
 
 @eqx.filter_jit
@@ -348,15 +411,18 @@ def _single(scn, save_every, block, unroll):
     return rollout(scn, save_every, block, unroll)
 
 
-def simulate_batch(scenarios: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1,
-                   warn: bool = True):
+def simulate_batch(scenarios: Scenario | SplitBatch, save_every: int = 0, block: int = DEFAULT_BLOCK,
+                   unroll: int = 1, warn: bool = True):
     """Batch API: a :class:`Scenario` whose leaves carry a leading batch axis in,
     batched ``Metrics`` (and ``Trajectory``) out. One compiled program per
-    structure; shard the leaves over devices and the computation follows.
+    structure and per split into shared and per-rollout leaves (:func:`split_batch`, done
+    here unless ``scenarios`` is split already); shard the per-rollout leaves over
+    devices and the computation follows.
 
     With ``warn`` the CLI's checks (:mod:`ehss_jax.checks`) are raised as ``EhssWarning``:
     misleading settings before the run, stuck equilibria after it."""
-    return _checked(_batch, scenarios, save_every, block, unroll, warn)
+    b = canonical(split_batch(canonical(scenarios)))
+    return _checked(lambda _, *a: _batch(b, *a), b.whole(), save_every, block, unroll, warn)
 
 
 def simulate(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1, warn: bool = True):

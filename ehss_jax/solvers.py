@@ -65,17 +65,24 @@ class RK4(diffrax.AbstractSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
-        h = t1 - t0
+        y1 = self.advance(terms, t0, t1 - t0, y0, args)
+        return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
+
+    @staticmethod
+    def advance(terms, t0, h, y0, args):
+        """``y(t0 + h)`` by one RK4 step of size ``h``.
+
+        The closed loop calls this with ``h = Ts / substeps``, a loop invariant: a step
+        recomputed per period as ``t1 - t0`` from the period's time made every stage's
+        fused kernel recompute it per element, and the loop ran at half the speed
+        (benchmarks/throughput.py, stage ``solver time arithmetic``)."""
         th = t0 + 0.5 * h
         add = lambda y, c, k: jax.tree.map(lambda a, b: a + c * b, y, k)  # noqa: E731
         k1 = terms.vf(t0, y0, args)
         k2 = terms.vf(th, add(y0, 0.5 * h, k1), args)
         k3 = terms.vf(th, add(y0, 0.5 * h, k2), args)
-        k4 = terms.vf(t1, add(y0, h, k3), args)
-        y1 = jax.tree.map(
-            lambda y, a, b, c, d: y + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d), y0, k1, k2, k3, k4
-        )
-        return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
+        k4 = terms.vf(t0 + h, add(y0, h, k3), args)
+        return jax.tree.map(lambda y, a, b, c, d: y + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d), y0, k1, k2, k3, k4)
 
 
 SOLVERS = {

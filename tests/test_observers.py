@@ -119,7 +119,9 @@ def test_observer_batch_equals_single():
     batch = simulate_batch(stack(singles)).as_dict()
     for i, s in enumerate(singles):
         for k, v in simulate(s).as_dict().items():
-            np.testing.assert_allclose(np.asarray(batch[k])[i], np.asarray(v), rtol=1e-12, atol=0)
+            # Batch and single are two compiled programs (vector and scalar code, other FMA
+            # contractions); this pure-sign law carries their rounding to 1e-10 over 5000 periods.
+            np.testing.assert_allclose(np.asarray(batch[k])[i], np.asarray(v), rtol=1e-9, atol=0)
 
 
 def test_sensor_noise_is_reproducible_from_its_seed():

@@ -6,7 +6,7 @@ provenance (``_folder``) -> one paired-comparison rule (``_compare``). The sweep
 execution (:mod:`ehss_jax.sweep.run`) runs on these pieces, and the bench runs sweeps.
 """
 
-from ._batch import Devices, make_batch, pad_rows
+from ._batch import Devices, make_batch, pad_rows, split
 from ._compare import N_BOOT, paired, scores, wins
 from ._draws import check_draws, draw, stream_key
 from ._hooks import test_hook
@@ -27,7 +27,7 @@ from ._schema import (
     value,
 )
 
-__all__ = ["Devices", "make_batch", "pad_rows", "N_BOOT", "paired", "scores", "wins", "check_draws", "draw", "stream_key", "check_code", "claim", "code_version", "lock", "test_hook", "read_config",
+__all__ = ["Devices", "make_batch", "pad_rows", "split", "N_BOOT", "paired", "scores", "wins", "check_draws", "draw", "stream_key", "check_code", "claim", "code_version", "lock", "test_hook", "read_config",
            "read_meta", "set_file_tables", "table_bytes", "write_config", "write_table", "DISTRIBUTIONS",
            "SEED_KEYS", "Header", "check_top_keys", "fingerprint", "header", "merged_set", "number",
            "sample_spec", "samples", "scenario_name", "tables", "value"]

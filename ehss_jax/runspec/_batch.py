@@ -37,6 +37,14 @@ def make_batch(scenario: str, fixed: dict, structural: dict, columns: dict, rows
     return S.set_leaves(scn, values, batch=width, skip_missing=skip_missing)
 
 
+def split(batch, keys):
+    """``batch`` split (:func:`~ehss_jax.closed_loop.split_batch`) with the leaves that ``keys``
+    set per rollout always per-rollout: every chunk of a run compiles the same program."""
+    from ..closed_loop import canonical, split_batch
+
+    return split_batch(canonical(batch), S.leaves_set_by(keys))
+
+
 class Devices:
     """The devices a run shards its batches over: one mesh axis ``batch``.
 
@@ -62,6 +70,11 @@ class Devices:
         """``n`` rounded up to a multiple of the device count."""
         d = len(self.devices)
         return -(-n // d) * d
+
+    def put_batch(self, b):
+        """Place a :class:`~ehss_jax.closed_loop.SplitBatch`: its per-rollout leaves split over
+        the devices, its shared values whole on each."""
+        return type(b)(self.put(b.per), self.put(b.shared, self.replicated))
 
     def put(self, tree, sharding=None):
         """Place host values (by default split over the batch axis)."""

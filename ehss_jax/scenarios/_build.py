@@ -21,6 +21,26 @@ from ._keys import STRUCTURAL, STRUCTURAL_NUMERIC, getter, observer_kind, parse_
 from ._registry import get_spec
 
 
+# (follower, leader): a follower takes |leader| unless it is set itself (see set_leaves).
+FOLLOWERS = (("controller.d_max", "disturbance.amplitude"), ("observer.d_max", "disturbance.amplitude"),
+             ("controller.F_max", "contact.F_max"))
+# The leaves a seed key sets.
+_SEEDED = {"disturbance.seed": ("disturbance.key", "sensor.key"), "sensor.seed": ("sensor.key",)}
+
+
+def leaves_set_by(keys) -> set[str]:
+    """The leaf keys (:func:`~ehss_jax.closed_loop.leaf_keys`) that setting ``keys`` per
+    rollout makes per-rollout: the keys, the followers of each and the keys a seed sets.
+    A run passes them to :func:`~ehss_jax.closed_loop.split_batch`, so that its chunks
+    compile one program whatever values a chunk holds."""
+    keys = set(keys)
+    out = set(keys)
+    out |= {f for f, leader in FOLLOWERS if leader in keys}
+    for k in keys:
+        out |= set(_SEEDED.get(k, ()))
+    return out
+
+
 def structure(name: str, structural: Mapping[str, object]) -> Scenario:
     """The scenario with its structure fixed and every leaf at its default."""
     spec = get_spec(name)
@@ -72,8 +92,7 @@ def set_leaves(scn: Scenario, numeric: Mapping[str, object], batch: int | None =
     if batch is not None:
         scn = broadcast(scn, batch)
     values = dict(numeric)
-    for follower, leader in (("controller.d_max", "disturbance.amplitude"), ("observer.d_max", "disturbance.amplitude"),
-                             ("controller.F_max", "contact.F_max")):
+    for follower, leader in FOLLOWERS:
         section, param = follower.split(".")
         if leader in values and follower not in values and hasattr(getattr(scn, section), param):
             values[follower] = np.abs(np.asarray(values[leader], float))

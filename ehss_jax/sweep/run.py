@@ -32,13 +32,13 @@ def calibrate(runner: "Runner") -> tuple[float, float]:
 
     import jax
 
-    from ..closed_loop import canonical, simulate_batch
+    from ..closed_loop import simulate_batch
 
     chunk = runner.plan.chunks[0]
     n_cal = min(2000, runner.plan.n_steps[chunk.structural])
     # The calibration program has its own (short) length; its compile time stands in for each structure's.
     scn = dataclasses.replace(runner.batch_for(chunk), n_steps=n_cal)
-    b = jax.device_put(canonical(scn), runner.sharding)
+    b = runner.place.put_batch(R.split(scn, runner.keys))
     t0 = time.perf_counter()
     jax.block_until_ready(simulate_batch(b, warn=False))
     t_compile = time.perf_counter() - t0
@@ -84,13 +84,18 @@ class Runner:
     def batch_for(self, chunk: Chunk):
         cfg = self.plan.cfg
         return R.make_batch(cfg.scenario, cfg.fixed, {**dict(chunk.structural), "controller.kind": chunk.controller},
-                            self.plan.columns, chunk.rows, self.width,
-                            list(cfg.grid) + list(cfg.sample) + ["disturbance.seed"], skip_missing=True)
+                            self.plan.columns, chunk.rows, self.width, self.keys, skip_missing=True)
+
+    @property
+    def keys(self) -> list[str]:
+        """The keys set per rollout."""
+        cfg = self.plan.cfg
+        return list(cfg.grid) + list(cfg.sample) + ["disturbance.seed"]
 
     def run_chunk(self, chunk: Chunk) -> pa.Table:
-        from ..closed_loop import canonical, simulate_batch
+        from ..closed_loop import simulate_batch
 
-        batch = self.place.put(canonical(self.batch_for(chunk)))
+        batch = self.place.put_batch(R.split(self.batch_for(chunk), self.keys))
         m = simulate_batch(batch, warn=False)  # the sweep checks once per structure and result
         n = len(chunk.rows)
         data = {"sample_id": pa.array(self.plan.columns["sample_id"][chunk.rows], pa.int64()),

@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import gradients
 from .. import runspec as R
-from ..closed_loop import canonical, rollout
+from ..closed_loop import rollout
 from ..scenarios import getter
 from . import objective as O
 from .config import TRAIN, TuneConfig
@@ -96,24 +96,28 @@ class Problem:
         d = draws(cfg, stream, n)
         b = R.make_batch(cfg.scenario, cfg.fixed, {"sim.t_final": horizon, "controller.kind": cfg.controller}, d,
                          np.arange(n), w, list(d), extra={p.key: p.init for p in cfg.params})
+        # The tuned gains and boundary layers are set per rollout (reverse mode differentiates
+        # a per-rollout copy), so they are per-rollout leaves whatever their values.
+        b = R.split(b, list(d) + list(cfg.keys) + list(cfg.phi_train))
         real = np.arange(w) < n
-        out = (self.put(canonical(b), self.sharding), self.put(jnp.asarray(real), self.sharding), d)
+        out = (self.place.put_batch(b), self.put(jnp.asarray(real), self.sharding), d)
         self._batches[key] = out
         return out
 
     # ------------------------------------------------------------ pure pieces
 
     def _apply(self, batch, V, phis):
-        """Set the tuned values ``V`` (``(P,)`` or one row per rollout) and boundary layers."""
-        w = jax.tree.leaves(batch.sim.ts)[0].shape[0]
+        """Set the tuned values ``V`` (``(P,)`` or one row per rollout) and boundary layers
+        in the batch's per-rollout leaves."""
+        per, w = batch.per, batch.size
         for i, key in enumerate(self.cfg.keys):
-            batch = eqx.tree_at(getter(key), batch, jnp.broadcast_to(V[..., i], (w,)))
+            per = eqx.tree_at(getter(key), per, jnp.broadcast_to(V[..., i], (w,)))
         for key, phi in (phis or {}).items():
-            batch = eqx.tree_at(getter(key), batch, jnp.broadcast_to(phi, (w,)))
-        return batch
+            per = eqx.tree_at(getter(key), per, jnp.broadcast_to(phi, (w,)))
+        return type(batch)(per, batch.shared)
 
     def metrics(self, V, batch, phis=None):
-        return jax.vmap(rollout)(self._apply(batch, V, phis))
+        return self._apply(batch, V, phis).map(rollout)
 
     def value_and_grad(self, u, batch, real, phis) -> "GradEval":
         """The surrogate's objective and gradient at ``u`` (:class:`GradEval`).
