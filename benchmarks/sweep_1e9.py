@@ -1,7 +1,8 @@
 """The 1e9 rollout-step sweep: 10,000 rollouts of the time-varying law on the 5 Hz
 sine at Ts = 1e-4 over 10 s (1e5 periods each), through ``ehss sweep``, timed
-end to end (wall time, compile included), beside the fused-kernel yardstick
-measured in the same run.
+end to end (wall time, process start and compile included), beside the independent
+yardstick (``../shared/bench/yardstick.py``) run in the same run: ``wall_over_yardstick`` is
+the sweep's wall time over ``rollout_steps / yardstick rate``.
 
     python benchmarks/sweep_1e9.py [--rollouts 10000] [--json]
 """
@@ -48,6 +49,8 @@ def main():
     p.add_argument("--t-final", type=float, default=10.0)
     p.add_argument("--chunk-size", type=int, default=1000)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--yardstick", default=os.path.normpath(os.path.join(HERE, "..", "..", "shared", "bench",
+                                                                         "yardstick.py")))
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as d:
         cfg = os.path.join(d, "bench.toml")
@@ -58,17 +61,12 @@ def main():
                         "--no-progress"], check=True)
         wall = time.perf_counter() - t0
     steps = a.rollouts * round(a.t_final / 1e-4)
-    # Yardstick in the same run: the fused kernel of benchmarks/throughput.py on this sweep's loop.
-    y = subprocess.run([sys.executable, os.path.join(HERE, "throughput.py"), "--json", "--ts", "1e-4",
-                        "--t-final", "2.0", "--python-steps", "50", "--repeats", "1"],
-                       check=True, capture_output=True, text=True)
-    yard = json.loads(y.stdout)
+    y = subprocess.run([sys.executable, a.yardstick, "--json"], check=True, capture_output=True, text=True)
+    yard = json.loads(y.stdout.strip().splitlines()[-1])["yardstick_rollout_steps_per_s"]
     out = {"rollouts": a.rollouts, "rollout_steps": steps, "wall_s": wall,
-           "sweep_rollout_steps_per_s": steps / wall,
-           "fused_rollout_steps_per_s": yard["fused_rollout_steps_per_s"],
-           "api_rollout_steps_per_s": yard["api_rollout_steps_per_s"], "devices": yard["devices"],
-           "target_wall_s": 60.0}
-    print(json.dumps(out) if a.json else "\n".join(f"{k:28s} {v}" for k, v in out.items()))
+           "sweep_rollout_steps_per_s": steps / wall, "yardstick_rollout_steps_per_s": yard,
+           "yardstick_s": steps / yard, "wall_over_yardstick": wall / (steps / yard)}
+    print(json.dumps(out) if a.json else "\n".join(f"{k:30s} {v}" for k, v in out.items()))
 
 
 if __name__ == "__main__":

@@ -1,41 +1,52 @@
-"""Closed-loop throughput: rollout-steps per second (sample periods x rollouts / s).
+"""Closed-loop throughput against the independent yardstick, with a per-stage breakdown.
 
-Case: ``fig4.10`` (time-varying backstepping, 5 Hz sine) at ``Ts = 1e-5`` over
-1 s (1e5 periods), 512 rollouts with ``plant.dkl`` over [-2500, 2500] and
-``disturbance.amplitude`` over [0, 0.1], sharded over every local device.
+Case (the yardstick's): ``fig4.10`` (time-varying backstepping, 5 Hz sine) at ``Ts = 1e-5``
+over 1 s (1e5 periods), 512 rollouts with ``plant.dkl`` over [-2500, 2500] and
+``disturbance.amplitude`` over [0, 0.1], sharded over every local device. Rates are
+rollout-steps (sample periods x rollouts) per second, compile excluded; every program is
+compiled first, then all are run ``--repeats`` times in turn and the best of each is kept
+(this machine's speed drifts within a run, so only figures from one run are compared).
 
-Four figures from one run:
-- ``api``: :func:`ehss_jax.closed_loop.simulate_batch` (diffrax solver step in a scan);
-- ``fused``: the yardstick, a hand-written fixed-step RK4 closed loop in one
-  ``lax.scan`` with the same controller, guards and metrics, without diffrax;
-- ``oracle``: a plain fused RK4 kernel of the same law with a single ISE accumulator
-  (no metrics, guard or blocks), the speed limit of this loop on the machine;
-- ``python_loop``: what a user would write first, a NumPy time loop over the
-  batch (timed on a few hundred periods and scaled).
-
-Compile time is reported apart and excluded from the rates.
+- ``yardstick``: ``../shared/bench/yardstick.py``, a fused RK4 kernel of the same law written
+  from MODEL.md without ehss_jax, run in this process;
+- ``api``: :func:`ehss_jax.closed_loop.simulate_batch` as a user calls it, every metric;
+- ``api_all_per_rollout``: the same with every leaf a per-rollout copy (the batch layout
+  before issue 19);
+- ``stages``: programs built from ehss_jax's own stage functions, each adding one stage to
+  the one before: the plant's RK4 and projection under a held current, the reference
+  derivatives, the law and the valve saturation, the divergence guard, and the record and
+  metric accumulation (the API's period). A stage's cost is its program's time per
+  rollout-step minus the one before it. ``kernels`` is the number of fused kernels
+  (XLA fusions) in the program's period loop;
+- ``python_loop``: what a user would write first, a NumPy time loop over the batch (timed on
+  a few hundred periods and scaled).
 
     python benchmarks/throughput.py [--devices N] [--batch 512] [--json]
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
+import re
 import sys
 import time
 
-
 from _common import parse_args, shard
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+YARDSTICK = os.path.normpath(os.path.join(HERE, "..", "..", "shared", "bench", "yardstick.py"))
 
 
 def _options(p):
     p.add_argument("--batch", type=int, default=512)
     p.add_argument("--t-final", type=float, default=1.0)
     p.add_argument("--ts", type=float, default=1e-5)
-    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--python-steps", type=int, default=300)
-    p.add_argument("--block", type=int, default=None,
-                   help="periods per metrics block for the API and fused paths (default: the API's)")
+    p.add_argument("--yardstick", default=YARDSTICK, help="path of the yardstick (default: %(default)s)")
+    p.add_argument("--no-stages", action="store_true", help="skip the per-stage programs")
 
 
 ARGS = parse_args(__doc__, _options) if __name__ == "__main__" else None
@@ -45,10 +56,20 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ehss_jax import closed_loop as CL  # noqa: E402
 from ehss_jax import metrics as M  # noqa: E402
-from ehss_jax.closed_loop import DEFAULT_BLOCK, simulate_batch  # noqa: E402
-from ehss_jax.plant import project_pressure, saturate, vector_field  # noqa: E402
+from ehss_jax.references import derivatives  # noqa: E402
 from ehss_jax.scenarios import build, set_leaves, split_overrides, structure  # noqa: E402
+from ehss_jax.solvers import get_solver  # noqa: E402
+
+# The stage programs, in order: (name, what the stage adds).
+STAGES = (
+    ("plant", "RK4 of (4.1) and the pressure projection, current held"),
+    ("reference", "+ the reference and its three derivatives"),
+    ("law", "+ the law (4.30)-(4.35) and the valve saturation"),
+    ("guard", "+ the divergence guard and freeze"),
+    ("record", "+ the period's sample and every metric (the API)"),
+)
 
 
 def make_batch(n, ts, t_final):
@@ -58,74 +79,69 @@ def make_batch(n, ts, t_final):
                              "disturbance.amplitude": np.linspace(0.0, 0.1, n)}, batch=n)
 
 
-def _rk4_period(s, dist):
-    p, ts = s.plant, s.sim.ts
-
-    def f(t, x, u):
-        return vector_field(t, x, u, dist(t), p)
-
-    def advance(t, x, u):
-        k1 = f(t, x, u)
-        k2 = f(t + 0.5 * ts, x + 0.5 * ts * k1, u)
-        k3 = f(t + 0.5 * ts, x + 0.5 * ts * k2, u)
-        k4 = f(t + ts, x + ts * k3, u)
-        return project_pressure(x + (ts / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4), p)
-
-    return advance
+def load_yardstick(path):
+    spec = importlib.util.spec_from_file_location("yardstick", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
-def fused_rollout(s, block=DEFAULT_BLOCK):
-    """Hand-written RK4 sampled loop without diffrax: the same law, guard and twelve
-    metrics as the API, reduced per block of periods the same way."""
-    p, ctrl, ref = s.plant, s.controller, s.reference
-    ts = s.sim.ts
-    t_final = s.n_steps * ts
-    t_ss = (1.0 - s.sim.ss_fraction) * t_final
-    advance = _rk4_period(s, s.disturbance.realize())
+def stage_rollout(scn, level: int):
+    """One rollout of the first ``level`` stages of :data:`STAGES` (1-5), composed from the
+    loop's own stage functions as :func:`ehss_jax.closed_loop.rollout` composes them. Below
+    ``record`` the output is the sum of ``e^2`` (of ``x3^2`` for the plant alone), so that
+    nothing is dead code. Level 5 is the API's period with every metric (``Metrics``)."""
+    p, ref = scn.plant, scn.reference
+    lay = CL.layout(scn)
+    ts = scn.sim.ts
+    t_ss = (1.0 - scn.sim.ss_fraction) * scn.n_steps * ts
+    valve_a = jnp.exp(-2.0 * jnp.pi * p.valve_bandwidth * ts)
+    solver = get_solver(scn.solver)
+    term = CL.ode_term(scn, lay, scn.disturbance.realize())
+    u_held = jnp.asarray(1e-3)
 
-    def step(c, k):
-        x, cause = c
+    def period(c, k):
+        X, cause, acc = c
         t = k * ts
-        rd = ref.derivatives(t)
-        u_cmd, _ = ctrl.step(t, x, (), rd, p)
-        u = saturate(u_cmd, p)
-        xn = advance(t, x, u)
-        new = jnp.where(~jnp.all(jnp.isfinite(xn)), M.NONFINITE,
-                        jnp.where(jnp.abs(xn[2]) > p.stroke, M.STROKE, M.ALIVE))
+        x = X[:3]
+        if level == 1:
+            u, r = u_held, 0.0
+        else:
+            rd = derivatives(ref, t)
+            r = rd[0]
+            u = u_held * rd[0] / 0.05
+        if level >= 3:
+            y, noise = CL.measure(scn, k, x)
+            u_cmd, u, xh, X, _ = CL.control(scn, lay, t, y, X, (), rd)
+        Xn, _ = CL.integrate(scn, lay, solver, term, t, X, u, jnp.zeros(()), None)
         live = cause == M.ALIVE
-        cause = jnp.where(live, new, cause)
-        row = M.Sample(x[2] - rd[0], u, jnp.abs(u_cmd) > p.u_max, jnp.abs(x[0]) / p.Pd, live)
-        return (jnp.where(cause == M.ALIVE, xn, x), cause), row
+        if level >= 4:
+            Xn, cause = CL.guard(scn, X, Xn, cause)
+        if level >= 5:
+            row = CL.record(scn, lay, x, xh, rd, u_cmd, u, X, (), live)
+            return (Xn, cause, M.accumulate(acc, row, k, ts, t_ss, scn.sim.settle_band, valve_a)), None
+        return (Xn, cause, acc + (x[2] - r) ** 2), None
 
-    def outer(ca, k0):
-        c, acc = ca
-        c, rows = jax.lax.scan(step, c, k0 + jnp.arange(block))
-        return (c, M.reduce_block(acc, rows, k0, ts, t_ss, s.sim.settle_band, jnp.exp(-2.0 * jnp.pi * p.valve_bandwidth * ts))), None
-
-    assert s.n_steps % block == 0, "the yardstick runs whole blocks only"
-    n_blocks = s.n_steps // block
-    (c, acc), _ = jax.lax.scan(outer, ((s.x0, jnp.asarray(M.ALIVE, jnp.int32)), M.init()),
-                               jnp.arange(n_blocks) * block)
-    return M.finalize(acc, c[1], ts, t_final)
+    acc0 = M.init() if level >= 5 else jnp.zeros(())
+    c0 = (scn.x0, jnp.asarray(M.ALIVE, jnp.int32), acc0)
+    (X, cause, acc), _ = jax.lax.scan(period, c0, jnp.arange(scn.n_steps, dtype=jnp.int64))
+    if level >= 5:
+        return M.finalize(acc, cause, ts, scn.n_steps * ts)  # every metric, so that none is dead code
+    return acc * ts
 
 
-def oracle_rollout(s):
-    """The yardstick of issue 8: a plain fused RK4 kernel of the same law with a single
-    ISE accumulator, no metrics, guards or blocks. Returns the ISE [m^2 s]."""
-    p, ctrl, ref = s.plant, s.controller, s.reference
-    ts = s.sim.ts
-    advance = _rk4_period(s, s.disturbance.realize())
-
-    def step(c, _):
-        k, x, ise = c
-        t = k * ts
-        rd = ref.derivatives(t)
-        u = saturate(ctrl.step(t, x, (), rd, p)[0], p)
-        e = x[2] - rd[0]
-        return (k + 1, advance(t, x, u), ise + e * e), None
-
-    c, _ = jax.lax.scan(step, (jnp.zeros((), jnp.int64), s.x0, jnp.zeros(())), None, length=s.n_steps)
-    return c[2] * ts
+def kernels_per_period(compiled_text: str) -> int:
+    """Fused kernels in the innermost loop body of a compiled program (the period loop)."""
+    comps, cur = {}, None
+    for line in compiled_text.split("\n"):
+        if line and not line.startswith(" ") and line.rstrip().endswith("{"):
+            cur = (line.split()[1] if line.startswith("ENTRY") else line.split()[0]).lstrip("%")
+            comps[cur] = []
+        elif cur:
+            comps[cur].append(line)
+    bodies = re.findall(r"body=%?([\w.\-]+)", compiled_text)
+    inner = [b for b in bodies if not any("while(" in ln for ln in comps.get(b, []))]
+    return max((sum(" fusion(" in ln for ln in comps[b]) for b in inner), default=0)
 
 
 def python_loop_rate(n, ts, steps):
@@ -176,59 +192,91 @@ def python_loop_rate(n, ts, steps):
     return n * steps / dt
 
 
-def timed(fn, arg, repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(arg))
-    first = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeats):
+def run_all(programs: dict, repeats: int) -> tuple[dict, dict]:
+    """``(best seconds, compile seconds)`` per program: all compiled first, then run in turn."""
+    compile_s, best = {}, {}
+    for name, fn in programs.items():
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(arg))
-        best = min(best, time.perf_counter() - t0)
-    return first - best, best
+        jax.block_until_ready(fn())
+        compile_s[name] = time.perf_counter() - t0
+    for _ in range(repeats):
+        for name, fn in programs.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[name] = min(best.get(name, float("inf")), time.perf_counter() - t0)
+    return best, {k: compile_s[k] - best[k] for k in programs}
 
 
 def main(a):
-    batch = shard(make_batch(a.batch, a.ts, a.t_final))
+    full = shard(make_batch(a.batch, a.ts, a.t_final))
     n_steps = int(round(a.t_final / a.ts))
     work = a.batch * n_steps
-    block = a.block or DEFAULT_BLOCK
-    api = eqx.filter_jit(lambda b: simulate_batch(b, block=block, warn=False))
-    compile_api, api_s = timed(api, batch, a.repeats)
-    fused = eqx.filter_jit(jax.vmap(lambda s: fused_rollout(s, block)))
-    compile_fused, fused_s = timed(fused, batch, a.repeats)
-    oracle = eqx.filter_jit(jax.vmap(oracle_rollout))
-    compile_oracle, oracle_s = timed(oracle, batch, a.repeats)
-    # The three paths compute the same loop; the pure-sign law amplifies rounding-order
-    # differences over 1e5 periods, so they agree to a fraction of a percent, not bitwise.
-    m_api, m_fused, ise_oracle = api(batch), fused(batch), np.asarray(oracle(batch))
-    ise_rel = float(np.max(np.abs(ise_oracle - np.asarray(m_api.ise)) / ise_oracle))
-    ra, rf = np.asarray(m_api.rms_error), np.asarray(m_fused.rms_error)
-    max_rel_diff = float(np.max(np.abs(ra - rf) / np.abs(rf)))
-    py = python_loop_rate(a.batch, a.ts, a.python_steps)
+    programs, kernels = {}, {}
+    have_yardstick = os.path.exists(a.yardstick)
+    if have_yardstick:
+        Y = load_yardstick(a.yardstick)
+        yard = jax.jit(jax.vmap(lambda dk, d: Y.rollout(dk, d, n=n_steps, dt=a.ts)))
+        dk, da = full.plant.dkl, full.disturbance.amplitude
+        programs["yardstick"] = lambda: yard(dk, da)
+        kernels["yardstick"] = kernels_per_period(yard.lower(dk, da).compile().as_text())
+    programs["api"] = lambda: CL.simulate_batch(full, warn=False)
+    every = set(jax.tree.leaves(CL.leaf_keys(full)))
+    per_rollout = CL.split_batch(CL.canonical(full), every)
+    programs["api_all_per_rollout"] = lambda: CL.simulate_batch(per_rollout, warn=False)
+    split = CL.canonical(CL.split_batch(CL.canonical(full)))
+    if not a.no_stages:
+        for level, (name, _) in enumerate(STAGES, 1):
+            fn = jax.jit(lambda b, level=level: b.map(lambda s: stage_rollout(s, level)))
+            programs[f"stage_{name}"] = lambda fn=fn: fn(split)
+            kernels[name] = kernels_per_period(fn.lower(split).compile().as_text())
+    kernels["api"] = kernels_per_period(jax.jit(lambda b: b.map(CL.rollout)).lower(split).compile().as_text())
+    best, compile_s = run_all(programs, a.repeats)
+    rate = {k: work / v for k, v in best.items()}
+    ns = {k: 1e9 * v / work for k, v in best.items()}
+
+    # The API against the stage programs' last one: the same period, so the same metrics.
+    m_api = CL.simulate_batch(full, warn=False)
     out = {
-        "api_rollout_steps_per_s": work / api_s,
-        "fused_rollout_steps_per_s": work / fused_s,
-        "oracle_rollout_steps_per_s": work / oracle_s,
-        "python_loop_steps_per_s": py,
-        "compile_s": compile_api,
-        "fused_compile_s": compile_fused,
-        "oracle_compile_s": compile_oracle,
-        "api_over_fused": fused_s / api_s,
-        "api_over_oracle": oracle_s / api_s,
-        "api_vs_oracle_max_rel_diff_ise": ise_rel,
-        "api_vs_fused_max_rel_diff_rms_error": max_rel_diff,
+        "yardstick_rollout_steps_per_s": rate.get("yardstick"),
+        "api_rollout_steps_per_s": rate["api"],
+        "api_over_yardstick": rate["api"] / rate["yardstick"] if have_yardstick else None,
+        "api_all_per_rollout_steps_per_s": rate["api_all_per_rollout"],
+        "python_loop_steps_per_s": python_loop_rate(a.batch, a.ts, a.python_steps),
+        "api_compile_s": compile_s["api"],
+        "yardstick_kernels_per_period": kernels.get("yardstick"),
+        "api_kernels_per_period": kernels["api"],
+        "stages": [],
         "devices": len(jax.devices()),
         "batch": a.batch,
-        "block": block,
         "n_steps": n_steps,
         "platform": jax.devices()[0].platform,
     }
+    if not have_yardstick:
+        out["yardstick_missing"] = a.yardstick
+    if not a.no_stages:
+        prev = 0.0
+        for name, what in STAGES:
+            t = ns[f"stage_{name}"]
+            out["stages"].append({"stage": name, "adds": what, "ns_per_rollout_step": t,
+                                  "stage_ns_per_rollout_step": t - prev, "kernels_per_period": kernels[name],
+                                  "over_yardstick": (rate[f"stage_{name}"] / rate["yardstick"]) if have_yardstick
+                                  else None})
+            prev = t
+        ise = np.asarray(programs["stage_record"]().ise)
+        out["api_vs_stage_record_max_rel_diff_ise"] = float(np.max(np.abs(ise - np.asarray(m_api.ise)) / ise))
+    if have_yardstick:
+        out["yardstick_ns_per_rollout_step"] = ns["yardstick"]
+    out["api_ns_per_rollout_step"] = ns["api"]
     if a.json:
         print(json.dumps(out))
     else:
         for k, v in out.items():
-            print(f"{k:28s} {v:.4g}" if isinstance(v, float) else f"{k:28s} {v}")
+            if k == "stages":
+                for s in v:
+                    print(f"  {s['stage']:10s} {s['ns_per_rollout_step']:7.2f} ns/step  (+{s['stage_ns_per_rollout_step']:6.2f})"
+                          f"  {s['kernels_per_period']} kernels  {s['adds']}")
+            else:
+                print(f"{k:36s} {v:.4g}" if isinstance(v, float) else f"{k:36s} {v}")
     return 0
 
 

@@ -122,7 +122,8 @@ class _Layout(NamedTuple):
         return _thetas(scn.controller, scn.observer, self.law_state(X, cd), self.split(X)[1])
 
 
-def _layout(scn: Scenario) -> _Layout:
+def layout(scn: Scenario) -> _Layout:
+    """Where the plant, observer and controller states sit in the flat ODE state."""
     nz = 0 if scn.observer is None else scn.observer.state_size
     if type(scn.controller).continuous:
         flat, unravel = ravel_pytree(scn.controller.init(scn.plant))
@@ -241,7 +242,9 @@ def record(scn: Scenario, lay: _Layout, x, xh, rd, u_cmd, u, X, cd, live) -> _me
         None if scn.observer is None else x - xh, None if theta is None else jnp.max(jnp.abs(theta)))
 
 
-def _vector_field(scn: Scenario, lay: _Layout, dist):
+def ode_term(scn: Scenario, lay: _Layout, dist):
+    """The ``diffrax.ODETerm`` of the flat state: plant (4.1), observer and continuous law
+    state, with ``(u, noise)`` held over the period as its ``args``."""
     p, ctrl, obs, ref = scn.plant, scn.controller, scn.observer, scn.reference
 
     def vf(t, X, args):
@@ -273,14 +276,14 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
     block keeps reverse-mode memory at one carry per block, not per period.
     """
     p, ctrl, obs, ref = scn.plant, scn.controller, scn.observer, scn.reference
-    lay = _layout(scn)
+    lay = layout(scn)
     ts = scn.sim.ts
     t_final = scn.n_steps * ts
     t_ss = (1.0 - scn.sim.ss_fraction) * t_final
     band = scn.sim.settle_band
     valve_a = jnp.exp(-2.0 * jnp.pi * p.valve_bandwidth * ts)  # the valve lag per period, once per rollout
     solver = get_solver(scn.solver)
-    term = _vector_field(scn, lay, scn.disturbance.realize())
+    term = ode_term(scn, lay, scn.disturbance.realize())
 
     def period(ca, k):
         c, acc = ca

@@ -134,3 +134,34 @@ def test_trajectory_decimation_and_metrics_unchanged():
     np.testing.assert_allclose(np.diff(np.asarray(traj.t)), 7e-4, rtol=1e-9)
     for k, v in _metrics_np(m0).items():
         np.testing.assert_allclose(np.asarray(getattr(m1, k)), v, rtol=1e-12)
+
+
+def test_shared_leaves_give_the_per_rollout_result_and_compile_once_per_split():
+    """A batch's shared leaves run as scalars (``split_batch``); on a smooth law (boundary layer
+    1000) that program and the one with every leaf a per-rollout copy agree to round-off, and
+    the keys named per-rollout stay so whatever their values (one program per split)."""
+    from ehss_jax.closed_loop import leaf_keys, rollout, split_batch
+    from ehss_jax.scenarios import build_batch
+
+    sets = {**SHORT, "controller.phi": 1000.0}
+    b = build_batch("fig4.16-tv", {**sets, "plant.dkl": np.array([-2000.0, 0.0, 2000.0, 1000.0])}, 4)
+    split = split_batch(b)
+    assert [k for k in jax.tree.leaves(leaf_keys(split.per))] == ["plant.dkl"]
+    every = split_batch(b, set(jax.tree.leaves(leaf_keys(b))))
+    assert len(jax.tree.leaves(every.per)) == len(jax.tree.leaves(b))
+    m, m_all = _metrics_np(simulate_batch(split)), _metrics_np(simulate_batch(every))
+    for k in m:
+        np.testing.assert_allclose(m[k], m_all[k], rtol=1e-9, atol=0, err_msg=k)
+    n = []
+
+    def counted(s):
+        n.append(1)
+        return rollout(s)
+
+    run = eqx.filter_jit(lambda sb: sb.map(counted))
+    same = build_batch("fig4.16-tv", {**sets, "plant.dkl": np.zeros(4)}, 4)
+    run(split_batch(same, {"plant.dkl"}))
+    run(split)
+    assert len(n) == 1
+    run(split_batch(same))  # dkl shared: another split, another program
+    assert len(n) == 2

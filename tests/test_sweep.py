@@ -96,7 +96,9 @@ def test_rows_equal_simulate_json(small_run, capsys):
             if k == "diverged_time":
                 assert m[k] is None and np.isinf(r[k])
             else:
-                assert m[k] == pytest.approx(r[k], rel=1e-12, abs=0), k
+                # A sweep's chunk and `simulate` are two compiled programs (vector and scalar
+                # code, other FMA contractions); the pure-sign laws carry that round-off to 1e-10.
+                assert m[k] == pytest.approx(r[k], rel=1e-9, abs=0), k
 
 
 def test_summary_statistics_against_numpy(small_run):

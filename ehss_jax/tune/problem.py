@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import gradients
 from .. import runspec as R
-from ..closed_loop import rollout
+from ..closed_loop import Scenario, rollout
 from ..scenarios import getter
 from . import objective as O
 from .config import TRAIN, TuneConfig
@@ -75,6 +75,7 @@ class Problem:
         self.mode = gradients.resolve_mode(cfg.gradient, len(cfg.params))
         self.terms = cfg.objective
         self._batches = {}
+        self._host = {}
 
     def put(self, tree, sharding):
         """Place host values; under ``jax.distributed`` each process holds the same values (the
@@ -100,9 +101,16 @@ class Problem:
         # a per-rollout copy), so they are per-rollout leaves whatever their values.
         b = R.split(b, list(d) + list(cfg.keys) + list(cfg.phi_train))
         real = np.arange(w) < n
+        self._host[key] = b
         out = (self.place.put_batch(b), self.put(jnp.asarray(real), self.sharding), d)
         self._batches[key] = out
         return out
+
+    def host_batch(self, stream: str, horizon: float | None = None) -> Scenario:
+        """The batch of :meth:`batch` on the host, whole: its values for every process to read."""
+        self.batch(stream, horizon)
+        horizon = self.cfg.t_final() if horizon is None else horizon
+        return self._host[(stream, round(horizon, 12))].whole()
 
     # ------------------------------------------------------------ pure pieces
 

@@ -425,7 +425,7 @@ def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, resu
     pw = paired(scores(score[1]), scores(score[0]), seed=cfg.seed)
     overfit = baseline_overfit(result["objective"], result["baseline"])
     tuned = {p.key for p in cfg.params}
-    batch = tuner.problem.batch(TEST)[0].whole()
+    batch = tuner.problem.host_batch(TEST)
     pure = [k for k in ("controller.phi", "controller.phi1", "controller.phi2")
             if hasattr(batch.controller, k.split(".")[1]) and k not in cfg.phi_train and k not in tuned
             and float(np.ravel(getter(k)(batch))[0]) == 0.0]
@@ -575,7 +575,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "rollouts": int(state.rollouts), "grad_rollouts": int(state.grad_rollouts),
         "steps": state.steps if descent else state.generations,
         "n_train": cfg.n_train, "n_test": cfg.n_test,
-        "phi_deployed": {k: float(np.ravel(getter(k)(tuner.problem.batch(TEST)[0].whole()))[0]) for k in cfg.phi_train},
+        "phi_deployed": {k: float(np.ravel(getter(k)(tuner.problem.host_batch(TEST)))[0]) for k in cfg.phi_train},
         "wall_s": method_wall + (time.perf_counter() - t0),
         "devices": len(tuner.devices),
     }
