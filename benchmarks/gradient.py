@@ -37,23 +37,27 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ehss_jax.closed_loop import rollout  # noqa: E402
+from ehss_jax.closed_loop import SplitBatch, canonical, rollout, split_batch  # noqa: E402
 from ehss_jax.gradients import value_and_grad  # noqa: E402
 from ehss_jax.scenarios import set_leaves, split_overrides, structure  # noqa: E402
 
 
 def make_batch(n, ts, t_final):
+    """The batch as the tuner holds it: the draws and the tuned gains per rollout, every other
+    leaf shared (:func:`ehss_jax.closed_loop.split_batch`)."""
     structural, _ = split_overrides({"sim.ts": ts, "sim.t_final": t_final})
-    return shard(set_leaves(structure("fig4.16-tv", structural),
-                            {"plant.dkl": np.linspace(-2500.0, 2500.0, n), "controller.phi": 1000.0}, batch=n))
+    b = set_leaves(structure("fig4.16-tv", structural),
+                   {"plant.dkl": np.linspace(-2500.0, 2500.0, n), "controller.phi": 1000.0}, batch=n)
+    sb = split_batch(canonical(b), {"plant.dkl", "controller.lam_max", "controller.eps1"})
+    return SplitBatch(shard(sb.per), sb.shared)
 
 
 def objective(block):
     def f(gains, batch):
-        b = eqx.tree_at(lambda s: (s.controller.lam_max, s.controller.eps1), batch,
-                        (jnp.broadcast_to(gains[0], batch.plant.dkl.shape),
-                         jnp.broadcast_to(gains[1], batch.plant.dkl.shape)))
-        m = jax.vmap(lambda s: rollout(s, block=block))(b)
+        w = batch.size
+        per = eqx.tree_at(lambda s: (s.controller.lam_max, s.controller.eps1), batch.per,
+                          (jnp.broadcast_to(gains[0], (w,)), jnp.broadcast_to(gains[1], (w,))))
+        m = SplitBatch(per, batch.shared).map(lambda s: rollout(s, block=block))
         return jnp.mean(m.ise + m.control_effort)
     return f
 

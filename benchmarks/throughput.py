@@ -104,12 +104,10 @@ def stage_rollout(scn, level: int):
         X, cause, acc = c
         t = k * ts
         x = X[:3]
-        if level == 1:
-            u, r = u_held, 0.0
-        else:
+        u, r = u_held, 0.0
+        if level >= 2:
             rd = derivatives(ref, t)
             r = rd[0]
-            u = u_held * rd[0] / 0.05
         if level >= 3:
             y, noise = CL.measure(scn, k, x)
             u_cmd, u, xh, X, _ = CL.control(scn, lay, t, y, X, (), rd)
