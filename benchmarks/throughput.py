@@ -47,6 +47,7 @@ def _options(p):
     p.add_argument("--python-steps", type=int, default=300)
     p.add_argument("--yardstick", default=YARDSTICK, help="path of the yardstick (default: %(default)s)")
     p.add_argument("--no-stages", action="store_true", help="skip the per-stage programs")
+    p.add_argument("--block", type=int, default=None, help="the API's periods per block (default: its own)")
 
 
 ARGS = parse_args(__doc__, _options) if __name__ == "__main__" else None
@@ -68,7 +69,7 @@ STAGES = (
     ("reference", "+ the reference and its three derivatives"),
     ("law", "+ the law (4.30)-(4.35) and the valve saturation"),
     ("guard", "+ the divergence guard and freeze"),
-    ("record", "+ the period's sample and every metric (the API)"),
+    ("record", "+ the period's sample and every metric, reduced per block (the API's rollout)"),
 )
 
 
@@ -90,12 +91,13 @@ def stage_rollout(scn, level: int):
     """One rollout of the first ``level`` stages of :data:`STAGES` (1-5), composed from the
     loop's own stage functions as :func:`ehss_jax.closed_loop.rollout` composes them. Below
     ``record`` the output is the sum of ``e^2`` (of ``x3^2`` for the plant alone), so that
-    nothing is dead code. Level 5 is the API's period with every metric (``Metrics``)."""
-    p, ref = scn.plant, scn.reference
+    nothing is dead code. Level 5 is :func:`ehss_jax.closed_loop.rollout` itself: the API's
+    period, its samples and every metric, reduced per block."""
+    if level >= 5:
+        return CL.rollout(scn)
+    ref = scn.reference
     lay = CL.layout(scn)
     ts = scn.sim.ts
-    t_ss = (1.0 - scn.sim.ss_fraction) * scn.n_steps * ts
-    valve_a = jnp.exp(-2.0 * jnp.pi * p.valve_bandwidth * ts)
     solver = get_solver(scn.solver)
     term = CL.ode_term(scn, lay, scn.disturbance.realize())
     u_held = jnp.asarray(1e-3)
@@ -110,21 +112,14 @@ def stage_rollout(scn, level: int):
             r = rd[0]
         if level >= 3:
             y, noise = CL.measure(scn, k, x)
-            u_cmd, u, xh, X, _ = CL.control(scn, lay, t, y, X, (), rd)
+            _, u, _, X, _ = CL.control(scn, lay, t, y, X, (), rd)
         Xn, _ = CL.integrate(scn, lay, solver, term, t, X, u, jnp.zeros(()), None)
-        live = cause == M.ALIVE
         if level >= 4:
             Xn, cause = CL.guard(scn, X, Xn, cause)
-        if level >= 5:
-            row = CL.record(scn, lay, x, xh, rd, u_cmd, u, X, (), live)
-            return (Xn, cause, M.accumulate(acc, row, k, ts, t_ss, scn.sim.settle_band, valve_a)), None
         return (Xn, cause, acc + (x[2] - r) ** 2), None
 
-    acc0 = M.init() if level >= 5 else jnp.zeros(())
-    c0 = (scn.x0, jnp.asarray(M.ALIVE, jnp.int32), acc0)
+    c0 = (scn.x0, jnp.asarray(M.ALIVE, jnp.int32), jnp.zeros(()))
     (X, cause, acc), _ = jax.lax.scan(period, c0, jnp.arange(scn.n_steps, dtype=jnp.int64))
-    if level >= 5:
-        return M.finalize(acc, cause, ts, scn.n_steps * ts)  # every metric, so that none is dead code
     return acc * ts
 
 
@@ -217,10 +212,11 @@ def main(a):
         dk, da = full.plant.dkl, full.disturbance.amplitude
         programs["yardstick"] = lambda: yard(dk, da)
         kernels["yardstick"] = kernels_per_period(yard.lower(dk, da).compile().as_text())
-    programs["api"] = lambda: CL.simulate_batch(full, warn=False)
+    block = a.block or CL.DEFAULT_BLOCK
+    programs["api"] = lambda: CL.simulate_batch(full, block=block, warn=False)
     every = set(jax.tree.leaves(CL.leaf_keys(full)))
     per_rollout = CL.split_batch(CL.canonical(full), every)
-    programs["api_all_per_rollout"] = lambda: CL.simulate_batch(per_rollout, warn=False)
+    programs["api_all_per_rollout"] = lambda: CL.simulate_batch(per_rollout, block=block, warn=False)
     split = CL.canonical(CL.split_batch(CL.canonical(full)))
     if not a.no_stages:
         for level, (name, _) in enumerate(STAGES, 1):
@@ -246,6 +242,7 @@ def main(a):
         "stages": [],
         "devices": len(jax.devices()),
         "batch": a.batch,
+        "block": block,
         "n_steps": n_steps,
         "platform": jax.devices()[0].platform,
     }

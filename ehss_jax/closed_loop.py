@@ -37,8 +37,10 @@ from .references import AbstractReference, derivatives
 from .solvers import DEFAULT_SOLVER, RK4, get_solver
 
 
-# Periods per block: the unit of jax.checkpoint, so reverse mode keeps one carry per block
-# (n_steps / DEFAULT_BLOCK carries, each recomputed once), not one per period.
+# Periods per block: the unit of the metric reduction and of jax.checkpoint (reverse mode keeps
+# one carry per block). The block's samples (a few columns x block x rollouts) should stay in
+# cache: on the 2-core CPU, 100 ran 1.2x faster than 1000 and 1.6x faster than 5000
+# (before issue 19; benchmarks/throughput.py --block N).
 DEFAULT_BLOCK = 100
 # Substeps up to this many are unrolled (fastest); more run in a loop (compile time).
 _UNROLL_SUBSTEPS = 4
@@ -271,9 +273,9 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
 
     An outer scan runs over blocks of ``block`` periods (``save_every`` when a
     trajectory is kept), each an inner scan of the stages measure, control,
-    integrate, guard and record; each period's sample is accumulated into the metrics
-    in the carry (:func:`~ehss_jax.metrics.accumulate`). ``jax.checkpoint`` on each
-    block keeps reverse-mode memory at one carry per block, not per period.
+    integrate, guard and record that emits one sample row per period; the block's
+    rows are then reduced into the metrics at once. ``jax.checkpoint`` on each block
+    keeps reverse-mode memory at one carry per block, not per period.
     """
     p, ctrl, obs, ref = scn.plant, scn.controller, scn.observer, scn.reference
     lay = layout(scn)
@@ -286,7 +288,7 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
     term = ode_term(scn, lay, scn.disturbance.realize())
 
     def period(ca, k):
-        c, acc = ca
+        c, iv = ca
         t = k * ts
         rd = derivatives(ref, t)
         x = c.X[:3]
@@ -295,12 +297,13 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
         Xn, sstate = integrate(scn, lay, solver, term, t, X, u, noise, c.solver_state)
         Xn, cause = guard(scn, X, Xn, c.cause)
         row = record(scn, lay, x, xh, rd, u_cmd, u, X, cd, c.cause == _metrics.ALIVE)
-        return (_Carry(Xn, cd, sstate, cause), _metrics.accumulate(acc, row, k, ts, t_ss, band, valve_a)), None
+        iv, dv = _metrics.valve_step(iv, u, row.live, k, valve_a)
+        return (_Carry(Xn, cd, sstate, cause), iv), row._replace(dv=dv)
 
     def run(c, acc, k0, n):
         ks = k0 + jnp.arange(n, dtype=jnp.int64)
-        (c, acc), _ = jax.lax.scan(period, (c, acc), ks, unroll=min(unroll, n))
-        return c, acc
+        (c, iv), rows = jax.lax.scan(period, (c, acc.iv), ks, unroll=min(unroll, n))
+        return c, _metrics.reduce_block(eqx.tree_at(lambda a: a.iv, acc, iv), rows, k0, ts, t_ss, band)
 
     x0 = scn.x0
     z0 = () if obs is None else obs.init(x0[2], p)

@@ -1,14 +1,14 @@
-"""Per-rollout metrics (MODEL.md section 7), accumulated period by period in the loop's carry.
+"""Per-rollout metrics (MODEL.md section 7), reduced once per block of sample periods.
 
 The loop's record stage emits one :class:`Sample` per period (the tracking error,
 the applied current, whether the command saturated, the pressure ratio, whether the
-rollout was still live, and the estimation errors and the largest estimate
-magnitude where those exist), and :func:`accumulate` folds it into the
-:class:`Accumulator`, one scalar per running sum or maximum. Measured on the 2-core CPU
-(benchmarks/throughput.py), this costs a third of what stacking a block's samples and
-reducing them at once did: the block's rows, its associative scan for the valve lag and
-its reductions cost more than the loop body, and a stacked accumulator vector compiles to
-one kernel per entry plus a transpose.
+rollout was still live, the valve spool's change (:func:`valve_step`, carried per period),
+and the estimation errors and the largest estimate magnitude where those exist).
+:func:`reduce_block` folds a block's rows into the :class:`Accumulator` with one variadic
+reduction. Measured on the 2-core CPU (benchmarks/throughput.py): as fast as folding each
+period into one scalar per running sum in the carry, with 19 fused kernels per period
+against 27 (one per running sum); the valve lag as an associative scan over the block, as
+before issue 19, cost more than the loop body.
 
 Samples are taken at ``t_k = k Ts`` with the state ``x_k`` and the applied
 (saturated) current ``u_k``; integrals are rectangle sums ``sum(.) Ts``.
@@ -69,7 +69,8 @@ CAUSES = {ALIVE: "none", NONFINITE: "non-finite state", STROKE: "beyond the stro
 
 
 class Sample(NamedTuple):
-    """What the loop's record stage emits per period, for :func:`accumulate`."""
+    """What the loop's record stage emits per period (a block of them, stacked, is what
+    :func:`reduce_block` reads)."""
 
     e: jnp.ndarray          # tracking error x3 - r [m]
     u: jnp.ndarray          # applied current [A]
@@ -78,13 +79,14 @@ class Sample(NamedTuple):
     live: jnp.ndarray       # not diverged before this period
     est_err: jnp.ndarray | None = None  # true minus estimated state (x1, x2, x3)
     theta_abs: jnp.ndarray | None = None  # largest estimate magnitude
+    dv: jnp.ndarray | None = None  # the valve spool current's change over the period [A]
 
 
 class Accumulator(eqx.Module):
     """Sums, maxima and times over the periods reduced so far."""
 
-    sums: tuple   # one scalar per _SUMS entry
-    maxes: tuple  # one scalar per _MAXES entry
+    sums: jnp.ndarray   # _SUMS
+    maxes: jnp.ndarray  # _MAXES
     u_prev: jnp.ndarray  # the last live applied current [A]
     iv: jnp.ndarray  # the valve spool's current at the end of the periods reduced so far [A]
     t_last_out: jnp.ndarray  # end of the last live sample period with |e| above the band [s]
@@ -94,6 +96,8 @@ class Accumulator(eqx.Module):
 
 _SUMS = ("e2_ss", "n_ss", "abs_e", "e2", "u2", "du", "sat", "n", "dv")
 _MAXES = ("e_ss", "u", "p")
+_S = {k: i for i, k in enumerate(_SUMS)}
+_M = {k: i for i, k in enumerate(_MAXES)}
 
 
 class Metrics(eqx.Module):
@@ -187,42 +191,94 @@ class Metrics(eqx.Module):
 def init(observer: bool = False, adaptive: bool = False) -> Accumulator:
     z = jnp.zeros((), jnp.float64)
     return Accumulator(
-        sums=(z,) * len(_SUMS), maxes=(z,) * len(_MAXES), u_prev=z, iv=z, t_last_out=z,
+        sums=jnp.zeros(len(_SUMS)), maxes=jnp.zeros(len(_MAXES)), u_prev=z, iv=z, t_last_out=z,
         est2_ss=jnp.zeros(3) if observer else None, theta_max=z if adaptive else None,
     )
 
 
-def accumulate(acc: Accumulator, s: Sample, k, ts, t_ss, band, valve_a) -> Accumulator:
-    """Fold period ``k``'s sample ``s`` into ``acc``.
+@jax.custom_jvp
+def _sums_and_maxes(S: tuple, M: tuple):
+    """Sums of the arrays ``S`` and maxima of the (non-negative) arrays ``M`` along
+    axis 0, as one variadic reduction: one pass over the block. A reduction per metric
+    costs about as much as the loop itself on CPU."""
+    ns = len(S)
 
-    Only live periods count (``live`` is a prefix of ones: a diverged rollout stays
-    diverged). The valve spool's current follows ``i_{k+1} = a i_k + (1 - a) u_k``
-    (``a = valve_a = exp(-2 pi f_v Ts)``: the exact first-order lag under a held current),
-    starting at the first command. Masks select with ``where``, never multiply: a state that
-    grew huge before it went non-finite has an infinite square, and ``0 * inf`` is NaN."""
+    def combine(a, b):
+        return (tuple(a[i] + b[i] for i in range(ns))
+                + tuple(jnp.maximum(a[i], b[i]) for i in range(ns, len(a))))
+
+    zero = jnp.zeros((), jnp.float64)
+    red = jax.lax.reduce(S + M, (zero,) * (ns + len(M)), combine, (0,))
+    return red[:ns], red[ns:]
+
+
+@_sums_and_maxes.defjvp
+def _sums_and_maxes_jvp(primals, tangents):
+    # jax cannot differentiate a variadic reduce: a sum's tangent is the sum of the
+    # tangents, a maximum's the tangent at its argmax (both linear, so reverse mode works).
+    (S, M), (dS, dM) = primals, tangents
+    out = _sums_and_maxes(S, M)
+    ds = tuple(jnp.sum(d, axis=0) for d in dS)
+    dm = tuple(jnp.take(d, jnp.argmax(a, axis=0), axis=0) for a, d in zip(M, dM))
+    return out, (ds, dm)
+
+
+def valve_step(iv, u, live, k, valve_a):
+    """``(i_{k+1}, |i_{k+1} - i_k|)``: the valve spool's current after period ``k``,
+    ``i_{k+1} = a i_k + (1 - a) u_k`` (``a = valve_a = exp(-2 pi f_v Ts)``: the exact
+    first-order lag under a held current), starting at the first command; a period that
+    does not count (diverged, or a non-finite current) leaves it."""
+    ok = live & jnp.isfinite(u)
+    i0 = jnp.where(k == 0, jnp.where(ok, u, 0.0), iv)
+    i1 = jnp.where(ok, valve_a * i0 + (1.0 - valve_a) * u, i0)
+    return i1, jnp.abs(i1 - i0)
+
+
+def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator:
+    """Fold a block of per-period samples ``s`` (periods ``k0 .. k0 + n - 1``) into ``acc``.
+
+    ``live`` is a prefix of ones (a diverged rollout stays diverged), so the last live
+    current is the one before the first zero, and only live periods count. The valve
+    spool's variation per period ``s.dv`` comes from :func:`valve_step` in the loop."""
+    k = k0 + jnp.arange(s.e.shape[0])
     t = k * ts
+    # Masks select with ``where``, never multiply: a state that grew huge before it
+    # went non-finite has an infinite square, and 0 * inf is NaN.
     live = s.live
     in_ss = live & (t >= t_ss)
     e, u = s.e, s.u
     ae, e2 = jnp.abs(e), e * e
+    u_before = jnp.concatenate([acc.u_prev[None], u[:-1]])
+    du = jnp.abs(u - u_before)
+    # A law that returned a non-finite current (it read a plant whose constants overflow) has
+    # diverged there; the whole-horizon current metrics cover the finite currents only.
     u_ok = live & jnp.isfinite(u)
-    du = jnp.abs(u - acc.u_prev)
-    du_ok = u_ok & jnp.isfinite(du) & (k > 0)
-    iv0 = jnp.where(k == 0, jnp.where(u_ok, u, 0.0), acc.iv)
-    iv1 = jnp.where(u_ok, valve_a * iv0 + (1.0 - valve_a) * u, iv0)
+    du_ok = u_ok & jnp.isfinite(du)
+    is_last = live & ~jnp.concatenate([live[1:], jnp.zeros(1, bool)])
     zero = jnp.zeros((), e.dtype)
 
     def on(mask, v):
         return jnp.where(mask, v, zero)
 
-    terms = (on(in_ss, e2), on(in_ss, 1.0), on(live, ae), on(live, e2), on(u_ok, u * u),
-             on(du_ok, du), on(live & s.saturated, 1.0), on(live, 1.0), on(u_ok, jnp.abs(iv1 - iv0)))
-    sums = tuple(a + b for a, b in zip(acc.sums, terms))
-    maxes = tuple(jnp.maximum(a, b) for a, b in zip(acc.maxes, (on(in_ss, ae), on(u_ok, jnp.abs(u)), on(live, s.pressure_ratio))))
-    t_last_out = jnp.where(live & (ae > band), t + ts, acc.t_last_out)
-    est2 = None if acc.est2_ss is None else acc.est2_ss + jnp.where(in_ss, s.est_err**2, zero)
-    theta_max = None if acc.theta_max is None else jnp.maximum(acc.theta_max, on(live, s.theta_abs))
-    return Accumulator(sums, maxes, jnp.where(live, u, acc.u_prev), iv1, t_last_out, est2, theta_max)
+    # The _SUMS, then the last live current and the squared estimation errors.
+    sum_terms = [on(in_ss, e2), on(in_ss, 1.0), on(live, ae), on(live, e2), on(u_ok, u * u),
+                 on(du_ok & (k > 0), du), on(live & s.saturated, 1.0), on(live, 1.0), on(u_ok, s.dv),
+                 on(is_last & u_ok, u)]
+    if acc.est2_ss is not None:
+        sum_terms += [on(in_ss, s.est_err[:, i] ** 2) for i in range(3)]
+    # The _MAXES, then the end of the last period out of the band and the largest estimate.
+    max_terms = [on(in_ss, ae), on(u_ok, jnp.abs(u)), on(live, s.pressure_ratio), on(live & (ae > band), t + ts)]
+    if acc.theta_max is not None:
+        max_terms.append(on(live, s.theta_abs))
+    sm, mx = _sums_and_maxes(tuple(sum_terms), tuple(max_terms))
+    ns, nm = len(_SUMS), len(_MAXES)
+    sums = acc.sums + jnp.stack(sm[:ns])
+    u_prev = jnp.where(sm[_S["n"]] > 0, sm[ns], acc.u_prev)
+    est2 = None if acc.est2_ss is None else acc.est2_ss + jnp.stack(sm[ns + 1:ns + 4])
+    maxes = jnp.maximum(acc.maxes, jnp.stack(mx[:nm]))
+    t_last_out = jnp.maximum(acc.t_last_out, mx[nm])
+    theta_max = None if acc.theta_max is None else jnp.maximum(acc.theta_max, mx[nm + 1])
+    return Accumulator(sums, maxes, u_prev, acc.iv, t_last_out, est2, theta_max)
 
 
 def finalize(acc: Accumulator, cause, ts, t_final, theta_final=None) -> Metrics:
@@ -230,8 +286,8 @@ def finalize(acc: Accumulator, cause, ts, t_final, theta_final=None) -> Metrics:
 
     A diverged rollout counted every period up to and including the one that
     diverged, so it diverged at ``n Ts``, ``n`` the live periods."""
-    S = dict(zip(_SUMS, acc.sums))
-    M = dict(zip(_MAXES, acc.maxes))
+    S = {k: acc.sums[i] for k, i in _S.items()}
+    M = {k: acc.maxes[i] for k, i in _M.items()}
     diverged = cause != ALIVE
     # A diverged run never settles, whatever its last in-band sample says.
     settling = jnp.where(diverged, t_final, acc.t_last_out)

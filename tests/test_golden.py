@@ -4,7 +4,7 @@
 since (``ADDED``) are new columns; every column that existed is there, every non-float value
 is unchanged and every float agrees to ``RTOL``.
 
-Why a tolerance: the lean loop of issue 19 (shared leaves as scalars, metrics accumulated per
+Why a tolerance: the lean loop of issue 19 (shared leaves as scalars, the valve lag carried per
 period) compiles to other float arithmetic (other fusions, FMA contractions, summation order),
 so the numbers moved by round-off: at most 9e-14 relative on these configs, measured when the
 tolerance was introduced. ``RTOL`` leaves four orders of margin and still fails on any change
