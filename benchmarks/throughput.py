@@ -12,6 +12,8 @@ compiled first, then all are run ``--repeats`` times in turn and the best of eac
 - ``api``: :func:`ehss_jax.closed_loop.simulate_batch` as a user calls it, every metric;
 - ``api_all_per_rollout``: the same with every leaf a per-rollout copy (the batch layout
   before issue 19);
+- ``plant_with_step_size_t1_minus_t0``: the plant stage through the solver's own ``step``,
+  whose step size ``t1 - t0`` is recomputed from the period's time (the loop before issue 19);
 - ``stages``: programs built from ehss_jax's own stage functions, each adding one stage to
   the one before: the plant's RK4 and projection under a held current, the reference
   derivatives, the law and the valve saturation, the divergence guard, and the record and
@@ -59,6 +61,7 @@ import numpy as np  # noqa: E402
 
 from ehss_jax import closed_loop as CL  # noqa: E402
 from ehss_jax import metrics as M  # noqa: E402
+from ehss_jax.plant import project_pressure  # noqa: E402
 from ehss_jax.references import derivatives  # noqa: E402
 from ehss_jax.scenarios import build, set_leaves, split_overrides, structure  # noqa: E402
 from ehss_jax.solvers import get_solver  # noqa: E402
@@ -113,7 +116,11 @@ def stage_rollout(scn, level: int):
         if level >= 3:
             y, noise = CL.measure(scn, k, x)
             _, u, _, X, _ = CL.control(scn, lay, t, y, X, (), rd)
-        Xn, _ = CL.integrate(scn, lay, solver, term, t, X, u, jnp.zeros(()), None)
+        if level == 0:
+            # The solver's own step, whose size is t1 - t0 from the period's time (before issue 19).
+            Xn = project_pressure(solver.step(term, t, t + ts, X, (u, jnp.zeros(())), None, True)[0], scn.plant)
+        else:
+            Xn, _ = CL.integrate(scn, lay, solver, term, t, X, u, jnp.zeros(()), None)
         if level >= 4:
             Xn, cause = CL.guard(scn, X, Xn, cause)
         return (Xn, cause, acc + (x[2] - r) ** 2), None
@@ -219,6 +226,8 @@ def main(a):
     programs["api_all_per_rollout"] = lambda: CL.simulate_batch(per_rollout, block=block, warn=False)
     split = CL.canonical(CL.split_batch(CL.canonical(full)))
     if not a.no_stages:
+        fn0 = jax.jit(lambda b: b.map(lambda s: stage_rollout(s, 0)))
+        programs["stage_plant_step_t1_minus_t0"] = lambda: fn0(split)
         for level, (name, _) in enumerate(STAGES, 1):
             fn = jax.jit(lambda b, level=level: b.map(lambda s: stage_rollout(s, level)))
             programs[f"stage_{name}"] = lambda fn=fn: fn(split)
@@ -257,6 +266,7 @@ def main(a):
                                   "over_yardstick": (rate[f"stage_{name}"] / rate["yardstick"]) if have_yardstick
                                   else None})
             prev = t
+        out["plant_with_step_size_t1_minus_t0_ns_per_rollout_step"] = ns["stage_plant_step_t1_minus_t0"]
         ise = np.asarray(programs["stage_record"]().ise)
         out["api_vs_stage_record_max_rel_diff_ise"] = float(np.max(np.abs(ise - np.asarray(m_api.ise)) / ise))
     if have_yardstick:

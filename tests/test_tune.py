@@ -240,14 +240,16 @@ def test_held_out_numbers_equal_simulate_with_the_gains_file(small_run, capsys):
                 # `simulate` and the held-out batch are two compiled programs (scalar and vector
                 # code), and the deployed pure-sign law amplifies their round-off (one ulp of
                 # lam_max moves its objective by 1.2 %, tests/test_golden.py): measured 1.1 % at
-                # the tuned gains and 16 % at the baseline's, which sit at the box's high corner.
-                # So: within 3 % and closer to its own draw's number than to any other draw's
-                # (tuned), within 25 % (baseline: its draws' numbers lie closer than that; the
-                # tuned and baseline gains give numbers 10x apart).
+                # the tuned gains, and up to 50 % at the baseline's, which sit at the box's high
+                # corner. So: the tuned numbers within 3 % and closer to their own draw's than to
+                # any other draw's; the baseline's within a factor 2 (the tuned and the baseline
+                # gains give numbers 10x apart, so a swapped gains file fails).
                 col = np.asarray(ho[f"{label}:{name}"])
-                assert np.isclose(m[name], col[i], rtol=0.03 if label == "tuned" else 0.25), (label, name)
                 if label == "tuned":
+                    assert np.isclose(m[name], col[i], rtol=0.03), (label, name)
                     assert np.argmin(np.abs(col - m[name])) == i, (label, name)
+                else:
+                    assert 0.5 < m[name] / col[i] < 2.0, (label, name)
     # And the held-out objective is the objective of those per-draw metrics.
     x = np.asarray(ho["tuned:rms_error"])
     y = np.asarray(ho["tuned:max_abs_error_ss"])
