@@ -54,7 +54,6 @@ def _options(p):
 
 ARGS = parse_args(__doc__, _options) if __name__ == "__main__" else None
 
-import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
