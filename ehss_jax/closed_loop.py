@@ -39,8 +39,8 @@ from .solvers import DEFAULT_SOLVER, RK4, get_solver
 
 # Periods per block: the unit of the metric reduction and of jax.checkpoint (reverse mode keeps
 # one carry per block). The block's samples (a few columns x block x rollouts) should stay in
-# cache: on the 2-core CPU, 100 ran 1.2x faster than 1000 and 1.6x faster than 5000
-# (before issue 19; benchmarks/throughput.py --block N).
+# cache: on the 2-core CPU, blocks of 25, 50 and 100 ran alike and 200 and 500 at 0.70x and
+# 0.62x of that speed (512 rollouts, one interleaved run; benchmarks/throughput.py --block N).
 DEFAULT_BLOCK = 100
 # Substeps up to this many are unrolled (fastest); more run in a loop (compile time).
 _UNROLL_SUBSTEPS = 4
