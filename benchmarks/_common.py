@@ -4,7 +4,20 @@ and sharding a batch of scenarios over every local device."""
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
+
+# The independent yardstick (outside the repository, beside it): every speed is a ratio to it.
+YARDSTICK = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared",
+                                          "bench", "yardstick.py"))
+
+
+def load_yardstick(path: str = YARDSTICK):
+    """The yardstick's module (its ``rollout(dkl, d, n, dt, umax)``), loaded from ``path``."""
+    spec = importlib.util.spec_from_file_location("yardstick", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def parse_args(doc: str, add_arguments) -> argparse.Namespace:

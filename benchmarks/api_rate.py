@@ -3,7 +3,8 @@
 
     python benchmarks/api_rate.py [--batch 512] [--repeats 3] [--json]
     git worktree add /tmp/before a5522d6 && cp benchmarks/api_rate.py /tmp/before/benchmarks/ \\
-        && (cd /tmp/before && PYTHONPATH=. python benchmarks/api_rate.py --yardstick "$PWD/../shared/bench/yardstick.py")
+        && Y="$(realpath ../shared/bench/yardstick.py)" \\
+        && (cd /tmp/before && PYTHONPATH=. python benchmarks/api_rate.py --yardstick "$Y")
 
 The case is benchmarks/throughput.py's (the yardstick's): fig4.10, Ts = 1e-5, 1e5 periods,
 512 rollouts over plant.dkl and disturbance.amplitude, sharded over the host devices. The two
@@ -17,6 +18,7 @@ import os
 import sys
 import time
 
+# Only what benchmarks/_common.py had on the old commits: this file must run there alone.
 from _common import parse_args, shard
 
 HERE = os.path.dirname(os.path.abspath(__file__))

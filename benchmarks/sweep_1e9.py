@@ -17,7 +17,7 @@ import sys
 import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+from _common import YARDSTICK
 
 CONFIG = """
 name = "bench-1e9"
@@ -49,8 +49,7 @@ def main():
     p.add_argument("--t-final", type=float, default=10.0)
     p.add_argument("--chunk-size", type=int, default=1000)
     p.add_argument("--json", action="store_true")
-    p.add_argument("--yardstick", default=os.path.normpath(os.path.join(HERE, "..", "..", "shared", "bench",
-                                                                         "yardstick.py")))
+    p.add_argument("--yardstick", default=YARDSTICK)
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as d:
         cfg = os.path.join(d, "bench.toml")

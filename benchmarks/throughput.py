@@ -28,17 +28,13 @@ compiled first, then all are run ``--repeats`` times in turn and the best of eac
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
 import sys
 import time
 
-from _common import parse_args, shard
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-YARDSTICK = os.path.normpath(os.path.join(HERE, "..", "..", "shared", "bench", "yardstick.py"))
+from _common import YARDSTICK, load_yardstick, parse_args, shard
 
 
 def _options(p):
@@ -82,18 +78,12 @@ def make_batch(n, ts, t_final):
                              "disturbance.amplitude": np.linspace(0.0, 0.1, n)}, batch=n)
 
 
-def load_yardstick(path):
-    spec = importlib.util.spec_from_file_location("yardstick", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def stage_rollout(scn, level: int):
     """One rollout of the first ``level`` stages of :data:`STAGES` (1-5), composed from the
     loop's own stage functions as :func:`ehss_jax.closed_loop.rollout` composes them. Below
     ``record`` the output is the sum of ``e^2`` (of ``x3^2`` for the plant alone), so that
-    nothing is dead code. Level 5 is :func:`ehss_jax.closed_loop.rollout` itself: the API's
+    nothing is dead code. Level 0 is the plant through the solver's own ``step`` (step size
+    ``t1 - t0``), as the loop integrated before issue 19. Level 5 is :func:`ehss_jax.closed_loop.rollout` itself: the API's
     period, its samples and every metric, reduced per block."""
     if level >= 5:
         return CL.rollout(scn)

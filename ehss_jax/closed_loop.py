@@ -143,6 +143,7 @@ class _Carry(NamedTuple):
     cd: object          # a discrete controller state (() for every law today)
     solver_state: object
     cause: jnp.ndarray  # int32 divergence code, metrics.ALIVE while the rollout lives
+    iv: jnp.ndarray     # the valve spool's current [A] (metrics.valve_step)
 
 
 def _thetas(ctrl, obs, c, z):
@@ -287,8 +288,7 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
     solver = get_solver(scn.solver)
     term = ode_term(scn, lay, scn.disturbance.realize())
 
-    def period(ca, k):
-        c, iv = ca
+    def period(c: _Carry, k):
         t = k * ts
         rd = derivatives(ref, t)
         x = c.X[:3]
@@ -297,28 +297,27 @@ def rollout(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unro
         Xn, sstate = integrate(scn, lay, solver, term, t, X, u, noise, c.solver_state)
         Xn, cause = guard(scn, X, Xn, c.cause)
         row = record(scn, lay, x, xh, rd, u_cmd, u, X, cd, c.cause == _metrics.ALIVE)
-        iv, dv = _metrics.valve_step(iv, u, row.live, k, valve_a)
-        return (_Carry(Xn, cd, sstate, cause), iv), row._replace(dv=dv)
+        iv, dv = _metrics.valve_step(c.iv, u, row.live, k, valve_a)
+        return _Carry(Xn, cd, sstate, cause, iv), row._replace(dv=dv)
 
     def run(c, acc, k0, n):
         ks = k0 + jnp.arange(n, dtype=jnp.int64)
-        (c, iv), rows = jax.lax.scan(period, (c, acc.iv), ks, unroll=min(unroll, n))
-        return c, _metrics.reduce_block(eqx.tree_at(lambda a: a.iv, acc, iv), rows, k0, ts, t_ss, band)
+        c, rows = jax.lax.scan(period, c, ks, unroll=min(unroll, n))
+        return c, _metrics.reduce_block(acc, rows, k0, ts, t_ss, band)
 
     x0 = scn.x0
     z0 = () if obs is None else obs.init(x0[2], p)
     c0 = ctrl.init(p)
     X0 = _pack(x0, z0, c0 if lay.nc else None)
     carry = _Carry(X0, () if lay.nc else c0, solver.init(term, 0.0, ts / scn.substeps, X0, (jnp.zeros(()),) * 2),
-                   jnp.asarray(_metrics.ALIVE, jnp.int32))
+                   jnp.asarray(_metrics.ALIVE, jnp.int32), jnp.zeros(()))
     acc = _metrics.init(observer=obs is not None, adaptive=_thetas(ctrl, obs, c0, z0) is not None)
     n_out, blk, rem = _block_sizes(scn.n_steps, save_every if save_every > 0 else block)
 
     def sample(c, acc, k):
         t = k * ts
         x, z, _ = lay.split(c.X)
-        u = jnp.where(jnp.isfinite(acc.u_prev), acc.u_prev, 0.0)
-        return Trajectory(t, x, ref(t), u, None if obs is None else obs.estimate(z), lay.thetas(scn, c.X, c.cd))
+        return Trajectory(t, x, ref(t), acc.u_prev, None if obs is None else obs.estimate(z), lay.thetas(scn, c.X, c.cd))
 
     @jax.checkpoint
     def outer(ca, k0):
@@ -427,23 +426,25 @@ def simulate_batch(scenarios: Scenario | SplitBatch, save_every: int = 0, block:
 
     With ``warn`` the CLI's checks (:mod:`ehss_jax.checks`) are raised as ``EhssWarning``:
     misleading settings before the run, stuck equilibria after it."""
-    b = canonical(split_batch(canonical(scenarios)))
-    return _checked(lambda _, *a: _batch(b, *a), b.whole(), save_every, block, unroll, warn)
+    b = split_batch(canonical(scenarios))
+    return _checked(lambda: _batch(b, save_every, block, unroll), b.whole(), save_every, warn)
 
 
 def simulate(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1, warn: bool = True):
     """One rollout, compiled: ``Metrics`` (and ``Trajectory`` if ``save_every > 0``); ``warn``
     as in :func:`simulate_batch`."""
-    return _checked(_single, scn, save_every, block, unroll, warn)
+    scn = canonical(scn)
+    return _checked(lambda: _single(scn, save_every, block, unroll), scn, save_every, warn)
 
 
-def _checked(run, scn, save_every, block, unroll, warn):
+def _checked(run, scn, save_every, warn):
+    """``run()``, with the checks of ``scn`` around it when ``warn``."""
     if not warn:
-        return run(canonical(scn), save_every, block, unroll)
+        return run()
     from . import checks
 
     checks.warn(checks.numerical_warnings(scn))
-    out = run(canonical(scn), save_every, block, unroll)
+    out = run()
     m = out[0] if save_every > 0 else out
     checks.warn(checks.result_warnings(m.as_dict(), checks.reference_amplitude(scn)))
     return out

@@ -88,7 +88,6 @@ class Accumulator(eqx.Module):
     sums: jnp.ndarray   # _SUMS
     maxes: jnp.ndarray  # _MAXES
     u_prev: jnp.ndarray  # the last live applied current [A]
-    iv: jnp.ndarray  # the valve spool's current at the end of the periods reduced so far [A]
     t_last_out: jnp.ndarray  # end of the last live sample period with |e| above the band [s]
     est2_ss: jnp.ndarray | None = None  # squared estimation errors (x1, x2, x3) in the window
     theta_max: jnp.ndarray | None = None  # running max |theta_hat|
@@ -191,7 +190,7 @@ class Metrics(eqx.Module):
 def init(observer: bool = False, adaptive: bool = False) -> Accumulator:
     z = jnp.zeros((), jnp.float64)
     return Accumulator(
-        sums=jnp.zeros(len(_SUMS)), maxes=jnp.zeros(len(_MAXES)), u_prev=z, iv=z, t_last_out=z,
+        sums=jnp.zeros(len(_SUMS)), maxes=jnp.zeros(len(_MAXES)), u_prev=z, t_last_out=z,
         est2_ss=jnp.zeros(3) if observer else None, theta_max=z if adaptive else None,
     )
 
@@ -278,7 +277,7 @@ def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator
     maxes = jnp.maximum(acc.maxes, jnp.stack(mx[:nm]))
     t_last_out = jnp.maximum(acc.t_last_out, mx[nm])
     theta_max = None if acc.theta_max is None else jnp.maximum(acc.theta_max, mx[nm + 1])
-    return Accumulator(sums, maxes, u_prev, acc.iv, t_last_out, est2, theta_max)
+    return Accumulator(sums, maxes, u_prev, t_last_out, est2, theta_max)
 
 
 def finalize(acc: Accumulator, cause, ts, t_final, theta_final=None) -> Metrics:
@@ -358,4 +357,3 @@ def varying_inputs(scn, n: int) -> dict:
             if v.ndim == 1 and v.shape[0] == n and v.dtype.kind == "f" and np.ptp(v) > 0:
                 out[f"{section}.{f.name}"] = v.astype(np.float64)
     return out
-

@@ -27,7 +27,7 @@ _EXPORTS = {
               "section_keys", "known_keys", "all_keys", "parse_value", "check_range", "split_overrides",
               "validate", "plant_violation", "getter"),
     "_meta": ("META",),
-    "_build": ("structure", "set_leaves", "build", "build_batch", "FOLLOWERS", "leaves_set_by"),
+    "_build": ("structure", "set_leaves", "build", "build_batch", "leaves_set_by"),
 }
 _WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
 

@@ -38,7 +38,7 @@ def calibrate(runner: "Runner") -> tuple[float, float]:
     n_cal = min(2000, runner.plan.n_steps[chunk.structural])
     # The calibration program has its own (short) length; its compile time stands in for each structure's.
     scn = dataclasses.replace(runner.batch_for(chunk), n_steps=n_cal)
-    b = runner.place.put_batch(R.split(scn, runner.keys))
+    b = runner.place_batch(scn)
     t0 = time.perf_counter()
     jax.block_until_ready(simulate_batch(b, warn=False))
     t_compile = time.perf_counter() - t0
@@ -92,10 +92,14 @@ class Runner:
         cfg = self.plan.cfg
         return list(cfg.grid) + list(cfg.sample) + ["disturbance.seed"]
 
+    def place_batch(self, batch):
+        """``batch`` split (the keys set per rollout stay per-rollout) and put on the devices."""
+        return self.place.put_batch(R.split(batch, self.keys))
+
     def run_chunk(self, chunk: Chunk) -> pa.Table:
         from ..closed_loop import simulate_batch
 
-        batch = self.place.put_batch(R.split(self.batch_for(chunk), self.keys))
+        batch = self.place_batch(self.batch_for(chunk))
         m = simulate_batch(batch, warn=False)  # the sweep checks once per structure and result
         n = len(chunk.rows)
         data = {"sample_id": pa.array(self.plan.columns["sample_id"][chunk.rows], pa.int64()),

@@ -85,11 +85,14 @@ class Problem:
     def width(self, n: int) -> int:
         return self.place.width(n)
 
+    def _key(self, stream: str, horizon: float | None) -> tuple:
+        return stream, round(self.cfg.t_final() if horizon is None else horizon, 12)
+
     def batch(self, stream: str, horizon: float | None = None):
         """``(scenario batch, real mask, draws)`` for the train or test draws at a horizon [s]."""
         cfg = self.cfg
+        key = self._key(stream, horizon)
         horizon = cfg.t_final() if horizon is None else horizon
-        key = (stream, round(horizon, 12))
         if key in self._batches:
             return self._batches[key]
         n = cfg.n_train if stream == TRAIN else cfg.n_test
@@ -109,8 +112,7 @@ class Problem:
     def host_batch(self, stream: str, horizon: float | None = None) -> Scenario:
         """The batch of :meth:`batch` on the host, whole: its values for every process to read."""
         self.batch(stream, horizon)
-        horizon = self.cfg.t_final() if horizon is None else horizon
-        return self._host[(stream, round(horizon, 12))].whole()
+        return self._host[self._key(stream, horizon)].whole()
 
     # ------------------------------------------------------------ pure pieces
 
