@@ -396,7 +396,7 @@ def _bad_config(extra_params="", **tune):
     (_bad_config(phi_train="[0.0, 1.0]"), "tune.phi_train"),
     (_bad_config(curriculum="[0.05, 0.07]"), "tune.curriculum"),
     (_bad_config(method='"newton"'), "tune.method"),
-    (_bad_config(method='"cmaes"'), "tune.method"),
+    (_bad_config(method='"cmaes"', baseline='"cmaes"'), "tune.baseline"),
     (_bad_config(budget=0), "tune.budget"),
     (_bad_config(budget=2.5), "tune.budget"),
     (_bad_config(fpe_per_grad_rollout=0.5), "tune.fpe_per_grad_rollout"),

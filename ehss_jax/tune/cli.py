@@ -36,6 +36,9 @@ def cmd_tune(args) -> int:
         from .config import load
 
         cfg = load(cfg_path, args.set_file)
+        if cfg.front is not None and (args.compare or args.gains):
+            raise ConfigError(f"{'--compare' if args.compare else '--gains'}: not with a [tune.front] config; allowed: "
+                              "the front alone (it writes gains-<limit>.toml per point)")
         if out is None:
             out = default_out(cfg.name)
         if args.resume is not None:
@@ -72,7 +75,12 @@ def cmd_tune(args) -> int:
         return fail(str(e))
     RUN[0] = ("tune", out)
     run = tune
-    if args.compare:
+    if cfg.front is not None:
+        from .front import run_front as run
+
+        banner = (f"a front of {len(cfg.front.limits)} limits on {cfg.front.label} and the unconstrained point, "
+                  f"by {cfg.method}, {cfg.budget or 'the default'} fpe each x {cfg.n_train} draws")
+    elif args.compare:
         from .compare import compare as run
 
         banner = "every method on the same draws and budget"
@@ -86,6 +94,12 @@ def cmd_tune(args) -> int:
                      progress=not args.no_progress, fmt=args.format, prepared=True)
     except ConfigError as e:
         return fail(str(e))
+    if cfg.front is not None:
+        for r in result["points"]:
+            print(f"  {r['point']:>13s}: held-out {result['front']['label']} {r['front_value']:.4g}"
+                  f"{'' if r['met'] else ' (limit NOT met)'}, objective {r['test_objective']:.5g}", file=sys.stderr)
+        print(f"{out}/front.md", file=sys.stderr)
+        return 0
     if args.compare:
         for name, m in result["methods"].items():
             print(f"  {name:10s} held-out {m['test_final_median']:.5g} at {m['fpe']:.0f} fpe", file=sys.stderr)

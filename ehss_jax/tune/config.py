@@ -36,13 +36,15 @@ TOP_KEYS = ("name", "scenario", "controller", "seed", "set", "set_file", "sample
             "provenance")
 TUNE_KEYS = ("steps", "optimizer", "learning_rate", "schedule", "clip", "gradient", "phi_train", "curriculum",
              "checkpoint_every", "baseline", "fd_step", "grad_outlier", "params", "objective", "method", "budget",
-             "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos", "starts")
+             "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos", "starts", "constraint", "front", "penalty")
 # optax optimisers that take a learning rate as their first argument.
 OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb")
 REDUCES = ("mean", "max", "quantile", "cvar")
 BASELINES = ("cmaes", "random", "none")
-# The tuner's own methods (``ehss_jax.tune.methods``): gradient-informed, on the law as deployed.
-TUNERS = ("gradient", "guided_es", "alpha")
+# The tuner's methods (``ehss_jax.tune.methods``): gradient-informed on the law as deployed, and the
+# gradient-free searches a run may also use as its method (the best at equal cost on several shipped
+# configs: README, "Tuning methods at equal cost").
+TUNERS = ("gradient", "guided_es", "alpha", "cmaes", "random")
 GRADIENTS = ("forward", "reverse", "auto")
 SCHEDULES = ("constant", "cosine")
 # Metrics with no useful gradient: settling_time is a last-crossing time (piecewise
@@ -84,6 +86,33 @@ class Term:
 
 
 @dataclasses.dataclass(frozen=True)
+class Constraint:
+    """``reduce(metric) <= max`` on the law as deployed (``ehss_jax.tune.objective``)."""
+
+    metric: str
+    reduce: str
+    level: float
+    max: float
+
+    label = Term.label
+
+
+@dataclasses.dataclass(frozen=True)
+class Front:
+    """One constrained problem per limit of ``reduce(metric)``, and the unconstrained one."""
+
+    metric: str
+    reduce: str
+    level: float
+    limits: tuple
+
+    label = Term.label
+
+    def at(self, limit: float) -> Constraint:
+        return Constraint(self.metric, self.reduce, self.level, float(limit))
+
+
+@dataclasses.dataclass(frozen=True)
 class TuneConfig:
     name: str
     scenario: str
@@ -116,6 +145,9 @@ class TuneConfig:
     sigma: float = 0.05  # their perturbation, a fraction of the normalised box
     chaos: bool = True  # measure the gradient's growth with the horizon at the initial gains
     starts: int = 0  # Sobol points of the box a gradient-informed method starts from the best of
+    constraints: tuple = ()  # Constraint, ...
+    front: Front | None = None
+    penalty: float = 100.0  # rho of the exact penalty (ehss_jax.tune.objective)
 
     @property
     def keys(self) -> list[str]:
@@ -192,7 +224,10 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
     params = _params(tune.get("params"), known, fixed, sample, explicit, scn, controller, spec.name)
     phi_train = _phi_train(tune.get("phi_train"), known, params, controller)
     curriculum = _curriculum(tune.get("curriculum", []), fixed, spec)
-    terms = _objective(tune.get("objective"), set(metric_names(scn)))
+    measured = set(metric_names(scn))
+    terms = _objective(tune.get("objective"), measured)
+    constraints = _constraints(tune.get("constraint"), measured)
+    front = _front(tune.get("front"), measured)
 
     n_steps = opts["steps"]
     sizes(n_train + n_test, 1, (n_train + n_test) * n_steps, 0)
@@ -201,7 +236,7 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
         R.check_draws(fixed, R.draw(sample, head.seed, n, stream))
     return TuneConfig(head.name, spec.name, controller, head.seed, fixed, sample, n_train, n_test,
                       phi_train=phi_train, curriculum=curriculum, params=tuple(params), objective=tuple(terms),
-                      text=text, set_file=dict(from_file), **opts)
+                      text=text, set_file=dict(from_file), constraints=tuple(constraints), front=front, **opts)
 
 
 def _fixed_and_sampled(raw: dict, base_dir: str, set_file: str | None) -> tuple:
@@ -238,7 +273,6 @@ def _options(tune: dict) -> dict:
     if clip <= 0:
         raise ConfigError(f"tune.clip: {clip:g}; allowed: > 0 (largest gradient norm)")
     gradient = _choice("tune.gradient", tune.get("gradient", "auto"), GRADIENTS)
-    baseline = _choice("tune.baseline", tune.get("baseline", "cmaes"), BASELINES)
     ckpt = _int("tune.checkpoint_every", tune.get("checkpoint_every", 5))
     fd_step = number("tune.fd_step", tune.get("fd_step", 1e-3))
     if not 0 < fd_step < 0.5:
@@ -248,6 +282,8 @@ def _options(tune: dict) -> dict:
         raise ConfigError(f"tune.grad_outlier: {outlier:g}; allowed: >= 1 (a multiple of the median rollout's "
                           "gradient norm)")
     method = _choice("tune.method", tune.get("method", "gradient"), TUNERS)
+    # CMA-ES is the baseline of every other method; a CMA-ES run is compared with random search.
+    baseline = _choice("tune.baseline", tune.get("baseline", "random" if method == "cmaes" else "cmaes"), BASELINES)
     budget = tune.get("budget")
     if budget is not None:
         budget = _int("tune.budget", budget)
@@ -266,13 +302,21 @@ def _options(tune: dict) -> dict:
     chaos = tune.get("chaos", True)
     if not isinstance(chaos, bool):
         raise ConfigError(f"tune.chaos: {chaos!r}; allowed: true or false")
+    penalty = number("tune.penalty", tune.get("penalty", 100.0))
+    if not 0 < penalty <= 1e6:
+        raise ConfigError(f"tune.penalty: {penalty:g}; allowed: 0 < penalty <= 1e6 (the exact penalty's weight on the "
+                          "constraints' relative violation; it must exceed the objective's elasticity to the limit)")
+    if baseline == method:
+        raise ConfigError(f"tune.baseline: {method} is also the method; allowed: "
+                          f"{', '.join(b for b in BASELINES if b != method)}")
     starts = tune.get("starts", 0)
     if isinstance(starts, bool) or not isinstance(starts, int) or not 0 <= starts <= 4096:
         raise ConfigError(f"tune.starts: {starts!r}; allowed: an integer from 0 to 4096 (Sobol points of the box "
                           "the gradient-informed methods start from the best of)")
     return dict(steps=steps, optimizer=optimizer, learning_rate=lr, schedule=schedule, clip=clip, gradient=gradient,
                 checkpoint_every=ckpt, baseline=baseline, fd_step=fd_step, grad_outlier=outlier, method=method,
-                budget=budget, fpe_per_grad_rollout=ratio, zo_pairs=pairs, sigma=sigma, chaos=chaos, starts=starts)
+                budget=budget, fpe_per_grad_rollout=ratio, zo_pairs=pairs, sigma=sigma, chaos=chaos, starts=starts,
+                penalty=penalty)
 
 
 def _params(params_raw, known, fixed, sample, explicit, scn, controller, scenario) -> list:
@@ -353,40 +397,87 @@ def _curriculum(curriculum, fixed, spec) -> tuple:
     return curriculum
 
 
+def _reduction(label: str, t: dict, allowed: list, extra_keys: tuple, what: str) -> tuple[str, str, float]:
+    """``(metric, reduce, level)`` of an objective term, constraint or front table."""
+    if not isinstance(t, dict):
+        raise ConfigError(f"{label}: expected a table with {what}")
+    extra = set(t) - {"metric", "reduce", "alpha", "q", *extra_keys}
+    if extra:
+        raise ConfigError(f"{label}.{sorted(extra)[0]}: unknown; allowed: metric, reduce, alpha, q, "
+                          f"{', '.join(extra_keys)}")
+    metric = t.get("metric")
+    if metric not in allowed:
+        why = " has no gradient" if metric in NO_GRADIENT else " is unknown or not measured here"
+        raise ConfigError(f"{label}.metric: {metric!r}{why}; allowed: {', '.join(allowed)}")
+    red = _choice(f"{label}.reduce", t.get("reduce", "mean"), REDUCES)
+    level = 0.0
+    if red == "cvar":
+        level = number(f"{label}.alpha", t.get("alpha", 0.1))
+        if not 0 < level <= 1:
+            raise ConfigError(f"{label}.alpha: {level:g}; allowed: 0 < alpha <= 1 (the worst fraction)")
+    elif red == "quantile":
+        level = number(f"{label}.q", t.get("q", 0.95))
+        if not 0 <= level <= 1:
+            raise ConfigError(f"{label}.q: {level:g}; allowed: 0 <= q <= 1")
+    for other in ("alpha", "q"):
+        if other in t and not (red == "cvar" and other == "alpha" or red == "quantile" and other == "q"):
+            raise ConfigError(f"{label}.{other}: only for reduce = "
+                              f"\"{'cvar' if other == 'alpha' else 'quantile'}\"")
+    return metric, red, level
+
+
+def _allowed(measured: set) -> list:
+    return [m for m in ALL_METRIC_NAMES if m in measured and m not in NO_GRADIENT]
+
+
+def _limit(label: str, v) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0 or v > MAX_BOUND:
+        raise ConfigError(f"{label}: {v!r}; allowed: a number > 0 and <= {MAX_BOUND:g} (the constrained "
+                          "reduction's largest value, in the metric's unit)")
+    return float(v)
+
+
 def _objective(obj_raw, measured: set) -> list:
     """The ``[[tune.objective]]`` terms: a metric with a gradient, its reduction and weight."""
     if not isinstance(obj_raw, list) or not obj_raw:
         raise ConfigError("tune.objective: missing; add [[tune.objective]] terms with metric, reduce and weight")
-    allowed = [m for m in ALL_METRIC_NAMES if m in measured and m not in NO_GRADIENT]
     terms = []
     for i, t in enumerate(obj_raw):
         label = f"tune.objective[{i}]"
-        if not isinstance(t, dict):
-            raise ConfigError(f"{label}: expected a table with metric, reduce and weight")
-        extra = set(t) - {"metric", "reduce", "alpha", "q", "weight"}
-        if extra:
-            raise ConfigError(f"{label}.{sorted(extra)[0]}: unknown; allowed: metric, reduce, alpha, q, weight")
-        metric = t.get("metric")
-        if metric not in allowed:
-            why = " has no gradient" if metric in NO_GRADIENT else " is unknown or not measured here"
-            raise ConfigError(f"{label}.metric: {metric!r}{why}; allowed: {', '.join(allowed)}")
-        red = _choice(f"{label}.reduce", t.get("reduce", "mean"), REDUCES)
-        level = 0.0
-        if red == "cvar":
-            level = number(f"{label}.alpha", t.get("alpha", 0.1))
-            if not 0 < level <= 1:
-                raise ConfigError(f"{label}.alpha: {level:g}; allowed: 0 < alpha <= 1 (the worst fraction)")
-        elif red == "quantile":
-            level = number(f"{label}.q", t.get("q", 0.95))
-            if not 0 <= level <= 1:
-                raise ConfigError(f"{label}.q: {level:g}; allowed: 0 <= q <= 1")
-        for other in ("alpha", "q"):
-            if other in t and not (red == "cvar" and other == "alpha" or red == "quantile" and other == "q"):
-                raise ConfigError(f"{label}.{other}: only for reduce = "
-                                  f"\"{'cvar' if other == 'alpha' else 'quantile'}\"")
+        metric, red, level = _reduction(label, t, _allowed(measured), ("weight",), "metric, reduce and weight")
         w = number(f"{label}.weight", t.get("weight", 1.0))
         if not 0 < w <= MAX_WEIGHT:
             raise ConfigError(f"{label}.weight: {w:g}; allowed: 0 < weight <= {MAX_WEIGHT:g} (the tuner minimises; "
                               "a larger weight overflows the objective's tables and figures)")
         terms.append(Term(metric, red, level, w))
     return terms
+
+
+def _constraints(raw, measured: set) -> list:
+    """The ``[[tune.constraint]]`` blocks: ``reduce(metric) <= max``."""
+    if raw is None:
+        return []
+    if not isinstance(raw, list):
+        raise ConfigError("tune.constraint: expected [[tune.constraint]] blocks with metric, reduce and max")
+    out = []
+    for i, t in enumerate(raw):
+        label = f"tune.constraint[{i}]"
+        metric, red, level = _reduction(label, t, _allowed(measured), ("max",), "metric, reduce and max")
+        if "max" not in t:
+            raise ConfigError(f"{label}.max: missing; allowed: a number > 0 (the reduction's largest value)")
+        out.append(Constraint(metric, red, level, _limit(f"{label}.max", t["max"])))
+    return out
+
+
+def _front(raw, measured: set) -> Front | None:
+    """``[tune.front]``: a metric, its reduction and the increasing limits of one front."""
+    if raw is None:
+        return None
+    metric, red, level = _reduction("tune.front", raw, _allowed(measured), ("limits",), "metric, reduce and limits")
+    limits = raw.get("limits")
+    if not isinstance(limits, list) or not limits or len(limits) > 64:
+        raise ConfigError(f"tune.front.limits: {limits!r}; allowed: a list of 1 to 64 numbers > 0")
+    vals = tuple(_limit(f"tune.front.limits[{i}]", v) for i, v in enumerate(limits))
+    if list(vals) != sorted(set(vals)):
+        raise ConfigError(f"tune.front.limits: {list(vals)}; allowed: increasing, each once")
+    return Front(metric, red, level, vals)

@@ -15,6 +15,18 @@ value nor its derivative (``0 * inf`` is NaN).
   (``VaR + mean((x - VaR)+) / alpha`` of the empirical distribution) in general.
 
 With no valid rollout every reduction is ``+inf``, and the tuner skips the step.
+
+Constraints ``reduce_k(metric_k) <= max_k`` enter as an exact penalty on the relative
+violation, multiplicative so that it needs no scale of the objective:
+
+    J_pen = J (1 + rho sum_k max(0, c_k / max_k - 1)),
+
+which has the constrained optimum as its minimiser whenever ``rho`` exceeds the
+objective's elasticity ``-(max_k / J) dJ/dmax_k`` there (the multiplier in relative
+units; the default ``rho = 100``). It needs ``J > 0``, which every allowed term is (errors,
+efforts and variations are non-negative and the weights positive). The limits are traced
+values, so every limit of a front runs in one compiled program; ``max_k = inf`` leaves a
+constraint out.
 """
 
 from __future__ import annotations
@@ -67,23 +79,41 @@ def reduce(term, x, valid):
 
 
 def term_values(metrics, terms):
-    """The terms' metrics, one row per term: ``(T, n)``."""
+    """The terms' (and constraints') metrics, one row per term: ``(T, n)``."""
     return jnp.stack([getattr(metrics, t.metric) for t in terms])
 
 
-def from_values(terms, X, diverged, real):
-    """``(J, term values, valid mask)`` from the terms' metrics ``X`` (``(T, n)``).
+def violation(cvals, limits):
+    """``sum_k max(0, c_k / max_k - 1)``: the constraints' relative violation (0 for an
+    infinite limit, ``inf`` for a constraint that could not be evaluated)."""
+    if cvals.shape[0] == 0:
+        return jnp.zeros((), jnp.float64)
+    lim = jnp.asarray(limits, jnp.float64)
+    ok = jnp.isfinite(lim)
+    rel = jnp.where(ok, cvals / jnp.where(ok, lim, 1.0) - 1.0, 0.0)
+    return jnp.sum(jnp.maximum(rel, 0.0))
 
-    Valid rollouts are real (not padding), not diverged, and finite in every term."""
+
+def from_values(terms, X, diverged, real, cons=(), limits=(), rho=0.0):
+    """``(J, values, valid mask)`` from the metrics ``X`` (``(T + K, n)``) of the terms and
+    then the constraints: ``J`` penalised by the constraints at ``limits`` (``(K,)``,
+    traced), ``values`` the terms' and then the constraints' reductions.
+
+    Valid rollouts are real (not padding), not diverged, and finite in every row."""
     valid = real & ~diverged & jnp.all(jnp.isfinite(X), axis=0)
-    values = jnp.stack([reduce(t, X[i], valid) for i, t in enumerate(terms)])
+    rows = list(terms) + list(cons)
+    values = jnp.stack([reduce(t, X[i], valid) for i, t in enumerate(rows)])
     w = jnp.asarray([t.weight for t in terms], jnp.float64)
-    return jnp.sum(w * values), values, valid
+    J = jnp.sum(w * values[: len(terms)])
+    if cons:
+        J = J * (1.0 + rho * violation(values[len(terms):], limits))
+    return J, values, valid
 
 
-def evaluate(terms, metrics, real):
-    """``(J, term values, valid mask)`` for a batch of ``Metrics``."""
-    return from_values(terms, term_values(metrics, terms), metrics.diverged, real)
+def evaluate(terms, metrics, real, cons=(), limits=(), rho=0.0):
+    """``(J, values, valid mask)`` of :func:`from_values` for a batch of ``Metrics``."""
+    rows = list(terms) + list(cons)
+    return from_values(terms, term_values(metrics, rows), metrics.diverged, real, cons, limits, rho)
 
 
 def per_sample_score(terms, metrics):

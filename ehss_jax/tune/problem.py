@@ -74,6 +74,9 @@ class Problem:
         self.replicated = self.place.replicated
         self.mode = gradients.resolve_mode(cfg.gradient, len(cfg.params))
         self.terms = cfg.objective
+        # The constraints' structure; their limits are arguments, so every limit of a front
+        # runs in the same compiled programs.
+        self.cons = cfg.constraints
         self._batches = {}
         self._host = {}
 
@@ -129,7 +132,15 @@ class Problem:
     def metrics(self, V, batch, phis=None):
         return self._apply(batch, V, phis).map(rollout)
 
-    def value_and_grad(self, u, batch, real, phis) -> "GradEval":
+    def default_limits(self):
+        """The config's own limits ``(K,)``."""
+        return jnp.asarray([c.max for c in self.cons], jnp.float64).reshape(len(self.cons))
+
+    def _J(self, X, diverged, real, limits):
+        limits = self.default_limits() if limits is None else limits
+        return O.from_values(self.terms, X, diverged, real, self.cons, limits, self.cfg.penalty)
+
+    def value_and_grad(self, u, batch, real, phis, limits=None) -> "GradEval":
         """The surrogate's objective and gradient at ``u`` (:class:`GradEval`).
 
         By the chain rule ``dJ/du = sum_i c_i``, with ``c_i = (dJ/dX_i)(dX_i/du)`` the
@@ -139,18 +150,18 @@ class Problem:
         ``0 * inf`` is NaN. Forward mode gets ``dX_i/du`` from one tangent per gain;
         reverse mode differentiates with respect to a per-rollout copy of the gains,
         whose gradient rows are the ``c_i``."""
-        terms = self.terms
+        rows = list(self.terms) + list(self.cons)
         if self.mode == "forward":
             def X_of(u_):
                 m = self.metrics(self.box.decode(u_), batch, phis)
-                return O.term_values(m, terms), m.diverged
+                return O.term_values(m, rows), m.diverged
 
             basis = jnp.eye(u.shape[0], dtype=u.dtype)
             X, dX, diverged = jax.vmap(lambda e: jax.jvp(X_of, (u,), (e,), has_aux=True),
                                        out_axes=(None, 0, None))(basis)
 
             def J_of_X(X_):
-                J, vals, valid = O.from_values(terms, X_, diverged, real)
+                J, vals, valid = self._J(X_, diverged, real, limits)
                 return J, (vals, valid)
 
             (J, (vals, valid)), dJdX = jax.value_and_grad(J_of_X, has_aux=True)(X)
@@ -159,7 +170,8 @@ class Problem:
             v, dv_du = jax.jvp(self.box.decode, (u,), (jnp.ones_like(u),))  # decode is diagonal
 
             def J_of_rows(V):
-                J, vals, valid = O.evaluate(terms, self.metrics(V, batch, phis), real)
+                m = self.metrics(V, batch, phis)
+                J, vals, valid = self._J(O.term_values(m, rows), m.diverged, real, limits)
                 return J, (vals, valid)
 
             (J, (vals, valid)), gV = jax.value_and_grad(J_of_rows, has_aux=True)(
@@ -184,14 +196,17 @@ class Problem:
         Cu, per_draw = jax.lax.with_sharding_constraint((Cu, per_draw), self.replicated)
         return GradEval(J, vals, jnp.sum(valid), g, jnp.sum(used), gradient_snr(C, used), Cu, per_draw)
 
-    def objective_many(self, V, batch, real, phis=None):
-        """``J`` of each candidate row of values ``V`` (``(C, P)``), with its per-rollout ``Metrics``."""
+    def objective_many(self, V, batch, real, phis=None, limits=None):
+        """``J`` of each candidate row of values ``V`` (``(C, P)``), penalised at its row of
+        ``limits`` (``(C, K)``), with its per-rollout ``Metrics``."""
+        rows = list(self.terms) + list(self.cons)
 
-        def one(v):
+        def one(v, lim):
             m = self.metrics(v, batch, phis)
-            return O.evaluate(self.terms, m, real)[0], m
+            return self._J(O.term_values(m, rows), m.diverged, real, lim)[0], m
 
-        J, m = jax.vmap(one)(V)
+        lims = jnp.broadcast_to(self.default_limits(), (V.shape[0], len(self.cons))) if limits is None else limits
+        J, m = jax.vmap(one)(V, lims)
         # Per-rollout metrics gathered onto every device: the host reads them whole,
         # in every process of a distributed run.
         return J, jax.lax.with_sharding_constraint(m, self.replicated)
@@ -215,8 +230,8 @@ def gradient_snr(C, used):
 
 
 class GradEval(eqx.Module):
-    """One surrogate gradient evaluation on a batch: the objective ``J``, its term values,
-    the valid rollouts' count, ``g = dJ/du`` (NaN when no rollout gave a finite
+    """One surrogate gradient evaluation on a batch: the (penalised) objective ``J``, the
+    reductions of its terms and then of its constraints, the valid rollouts' count, ``g = dJ/du`` (NaN when no rollout gave a finite
     contribution), the count of rollouts the gradient used, its SNR across them
     (:func:`gradient_snr`), the used per-rollout contributions ``C`` (``(n, P)``, zero rows
     for the rest) and every valid rollout's contribution norm (inf when not finite, NaN
@@ -233,7 +248,7 @@ class GradEval(eqx.Module):
 
 
 def make_grad_fn(problem: Problem):
-    """``(u, batch, real, phis) -> GradEval``, compiled once per batch shape."""
+    """``(u, batch, real, phis, limits) -> GradEval``, compiled once per batch shape."""
     return eqx.filter_jit(problem.value_and_grad)
 
 

@@ -33,6 +33,10 @@ def history_table(cfg: TuneConfig, history: list):
     for i, t in enumerate(cfg.objective):
         if f"term_{i}" in cols:
             cols[f"term:{t.label}"] = cols.pop(f"term_{i}")
+    for k, c in enumerate(cfg.constraints):
+        i = len(cfg.objective) + k
+        if f"term_{i}" in cols:
+            cols[f"constraint:{c.label}"] = cols.pop(f"term_{i}")
     return pa.table(cols)
 
 
@@ -87,10 +91,12 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
     terms = " + ".join(result["objective"]["terms"])
     cost = result["cost"]
     mc = cost[result["method"]]
-    how = (f"{result['steps']} line-searched {cfg.optimizer} steps ({result['method']}), learning rate "
-           f"{cfg.learning_rate:g} of the normalised box, {result['gradient_mode']}-mode gradients"
-           if result["method"] != "guided_es" else
-           f"{result['steps']} generations of guided ES ({2 * cfg.zo_pairs} candidates each, sigma {cfg.sigma:g})")
+    how = (f"{result['steps']} generations of guided ES ({2 * cfg.zo_pairs} candidates each, sigma {cfg.sigma:g})"
+           if result["method"] == "guided_es" else
+           f"{result['steps']} generations of {result['method']} on the law as deployed"
+           if result["method"] in ("cmaes", "random") else
+           f"{result['steps']} line-searched {cfg.optimizer} steps ({result['method']}), learning rate "
+           f"{cfg.learning_rate:g} of the normalised box, {result['gradient_mode']}-mode gradients")
     L = [f"# Tuning `{cfg.name}`: {cfg.controller} on {cfg.scenario}", "",
          f"Objective (minimised): {terms}. Training draws: {cfg.n_train}, held-out draws: {cfg.n_test} "
          f"(another stream of seed {cfg.seed}). {how}; {mc['fpe']:.0f} forward-pass equivalents "
@@ -132,6 +138,14 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
           "|---|" + "---|" * len(cols)]
     L += [f"| {t['term']} | " + " | ".join(_fmt(t[c]) for c in cols) + " |" for t in v["terms"]]
     L += [""]
+    if result.get("constraints"):
+        L += [f"Constraints (exact penalty, rho = {cfg.penalty:g}: the objectives above are penalised where a "
+              "constraint is violated), held-out draws:", "",
+              "| constraint | limit | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+        L += [f"| {c['constraint']} | {c['max']:g} | " + " | ".join(
+            f"{_fmt(c[k])} ({'met' if c[k + '_met'] else '**not met**'})" for k in cols) + " |"
+            for c in result["constraints"]]
+        L += [""]
     if b["train_final"] is not None:
         L += [f"Baseline against tuner: training draws {_fmt(b['train_final'])} against {_fmt(o['train_final'])}, "
               f"held out {_fmt(b['test_final'])} against {_fmt(o['test_final'])}"

@@ -43,6 +43,8 @@ from .methods import METHODS, GradientState, fpe, norm
 from .problem import Problem, make_grad_fn, make_objective_many
 
 CHECKPOINT = "checkpoint.npz"
+# The methods that evaluate the surrogate's gradient (and so need its cost measured).
+GRADIENT_METHODS = ("gradient", "alpha", "guided_es")
 
 
 def build_optimizer(cfg: TuneConfig, steps: int | None = None):
@@ -193,6 +195,22 @@ class Tuner:
         self.fpe_per_grad = cfg.fpe_per_grad_rollout
         self.cost_probe = None  # what measuring fpe_per_grad found, when it was measured
         self._opts = {}
+        self.limits = np.array([c.max for c in cfg.constraints], float)
+
+    def for_config(self, cfg: TuneConfig) -> "Tuner":
+        """This tuner for a config that differs only in its constraints' limits (a front's
+        point): the same problem and compiled programs, the limits as their arguments."""
+        if [(c.metric, c.reduce, c.level) for c in cfg.constraints] != \
+                [(c.metric, c.reduce, c.level) for c in self.cfg.constraints]:
+            raise ValueError("for_config: the constraints' structure differs")
+        t = object.__new__(Tuner)
+        t.__dict__.update(self.__dict__)
+        t.cfg, t.limits = cfg, np.array([c.max for c in cfg.constraints], float)
+        return t
+
+    def _limits(self, rows: int | None = None):
+        lim = jnp.asarray(self.limits, jnp.float64)
+        return lim if rows is None else jnp.broadcast_to(lim, (rows, lim.shape[0]))
 
     def place(self, tree):
         return self.problem.put(tree, self.problem.replicated)
@@ -218,7 +236,8 @@ class Tuner:
 
     def evaluate(self, us, batch, real, phis=None):
         """``(J, Metrics)`` of the gains at each ``u`` (rows)."""
-        return self.many(jnp.asarray(np.stack([self.values(u) for u in us])), batch, real, phis)
+        return self.many(jnp.asarray(np.stack([self.values(u) for u in us])), batch, real, phis,
+                         self._limits(len(us)))
 
     def phis(self, step: int, steps: int | None = None):
         return {k: jnp.asarray(v, jnp.float64) for k, v in self.cfg.phi_at(step, steps).items()}
@@ -236,7 +255,8 @@ class Tuner:
     def surrogate(self, u, step: int, steps: int | None = None):
         """The surrogate's :class:`~ehss_jax.tune.problem.GradEval` at ``u`` at a step."""
         b, real, _ = self.problem.batch(TRAIN, self.cfg.horizon_at(step, steps))
-        return self.grad_fn(self.place(jnp.asarray(np.asarray(u, float))), b, real, self.phis(step, steps))
+        return self.grad_fn(self.place(jnp.asarray(np.asarray(u, float))), b, real, self.phis(step, steps),
+                            self._limits())
 
     def central_differences(self, u, horizon: float | None = None, phis=None) -> np.ndarray:
         """Central differences at ``fd_step`` of the surrogate's training objective at ``u``
@@ -268,6 +288,10 @@ class Tuner:
         to a quarter, so that a rerun's split of a budget rarely changes with the machine's
         noise. A config's ``fpe_per_grad_rollout`` pins it instead."""
         if self.fpe_per_grad is not None:
+            return
+        if not ({self.cfg.method, self.cfg.baseline} & set(GRADIENT_METHODS)):
+            # Nothing in this run evaluates a gradient: no gradient program to compile and time.
+            self.fpe_per_grad = 1.0
             return
         u = self.u0
         best = {}
@@ -330,7 +354,7 @@ class Tuner:
         rows = []
         for h in hs:
             b, real, _ = self.problem.batch(TRAIN, h)
-            ev = self.grad_fn(self.place(jnp.asarray(self.u0)), b, real, self.phis(0))
+            ev = self.grad_fn(self.place(jnp.asarray(self.u0)), b, real, self.phis(0), self._limits())
             v = np.asarray(ev.norms, float)[: self.n]
             fin = v[np.isfinite(v)]
             rows.append({"horizon_s": h, "median": float(np.median(fin)) if fin.size else None,
@@ -405,23 +429,42 @@ def baseline_overfit(objective: dict, baseline: dict) -> bool:
             and b_test > objective["test_final"])
 
 
+def heldout_values(cfg: TuneConfig, m, i: int) -> list[float]:
+    """The reductions of the objective's terms and then of the constraints for gain set ``i``
+    of the held-out metrics ``m`` (rows: gain sets)."""
+    mi = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[i]), m)
+    real = jnp.ones(cfg.n_test, bool)
+    lim = jnp.asarray([c.max for c in cfg.constraints], jnp.float64).reshape(len(cfg.constraints))
+    return [float(v) for v in O.evaluate(cfg.objective, mi, real, cfg.constraints, lim, cfg.penalty)[1]]
+
+
+def constraint_rows(cfg: TuneConfig, m, labels: dict) -> list[dict]:
+    """Per constraint: its limit, its held-out value at each gain set (``labels``: name -> row of
+    ``m``) and whether each meets it."""
+    T = len(cfg.objective)
+    vals = {name: heldout_values(cfg, m, i)[T:] for name, i in labels.items()}
+    out = []
+    for k, c in enumerate(cfg.constraints):
+        row = {"constraint": c.label, "max": c.max}
+        for name in labels:
+            v = vals[name][k]
+            row[name] = v
+            row[f"{name}_met"] = bool(math.isfinite(v) and v <= c.max)
+        out.append(row)
+    return out
+
+
 def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, result: dict) -> dict:
     """Whether tuning found anything, with what certainty, and where: the paired win fraction
     of the tuned gains over the initial ones on the held-out draws with its bootstrap 95 %
     interval, the held-out change of each objective term, the pure-sign laws trained without a
     boundary layer, and whether the baseline overfit (better on the training draws, worse held
     out)."""
-    n = cfg.n_test
-    real = jnp.ones(n, bool)
-
-    def terms(i):
-        mi = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[i]), m)
-        return [float(v) for v in O.evaluate(cfg.objective, mi, real)[1]]
-
+    n, T = cfg.n_test, len(cfg.objective)
     labels = [t.label for t in cfg.objective]
-    rows = {"initial": terms(0), "tuned": terms(1)}
+    rows = {"initial": heldout_values(cfg, m, 0)[:T], "tuned": heldout_values(cfg, m, 1)[:T]}
     if base["u"] is not None:
-        rows["baseline"] = terms(3)
+        rows["baseline"] = heldout_values(cfg, m, 3)[:T]
     pw = paired(scores(score[1]), scores(score[0]), seed=cfg.seed)
     overfit = baseline_overfit(result["objective"], result["baseline"])
     tuned = {p.key for p in cfg.params}
@@ -482,6 +525,10 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
         w.append(f"the training draws disagree on the gradient: its signal-to-noise ratio across them was below 1 "
                  f"on {snr['steps_below_1']} of {snr['steps_with_value']} steps (median {snr['median']:.2g}), so a "
                  "few draws set its direction; trust the baseline's answer as much as the gradient's")
+    for c in r.get("constraints", []):
+        if not c["tuned_met"]:
+            w.append(f"the constraint {c['constraint']} <= {c['max']:g} is not met on the held-out draws at the tuned "
+                     f"gains ({c['tuned']:.4g}); the objective above is penalised for it")
     o = r["objective"]
     if not o["test_final"] < o["test_initial"]:
         w.append("tuning did not improve the held-out objective")
@@ -515,12 +562,13 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
     tuner.measure_cost()
     chaos = tuner.chaos() if cfg.chaos else None
     method = METHODS[cfg.method]()
+    t_method = time.perf_counter()
     state = run_method(tuner, method, out, progress, state, budget=cfg.budget)
     history = list(getattr(state, "history", ()))
     descent = isinstance(state, GradientState)
     u_final, J_train_final = method.best(state)
     u_last = np.asarray(state.u) if descent else np.asarray(u_final)
-    method_wall = state.wall_s if descent else 0.0
+    method_wall = state.wall_s if descent else time.perf_counter() - t_method
     t0 = time.perf_counter()
     test_hook("baseline", out)
     # Every method gets the same budget in forward-pass equivalents: the configured one, or
@@ -579,6 +627,8 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "wall_s": method_wall + (time.perf_counter() - t0),
         "devices": len(tuner.devices),
     }
+    result["constraints"] = constraint_rows(cfg, m, {"initial": 0, "tuned": 1, **({"baseline": 3} if base["u"] is not None
+                                                                                else {})})
     result["verdict"] = _verdict(cfg, tuner, us, base, m, score, result)
     result["warnings"] = warnings(cfg, result)
     from .report import write_outputs
