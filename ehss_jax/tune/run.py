@@ -525,6 +525,10 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
         w.append(f"the training draws disagree on the gradient: its signal-to-noise ratio across them was below 1 "
                  f"on {snr['steps_below_1']} of {snr['steps_with_value']} steps (median {snr['median']:.2g}), so a "
                  "few draws set its direction; trust the baseline's answer as much as the gradient's")
+    if cfg.constraints and cfg.method in ("gradient", "alpha"):
+        w.append(f"{cfg.method} with a constraint: a line-searched descent slides poorly along an active constraint "
+                 "(each step across the exact penalty's kink is rejected) and can stop on the boundary short of the "
+                 "constrained optimum; method = \"cmaes\" or \"guided_es\" does not (tests/test_front.py)")
     for c in r.get("constraints", []):
         if not c["tuned_met"]:
             w.append(f"the constraint {c['constraint']} <= {c['max']:g} is not met on the held-out draws at the tuned "
