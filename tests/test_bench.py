@@ -4,6 +4,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -163,7 +164,7 @@ def test_bench_writes_its_outputs(bench_run):
     j = json.load(open(out / "bench.json"))
     assert j["entries"] == ["bs_tv/thesis", "bs_tv/tuned", "smcd/thesis"]
     assert len(j["pairs"]) == 3
-    assert "provenance.gains.bs_tv.tuned" in (out / "config.toml").read_text()
+    assert tomllib.loads((out / "config.toml").read_text())["provenance"]["gains"]["bs_tv"]["tuned"]
     tex = (out / "bench.tex").read_text()
     assert r"\toprule" in tex and r"\bottomrule" in tex
     # It compiles as far as a text check can tell: balanced braces and environments.

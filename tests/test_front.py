@@ -168,8 +168,10 @@ def test_front_is_monotone_on_its_training_draws(front_run):
 
 def test_front_points_share_every_compile(front_run):
     _, _, result, n = front_run
-    # One program per batch shape (training, held-out), however many limits: the limit is an argument.
-    assert n <= 2, n
+    # One program per input shape, however many limits (four points here): a population on the
+    # training draws, one gain set on the training draws, one on the held-out draws. A limit
+    # compiled in would give one set per point.
+    assert n <= 3, n
 
 
 def test_front_writes_gain_files_that_name_their_point(front_run):

@@ -48,11 +48,34 @@ class BenchConfig:
     chunk_size: int
     conditions: tuple
     text: str
+    # controller -> {front name: {"metric", "reduce", "level", "label", "points": {gain set: limit}}}
+    fronts: dict = dataclasses.field(default_factory=dict)
 
     @property
     def entries(self) -> list[tuple[str, str]]:
-        """(controller, gain set) in table order: laws in the given order, thesis first."""
+        """(controller, gain set) in table order: laws in the given order, thesis first; every
+        front point is a gain set too."""
         return [(c, g) for c in self.controllers for g in self.gains[c]]
+
+    @property
+    def front_sets(self) -> set:
+        """The ``(controller, gain set)`` entries that are points of a front."""
+        return {(c, g) for c, fr in self.fronts.items() for f in fr.values() for g in f["points"]}
+
+    @property
+    def table_entries(self) -> list[tuple[str, str]]:
+        """The entries of the headline, the per-condition tables and the plots: the gain sets
+        named one by one (a front's points have their own section)."""
+        fs = self.front_sets
+        return [e for e in self.entries if e not in fs]
+
+    @property
+    def front_meta(self) -> dict | None:
+        """The constrained metric every front shares (``None`` without fronts)."""
+        for fr in self.fronts.values():
+            for f in fr.values():
+                return {k: f[k] for k in ("metric", "reduce", "level", "label")}
+        return None
 
     def fingerprint(self) -> str:
         return R.fingerprint(self, ("text", "name", "chunk_size", "gain_files"))
@@ -133,6 +156,7 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
         raise ConfigError("gains: expected a table, e.g. gains.bs_tv = { tuned = \"gains/bs-tv.toml\" }")
     gains = {c: {THESIS: {}} for c in laws}
     files = {c: {} for c in laws}
+    fronts = {}
     for law, sets in gains_raw.items():
         if law not in laws:
             raise ConfigError(f"gains.{law}: {law!r} is not among controllers ({', '.join(laws)})")
@@ -143,32 +167,95 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
             if gname == THESIS:
                 raise ConfigError(f"gains.{law}.thesis: 'thesis' is the registry's gains; name a file's set otherwise")
             if not isinstance(p, str):
-                raise ConfigError(f"gains.{law}.{gname}: {p!r}; allowed: a path to a gains.toml")
-            # A bench's own config.toml carries the values it ran with, so --resume DIR
-            # needs no gains file beside it.
-            saved = (((raw.get("provenance") or {}).get("gains") or {}).get(law) or {}).get(gname)
-            if isinstance(saved, dict):
-                values = dict(saved)
+                raise ConfigError(f"gains.{law}.{gname}: {p!r}; allowed: a path to a gains.toml or to a front "
+                                  "folder ('ehss tune' of a [tune.front] config)")
+            full = p if os.path.isabs(p) else os.path.join(base_dir, p)
+            prov = raw.get("provenance") or {}
+            saved_front = ((prov.get("fronts") or {}).get(law) or {}).get(gname)
+            if isinstance(saved_front, dict) or os.path.isdir(full) or p.endswith("/"):
+                # A front: every point a gain set of its own, named NAME-<point>.
+                meta, points = (_saved_front(prov, law, gname, saved_front) if isinstance(saved_front, dict)
+                                else read_front_dir(f"gains.{law}.{gname}", full))
+                fronts.setdefault(law, {})[gname] = {**meta, "points": {f"{gname}-{pt}": lim
+                                                                        for pt, (lim, _) in points.items()}}
+                items = [(f"{gname}-{pt}", vals) for pt, (_, vals) in points.items()]
             else:
-                values = read_set_file(p if os.path.isabs(p) else os.path.join(base_dir, p))
-            for cond in conditions:
-                spec = get_spec(cond.scenario)
-                st = cond.fixed
-                keys = known_keys(spec, law, st.get("disturbance.kind"), st.get("observer.kind"))
-                for key, v in values.items():
-                    if key not in keys or key.split(".")[0] not in ("controller", "observer"):
-                        raise ConfigError(f"gains.{law}.{gname}: {p} sets {key!r}, which {law} on {cond.scenario} "
-                                          f"lacks; allowed: its controller.* (and observer.*) keys")
-                    parse_value(key, v)
-                both = sorted(set(values) & set(cond.fixed))
-                if both:
-                    raise ConfigError(f"condition {cond.name!r}: set.{both[0]} is also set by gains.{law}.{gname} "
-                                      f"({p}); allowed: a condition that leaves the gain sets' keys to them")
-            gains[law][gname] = dict(values)
-            files[law][gname] = p
+                # A bench's own config.toml carries the values it ran with, so --resume DIR
+                # needs no gains file beside it.
+                saved = ((prov.get("gains") or {}).get(law) or {}).get(gname)
+                items = [(gname, dict(saved) if isinstance(saved, dict) else read_set_file(full))]
+            for sname, values in items:
+                _check_gain_set(law, gname, p, values, conditions)
+                gains[law][sname] = dict(values)
+                files[law][sname] = p
+    metas = {json.dumps({k: f[k] for k in ("metric", "reduce", "level")}) for fr in fronts.values() for f in fr.values()}
+    if len(metas) > 1:
+        raise ConfigError("gains: the fronts constrain different metrics or reductions; allowed: fronts of one "
+                          "constrained metric (the best-law-per-budget table compares them at the same limits)")
     sizes(n, 1, n * len(conditions) * sum(len(gains[c]) for c in laws), chunk)
     cfg = BenchConfig(name, tuple(laws), gains, files, n, seed, tol, chunk,
-                      tuple(conditions), text)
+                      tuple(conditions), text, fronts)
     for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute
         cfg.sweeps(cond)
     return cfg
+
+
+def _check_gain_set(law, gname, p, values, conditions) -> None:
+    for cond in conditions:
+        spec = get_spec(cond.scenario)
+        st = cond.fixed
+        keys = known_keys(spec, law, st.get("disturbance.kind"), st.get("observer.kind"))
+        for key, v in values.items():
+            if key not in keys or key.split(".")[0] not in ("controller", "observer"):
+                raise ConfigError(f"gains.{law}.{gname}: {p} sets {key!r}, which {law} on {cond.scenario} "
+                                  f"lacks; allowed: its controller.* (and observer.*) keys")
+            parse_value(key, v)
+        both = sorted(set(values) & set(cond.fixed))
+        if both:
+            raise ConfigError(f"condition {cond.name!r}: set.{both[0]} is also set by gains.{law}.{gname} "
+                              f"({p}); allowed: a condition that leaves the gain sets' keys to them")
+
+
+FRONT_KEYS = {"metric": str, "reduce": str, "level": (int, float), "label": str, "point": str,
+              "limit": (int, float)}
+
+
+def read_front_dir(label: str, path: str) -> tuple[dict, dict]:
+    """``(front metadata, {point: (limit, gain values)})`` of a front folder: its
+    ``gains-*.toml`` files, each with a ``[front]`` table (what ``ehss tune`` writes for a
+    ``[tune.front]`` config). One refusal line for a folder without them or with files of
+    different fronts."""
+    import glob
+    import math
+
+    from .._validate import read_toml
+
+    files = sorted(glob.glob(os.path.join(path, "gains-*.toml"))) if os.path.isdir(path) else []
+    if not files:
+        raise ConfigError(f"{label}: {path} holds no gains-*.toml; allowed: a front folder, as 'ehss tune' writes for "
+                          "a [tune.front] config (or a gains.toml file)")
+    meta, points = None, {}
+    for f in files:
+        raw, _ = read_toml(f, f"{label}: ")
+        fr = raw.get("front")
+        if not isinstance(fr, dict) or any(not isinstance(fr.get(k), t) or isinstance(fr.get(k), bool)
+                                           for k, t in FRONT_KEYS.items()) \
+                or not (fr["limit"] > 0 or math.isinf(fr["limit"])):
+            raise ConfigError(f"{label}: {f} has no whole [front] table ({', '.join(FRONT_KEYS)}); allowed: the "
+                              "gains-<limit>.toml files of an 'ehss tune' front")
+        m = {k: fr[k] for k in ("metric", "reduce", "level", "label")}
+        if meta is not None and m != meta:
+            raise ConfigError(f"{label}: {f} belongs to another front ({fr['label']}, not {meta['label']}); allowed: "
+                              "the files of one front")
+        meta = m
+        valid_name(f"{label}: {f} [front].point", fr["point"])
+        points[fr["point"]] = (float(fr["limit"]), read_set_file(f))
+    return meta, dict(sorted(points.items(), key=lambda kv: kv[1][0]))
+
+
+def _saved_front(prov: dict, law: str, gname: str, saved: dict) -> tuple[dict, dict]:
+    """A front as a bench's own config.toml saved it (``--resume`` needs no folder)."""
+    meta = {k: saved[k] for k in ("metric", "reduce", "level", "label")}
+    sets = (prov.get("gains") or {}).get(law) or {}
+    pts = {k[len("limit."):]: float(v) for k, v in saved.items() if k.startswith("limit.")}
+    return meta, {pt: (lim, dict(sets[f"{gname}-{pt}"])) for pt, lim in sorted(pts.items(), key=lambda kv: kv[1])}

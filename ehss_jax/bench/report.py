@@ -40,6 +40,7 @@ def markdown(cfg, S: dict) -> str:
         h = S["headline"][e]
         L.append(f"| {e} | " + " | ".join(str(h["ranks"][c]) for c in conds)
                  + f" | {h['mean_rank']:.2f} | {h['worst_condition']} ({_mm(h['worst_median'])}) |")
+    L += front_lines(cfg, S)
     L += ["", f"## At a glance: median max steady-state error [mm] / success [%] ({1e3 * cfg.tolerance:g} mm "
           "tolerance)", "",
           "| condition | " + " | ".join(entries) + " |", "|---|" + "---|" * len(entries)]
@@ -90,6 +91,39 @@ def markdown(cfg, S: dict) -> str:
     if S.get("warnings"):
         L += ["", "## Warnings", "", *[f"- {w}" for w in S["warnings"]]]
     return "\n".join(L) + "\n"
+
+
+def _lim(x) -> str:
+    return "none" if not np.isfinite(x) else f"{x:g}"
+
+
+def front_lines(cfg, S: dict) -> list:
+    """The best-law-per-budget table and the fronts' figures."""
+    if not S.get("best_per_budget"):
+        return []
+    fm = S["front_metric"]
+    L = ["", f"## Best law per budget: {fm['label']} <= limit", "",
+         f"For each limit on {fm['label']} (over the non-diverged draws of the condition, the reduction the fronts "
+         "were tuned with) and each condition: the law whose gain sets (its front's points and every other set) meet "
+         "the limit on that condition's draws with the lowest p95 of max_abs_error_ss (a diverged draw infinite), "
+         "the runner-up law (its best set meeting the limit), and P(best beats runner-up) on the paired draws with "
+         "its 95 % bootstrap interval. The sets are chosen on these same draws, which favours a law with more sets "
+         "a little.", "",
+         "| limit | condition | best law (gains) | p95 error [mm] | its value | runner-up (gains) | p95 [mm] | "
+         "P(beats runner-up) [95 %] |", "|---|---|---|---|---|---|---|---|"]
+    for r in S["best_per_budget"]:
+        b, u = r["best"], r["runner_up"]
+        if b is None:
+            L.append(f"| {_lim(r['limit'])} | {r['condition']} | none meets it | - | - | - | - | - |")
+            continue
+        cell = (f"{r['p_beats_runner_up']['p']:.2f} [{r['p_beats_runner_up']['low']:.2f}, "
+                f"{r['p_beats_runner_up']['high']:.2f}]" if u else "-")
+        L.append(f"| {_lim(r['limit'])} | {r['condition']} | **{b['law']}** ({b['gains']}) | {_mm(b['p95_error'])} | "
+                 f"{_g(b['value'])} | " + (f"{u['law']} ({u['gains']}) | {_mm(u['p95_error'])}" if u else "- | -")
+                 + f" | {cell} |")
+    L += ["", "Fronts per condition: `plots/fronts_<condition>.png` (p95 error against the constrained metric, one "
+          "line per law's front, its other gain sets as open markers).", ""]
+    return L
 
 
 def csv_text(S: dict) -> str:
@@ -198,6 +232,9 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
         save_figure(fig, os.path.join(out, "plots", f"box_{c}.{fmt}"))
         plt.close(fig)
 
+    if S.get("front_points"):
+        front_plots(cfg, S, out, fmt)
+
     # Win probability, averaged over the conditions.
     n = len(labels)
     W = np.full((n, n), np.nan)
@@ -249,3 +286,49 @@ def write_outputs(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     atomic_write_text(os.path.join(out, "bench.tex"), latex(cfg, S))
     plots(cfg, S, table, out, fmt)
     atomic_write_text(os.path.join(out, "bench.json"), dumps(S, indent=1))
+
+
+def front_plots(cfg, S: dict, out: str, fmt: str) -> None:
+    """``plots/fronts_<condition>.png``: each law's front on the condition's draws."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fm = S["front_metric"]
+    colors = {law: f"C{i}" for i, law in enumerate(cfg.controllers)}
+    for c, pts in S["front_points"].items():
+        fig, ax = plt.subplots(figsize=(7.5, 4.8), constrained_layout=True)
+        ys = []
+        for law in cfg.controllers:
+            mine = [p for p in pts.values() if p["law"] == law]
+            fr = sorted([p for p in mine if p["front"]], key=lambda p: p["limit"])
+            fr = [p for p in fr if np.isfinite(p["value"]) and np.isfinite(p["p95_error"]) and p["value"] > 0]
+            if fr:
+                ax.plot([p["value"] for p in fr], [1e3 * p["p95_error"] for p in fr], "o-", color=colors[law],
+                        label=f"{law} front")
+                ys += [1e3 * p["p95_error"] for p in fr]
+            other = [p for p in mine if not p["front"] and np.isfinite(p["value"]) and np.isfinite(p["p95_error"])
+                     and p["value"] > 0]
+            if other:
+                ax.plot([p["value"] for p in other], [1e3 * p["p95_error"] for p in other], "o", mfc="none",
+                        color=colors[law], label=f"{law} other sets ({', '.join(p['gains'] for p in other)})")
+                ys += [1e3 * p["p95_error"] for p in other]
+        ax.axhline(1e3 * cfg.tolerance, color="k", ls="--", lw=0.8, label=f"tolerance {1e3 * cfg.tolerance:g} mm")
+        for lim in S["front_limits"]:
+            if np.isfinite(lim):
+                ax.axvline(lim, color="0.88", lw=0.6, zorder=0)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"{fm['label']} on this condition's draws [{_unit(fm['metric'])}] (grey: the fronts' limits)")
+        ax.set_ylabel("p95 of max |e| in the steady-state window [mm]")
+        ax.set_title(f"{cfg.name}: {c} ({cfg.n_samples} paired draws)")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        save_figure(fig, os.path.join(out, "plots", f"fronts_{c}.{fmt}"))
+        plt.close(fig)
+
+
+def _unit(metric: str) -> str:
+    from ..metrics import UNITS
+
+    return UNITS.get(metric, "-")

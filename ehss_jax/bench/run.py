@@ -48,8 +48,12 @@ def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list, ps: lis
     atomic_write_text(os.path.join(out, "bench-plan.json"),
                       json.dumps({"fingerprint": cfg.fingerprint(), "code": R.code_version()}))
     R.write_config(out, "bench", cfg.text, cfg.seed, cfg.fingerprint(), devices,
-                   [(path, f"provenance.gains.{law}.{g}", cfg.gains[law][g])
-                    for law, sets in cfg.gain_files.items() for g, path in sets.items()])
+                   [(path, f"provenance.gains.{law}.{json.dumps(g)}", cfg.gains[law][g])
+                    for law, sets in cfg.gain_files.items() for g, path in sets.items()]
+                   + [(None, f"provenance.fronts.{law}.{json.dumps(name)}",
+                       {**{k: f[k] for k in ("metric", "reduce", "level", "label")},
+                        **{f"limit.{s[len(name) + 1:]}": lim for s, lim in f["points"].items()}})
+                      for law, fr in cfg.fronts.items() for name, f in fr.items()])
 
 
 def execute(cfg: BenchConfig, out: str, n_devices=None, process_index=0, process_count=1, progress=True,

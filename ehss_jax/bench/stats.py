@@ -15,6 +15,7 @@ diverged rollout enters as a value above every finite one.
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 from scipy import stats
@@ -63,7 +64,7 @@ def scores(cols: dict) -> np.ndarray:
     return np.where(np.asarray(cols["diverged"], bool), np.inf, np.asarray(cols[PAIR_METRIC], float))
 
 
-def group(table) -> dict:
+def group(table, extra=()) -> dict:
     """``{(condition, controller, gains): {metric: per-sample array (by sample_id)}}``."""
     d = table.to_pydict()
     keys = list(zip(d["condition"], d["controller"], d["gains"]))
@@ -72,15 +73,16 @@ def group(table) -> dict:
     for i in order:
         k = keys[i]
         g = out.setdefault(k, {})
-        for m in ("sample_id", "diverged", *ERRORS, *EFFORTS):
+        for m in dict.fromkeys(("sample_id", "diverged", *ERRORS, *EFFORTS, *extra)):
             if m in d:
                 g.setdefault(m, []).append(d[m][i])
     return {k: {m: np.asarray(v) for m, v in g.items()} for k, g in out.items()}
 
 
 def summarize(cfg, table) -> dict:
-    g = group(table)
-    entries = cfg.entries
+    fm = cfg.front_meta
+    g = group(table, () if fm is None else (fm["metric"],))
+    entries = cfg.table_entries
     per, pairs, ranks = {}, {}, {}
     for ci, cond in enumerate(cfg.conditions):
         c = cond.name
@@ -108,7 +110,85 @@ def summarize(cfg, table) -> dict:
     return {"entries": [f"{a}/{b}" for a, b in entries], "conditions": [c.name for c in cfg.conditions],
             "tolerance": cfg.tolerance, "n_samples": cfg.n_samples, "per_condition": per,
             "pairs": [{"condition": c, "a": a, "b": b, **v} for (c, a, b), v in pairs.items()],
-            "best_pairs": best_pairs(cfg, per, pairs), "headline": headline}
+            "best_pairs": best_pairs(cfg, per, pairs), "headline": headline,
+            **({} if fm is None else fronts(cfg, g))}
+
+
+def reduce(x, how: str, level: float) -> float:
+    """A front's reduction of one metric over draws (the definitions of
+    ``ehss_jax.tune.objective``: ``quantile`` interpolates as ``numpy.quantile``; ``cvar`` is the
+    mean of the worst ``level`` fraction, a partial weight on the draw at the boundary)."""
+    x = np.asarray(x, float)
+    if x.size == 0:
+        return math.inf
+    if how == "mean":
+        return float(np.mean(x))
+    if how == "max":
+        return float(np.max(x))
+    if how == "quantile":
+        return float(np.quantile(x, level))
+    k = level * x.size
+    srt = np.sort(x)[::-1]
+    w = np.clip(k - np.arange(x.size), 0.0, 1.0)
+    return float(np.sum(w * srt) / k)
+
+
+def p95_all(sc) -> float:
+    """The 95th percentile of the pair metric over every draw, a diverged one infinite (so more
+    than 5 % diverged gives inf), interpolated as ``numpy.quantile``."""
+    v = np.sort(np.asarray(sc, float))
+    pos = 0.95 * (v.size - 1)
+    lo, hi = int(math.floor(pos)), int(math.ceil(pos))
+    if not np.isfinite(v[hi]):
+        return math.inf
+    return float(v[lo] + (pos - lo) * (v[hi] - v[lo]))
+
+
+def fronts(cfg, g) -> dict:
+    """Every law's gain sets against the fronts' constrained metric on each condition's draws,
+    and the best law per budget: for each limit (every front's, and none) and condition, the
+    law with the lowest p95 error (:func:`p95_all`; ties: the lower median) among the gain sets
+    of every law that meet the limit on those draws (the constrained metric reduced over the
+    non-diverged ones, as its front reduced it), with ``P(beats the runner-up law)`` on the paired
+    draws and its 95 % bootstrap interval."""
+    fm = cfg.front_meta
+    limits = sorted({lim for fr in cfg.fronts.values() for f in fr.values() for lim in f["points"].values()})
+    limits = [x for x in limits if math.isfinite(x)] + [math.inf]
+    fsets = cfg.front_sets
+    points, best = {}, []
+    for ci, cond in enumerate(cfg.conditions):
+        c = cond.name
+        pts = {}
+        for law, gs in cfg.entries:
+            cols = g[(c, law, gs)]
+            ok = ~np.asarray(cols["diverged"], bool)
+            sc = scores(cols)
+            front_limit = next((f["points"][gs] for f in cfg.fronts.get(law, {}).values() if gs in f["points"]), None)
+            pts[f"{law}/{gs}"] = {"law": law, "gains": gs, "front": (law, gs) in fsets, "limit": front_limit,
+                                  "value": reduce(np.asarray(cols[fm["metric"]], float)[ok], fm["reduce"], fm["level"]),
+                                  "p95_error": p95_all(sc), "median_error": float(np.median(sc)),
+                                  "diverged": int((~ok).sum())}
+        points[c] = pts
+        for lim in limits:
+            per_law = {}
+            for e, p in pts.items():
+                if p["value"] <= lim:
+                    key = (p["p95_error"], p["median_error"])
+                    if p["law"] not in per_law or key < per_law[p["law"]][0]:
+                        per_law[p["law"]] = (key, e)
+            ranked = sorted(per_law.values())
+            row = {"condition": c, "limit": lim, "n_laws_meeting": len(ranked), "best": None, "runner_up": None}
+            if ranked:
+                e = ranked[0][1]
+                row["best"] = {"entry": e, **pts[e]}
+            if len(ranked) > 1:
+                a, b = ranked[0][1], ranked[1][1]
+                la, lb = a.split("/"), b.split("/")
+                pw = paired(scores(g[(c, *la)]), scores(g[(c, *lb)]), seed=cfg.seed + ci)
+                row["runner_up"] = {"entry": b, **pts[b]}
+                row["p_beats_runner_up"] = {"p": pw["p_a_beats_b"], "low": pw["low"], "high": pw["high"], "n": pw["n"]}
+            best.append(row)
+    return {"front_metric": fm, "front_limits": limits, "front_points": points, "best_per_budget": best}
 
 
 def best_pairs(cfg, per: dict, pairs: dict) -> list:
@@ -118,7 +198,7 @@ def best_pairs(cfg, per: dict, pairs: dict) -> list:
     out = []
     for cond in cfg.conditions:
         c = cond.name
-        best = {law: min((f"{law}/{g}" for g in cfg.gains[law]), key=lambda e: per[c][e]["median_all"])
+        best = {law: min((f"{a}/{g}" for a, g in cfg.table_entries if a == law), key=lambda e: per[c][e]["median_all"])
                 for law in cfg.controllers}
         for la, lb in itertools.combinations(cfg.controllers, 2):
             a, b = best[la], best[lb]

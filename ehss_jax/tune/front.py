@@ -4,8 +4,9 @@ unconstrained one, on the same training draws, method and budget.
 Every point is the config's problem with one more constraint, ``reduce(metric) <=
 limit`` (an exact penalty, :mod:`ehss_jax.tune.objective`); its limit is an argument of
 the compiled programs, so every point shares every compile. Each point runs the config's
-method within ``[tune] budget`` forward-pass equivalents and is judged on the held-out
-draws. A finished point is written to ``points/<name>.json`` at once (atomically), so
+method within ``[tune] budget`` forward-pass equivalents, the unconstrained one from the
+initial gains and each tighter one from where the next looser one ended, and is judged on
+the held-out draws. A finished point is written to ``points/<name>.json`` at once (atomically), so
 ``--resume`` reruns only the points that had not finished.
 
 Outputs: ``front.json``, ``front.parquet`` (a row per point, the thesis's gains first),
@@ -122,17 +123,21 @@ def run_front(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | 
     # The thesis's (initial) gains, on the same held-out draws.
     J0, m0 = base.held_out([base.u0])
     rows = [{**_row(base.cfg, base, INITIAL, math.inf, base.u0, J0[0], m0, 0), "cost": None}]
-    raw = []
-    for limit in limits:
+    raw, start = [], None
+    # From the loosest limit to the tightest, each search started where the looser one ended
+    # (a continuation): a tighter optimum lies near the looser one when the constraint is
+    # active, and a search from the initial gains alone finds the basin nearest them.
+    for limit in sorted(limits, reverse=True):
         name = limit_name(limit)
         path = os.path.join(out, POINTS, f"{name}.json")
         row = _load_point(path, cfg) if resume else None
         if row is None:
-            row = {**run_point(base.for_config(point_config(cfg, limit)), name, progress),
-                   "limit": limit, "fingerprint": cfg.fingerprint()}
+            row = {**run_point(base.for_config(point_config(cfg, limit), start), name, progress),
+                   "limit": limit, "start": None if start is None else list(start), "fingerprint": cfg.fingerprint()}
             if base.writer:
                 atomic_write_text(path, dumps(row, indent=1))
-        raw.append(row)
+        raw.append({**row, "limit": limit})  # the file spells an infinite limit null
+        start = row["u"]
     rows += select(cfg, base, raw)
     result = {"name": cfg.name, "scenario": cfg.scenario, "controller": cfg.controller, "method": cfg.method,
               "budget_fpe": cfg.budget, "n_train": cfg.n_train, "n_test": cfg.n_test,
@@ -176,7 +181,7 @@ def select(cfg: TuneConfig, base: Tuner, raw: list) -> list:
         out[i] = {**row, "from_point": src, "train_penalised": J,
                   "train_objective": float(sum(t.weight * v for t, v in zip(cfg.objective, vals[:T]))),
                   "train_front_value": vals[-1], "u": list(pick), "cost": cost, "curve": r["curve"]}
-    return out
+    return sorted(out, key=lambda r: r["limit"])
 
 
 def monotone(rows: list, rtol: float = 0.0) -> bool:

@@ -191,21 +191,25 @@ class Tuner:
         self.grad_fn = make_grad_fn(self.problem)
         self.many = make_objective_many(self.problem)
         self.u0 = np.asarray(self.problem.box.encode([p.init for p in cfg.params]))
+        self.init_u = self.u0  # where the configured initial values lie; u0 is where the methods start
         self.n = cfg.n_train
         self.fpe_per_grad = cfg.fpe_per_grad_rollout
         self.cost_probe = None  # what measuring fpe_per_grad found, when it was measured
         self._opts = {}
         self.limits = np.array([c.max for c in cfg.constraints], float)
 
-    def for_config(self, cfg: TuneConfig) -> "Tuner":
+    def for_config(self, cfg: TuneConfig, start=None) -> "Tuner":
         """This tuner for a config that differs only in its constraints' limits (a front's
-        point): the same problem and compiled programs, the limits as their arguments."""
+        point): the same problem and compiled programs, the limits as their arguments; its
+        methods start at ``start`` (a point of the normalised box; default the initial gains)."""
         if [(c.metric, c.reduce, c.level) for c in cfg.constraints] != \
                 [(c.metric, c.reduce, c.level) for c in self.cfg.constraints]:
             raise ValueError("for_config: the constraints' structure differs")
         t = object.__new__(Tuner)
         t.__dict__.update(self.__dict__)
         t.cfg, t.limits = cfg, np.array([c.max for c in cfg.constraints], float)
+        if start is not None:
+            t.u0 = np.clip(np.asarray(start, float), 0.0, 1.0)
         return t
 
     def _limits(self, rows: int | None = None):
@@ -230,7 +234,7 @@ class Tuner:
         """The gains at ``u``, computed on the host (see ``Box.decode``); at the start,
         the configured initial values themselves, not their round trip through the box."""
         u = np.asarray(u, float)
-        if np.array_equal(u, self.u0):
+        if np.array_equal(u, self.init_u):
             return np.array([p.init for p in self.cfg.params], float)
         return self.problem.box.decode(u, np)
 
