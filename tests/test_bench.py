@@ -278,3 +278,142 @@ def test_dry_run_plans_and_estimates_and_writes_nothing(tmp_path, capsys):
     # and fig4.10's sine reference; the tuned gains share the thesis gains' programs.
     assert info["structures"] == 3 * 2
     assert 0 < info["estimated_s"] < 600
+
+
+# ------------------------------------------------------------------ fronts
+
+FRONT_FILE = """[set]
+{values}
+
+[front]
+metric = "chattering_valve"
+reduce = "quantile"
+level = 0.5
+label = "q0.5(chattering_valve)"
+point = "{point}"
+limit = {limit}
+sample_period_s = 0.0001
+held_out_value = 0.0
+"""
+
+# Gain sets of two laws, as two hand-written fronts: the limits are labels only; the bench
+# judges every set by its value on each condition's own draws.
+FRONTS = {
+    "bs_tv": {"1": '"controller.lam_max" = 20.0\n"controller.eps1" = 1.0', "10": '"controller.lam_max" = 80.0',
+              "inf": '"controller.lam_max" = 200.0\n"controller.eps1" = 5.0'},
+    "smcd": {"1": '"controller.W" = 1e6', "10": '"controller.W" = 3e7'},
+}
+
+
+def _write_fronts(d):
+    for law, pts in FRONTS.items():
+        fd = d / f"front-{law}"
+        fd.mkdir()
+        for lim, values in pts.items():
+            point = "unconstrained" if lim == "inf" else lim
+            (fd / f"gains-{point}.toml").write_text(FRONT_FILE.format(values=values, point=point, limit=lim))
+    text = SMALL.format(gains="g.toml", more=MORE).replace(
+        'bs_tv = {{ tuned = "{gains}" }}'.format(gains="g.toml"),
+        'bs_tv = { tuned = "g.toml", front = "front-bs_tv" }\nsmcd = { front = "front-smcd/" }')
+    (d / "g.toml").write_text('[set]\n"controller.lam_max" = 60.0\n"controller.eps1" = 2.0\n')
+    p = d / "fb.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture(scope="module")
+def front_bench(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fbench")
+    p = _write_fronts(d)
+    out = d / "out"
+    assert main(["bench", str(p), "--out", str(out), "--no-progress"]) == 0
+    return d, out
+
+
+def test_best_law_per_budget_recomputed_from_the_results(front_bench):
+    """An independent implementation from results.parquet: per condition and limit, every law's
+    sets whose median chattering_valve (non-diverged draws) meets the limit, the lowest p95 of
+    the error with a diverged draw infinite (ties: the median), and the win share of the best
+    against the runner-up law."""
+    d, out = front_bench
+    j = json.load(open(out / "bench.json"))
+    t = pq.read_table(out / "results.parquet").to_pydict()
+    rows = {}
+    for i in range(len(t["sample_id"])):
+        rows.setdefault((t["condition"][i], t["controller"][i], t["gains"][i]), []).append(
+            (t["sample_id"][i], t["diverged"][i], t["max_abs_error_ss"][i], t["chattering_valve"][i]))
+    limits = [1.0, 10.0, np.inf]
+    assert j["front_limits"] == [1.0, 10.0, None]  # JSON spells inf null
+    got = {(r["condition"], r["limit"] if r["limit"] is not None else np.inf): r for r in j["best_per_budget"]}
+    assert len(got) == 3 * len(limits)
+    for cond in ("const", "sine", "fast"):
+        sets = {k[1:]: sorted(v) for k, v in rows.items() if k[0] == cond}
+        stat = {}
+        for (law, gs), v in sets.items():
+            div = np.array([x[1] for x in v], bool)
+            err = np.where(div, np.inf, [x[2] for x in v])
+            chat = np.array([x[3] for x in v], float)[~div]
+            value = np.median(chat) if chat.size else np.inf
+            e = np.sort(err)
+            pos = 0.95 * (e.size - 1)
+            lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+            p95 = np.inf if not np.isfinite(e[hi]) else e[lo] + (pos - lo) * (e[hi] - e[lo])
+            stat[(law, gs)] = (value, p95, np.median(err), err)
+        for lim in limits:
+            best = {}
+            for (law, gs), (value, p95, med, err) in stat.items():
+                if value <= lim and (law not in best or (p95, med) < best[law][0]):
+                    best[law] = ((p95, med), gs, err)
+            ranked = sorted(best.items(), key=lambda kv: kv[1][0])
+            r = got[(cond, lim)]
+            assert r["n_laws_meeting"] == len(ranked)
+            if not ranked:
+                assert r["best"] is None
+                continue
+            assert (r["best"]["law"], r["best"]["gains"]) == (ranked[0][0], ranked[0][1][1])
+            if len(ranked) > 1:
+                a, b = ranked[0][1][2], ranked[1][1][2]
+                share = np.mean(np.where(a < b, 1.0, np.where(a == b, 0.5, 0.0)))
+                assert r["p_beats_runner_up"]["p"] == pytest.approx(share)
+                assert r["p_beats_runner_up"]["low"] <= share <= r["p_beats_runner_up"]["high"]
+    assert any(r["runner_up"] for r in j["best_per_budget"])  # the comparison branch ran
+    # Front points stay out of the headline; they are in the fronts' figures.
+    assert j["entries"] == ["bs_tv/thesis", "bs_tv/tuned", "smcd/thesis"]
+    for cond in ("const", "sine", "fast"):
+        assert (out / "plots" / f"fronts_{cond}.png").exists()
+    assert "Best law per budget" in (out / "bench.md").read_text()
+
+
+def test_front_bench_resumes_without_its_front_folders(front_bench, tmp_path):
+    import shutil
+
+    d, out = front_bench
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    os.remove(copy / "bench.json")
+    before = json.load(open(out / "bench.json"))["best_per_budget"]
+    assert main(["bench", "--resume", str(copy), "--no-progress"]) == 0
+    assert json.load(open(copy / "bench.json"))["best_per_budget"] == before
+
+
+@pytest.mark.parametrize("files,needle", [
+    ({}, "holds no gains-*.toml"),
+    ({"gains-1.toml": '[set]\n"controller.W" = 1e6\n'}, "no whole [front] table"),
+    ({"gains-1.toml": FRONT_FILE.format(values='"controller.W" = 1e6', point="1", limit="-1.0")}, "[front] table"),
+    ({"gains-1.toml": FRONT_FILE.format(values='"controller.W" = 1e6', point="1", limit="1.0"),
+      "gains-2.toml": FRONT_FILE.format(values='"controller.W" = 1e7', point="2", limit="2.0").replace(
+          "level = 0.5", "level = 0.9")}, "belongs to another front"),
+])
+def test_bad_front_folders_are_refused(tmp_path, capsys, files, needle):
+    fd = tmp_path / "fr"
+    fd.mkdir()
+    for name, text in files.items():
+        (fd / name).write_text(text)
+    text = SMALL.format(gains="g.toml", more="").replace('bs_tv = {{ tuned = "{gains}" }}'.format(gains="g.toml"),
+                                                        'smcd = { front = "fr" }')
+    (tmp_path / "b.toml").write_text(text)
+    out = tmp_path / "out"
+    rc = main(["bench", str(tmp_path / "b.toml"), "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and needle in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert not out.exists()
