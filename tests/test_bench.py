@@ -417,3 +417,114 @@ def test_bad_front_folders_are_refused(tmp_path, capsys, files, needle):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and needle in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
     assert not out.exists()
+
+
+# ------------------------------------------------------------------ --tune
+
+TUNE_BENCH = """
+name = "tune-bench"
+controllers = ["smc", "bs_tv"]
+n_samples = 4
+seed = 9
+chunk_size = 4
+
+[tune]
+method = "cmaes"
+budget = 60
+n_train = 3
+
+[tune.params.smc."controller.W"]
+low = 1e5
+high = 1e9
+
+[tune.params.bs_tv."controller.lam_max"]
+low = 5.0
+high = 500.0
+
+[[tune.objective]]
+metric = "rms_error"
+reduce = "mean"
+
+[[condition]]
+name = "step"
+scenario = "fig4.16-tv"
+[condition.set]
+"sim.ts" = 1e-4
+"sim.t_final" = 0.1
+[condition.sample."plant.dkl"]
+dist = "uniform"
+low = -2500.0
+high = 2500.0
+
+[[condition]]
+name = "sine"
+scenario = "fig4.10"
+[condition.set]
+"sim.ts" = 1e-4
+"sim.t_final" = 0.1
+[condition.sample."disturbance.amplitude"]
+dist = "uniform"
+low = 0.0
+high = 0.2
+"""
+
+
+def test_bench_tune_gives_every_law_the_same_budget_on_other_draws(tmp_path):
+    from ehss_jax import runspec as R
+    from ehss_jax.tune import run as tune_run
+
+    counted = {}
+    orig = tune_run.Tuner.deployed
+
+    def deployed(self, us):
+        counted[self.cfg.controller] = counted.get(self.cfg.controller, 0) + len(us) * self.n
+        return orig(self, us)
+
+    p = tmp_path / "t.toml"
+    p.write_text(TUNE_BENCH)
+    out = tmp_path / "out"
+    tune_run.Tuner.deployed = deployed
+    try:
+        assert main(["bench", str(p), "--tune", "--out", str(out), "--no-progress"]) == 0
+    finally:
+        tune_run.Tuner.deployed = orig
+    j = json.load(open(out / "bench.json"))
+    laws = j["tuning"]["laws"]
+    # Counted here, independently of the methods' own books: the search plus the two gain sets
+    # the report evaluates on every condition (initial and tuned).
+    for law, r in laws.items():
+        assert counted[law] == r["cost"]["rollouts"] + r["cost"]["report_rollouts"], (law, counted, r["cost"])
+        assert r["cost"]["fpe"] <= 60
+    assert laws["smc"]["cost"]["fpe"] == pytest.approx(laws["bs_tv"]["cost"]["fpe"], rel=0.35)
+    assert "smc/tuned" in j["entries"] and "bs_tv/tuned" in j["entries"]
+    # The tuned set is what the tuning found, and what the bench ran.
+    g = tomllib.load(open(out / "tuning" / "gains-smc.toml", "rb"))["set"]
+    assert g == laws["smc"]["gains"]
+    # No training draw is an evaluation draw.
+    t = pq.read_table(out / "results.parquet").to_pydict()
+    sampled = {"step": "plant.dkl", "sine": "disturbance.amplitude"}
+    for cond, key in sampled.items():
+        train = R.draw({key: {"dist": "uniform", "low": -2500.0 if key == "plant.dkl" else 0.0,
+                              "high": 2500.0 if key == "plant.dkl" else 0.2}}, 9, 3, "train/")[key]
+        evals = {v for c, v in zip(t["condition"], t[key]) if c == cond}
+        assert len(evals) == 4 and not set(np.asarray(train).tolist()) & evals
+
+
+@pytest.mark.parametrize("edit,flags,needle", [
+    (lambda s: s.replace("[tune]\n", '[gains]\nsmc = { mine = "g.toml" }\n\n[tune]\n'), ["--tune"], "names a gain file"),
+    (lambda s: s[:s.index("[tune]")] + s[s.index("[[condition]]"):], ["--tune"], "no [tune] table"),
+    (lambda s: s, [], "without --tune"),
+    (lambda s: s.replace('method = "cmaes"', 'method = "gradient"'), ["--tune"], "tune.method"),
+    (lambda s: s.replace("budget = 60", "budget = -1"), ["--tune"], "tune.budget"),
+    (lambda s: s.replace('[tune.params.bs_tv."controller.lam_max"]', '[tune.params.bs_tv."controller.W"]'),
+     ["--tune"], "controller.W"),
+])
+def test_bad_tune_benches_are_refused(tmp_path, capsys, edit, flags, needle):
+    (tmp_path / "g.toml").write_text('[set]\n"controller.W" = 1e7\n')
+    p = tmp_path / "t.toml"
+    p.write_text(edit(TUNE_BENCH))
+    out = tmp_path / "out"
+    rc = main(["bench", str(p), *flags, "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and needle in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert not out.exists()

@@ -15,11 +15,14 @@ def add_parser(sub):
     p.add_argument("config", nargs="?", help="CONFIG.toml (optional with --resume DIR)")
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/<config-name>-<timestamp>)")
     p.add_argument("--resume", metavar="DIR", help="skip the finished chunks of the bench in DIR")
+    p.add_argument("--tune", action="store_true",
+                   help="first tune every law inside the bench (the config's [tune] table: one method, budget and "
+                        "objective for all, on training draws of the bench's conditions), then bench it on fresh draws")
     add_run_flags(p, dry_run_help="print the plan; run nothing")
     p.set_defaults(func=cmd_bench)
 
 
-def _dry_run(cfg, ps, n_devices) -> int:
+def _dry_run(cfg, ps, n_devices, bt=None) -> int:
     """The plan, plus an estimate: one calibration run of the first sweep's first structure
     stands in for every structure's speed and compile time. Every sweep of a bench has the
     config's chunk size, so one runner's width holds for all."""
@@ -34,6 +37,13 @@ def _dry_run(cfg, ps, n_devices) -> int:
             "rollout_steps": sum(p.rollout_steps for *_, p in ps), "structures": len(structs),
             "devices": len(runner.devices), "calibration_rollout_steps_per_s": rate,
             "calibration_compile_s": t_compile, "estimated_s": est}
+    if bt is not None:
+        from .tune import estimate_s
+
+        t_tune = estimate_s(cfg, bt, rate, t_compile)
+        # The tuned gain set adds one sweep per law and condition, like the thesis one.
+        info.update(tuning_estimated_s=t_tune, tuning_budget_fpe_per_law=bt.budget, tuning_method=bt.method,
+                    estimated_s=2 * est + t_tune)
     print(json.dumps(info, indent=1))
     return 0
 
@@ -46,11 +56,23 @@ def cmd_bench(args) -> int:
         from .run import plans
 
         cfg = load(cfg_path)
+        bt = None
+        if args.tune:
+            from .tune import parse as parse_tune
+
+            bt = parse_tune(cfg.tune, cfg)
+        elif cfg.tune is not None:
+            raise ConfigError("tune: a [tune] table without --tune; allowed: 'ehss bench CONFIG --tune' (it tunes every "
+                              "law first), or the config without [tune]")
         ps = plans(cfg)
         if out is None:
             out = default_out(cfg.name)
         if args.dry_run:
-            return _dry_run(cfg, ps, args.devices)
+            return _dry_run(cfg, ps, args.devices, bt)
+        import jax
+
+        if bt is not None and jax.process_count() > 1:
+            raise ConfigError("--tune: one process only; allowed: --tune without jax.distributed")
         import jax
 
         from .run import prepare_dir
@@ -69,17 +91,33 @@ def cmd_bench(args) -> int:
     pi, pc = jax.process_index(), jax.process_count()
     n = sum(p.rollouts for *_, p in ps)
     if pi == 0:
+        tuned = (f", after tuning every law ({bt.method}, {bt.budget} fpe each) and adding its 'tuned' set"
+                 if bt is not None else "")
         print(f"bench {cfg.name}: {len(cfg.conditions)} conditions x {len(cfg.entries)} entries, {n} rollouts "
-              f"in {len(ps)} sweeps -> {out}", file=sys.stderr)
+              f"in {len(ps)} sweeps{tuned} -> {out}", file=sys.stderr)
     from .._io import RUN
 
     RUN[0] = ("bench", out)
     t0 = time.perf_counter()
+    tuning = None
+    if bt is not None:
+        from .tune import run_tuning, with_tuned
+
+        tuning = run_tuning(cfg, bt, out, args.resume is not None, args.devices, progress=not args.no_progress)
+        cfg = with_tuned(cfg, tuning)
+        ps = plans(cfg)
     table = execute(cfg, out, args.devices, pi, pc, progress=not args.no_progress, ps=ps)
     if pi != 0:
         return 0
     S = summarize(cfg, table)
     S["gains"] = entry_gains(cfg)
+    if tuning is not None:
+        S["tuning"] = {"method": bt.method, "budget_fpe": bt.budget, "n_train": bt.n_train, "across": bt.across,
+                       "alpha": bt.alpha if bt.across == "cvar" else None,
+                       "objective": [t.label + (f" x {t.weight:g}" if t.weight != 1 else "")
+                                     for t in bt.configs[cfg.controllers[0]][0].objective],
+                       "laws": {law: {k: v for k, v in r.items() if k not in ("fingerprint", "u")}
+                                for law, r in tuning.items()}}
     S["warnings"] = bench_warnings(out, ps)
     for w in S["warnings"]:
         warning(w)

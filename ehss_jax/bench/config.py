@@ -23,7 +23,8 @@ from ..errors import ConfigError
 from ..scenarios import CONTROLLERS, get_spec, known_keys, parse_value
 from ..sweep import config as sweep_config
 
-TOP_KEYS = ("name", "controllers", "gains", "n_samples", "seed", "tolerance", "chunk_size", "condition", "provenance")
+TOP_KEYS = ("name", "controllers", "gains", "n_samples", "seed", "tolerance", "chunk_size", "condition", "tune",
+            "provenance")
 CONDITION_KEYS = ("name", "scenario", "set", "sample")
 THESIS = "thesis"
 
@@ -50,6 +51,7 @@ class BenchConfig:
     text: str
     # controller -> {front name: {"metric", "reduce", "level", "label", "points": {gain set: limit}}}
     fronts: dict = dataclasses.field(default_factory=dict)
+    tune: dict | None = None  # the [tune] table, read by --tune (ehss_jax.bench.tune)
 
     @property
     def entries(self) -> list[tuple[str, str]]:
@@ -193,8 +195,10 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
         raise ConfigError("gains: the fronts constrain different metrics or reductions; allowed: fronts of one "
                           "constrained metric (the best-law-per-budget table compares them at the same limits)")
     sizes(n, 1, n * len(conditions) * sum(len(gains[c]) for c in laws), chunk)
+    if "tune" in raw and not isinstance(raw["tune"], dict):
+        raise ConfigError("tune: expected a table (read by 'ehss bench --tune')")
     cfg = BenchConfig(name, tuple(laws), gains, files, n, seed, tol, chunk,
-                      tuple(conditions), text, fronts)
+                      tuple(conditions), text, fronts, raw.get("tune"))
     for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute
         cfg.sweeps(cond)
     return cfg

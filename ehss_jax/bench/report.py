@@ -40,6 +40,7 @@ def markdown(cfg, S: dict) -> str:
         h = S["headline"][e]
         L.append(f"| {e} | " + " | ".join(str(h["ranks"][c]) for c in conds)
                  + f" | {h['mean_rank']:.2f} | {h['worst_condition']} ({_mm(h['worst_median'])}) |")
+    L += tuning_lines(S)
     L += front_lines(cfg, S)
     L += ["", f"## At a glance: median max steady-state error [mm] / success [%] ({1e3 * cfg.tolerance:g} mm "
           "tolerance)", "",
@@ -91,6 +92,27 @@ def markdown(cfg, S: dict) -> str:
     if S.get("warnings"):
         L += ["", "## Warnings", "", *[f"- {w}" for w in S["warnings"]]]
     return "\n".join(L) + "\n"
+
+
+def tuning_lines(S: dict) -> list:
+    """What ``--tune`` did: one method, budget and objective for every law."""
+    T = S.get("tuning")
+    if not T:
+        return []
+    how = "mean" if T["across"] == "mean" else f"CVaR of the worst {T['alpha']:g} of conditions"
+    L = ["", "## Tuning inside the bench (--tune)", "",
+         f"Every law tuned by {T['method']} with {T['budget_fpe']} forward-pass equivalents (one rollout on any "
+         f"condition = 1), on {T['n_train']} training draws per condition (the `train/` stream of the bench's seed; "
+         f"every other number in this file is on the bench's own draws), objective {' + '.join(T['objective'])} per condition, "
+         f"combined over the conditions by their {how}. The tuned gains are the `tuned` set.", "",
+         "| law | fpe spent | generations x population | training objective, thesis -> tuned | wall [s] | "
+         "tuned gains |", "|---|---|---|---|---|---|"]
+    for law, r in T["laws"].items():
+        g = ", ".join(f"{k.split('.', 1)[1]} = {v:.4g}" for k, v in r["gains"].items())
+        L.append(f"| {law} | {r['cost']['fpe']:.0f} | {r['generations']} x {r['population']} | "
+                 f"{r['train_objective']['initial']:.4g} -> {r['train_objective']['tuned']:.4g} | "
+                 f"{r['cost']['wall_s']:.0f} | {g} |")
+    return L
 
 
 def _lim(x) -> str:
