@@ -253,6 +253,11 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
                  f"{_fmt(r['test_objective'])} | " + " | ".join(_fmt(v) for v in r["test_terms"].values())
                  + f" | {r['diverged']} | {'-' if r['cost'] is None else format(r['cost']['fpe'], '.0f')} | "
                  + " | ".join(_fmt(v) for v in r["gains"].values()) + " |")
+    on_bound = [f"{r['point']}: {k} = {v:.4g}" for r in result["points"] if r["point"] != INITIAL
+                for p, (k, v) in zip(cfg.params, r["gains"].items())
+                if np.isclose(v, p.low, rtol=1e-6) or np.isclose(v, p.high, rtol=1e-6)]
+    if on_bound:
+        L += ["", "On a bound of its box (widen it to see beyond): " + "; ".join(on_bound) + "."]
     L += ["", "initial: the config's initial gains (the thesis's unless the config names others). A point whose "
           "limit is not met on the held-out draws is marked **no**: it met it, or came closest, on the training "
           "draws.", "",
