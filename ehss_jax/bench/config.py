@@ -24,7 +24,7 @@ from ..scenarios import CONTROLLERS, get_spec, known_keys, parse_value
 from ..sweep import config as sweep_config
 
 TOP_KEYS = ("name", "controllers", "gains", "n_samples", "seed", "tolerance", "chunk_size", "condition", "tune",
-            "provenance")
+            "limits", "provenance")
 CONDITION_KEYS = ("name", "scenario", "set", "sample")
 THESIS = "thesis"
 
@@ -52,6 +52,7 @@ class BenchConfig:
     # controller -> {front name: {"metric", "reduce", "level", "label", "points": {gain set: limit}}}
     fronts: dict = dataclasses.field(default_factory=dict)
     tune: dict | None = None  # the [tune] table, read by --tune (ehss_jax.bench.tune)
+    limits: tuple = ()  # more limits for the best-law-per-budget table, beside the fronts' own
 
     @property
     def entries(self) -> list[tuple[str, str]]:
@@ -195,10 +196,17 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
         raise ConfigError("gains: the fronts constrain different metrics or reductions; allowed: fronts of one "
                           "constrained metric (the best-law-per-budget table compares them at the same limits)")
     sizes(n, 1, n * len(conditions) * sum(len(gains[c]) for c in laws), chunk)
+    extra = raw.get("limits", [])
+    if not isinstance(extra, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
+                                          or v != v for v in extra):
+        raise ConfigError(f"limits: {extra!r}; allowed: a list of numbers > 0 (limits on the fronts' constrained "
+                          "metric for the best-law-per-budget table)")
+    if extra and not fronts:
+        raise ConfigError("limits: no gain set is a front; allowed: limits only with a front folder among the gains")
     if "tune" in raw and not isinstance(raw["tune"], dict):
         raise ConfigError("tune: expected a table (read by 'ehss bench --tune')")
     cfg = BenchConfig(name, tuple(laws), gains, files, n, seed, tol, chunk,
-                      tuple(conditions), text, fronts, raw.get("tune"))
+                      tuple(conditions), text, fronts, raw.get("tune"), tuple(float(v) for v in extra))
     for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute
         cfg.sweeps(cond)
     return cfg

@@ -152,7 +152,8 @@ def fronts(cfg, g) -> dict:
     non-diverged ones, as its front reduced it), with ``P(beats the runner-up law)`` on the paired
     draws and its 95 % bootstrap interval."""
     fm = cfg.front_meta
-    limits = sorted({lim for fr in cfg.fronts.values() for f in fr.values() for lim in f["points"].values()})
+    limits = sorted({lim for fr in cfg.fronts.values() for f in fr.values() for lim in f["points"].values()}
+                    | set(cfg.limits))
     limits = [x for x in limits if math.isfinite(x)] + [math.inf]
     fsets = cfg.front_sets
     points, best = {}, []
