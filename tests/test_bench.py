@@ -259,9 +259,20 @@ def test_shipped_bench_config_loads():
     from ehss_jax.bench.run import plans
 
     cfg = load(os.path.join(SWEEPS, "bench-smc-vs-backstepping.toml"))
-    # 4 laws x (thesis, tuned, cmaes, smooth, smooth-cmaes)
-    assert len(cfg.conditions) == 12 and len(cfg.entries) == 20
-    assert sum(p.rollouts for *_, p in plans(cfg)) == 12 * 20 * cfg.n_samples
+    # 4 laws x (thesis, tuned, cmaes, smooth, smooth-cmaes), and each law's front of 8 points
+    assert len(cfg.conditions) == 12 and len(cfg.table_entries) == 20
+    assert len(cfg.entries) == 20 + 4 * 8 and set(cfg.fronts) == set(cfg.controllers)
+    assert sum(p.rollouts for *_, p in plans(cfg)) == 12 * len(cfg.entries) * cfg.n_samples
+
+
+def test_shipped_tune_bench_config_plans():
+    from ehss_jax.bench.config import load
+    from ehss_jax.bench.tune import parse
+
+    cfg = load(os.path.join(SWEEPS, "bench-tune.toml"))
+    bt = parse(cfg.tune, cfg)
+    assert set(bt.configs) == set(cfg.controllers) and bt.method == "cmaes"
+    assert all(len(v) == len(cfg.conditions) for v in bt.configs.values())
 
 
 def test_dry_run_plans_and_estimates_and_writes_nothing(tmp_path, capsys):
@@ -528,3 +539,30 @@ def test_bad_tune_benches_are_refused(tmp_path, capsys, edit, flags, needle):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and needle in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
     assert not out.exists()
+
+
+def test_rank_by_objective_ranks_by_the_tuners_terms(tmp_path):
+    """The headline's ranks recomputed from results.parquet: per condition, fewer diverged draws
+    first, then mean(rms_error) + 2 x q0.9(max_abs_error_ss) over the non-diverged ones."""
+    text = _write(tmp_path, MORE).read_text().replace('chunk_size = 4\n', 'chunk_size = 4\nrank_by = "objective"\n', 1)
+    text += ('\n[tune]\n[[tune.objective]]\nmetric = "rms_error"\n\n[[tune.objective]]\nmetric = "max_abs_error_ss"\n'
+             'reduce = "quantile"\nq = 0.9\nweight = 2.0\n')
+    p = tmp_path / "r.toml"
+    p.write_text(text)
+    out = tmp_path / "out"
+    assert main(["bench", str(p), "--out", str(out), "--no-progress"]) == 0
+    j = json.load(open(out / "bench.json"))
+    assert j["rank_by"] == "objective"
+    t = pq.read_table(out / "results.parquet").to_pydict()
+    for cond in j["conditions"]:
+        key = {}
+        for e in j["entries"]:
+            law, gs = e.split("/")
+            idx = [i for i in range(len(t["sample_id"])) if t["condition"][i] == cond and t["controller"][i] == law
+                   and t["gains"][i] == gs]
+            ok = [i for i in idx if not t["diverged"][i]]
+            J = np.mean([t["rms_error"][i] for i in ok]) + 2 * np.quantile([t["max_abs_error_ss"][i] for i in ok], 0.9)
+            key[e] = (len(idx) - len(ok), J)
+        for e in j["entries"]:
+            assert j["headline"][e]["ranks"][cond] == 1 + sum(key[o] < key[e] for o in key)
+    assert "tuners' objective" in (out / "bench.md").read_text()

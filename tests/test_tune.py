@@ -352,7 +352,7 @@ def test_resume_after_kill_gives_the_same_gains(tmp_path):
 SWEEPS = os.path.join(os.path.dirname(__file__), "..", "sweeps")
 
 
-@pytest.mark.parametrize("name", sorted(f for f in os.listdir(SWEEPS) if f.startswith("tune-")))
+@pytest.mark.parametrize("name", sorted(f for f in os.listdir(SWEEPS) if f.startswith(("tune-", "front-"))))
 def test_shipped_tuning_configs_load(name):
     from ehss_jax.tune.config import load
 
@@ -360,6 +360,11 @@ def test_shipped_tuning_configs_load(name):
     assert cfg.name == name[:-5] and cfg.params and cfg.objective
     for p in cfg.params:
         assert p.low <= p.init <= p.high
+    if name.startswith("front-"):
+        # The shipped fronts: chattering_valve's p95, and their gains shipped beside them.
+        assert cfg.front.metric == "chattering_valve" and cfg.method == "cmaes"
+        folder = os.path.join(SWEEPS, "gains", name[:-5])
+        assert {f"gains-{x:g}.toml" for x in cfg.front.limits} | {"gains-unconstrained.toml"} <= set(os.listdir(folder))
 
 
 # ------------------------------------------------------------------ refusals

@@ -61,9 +61,10 @@ def cmd_bench(args) -> int:
             from .tune import parse as parse_tune
 
             bt = parse_tune(cfg.tune, cfg)
-        elif cfg.tune is not None:
+        elif cfg.tune is not None and not (cfg.rank_by == "objective" and set(cfg.tune) == {"objective"}):
             raise ConfigError("tune: a [tune] table without --tune; allowed: 'ehss bench CONFIG --tune' (it tunes every "
-                              "law first), or the config without [tune]")
+                              "law first), the config without [tune], or only [[tune.objective]] with rank_by = "
+                              "\"objective\"")
         ps = plans(cfg)
         if out is None:
             out = default_out(cfg.name)

@@ -24,7 +24,7 @@ from ..scenarios import CONTROLLERS, get_spec, known_keys, parse_value
 from ..sweep import config as sweep_config
 
 TOP_KEYS = ("name", "controllers", "gains", "n_samples", "seed", "tolerance", "chunk_size", "condition", "tune",
-            "limits", "provenance")
+            "limits", "rank_by", "provenance")
 CONDITION_KEYS = ("name", "scenario", "set", "sample")
 THESIS = "thesis"
 
@@ -53,6 +53,8 @@ class BenchConfig:
     fronts: dict = dataclasses.field(default_factory=dict)
     tune: dict | None = None  # the [tune] table, read by --tune (ehss_jax.bench.tune)
     limits: tuple = ()  # more limits for the best-law-per-budget table, beside the fronts' own
+    rank_by: str = "error"  # the headline's criterion: "error" or "objective" ([[tune.objective]]'s terms)
+    rank_terms: tuple = ()  # the objective's terms (ehss_jax.tune.config.Term) when rank_by = "objective"
 
     @property
     def entries(self) -> list[tuple[str, str]]:
@@ -205,8 +207,16 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
         raise ConfigError("limits: no gain set is a front; allowed: limits only with a front folder among the gains")
     if "tune" in raw and not isinstance(raw["tune"], dict):
         raise ConfigError("tune: expected a table (read by 'ehss bench --tune')")
+    rank_by = raw.get("rank_by", "error")
+    if rank_by not in ("error", "objective"):
+        raise ConfigError(f"rank_by: {rank_by!r}; allowed: error (the median max_abs_error_ss), objective (the "
+                          "[[tune.objective]] terms, the tuners' criterion)")
+    rank_terms = ()
+    if rank_by == "objective":
+        rank_terms = tuple(objective_terms((raw.get("tune") or {}).get("objective")))
     cfg = BenchConfig(name, tuple(laws), gains, files, n, seed, tol, chunk,
-                      tuple(conditions), text, fronts, raw.get("tune"), tuple(float(v) for v in extra))
+                      tuple(conditions), text, fronts, raw.get("tune"), tuple(float(v) for v in extra), rank_by,
+                      rank_terms)
     for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute
         cfg.sweeps(cond)
     return cfg
@@ -271,3 +281,14 @@ def _saved_front(prov: dict, law: str, gname: str, saved: dict) -> tuple[dict, d
     sets = (prov.get("gains") or {}).get(law) or {}
     pts = {k[len("limit."):]: float(v) for k, v in saved.items() if k.startswith("limit.")}
     return meta, {pt: (lim, dict(sets[f"{gname}-{pt}"])) for pt, lim in sorted(pts.items(), key=lambda kv: kv[1])}
+
+
+def objective_terms(raw) -> list:
+    """The ``[[tune.objective]]`` terms the headline ranks by (``rank_by = "objective"``)."""
+    from ..metrics import ALL_METRIC_NAMES
+    from ..tune.config import objective_terms as terms
+
+    if raw is None:
+        raise ConfigError("rank_by: objective needs the [[tune.objective]] terms under [tune]; allowed: rank_by = "
+                          "\"error\", or a [tune] table with [[tune.objective]]")
+    return terms(raw, set(ALL_METRIC_NAMES))

@@ -32,8 +32,11 @@ def markdown(cfg, S: dict) -> str:
          f"{len(entries)} law / gain-set entries x {len(conds)} conditions x {cfg.n_samples} paired draws "
          f"(seed {cfg.seed}). Success: not diverged and max steady-state error <= {1e3 * cfg.tolerance:g} mm. "
          "Errors in mm, over the non-diverged rollouts; intervals are 95 %.", "",
-         "## Headline: rank per condition (1 = lowest median max_abs_error_ss, a diverged draw counted as "
-         "infinite)", "",
+         ("## Headline: rank per condition by the tuners' objective (1 = the lowest "
+          + " + ".join(S["rank_objective"]) + " over the non-diverged draws, after the fewest diverged ones)"
+          if S.get("rank_by") == "objective" else
+          "## Headline: rank per condition (1 = lowest median max_abs_error_ss, a diverged draw counted as "
+          "infinite)"), "",
          "| entry | " + " | ".join(conds) + " | mean rank | worst condition (median, mm) |",
          "|---|" + "---|" * (len(conds) + 2)]
     for e in sorted(entries, key=lambda e: S["headline"][e]["mean_rank"]):
@@ -184,7 +187,9 @@ def latex(cfg, S: dict) -> str:
     fit = r"\resizebox{\ifdim\width>\linewidth\linewidth\else\width\fi}{!}{%"
     L = [r"% ehss bench " + cfg.name + r" -- needs \usepackage{booktabs} and \usepackage{graphicx}",
          r"\begin{table}[t]", r"\centering",
-         r"\caption{Rank per condition (1: lowest median steady-state max error; diverged counts as infinite).}",
+         (r"\caption{Rank per condition (1: lowest " + _tex(" + ".join(S["rank_objective"]))
+          + r" over the non-diverged draws, after the fewest diverged ones).}" if S.get("rank_by") == "objective" else
+          r"\caption{Rank per condition (1: lowest median steady-state max error; diverged counts as infinite).}"),
          r"\label{" + _label(cfg.name, "ranks") + "}",
          fit, r"\begin{tabular}{l" + "c" * len(conds) + "cl}", r"\toprule",
          "Entry & " + " & ".join(_tex(c) for c in conds) + r" & Mean & Worst \\", r"\midrule"]

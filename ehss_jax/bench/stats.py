@@ -81,7 +81,7 @@ def group(table, extra=()) -> dict:
 
 def summarize(cfg, table) -> dict:
     fm = cfg.front_meta
-    g = group(table, () if fm is None else (fm["metric"],))
+    g = group(table, (() if fm is None else (fm["metric"],)) + tuple(t.metric for t in cfg.rank_terms))
     entries = cfg.table_entries
     per, pairs, ranks = {}, {}, {}
     for ci, cond in enumerate(cfg.conditions):
@@ -95,6 +95,12 @@ def summarize(cfg, table) -> dict:
         # so a law that diverges on half the draws ranks below one that never does.
         med = {e: float(np.median(v)) for e, v in sc.items()}
         key = {e: (med[e], -per[c][e]["success"]["p"]) for e in med}
+        if cfg.rank_by == "objective":
+            # The tuners' criterion: fewer diverged draws first, then the objective over the rest.
+            for law, gs in entries:
+                e = f"{law}/{gs}"
+                per[c][e]["objective"] = objective(cfg.rank_terms, g[(c, law, gs)])
+                key[e] = (per[c][e]["diverged"], per[c][e]["objective"])
         # Competition ranking: equal results share a rank (a law whose tuned gains are its
         # thesis gains ranks with them).
         ranks[c] = {e: 1 + sum(key[o] < key[e] for o in med) for e in med}
@@ -107,11 +113,19 @@ def summarize(cfg, table) -> dict:
         headline[e] = {"ranks": {c: ranks[c][e] for c in ranks}, "mean_rank": float(np.mean([ranks[c][e]
                                                                                              for c in ranks])),
                        "worst_condition": worst.name, "worst_median": per[worst.name][e]["median_all"]}
-    return {"entries": [f"{a}/{b}" for a, b in entries], "conditions": [c.name for c in cfg.conditions],
+    labels = [t.label + (f" x {t.weight:g}" if t.weight != 1 else "") for t in cfg.rank_terms]
+    return {"rank_by": cfg.rank_by, "rank_objective": labels,
+            "entries": [f"{a}/{b}" for a, b in entries], "conditions": [c.name for c in cfg.conditions],
             "tolerance": cfg.tolerance, "n_samples": cfg.n_samples, "per_condition": per,
             "pairs": [{"condition": c, "a": a, "b": b, **v} for (c, a, b), v in pairs.items()],
             "best_pairs": best_pairs(cfg, per, pairs), "headline": headline,
             **({} if fm is None else fronts(cfg, g))}
+
+
+def objective(terms, cols: dict) -> float:
+    """``sum_i weight_i * reduce_i(metric_i)`` over the non-diverged draws (:func:`reduce`)."""
+    ok = ~np.asarray(cols["diverged"], bool)
+    return float(sum(t.weight * reduce(np.asarray(cols[t.metric], float)[ok], t.reduce, t.level) for t in terms))
 
 
 def reduce(x, how: str, level: float) -> float:

@@ -225,7 +225,7 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
     phi_train = _phi_train(tune.get("phi_train"), known, params, controller)
     curriculum = _curriculum(tune.get("curriculum", []), fixed, spec)
     measured = set(metric_names(scn))
-    terms = _objective(tune.get("objective"), measured)
+    terms = objective_terms(tune.get("objective"), measured)
     constraints = _constraints(tune.get("constraint"), measured)
     front = _front(tune.get("front"), measured)
 
@@ -437,7 +437,7 @@ def _limit(label: str, v) -> float:
     return float(v)
 
 
-def _objective(obj_raw, measured: set) -> list:
+def objective_terms(obj_raw, measured: set) -> list:
     """The ``[[tune.objective]]`` terms: a metric with a gradient, its reduction and weight."""
     if not isinstance(obj_raw, list) or not obj_raw:
         raise ConfigError("tune.objective: missing; add [[tune.objective]] terms with metric, reduce and weight")
