@@ -279,9 +279,11 @@ def plot(cfg: TuneConfig, result: dict, path: str) -> None:
     ok = [r for r in pts if np.isfinite(r["front_value"]) and np.isfinite(r["test_objective"])]
     if ok:
         ax.plot([r["front_value"] for r in ok], [r["test_objective"] for r in ok], "o-", label="front (tuned per limit)")
+        labels = {}  # points that landed on the same gains share one label
         for r in ok:
-            ax.annotate(f"<= {r['limit']:g}", (r["front_value"], r["test_objective"]), textcoords="offset points",
-                        xytext=(4, 4), fontsize=7)
+            labels.setdefault((r["front_value"], r["test_objective"]), []).append(f"{r['limit']:g}")
+        for xy, lims in labels.items():
+            ax.annotate("<= " + ", ".join(lims), xy, textcoords="offset points", xytext=(4, 4), fontsize=7)
         for r in ok:
             ax.axvline(r["limit"], color="0.85", lw=0.6, zorder=0)
     for name, marker, label in ((UNCONSTRAINED, "*", "unconstrained optimum"), (INITIAL, "s", "initial (thesis) gains")):
