@@ -4,9 +4,9 @@ unconstrained one, on the same training draws, method and budget.
 Every point is the config's problem with one more constraint, ``reduce(metric) <=
 limit`` (an exact penalty, :mod:`ehss_jax.tune.objective`); its limit is an argument of
 the compiled programs, so every point shares every compile. Each point runs the config's
-method within ``[tune] budget`` forward-pass equivalents, the unconstrained one from the
-initial gains and each tighter one from where the next looser one ended, and is judged on
-the held-out draws. A finished point is written to ``points/<name>.json`` at once (atomically), so
+method within ``[tune] budget`` forward-pass equivalents, from the tightest limit to the
+loosest (the unconstrained one last), each started at the better of the initial gains and
+where the next tighter one ended, and is judged on the held-out draws. A finished point is written to ``points/<name>.json`` at once (atomically), so
 ``--resume`` reruns only the points that had not finished.
 
 Outputs: ``front.json``, ``front.parquet`` (a row per point, the thesis's gains first),
@@ -123,21 +123,30 @@ def run_front(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | 
     # The thesis's (initial) gains, on the same held-out draws.
     J0, m0 = base.held_out([base.u0])
     rows = [{**_row(base.cfg, base, INITIAL, math.inf, base.u0, J0[0], m0, 0), "cost": None}]
-    raw, start = [], None
-    # From the loosest limit to the tightest, each search started where the looser one ended
-    # (a continuation): a tighter optimum lies near the looser one when the constraint is
-    # active, and a search from the initial gains alone finds the basin nearest them.
-    for limit in sorted(limits, reverse=True):
+    raw, prev = [], None
+    # From the tightest limit to the loosest: each search starts at the better, on its own
+    # penalised training objective, of the initial gains and where the next tighter search
+    # ended (feasible for this looser limit whenever it met its own). Started from a looser
+    # optimum instead, a tight search begins far inside the infeasible region, and CMA-ES
+    # did not find its way out in 6000 fpe (bs_tv's shipped front, measured).
+    for limit in sorted(limits):
         name = limit_name(limit)
         path = os.path.join(out, POINTS, f"{name}.json")
         row = _load_point(path, cfg) if resume else None
         if row is None:
-            row = {**run_point(base.for_config(point_config(cfg, limit), start), name, progress),
-                   "limit": limit, "start": None if start is None else list(start), "fingerprint": cfg.fingerprint()}
+            tuner = base.for_config(point_config(cfg, limit))
+            cands = [base.u0] + ([np.asarray(prev, float)] if prev is not None else [])
+            J = tuner.deployed(cands)
+            start = cands[int(np.argmin(np.where(np.isfinite(J), J, np.inf)))]
+            row = run_point(base.for_config(point_config(cfg, limit), start), name, progress)
+            row["cost"]["start_rollouts"] = len(cands) * tuner.n
+            row["cost"]["fpe"] += len(cands) * tuner.n
+            row["cost"]["rollouts"] += len(cands) * tuner.n
+            row = {**row, "limit": limit, "start": np.asarray(start, float).tolist(), "fingerprint": cfg.fingerprint()}
             if base.writer:
                 atomic_write_text(path, dumps(row, indent=1))
         raw.append({**row, "limit": limit})  # the file spells an infinite limit null
-        start = row["u"]
+        prev = row["u"]
     rows += select(cfg, base, raw)
     result = {"name": cfg.name, "scenario": cfg.scenario, "controller": cfg.controller, "method": cfg.method,
               "budget_fpe": cfg.budget, "n_train": cfg.n_train, "n_test": cfg.n_test,
