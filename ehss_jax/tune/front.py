@@ -136,7 +136,7 @@ def run_front(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | 
         if row is None:
             tuner = base.for_config(point_config(cfg, limit))
             cands = [base.u0] + ([np.asarray(prev, float)] if prev is not None else [])
-            J = tuner.deployed(cands)
+            J = np.array([tuner.deployed([c])[0] for c in cands])  # one at a time: the one-set program
             start = cands[int(np.argmin(np.where(np.isfinite(J), J, np.inf)))]
             row = run_point(base.for_config(point_config(cfg, limit), start), name, progress)
             row["cost"]["start_rollouts"] = len(cands) * tuner.n
