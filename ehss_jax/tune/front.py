@@ -165,32 +165,30 @@ def run_front(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | 
 
 def select(cfg: TuneConfig, base: Tuner, raw: list) -> list:
     """Each point's gains, from the tightest limit to the loosest (the unconstrained point last):
-    its method's best, or the next tighter point's gains when those are better on this point's
-    penalised training objective (they meet this limit whenever they met the tighter one), so
-    that a looser limit never gives a worse training objective. Then the held-out numbers.
-    Each point's comparison costs two evaluations on the training draws, counted in its cost."""
-    order = sorted(range(len(raw)), key=lambda i: raw[i]["limit"])
-    out, prev = [None] * len(raw), None
-    for i in order:
-        r = raw[i]
+    the best, on this point's penalised training objective, of its method's best, the point its
+    search started from (a population method's best is among its candidates only, which can
+    all be worse than its start) and the gains the next tighter point chose (they meet this
+    limit whenever they met the tighter one), so that a looser limit never gives a worse
+    training objective. Then the held-out numbers. The comparison costs one evaluation on the
+    training draws per candidate, counted in the point's cost."""
+    base_u = np.asarray(base.u0, float).tolist()
+    out, prev = [], None
+    for r in sorted(raw, key=lambda r: r["limit"]):
         tuner = base.for_config(point_config(cfg, r["limit"]))
-        J_own, v_own = train_values(tuner, r["u"])
-        pick, J, vals, src = r["u"], J_own, v_own, r["point"]
-        if prev is not None:
-            J_prev, v_prev = train_values(tuner, prev[0])
-            if J_prev < J_own:
-                pick, J, vals, src = prev[0], J_prev, v_prev, prev[1]
-        prev = (pick, src)
+        cands = [(r["u"], r["point"]), (r.get("start") or base_u, "start")] + ([prev] if prev is not None else [])
+        evals = [(*train_values(tuner, u), u, src) for u, src in cands]
+        J, vals, pick, src = min(evals, key=lambda e: (not math.isfinite(e[0]), e[0]))
+        prev = (pick, src if src != "start" else f"{r['point']} (its start)")
         T = len(cfg.objective)
         J_test, m = tuner.held_out([np.asarray(pick)])
         row = _row(tuner.cfg, tuner, r["point"], r["limit"], pick, J_test[0], m, 0)
-        cost = dict(r["cost"], selection_rollouts=tuner.n if i == order[0] else 2 * tuner.n)
+        cost = dict(r["cost"], selection_rollouts=len(cands) * tuner.n)
         cost["fpe"] += cost["selection_rollouts"]
         cost["rollouts"] += cost["selection_rollouts"]
-        out[i] = {**row, "from_point": src, "train_penalised": J,
-                  "train_objective": float(sum(t.weight * v for t, v in zip(cfg.objective, vals[:T]))),
-                  "train_front_value": vals[-1], "u": list(pick), "cost": cost, "curve": r["curve"]}
-    return sorted(out, key=lambda r: r["limit"])
+        out.append({**row, "from_point": prev[1], "train_penalised": J,
+                    "train_objective": float(sum(t.weight * v for t, v in zip(cfg.objective, vals[:T]))),
+                    "train_front_value": vals[-1], "u": list(pick), "cost": cost, "curve": r["curve"]})
+    return out
 
 
 def monotone(rows: list, rtol: float = 0.0) -> bool:
