@@ -325,7 +325,7 @@ def front_plots(cfg, S: dict, out: str, fmt: str) -> None:
     fm = S["front_metric"]
     colors = {law: f"C{i}" for i, law in enumerate(cfg.controllers)}
     for c, pts in S["front_points"].items():
-        fig, ax = plt.subplots(figsize=(7.5, 4.8), constrained_layout=True)
+        fig, ax = plt.subplots(figsize=(9.5, 5.2), constrained_layout=True)
         ys = []
         for law in cfg.controllers:
             mine = [p for p in pts.values() if p["law"] == law]
@@ -333,13 +333,13 @@ def front_plots(cfg, S: dict, out: str, fmt: str) -> None:
             fr = [p for p in fr if np.isfinite(p["value"]) and np.isfinite(p["p95_error"]) and p["value"] > 0]
             if fr:
                 ax.plot([p["value"] for p in fr], [1e3 * p["p95_error"] for p in fr], "o-", color=colors[law],
-                        label=f"{law} front")
+                        label=f"{law} front, in the order of its limits")
                 ys += [1e3 * p["p95_error"] for p in fr]
             other = [p for p in mine if not p["front"] and np.isfinite(p["value"]) and np.isfinite(p["p95_error"])
                      and p["value"] > 0]
             if other:
                 ax.plot([p["value"] for p in other], [1e3 * p["p95_error"] for p in other], "o", mfc="none",
-                        color=colors[law], label=f"{law} other sets ({', '.join(p['gains'] for p in other)})")
+                        color=colors[law], label=f"{law}, its other gain sets")
                 ys += [1e3 * p["p95_error"] for p in other]
         ax.axhline(1e3 * cfg.tolerance, color="k", ls="--", lw=0.8, label=f"tolerance {1e3 * cfg.tolerance:g} mm")
         for lim in S["front_limits"]:
