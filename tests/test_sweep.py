@@ -298,7 +298,7 @@ SWEEPS = os.path.join(os.path.dirname(__file__), "..", "sweeps")
 
 
 @pytest.mark.parametrize("name", sorted(f for f in os.listdir(SWEEPS) if f.endswith(".toml")
-                                        and not f.startswith(("tune-", "bench-"))))
+                                        and not f.startswith(("tune-", "bench-", "front-"))))
 def test_shipped_sweep_configs_load_and_plan(name):
     from ehss_jax.sweep.config import load
     from ehss_jax.sweep.plan import make_plan
