@@ -153,6 +153,11 @@ class TuneConfig:
     def keys(self) -> list[str]:
         return [p.key for p in self.params]
 
+    @property
+    def limits(self) -> list[float]:
+        """The constraints' maxima, in order."""
+        return [c.max for c in self.constraints]
+
     def fingerprint(self) -> str:
         """Hash of everything that determines the result."""
         return R.fingerprint(self, ("text", "name", "checkpoint_every", "set_file"))

@@ -134,7 +134,7 @@ class Problem:
 
     def default_limits(self):
         """The config's own limits ``(K,)``."""
-        return jnp.asarray([c.max for c in self.cons], jnp.float64).reshape(len(self.cons))
+        return jnp.asarray(self.cfg.limits, jnp.float64).reshape(len(self.cons))
 
     def _J(self, X, diverged, real, limits):
         limits = self.default_limits() if limits is None else limits

@@ -196,7 +196,7 @@ class Tuner:
         self.fpe_per_grad = cfg.fpe_per_grad_rollout
         self.cost_probe = None  # what measuring fpe_per_grad found, when it was measured
         self._opts = {}
-        self.limits = np.array([c.max for c in cfg.constraints], float)
+        self.limits = np.array(cfg.limits, float)
 
     def for_config(self, cfg: TuneConfig, start=None) -> "Tuner":
         """This tuner for a config that differs only in its constraints' limits (a front's
@@ -207,7 +207,7 @@ class Tuner:
             raise ValueError("for_config: the constraints' structure differs")
         t = object.__new__(Tuner)
         t.__dict__.update(self.__dict__)
-        t.cfg, t.limits = cfg, np.array([c.max for c in cfg.constraints], float)
+        t.cfg, t.limits = cfg, np.array(cfg.limits, float)
         if start is not None:
             t.u0 = np.clip(np.asarray(start, float), 0.0, 1.0)
         return t
@@ -438,7 +438,7 @@ def heldout_values(cfg: TuneConfig, m, i: int) -> list[float]:
     of the held-out metrics ``m`` (rows: gain sets)."""
     mi = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[i]), m)
     real = jnp.ones(cfg.n_test, bool)
-    lim = jnp.asarray([c.max for c in cfg.constraints], jnp.float64).reshape(len(cfg.constraints))
+    lim = jnp.asarray(cfg.limits, jnp.float64).reshape(len(cfg.constraints))
     return [float(v) for v in O.evaluate(cfg.objective, mi, real, cfg.constraints, lim, cfg.penalty)[1]]
 
 
