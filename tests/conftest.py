@@ -39,3 +39,20 @@ class TraceCounter:
 @pytest.fixture
 def trace_counter():
     return TraceCounter()
+
+
+@pytest.fixture
+def refused(capsys):
+    """``refused(argv, out, needle)``: the command exits 2 with one line on stderr that names
+    ``needle``, no traceback, and writes nothing at ``out``."""
+    from ehss_jax.cli import main
+
+    def check(argv, out, needle):
+        capsys.readouterr()
+        rc = main(list(argv))
+        err = capsys.readouterr().err.strip()
+        assert rc == 2, (rc, err)
+        assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+        assert not os.path.exists(out)
+
+    return check

@@ -235,14 +235,11 @@ BAD = [
 
 
 @pytest.mark.parametrize("edit,needle", BAD)
-def test_bad_bench_configs_are_refused(tmp_path, capsys, edit, needle):
+def test_bad_bench_configs_are_refused(tmp_path, refused, edit, needle):
     p = _write(tmp_path)
     p.write_text(edit(p.read_text()))
     out = tmp_path / "out"
-    assert main(["bench", str(p), "--out", str(out), "--no-progress"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
-    assert not out.exists()
+    refused(["bench", str(p), "--out", str(out), "--no-progress"], out, needle)
 
 
 def test_a_gains_key_the_law_lacks_is_refused(tmp_path, capsys):
@@ -415,7 +412,7 @@ def test_front_bench_resumes_without_its_front_folders(front_bench, tmp_path):
       "gains-2.toml": FRONT_FILE.format(values='"controller.W" = 1e7', point="2", limit="2.0").replace(
           "level = 0.5", "level = 0.9")}, "belongs to another front"),
 ])
-def test_bad_front_folders_are_refused(tmp_path, capsys, files, needle):
+def test_bad_front_folders_are_refused(tmp_path, refused, files, needle):
     fd = tmp_path / "fr"
     fd.mkdir()
     for name, text in files.items():
@@ -424,10 +421,7 @@ def test_bad_front_folders_are_refused(tmp_path, capsys, files, needle):
                                                         'smcd = { front = "fr" }')
     (tmp_path / "b.toml").write_text(text)
     out = tmp_path / "out"
-    rc = main(["bench", str(tmp_path / "b.toml"), "--out", str(out), "--no-progress"])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2 and needle in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
-    assert not out.exists()
+    refused(["bench", str(tmp_path / "b.toml"), "--out", str(out), "--no-progress"], out, needle)
 
 
 # ------------------------------------------------------------------ --tune
@@ -530,15 +524,12 @@ def test_bench_tune_gives_every_law_the_same_budget_on_other_draws(tmp_path):
     (lambda s: s.replace('[tune.params.bs_tv."controller.lam_max"]', '[tune.params.bs_tv."controller.W"]'),
      ["--tune"], "controller.W"),
 ])
-def test_bad_tune_benches_are_refused(tmp_path, capsys, edit, flags, needle):
+def test_bad_tune_benches_are_refused(tmp_path, refused, edit, flags, needle):
     (tmp_path / "g.toml").write_text('[set]\n"controller.W" = 1e7\n')
     p = tmp_path / "t.toml"
     p.write_text(edit(TUNE_BENCH))
     out = tmp_path / "out"
-    rc = main(["bench", str(p), *flags, "--out", str(out), "--no-progress"])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2 and needle in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
-    assert not out.exists()
+    refused(["bench", str(p), *flags, "--out", str(out), "--no-progress"], out, needle)
 
 
 def test_rank_by_objective_ranks_by_the_tuners_terms(tmp_path):

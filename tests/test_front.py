@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from test_methods import Oracle, config
 
-from ehss_jax.cli import main
 from ehss_jax.tune import objective as O
 from ehss_jax.tune.config import Constraint, Term, parse
 from ehss_jax.tune.methods import METHODS
@@ -228,23 +227,16 @@ FR = '[tune.front]\nmetric = "chattering_valve"\nreduce = "quantile"\nq = 0.95\n
     (_cfg('[tune.front]\nmetric = "nope"\nlimits = [1.0]\n'), "tune.front.metric"),
     (FRONT.replace("chaos = false", "chaos = false\npenalty = 0.0"), "tune.penalty"),
 ])
-def test_bad_constraints_and_fronts_are_refused(tmp_path, capsys, text, needle):
+def test_bad_constraints_and_fronts_are_refused(tmp_path, refused, text, needle):
     p = tmp_path / "bad.toml"
     p.write_text(text)
     out = tmp_path / "out"
-    rc = main(["tune", str(p), "--out", str(out), "--no-progress"])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2
-    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
-    assert not out.exists()
+    refused(["tune", str(p), "--out", str(out), "--no-progress"], out, needle)
 
 
-def test_front_refuses_compare(tmp_path, capsys):
+def test_front_refuses_compare(tmp_path, refused):
     p = tmp_path / "f.toml"
     p.write_text(FRONT)
-    rc = main(["tune", str(p), "--out", str(tmp_path / "o"), "--compare"])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2 and "--compare" in err and len(err.splitlines()) == 1
-    assert not (tmp_path / "o").exists()
+    refused(["tune", str(p), "--out", str(tmp_path / "o"), "--compare"], tmp_path / "o", "--compare")
 
 

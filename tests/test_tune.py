@@ -411,15 +411,11 @@ def _bad_config(extra_params="", **tune):
     (_bad_config(starts=-1), "tune.starts"),
     (_bad_config(starts=2.0), "tune.starts"),
 ])
-def test_bad_configs_are_refused(tmp_path, capsys, text, needle):
+def test_bad_configs_are_refused(tmp_path, refused, text, needle):
     p = tmp_path / "bad.toml"
     p.write_text(text)
     out = tmp_path / "out"
-    rc = main(["tune", str(p), "--out", str(out), "--no-progress"])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2
-    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
-    assert not out.exists()
+    refused(["tune", str(p), "--out", str(out), "--no-progress"], out, needle)
 
 
 def test_set_file_in_a_sweep_config_and_explicit_keys_win(tmp_path):

@@ -24,13 +24,14 @@ import math
 import os
 import time
 
+import jax
 import numpy as np
 
 from .._io import atomic_write_text, dumps, toml_value
 from ..plotting import save_figure
 from ..runspec import write_table
 from ..scenarios import get_spec
-from .config import TuneConfig
+from .config import TRAIN, TuneConfig
 from .methods import METHODS, fpe
 from .report import gains_text
 from .run import Tuner, heldout_values, run_method
@@ -87,16 +88,10 @@ def run_point(tuner: Tuner, name: str, progress: bool) -> dict:
 def train_values(tuner: Tuner, u) -> tuple[float, list]:
     """``(penalised objective, reductions of the terms and then the constraints)`` of the gains
     at ``u`` on the training draws, the law as deployed (``tuner.n`` rollouts)."""
-    from .config import TRAIN
-
     b, real, _ = tuner.problem.batch(TRAIN)
     J, m = tuner.evaluate([u], b, real)
-    T = len(tuner.cfg.objective)
-    import jax
-
     m_host = jax.tree.map(lambda a: np.asarray(a)[:, : tuner.n], m)  # the padding left out
-    vals = heldout_values(dataclasses.replace(tuner.cfg, n_test=tuner.n), m_host, 0)
-    return float(np.asarray(J)[0]), vals[:T] + vals[T:]
+    return float(np.asarray(J)[0]), heldout_values(tuner.cfg, m_host, 0)
 
 
 def _load_point(path: str, cfg: TuneConfig) -> dict | None:

@@ -435,9 +435,9 @@ def baseline_overfit(objective: dict, baseline: dict) -> bool:
 
 def heldout_values(cfg: TuneConfig, m, i: int) -> list[float]:
     """The reductions of the objective's terms and then of the constraints for gain set ``i``
-    of the held-out metrics ``m`` (rows: gain sets)."""
+    of the per-rollout metrics ``m`` (rows: gain sets; columns: draws, no padding)."""
     mi = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[i]), m)
-    real = jnp.ones(cfg.n_test, bool)
+    real = jnp.ones(np.shape(mi.diverged)[0], bool)
     lim = jnp.asarray(cfg.limits, jnp.float64).reshape(len(cfg.constraints))
     return [float(v) for v in O.evaluate(cfg.objective, mi, real, cfg.constraints, lim, cfg.penalty)[1]]
 
