@@ -294,8 +294,13 @@ def plot(cfg: TuneConfig, result: dict, path: str) -> None:
             ax.plot([r["front_value"]], [r["test_objective"]], marker, ms=10, label=label)
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel(f"held-out {f['label']} (Ts = {result['sample_period_s']:g} s)")
-    ax.set_ylabel("held-out objective: " + " + ".join(result["objective"]))
+    from ..metrics import UNITS
+
+    ax.set_xlabel(f"held-out {f['label']} [{UNITS.get(f['metric'], '-')}] (Ts = {result['sample_period_s']:g} s)")
+
+    units = {UNITS.get(t.metric, "") for t in cfg.objective}
+    ax.set_ylabel("held-out objective: " + " + ".join(result["objective"])
+                  + (f" [{units.pop()}]" if len(units) == 1 else ""))
     ax.set_title(f"{cfg.controller} on {cfg.scenario}: {cfg.method}, {cfg.budget} fpe per point")
     ax.legend(fontsize=8)
     save_figure(fig, path)
