@@ -85,8 +85,11 @@ class Sample(NamedTuple):
 class Accumulator(eqx.Module):
     """Sums, maxima and times over the periods reduced so far."""
 
-    sums: jnp.ndarray   # _SUMS
-    maxes: jnp.ndarray  # _MAXES
+    # One scalar per running sum and maximum, not a stacked vector: a tangent (forward-mode
+    # gradient) of a metric the objective does not read is then dead code, and the
+    # counters' tangents stay symbolic zeros, where a stacked vector carried them all.
+    sums: tuple  # _SUMS
+    maxes: tuple  # _MAXES
     u_prev: jnp.ndarray  # the last live applied current [A]
     t_last_out: jnp.ndarray  # end of the last live sample period with |e| above the band [s]
     est2_ss: jnp.ndarray | None = None  # squared estimation errors (x1, x2, x3) in the window
@@ -190,7 +193,7 @@ class Metrics(eqx.Module):
 def init(observer: bool = False, adaptive: bool = False) -> Accumulator:
     z = jnp.zeros((), jnp.float64)
     return Accumulator(
-        sums=jnp.zeros(len(_SUMS)), maxes=jnp.zeros(len(_MAXES)), u_prev=z, t_last_out=z,
+        sums=(z,) * len(_SUMS), maxes=(z,) * len(_MAXES), u_prev=z, t_last_out=z,
         est2_ss=jnp.zeros(3) if observer else None, theta_max=z if adaptive else None,
     )
 
@@ -271,10 +274,10 @@ def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator
         max_terms.append(on(live, s.theta_abs))
     sm, mx = _sums_and_maxes(tuple(sum_terms), tuple(max_terms))
     ns, nm = len(_SUMS), len(_MAXES)
-    sums = acc.sums + jnp.stack(sm[:ns])
+    sums = tuple(a + b for a, b in zip(acc.sums, sm[:ns]))
     u_prev = jnp.where(sm[_S["n"]] > 0, sm[ns], acc.u_prev)
     est2 = None if acc.est2_ss is None else acc.est2_ss + jnp.stack(sm[ns + 1:ns + 4])
-    maxes = jnp.maximum(acc.maxes, jnp.stack(mx[:nm]))
+    maxes = tuple(jnp.maximum(a, b) for a, b in zip(acc.maxes, mx[:nm]))
     t_last_out = jnp.maximum(acc.t_last_out, mx[nm])
     theta_max = None if acc.theta_max is None else jnp.maximum(acc.theta_max, mx[nm + 1])
     return Accumulator(sums, maxes, u_prev, t_last_out, est2, theta_max)
