@@ -9,7 +9,18 @@ Reported: rollout-steps/s of the forward pass and of ``value_and_grad`` in each
 mode (``reverse`` at two block sizes), each mode's cost in forward passes, the
 gradients' agreement across modes, and the compiled program's temporary memory at
 the 2 s horizon and at twice it (memory independent of the horizon shows as equal
-figures).
+figures). Two more measurements, in the same interleaved run:
+
+- ``stages``: the forward-mode gradient of the loop's stage programs
+  (``benchmarks/throughput.py``'s ``stage_rollout``: the law and plant, + the guard,
+  + the record and metrics), each against its own forward pass, so the cost a stage
+  adds to a gradient shows apart;
+- ``yardstick``: the forward-mode gradient of ``../shared/bench/yardstick.py`` (written
+  without ehss_jax) with respect to its ``lam_max`` and ``eps1``, in its own case
+  (fig4.10, pure sign, ``Ts = 1e-5``, ISE; the same number of periods and rollouts as
+  above), against its own forward pass; and ehss_jax's gradient on that case. The
+  yardstick's reverse mode stores every period (no checkpoints), so only forward mode
+  is compared.
 
     python benchmarks/gradient.py [--devices N] [--json]
 """
@@ -20,7 +31,9 @@ import json
 import sys
 import time
 
-from _common import parse_args, shard
+import os
+
+from _common import YARDSTICK, load_yardstick, parse_args, shard
 
 
 def _options(p):
@@ -28,6 +41,8 @@ def _options(p):
     p.add_argument("--t-final", type=float, default=2.0)
     p.add_argument("--ts", type=float, default=1e-4)
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--yardstick", default=YARDSTICK, help="path of the yardstick (default: %(default)s)")
+    p.add_argument("--no-stages", action="store_true", help="skip the per-stage and yardstick programs")
 
 
 ARGS = parse_args(__doc__, _options) if __name__ == "__main__" else None
@@ -36,6 +51,8 @@ import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+
+import throughput  # noqa: E402
 
 from ehss_jax.closed_loop import SplitBatch, canonical, rollout, split_batch  # noqa: E402
 from ehss_jax.gradients import value_and_grad  # noqa: E402
@@ -52,13 +69,40 @@ def make_batch(n, ts, t_final):
     return SplitBatch(shard(sb.per), sb.shared)
 
 
-def objective(block):
+def objective(block, stage=None, metric=lambda m: m.ise + m.control_effort):
+    """The batch mean of ``metric`` of the rollouts with the gains ``(lam_max, eps1)``;
+    with ``stage`` (1-4), of :func:`throughput.stage_rollout`'s sum of squared errors."""
     def f(gains, batch):
         w = batch.size
         per = eqx.tree_at(lambda s: (s.controller.lam_max, s.controller.eps1), batch.per,
                           (jnp.broadcast_to(gains[0], (w,)), jnp.broadcast_to(gains[1], (w,))))
+        if stage is not None:
+            return jnp.mean(SplitBatch(per, batch.shared).map(lambda s: throughput.stage_rollout(s, stage)))
         m = SplitBatch(per, batch.shared).map(lambda s: rollout(s, block=block))
-        return jnp.mean(m.ise + m.control_effort)
+        return jnp.mean(metric(m))
+    return f
+
+
+def yardstick_case(n, steps):
+    """The yardstick's case for ehss_jax: fig4.10 (pure sign), ``Ts = 1e-5``, ``steps``
+    periods, ``n`` rollouts over ``plant.dkl`` and ``disturbance.amplitude``."""
+    b = throughput.make_batch(n, 1e-5, steps * 1e-5)
+    sb = split_batch(canonical(b), {"plant.dkl", "disturbance.amplitude", "controller.lam_max",
+                                    "controller.eps1"})
+    return SplitBatch(shard(sb.per), sb.shared)
+
+
+def yardstick_objective(Y, steps):
+    """The yardstick's mean ISE as a function of ``(lam_max, eps1)``. Its ``rollout`` calls
+    its ``law`` with the default gains, so the gains are bound to ``law`` while it traces:
+    the yardstick's own code, unchanged."""
+    def f(gains, dk, da):
+        law = Y.law
+        Y.law = lambda t, x: law(t, x, lam_max=gains[0], eps1=gains[1])
+        try:
+            return jnp.mean(jax.vmap(lambda a, b: Y.rollout(a, b, n=steps, dt=1e-5))(dk, da))
+        finally:
+            Y.law = law
     return f
 
 
@@ -76,22 +120,58 @@ def main(a):
                 "forward": jax.jit(value_and_grad(objective(100), "forward")),
                 "reverse_block100": jax.jit(value_and_grad(objective(100), "reverse")),
                 "reverse_block1000": jax.jit(value_and_grad(objective(1000), "reverse"))}
+    args = {k: (gains, batch) for k in variants}
+    # The stage programs and the yardstick: (forward, forward-mode gradient) pairs.
+    extra = {}
+    n_steps = int(round(a.t_final / a.ts))
+    if not a.no_stages:
+        for level in (3, 4):
+            name = throughput.STAGES[level - 1][0]
+            extra[f"stage_{name}"] = (objective(100, stage=level), (gains, batch))
+        ygains = jnp.array([35.0, 3.0])  # the yardstick's own
+        extra["ehss_in_yardstick_case"] = (objective(100, metric=lambda m: m.ise),
+                                           (ygains, yardstick_case(a.batch, n_steps)))
+        if os.path.exists(a.yardstick):
+            Y = load_yardstick(a.yardstick)
+            ycase = yardstick_case(a.batch, n_steps)
+            extra["yardstick"] = (yardstick_objective(Y, n_steps),
+                                  (ygains, ycase.per.plant.dkl, ycase.per.disturbance.amplitude))
+    for name, (f, fa) in extra.items():
+        variants[f"{name}/forward_pass"] = jax.jit(f)
+        variants[f"{name}/forward"] = jax.jit(value_and_grad(f, "forward"))
+        args[f"{name}/forward_pass"] = args[f"{name}/forward"] = fa
     first, compile_s, grads, mem, best = {}, {}, {}, {}, {}
     for name, fn in variants.items():
         t0 = time.perf_counter()
-        out = jax.block_until_ready(fn(gains, batch))
+        out = jax.block_until_ready(fn(*args[name]))
         first[name] = time.perf_counter() - t0
-        if name != "forward_pass":
+        if name in ("forward", "reverse_block100", "reverse_block1000"):
             grads[name] = np.asarray(out[1]).tolist()
-        mem[name] = {"horizon_s": temp_bytes(fn, gains, batch), "twice_horizon_s": temp_bytes(fn, gains, batch2)}
+            mem[name] = {"horizon_s": temp_bytes(fn, gains, batch), "twice_horizon_s": temp_bytes(fn, gains, batch2)}
+        elif name == "forward_pass":
+            mem[name] = {"horizon_s": temp_bytes(fn, gains, batch), "twice_horizon_s": temp_bytes(fn, gains, batch2)}
+        elif name.endswith("/forward"):
+            grads[name] = np.asarray(out[1]).tolist()
     # Interleaved repeats, best of each: the machine's speed drifts between runs, and a
     # ratio is only meaningful between figures taken side by side.
     for _ in range(a.repeats):
         for name, fn in variants.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(gains, batch))
+            jax.block_until_ready(fn(*args[name]))
             best[name] = min(best.get(name, float("inf")), time.perf_counter() - t0)
-    compile_s = {k: first[k] - best[k] for k in variants}
+    compile_s = {k: first[k] - best[k] for k in variants if "/" not in k}
+    ns = {k: 1e9 * v / work for k, v in best.items()}
+    pairs = {}
+    for name in extra:
+        pairs[name] = {"forward_pass_ns_per_rollout_step": ns[f"{name}/forward_pass"],
+                       "gradient_ns_per_rollout_step": ns[f"{name}/forward"],
+                       "cost_in_forward_passes": best[f"{name}/forward"] / best[f"{name}/forward_pass"],
+                       "gradient": grads.pop(f"{name}/forward")}
+        del best[f"{name}/forward_pass"], best[f"{name}/forward"]
+    if not a.no_stages:  # the last stage is the rollout itself: the main pair
+        pairs["stage_record"] = {"forward_pass_ns_per_rollout_step": ns["forward_pass"],
+                                 "gradient_ns_per_rollout_step": ns["forward"],
+                                 "cost_in_forward_passes": best["forward"] / best["forward_pass"]}
     rates = {k: work / v for k, v in best.items()}
     fwd = rates.pop("forward_pass")
     best_mode = max(rates, key=rates.get)
@@ -106,6 +186,9 @@ def main(a):
         "gradients": grads,
         "temp_bytes": mem,
         "compile_s": compile_s,
+        "stages": [{"stage": k.removeprefix("stage_"), "adds": throughput.STAGES[i + 2][1], **pairs[k]}
+                   for i, k in enumerate(("stage_law", "stage_guard", "stage_record")) if k in pairs],
+        "yardstick_case": {k: pairs[k] for k in ("yardstick", "ehss_in_yardstick_case") if k in pairs},
         "devices": len(jax.devices()), "batch": a.batch, "n_steps": int(round(a.t_final / a.ts)),
         "platform": jax.devices()[0].platform,
     }
