@@ -25,8 +25,9 @@ from jax.flatten_util import ravel_pytree
 MODES = ("forward", "reverse", "auto")
 # Forward mode costs a tangent pass per parameter, reverse mode a recompute plus a
 # backward pass whatever their number. On the 2-core CPU (benchmarks/gradient.py, two
-# gains, interleaved best of 5) forward mode cost 5.1 forward passes and reverse mode
-# with 100-period blocks 5.6, so forward mode wins up to two parameters.
+# gains, interleaved best of 5, 2026-12-18) forward mode cost 4.5 forward passes (about
+# 1.8 per gain) and reverse mode with 100-period blocks 6.2, so forward mode wins up to two
+# parameters and ties at three.
 AUTO_FORWARD_MAX = 2
 
 
