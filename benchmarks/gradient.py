@@ -28,10 +28,9 @@ figures). Two more measurements, in the same interleaved run:
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
-
-import os
 
 from _common import YARDSTICK, load_yardstick, parse_args, shard
 
@@ -145,13 +144,10 @@ def main(a):
         t0 = time.perf_counter()
         out = jax.block_until_ready(fn(*args[name]))
         first[name] = time.perf_counter() - t0
-        if name in ("forward", "reverse_block100", "reverse_block1000"):
+        if name != "forward_pass" and not name.endswith("/forward_pass"):
             grads[name] = np.asarray(out[1]).tolist()
+        if "/" not in name:
             mem[name] = {"horizon_s": temp_bytes(fn, gains, batch), "twice_horizon_s": temp_bytes(fn, gains, batch2)}
-        elif name == "forward_pass":
-            mem[name] = {"horizon_s": temp_bytes(fn, gains, batch), "twice_horizon_s": temp_bytes(fn, gains, batch2)}
-        elif name.endswith("/forward"):
-            grads[name] = np.asarray(out[1]).tolist()
     # Interleaved repeats, best of each: the machine's speed drifts between runs, and a
     # ratio is only meaningful between figures taken side by side.
     for _ in range(a.repeats):
