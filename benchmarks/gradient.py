@@ -15,6 +15,9 @@ figures). Two more measurements, in the same interleaved run:
   (``benchmarks/throughput.py``'s ``stage_rollout``: the law and plant, + the guard,
   + the record and metrics), each against its own forward pass, so the cost a stage
   adds to a gradient shows apart;
+- ``by_gain_count``: forward against reverse mode (block 100) with 3 and 4 gains
+  (``lam_max, eps1, phi[, ko]``) at the tuner's training size (``--batch / 2`` rollouts),
+  each against the forward pass: where :data:`ehss_jax.gradients.AUTO_FORWARD_MAX` comes from;
 - ``yardstick``: the forward-mode gradient of ``../shared/bench/yardstick.py`` (written
   without ehss_jax) with respect to its ``lam_max`` and ``eps1``, in its own case
   (fig4.10, pure sign, ``Ts = 1e-5``, ISE; the same number of periods and rollouts as
@@ -58,13 +61,17 @@ from ehss_jax.gradients import value_and_grad  # noqa: E402
 from ehss_jax.scenarios import set_leaves, split_overrides, structure  # noqa: E402
 
 
-def make_batch(n, ts, t_final):
+# The gains differentiated, in order: the first two everywhere, up to four in ``by_gain_count``.
+GAINS = ("lam_max", "eps1", "phi", "ko")
+
+
+def make_batch(n, ts, t_final, gains=2):
     """The batch as the tuner holds it: the draws and the tuned gains per rollout, every other
     leaf shared (:func:`ehss_jax.closed_loop.split_batch`)."""
     structural, _ = split_overrides({"sim.ts": ts, "sim.t_final": t_final})
     b = set_leaves(structure("fig4.16-tv", structural),
                    {"plant.dkl": np.linspace(-2500.0, 2500.0, n), "controller.phi": 1000.0}, batch=n)
-    sb = split_batch(canonical(b), {"plant.dkl", "controller.lam_max", "controller.eps1"})
+    sb = split_batch(canonical(b), {"plant.dkl", *(f"controller.{g}" for g in GAINS[:gains])})
     return SplitBatch(shard(sb.per), sb.shared)
 
 
@@ -72,9 +79,9 @@ def objective(block, stage=None, metric=lambda m: m.ise + m.control_effort):
     """The batch mean of ``metric`` of the rollouts with the gains ``(lam_max, eps1)``;
     with ``stage`` (1-4), of :func:`throughput.stage_rollout`'s sum of squared errors."""
     def f(gains, batch):
-        w = batch.size
-        per = eqx.tree_at(lambda s: (s.controller.lam_max, s.controller.eps1), batch.per,
-                          (jnp.broadcast_to(gains[0], (w,)), jnp.broadcast_to(gains[1], (w,))))
+        w, names = batch.size, GAINS[:gains.shape[0]]
+        per = eqx.tree_at(lambda s: tuple(getattr(s.controller, g) for g in names), batch.per,
+                          tuple(jnp.broadcast_to(gains[i], (w,)) for i in range(len(names))))
         if stage is not None:
             return jnp.mean(SplitBatch(per, batch.shared).map(lambda s: throughput.stage_rollout(s, stage)))
         m = SplitBatch(per, batch.shared).map(lambda s: rollout(s, block=block))
@@ -135,6 +142,12 @@ def main(a):
             ycase = yardstick_case(a.batch, n_steps)
             extra["yardstick"] = (yardstick_objective(Y, n_steps),
                                   (ygains, ycase.per.plant.dkl, ycase.per.disturbance.amplitude))
+        for k in (3, 4):
+            bk = make_batch(a.batch // 2, a.ts, a.t_final, gains=k)
+            gk = jnp.array([35.0, 0.9, 1000.0, 1.0][:k])
+            extra[f"gains{k}"] = (objective(100), (gk, bk))
+            variants[f"gains{k}/reverse"] = jax.jit(value_and_grad(objective(100), "reverse"))
+            args[f"gains{k}/reverse"] = (gk, bk)
     for name, (f, fa) in extra.items():
         variants[f"{name}/forward_pass"] = jax.jit(f)
         variants[f"{name}/forward"] = jax.jit(value_and_grad(f, "forward"))
@@ -163,6 +176,9 @@ def main(a):
                        "gradient_ns_per_rollout_step": ns[f"{name}/forward"],
                        "cost_in_forward_passes": best[f"{name}/forward"] / best[f"{name}/forward_pass"],
                        "gradient": grads.pop(f"{name}/forward")}
+        if f"{name}/reverse" in best:
+            pairs[name]["reverse_cost_in_forward_passes"] = best.pop(f"{name}/reverse") / best[f"{name}/forward_pass"]
+            grads.pop(f"{name}/reverse")
         del best[f"{name}/forward_pass"], best[f"{name}/forward"]
     if not a.no_stages:  # the last stage is the rollout itself: the main pair
         pairs["stage_record"] = {"forward_pass_ns_per_rollout_step": ns["forward_pass"],
@@ -185,6 +201,9 @@ def main(a):
         "stages": [{"stage": k.removeprefix("stage_"), "adds": throughput.STAGES[i + 2][1], **pairs[k]}
                    for i, k in enumerate(("stage_law", "stage_guard", "stage_record")) if k in pairs],
         "yardstick_case": {k: pairs[k] for k in ("yardstick", "ehss_in_yardstick_case") if k in pairs},
+        "by_gain_count": {k.removeprefix("gains"): {"forward": pairs[k]["cost_in_forward_passes"],
+                                                    "reverse": pairs[k]["reverse_cost_in_forward_passes"]}
+                          for k in ("gains3", "gains4") if k in pairs},
         "devices": len(jax.devices()), "batch": a.batch, "n_steps": int(round(a.t_final / a.ts)),
         "platform": jax.devices()[0].platform,
     }

@@ -24,11 +24,11 @@ from jax.flatten_util import ravel_pytree
 
 MODES = ("forward", "reverse", "auto")
 # Forward mode costs a tangent pass per parameter, reverse mode a recompute plus a
-# backward pass whatever their number. On the 2-core CPU (benchmarks/gradient.py, two
-# gains, interleaved best of 5, 2026-12-18) forward mode cost 4.5 forward passes (about
-# 1.8 per gain) and reverse mode with 100-period blocks 6.2, so forward mode wins up to two
-# parameters and ties at three.
-AUTO_FORWARD_MAX = 2
+# backward pass whatever their number. On the 2-core CPU (benchmarks/gradient.py's
+# ``by_gain_count``, 32 rollouts as the tuner trains, interleaved best of 5, 2026-12-18):
+# forward mode 4.5 / 4.8 / 5.5 forward passes with 2 / 3 / 4 gains, reverse mode (blocks of
+# 100) 6.2 / 6.6 / 6.8, so forward mode wins up to four parameters.
+AUTO_FORWARD_MAX = 4
 
 
 def resolve_mode(mode: str, n_params: int) -> str:
