@@ -9,7 +9,7 @@ Reported: rollout-steps/s of the forward pass and of ``value_and_grad`` in each
 mode (``reverse`` at two block sizes), each mode's cost in forward passes, the
 gradients' agreement across modes, and the compiled program's temporary memory at
 the 2 s horizon and at twice it (memory independent of the horizon shows as equal
-figures). Two more measurements, in the same interleaved run:
+figures). Three more measurements, in the same interleaved run:
 
 - ``stages``: the forward-mode gradient of the loop's stage programs
   (``benchmarks/throughput.py``'s ``stage_rollout``: the law and plant, + the guard,
@@ -44,7 +44,7 @@ def _options(p):
     p.add_argument("--ts", type=float, default=1e-4)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--yardstick", default=YARDSTICK, help="path of the yardstick (default: %(default)s)")
-    p.add_argument("--no-stages", action="store_true", help="skip the per-stage and yardstick programs")
+    p.add_argument("--no-stages", action="store_true", help="skip the per-stage, gain-count and yardstick programs")
 
 
 ARGS = parse_args(__doc__, _options) if __name__ == "__main__" else None
