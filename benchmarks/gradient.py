@@ -121,25 +121,24 @@ def main(a):
     gains = jnp.array([35.0, 0.9])
     batch = make_batch(a.batch, a.ts, a.t_final)
     batch2 = make_batch(a.batch, a.ts, 2 * a.t_final)
-    work = a.batch * int(round(a.t_final / a.ts))
+    n_steps = int(round(a.t_final / a.ts))
+    work = a.batch * n_steps
     variants = {"forward_pass": jax.jit(objective(100)),
                 "forward": jax.jit(value_and_grad(objective(100), "forward")),
                 "reverse_block100": jax.jit(value_and_grad(objective(100), "reverse")),
                 "reverse_block1000": jax.jit(value_and_grad(objective(1000), "reverse"))}
     args = {k: (gains, batch) for k in variants}
-    # The stage programs and the yardstick: (forward, forward-mode gradient) pairs.
+    # The stage programs, the yardstick and the gain counts: (forward, forward-mode gradient) pairs.
     extra = {}
-    n_steps = int(round(a.t_final / a.ts))
     if not a.no_stages:
         for level in (3, 4):
             name = throughput.STAGES[level - 1][0]
             extra[f"stage_{name}"] = (objective(100, stage=level), (gains, batch))
         ygains = jnp.array([35.0, 3.0])  # the yardstick's own
-        extra["ehss_in_yardstick_case"] = (objective(100, metric=lambda m: m.ise),
-                                           (ygains, yardstick_case(a.batch, n_steps)))
+        ycase = yardstick_case(a.batch, n_steps)
+        extra["ehss_in_yardstick_case"] = (objective(100, metric=lambda m: m.ise), (ygains, ycase))
         if os.path.exists(a.yardstick):
             Y = load_yardstick(a.yardstick)
-            ycase = yardstick_case(a.batch, n_steps)
             extra["yardstick"] = (yardstick_objective(Y, n_steps),
                                   (ygains, ycase.per.plant.dkl, ycase.per.disturbance.amplitude))
         for k in (3, 4):
@@ -204,7 +203,7 @@ def main(a):
         "by_gain_count": {k.removeprefix("gains"): {"forward": pairs[k]["cost_in_forward_passes"],
                                                     "reverse": pairs[k]["reverse_cost_in_forward_passes"]}
                           for k in ("gains3", "gains4") if k in pairs},
-        "devices": len(jax.devices()), "batch": a.batch, "n_steps": int(round(a.t_final / a.ts)),
+        "devices": len(jax.devices()), "batch": a.batch, "n_steps": n_steps,
         "platform": jax.devices()[0].platform,
     }
     print(json.dumps(out) if a.json else json.dumps(out, indent=1))

@@ -30,6 +30,7 @@ import numpy as np
 from .._io import atomic_write_text, dumps, toml_value
 from ..plotting import save_figure
 from ..runspec import write_table
+from ..metrics import UNITS
 from ..scenarios import get_spec
 from .config import TRAIN, TuneConfig
 from .methods import METHODS, fpe
@@ -294,10 +295,7 @@ def plot(cfg: TuneConfig, result: dict, path: str) -> None:
             ax.plot([r["front_value"]], [r["test_objective"]], marker, ms=10, label=label)
     ax.set_xscale("log")
     ax.set_yscale("log")
-    from ..metrics import UNITS
-
     ax.set_xlabel(f"held-out {f['label']} [{UNITS.get(f['metric'], '-')}] (Ts = {result['sample_period_s']:g} s)")
-
     units = {UNITS.get(t.metric, "") for t in cfg.objective}
     ax.set_ylabel("held-out objective: " + " + ".join(result["objective"])
                   + (f" [{units.pop()}]" if len(units) == 1 else ""))
