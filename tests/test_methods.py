@@ -215,3 +215,87 @@ def test_explore_keeps_the_initial_gains_when_they_are_best_and_counts_each_poin
     o = Oracle(config(starts=4), lambda u: math.nan if u[0] > 0.5 else float(u[1]), g, [0.4, 0.9])
     u, J, _, _ = explore(o, 4, seed=1)
     assert math.isfinite(J) and J <= 0.9 and u[0] <= 0.5 and J == u[1]
+
+
+def test_bfgs_converges_on_an_ill_conditioned_quadratic_where_adam_does_not():
+    """A non-separable quadratic of condition 1e3 in the box: 25 BFGS steps with a halving
+    line search reach its minimum to 1e-8; Adam's 25 steps at the same learning rate do not
+    get within 1e-3. After an accepted pair the inverse Hessian satisfies the secant
+    condition H y = s (Nocedal and Wright eq. 6.17)."""
+    R = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))[0]
+    A = R @ np.diag([1e3, 10.0, 1.0]) @ R.T
+    c = np.array([0.55, 0.4, 0.6])
+    f = lambda x: float(0.5 * (x - c) @ A @ (x - c))  # noqa: E731
+    dist, secant = {}, []
+    for opt_name in ("bfgs", "adam"):
+        opt = build_optimizer(config(P=3, optimizer=opt_name, learning_rate=0.05), 25)
+        x = np.array([0.3, 0.7, 0.3])
+        s = opt.init(jax.numpy.asarray(x))
+        prev = None
+        for _ in range(25):
+            g = A @ (x - c)
+            d, s = opt.update(jax.numpy.asarray(g), s, jax.numpy.asarray(x))
+            if opt_name == "bfgs" and prev is not None and (x - prev[0]) @ (g - prev[1]) > 0:
+                H = np.asarray(s.inner_state.H)
+                secant.append(np.linalg.norm(H @ (g - prev[1]) - (x - prev[0])) / np.linalg.norm(x - prev[0]))
+            t = 1.0
+            while f(x + t * np.asarray(d)) > f(x) and t > 1e-6:
+                t /= 2
+            prev = (x, g)
+            x = x + t * np.asarray(d)
+        dist[opt_name] = np.linalg.norm(x - c)
+    assert len(secant) >= 3 and max(secant[:3]) < 1e-8, secant
+    assert dist["bfgs"] < 1e-8, dist
+    assert dist["adam"] > 1e-3, dist
+
+
+def test_zeroth_order_with_a_full_rotated_block_is_the_exact_gradient_of_a_quadratic():
+    """With ``pairs`` a multiple of the gains the antithetic directions are whole rotated
+    frames (``E[e e^T] = I`` exactly on each), so the estimate of a quadratic's gradient is
+    exact whatever the rotation; P Gaussian pairs are not."""
+    from ehss_jax.tune.methods import directions, zeroth_order
+
+    R = np.linalg.qr(np.random.default_rng(1).standard_normal((3, 3)))[0]
+    A = R @ np.diag([30.0, 3.0, 1.0]) @ R.T
+    c = np.array([0.5, 0.45, 0.6])
+    f = lambda u: float((u - c) @ A @ (u - c))  # noqa: E731
+    u = np.array([0.4, 0.5, 0.5])
+    o = Oracle(config(P=3, n_train=1), f, lambda u: 2 * A @ (u - c), u)
+    for pairs in (3, 6):
+        for seed in range(3):
+            e = directions(pairs, 3, np.random.default_rng(seed))
+            np.testing.assert_allclose(e[:3].T @ e[:3] / 3, np.eye(3), atol=1e-12)
+            g, G, r = zeroth_order(o, u, pairs, 0.02, np.random.default_rng(seed))
+            np.testing.assert_allclose(g, 2 * A @ (u - c), rtol=1e-9)
+            assert r == 2 * pairs and G.shape == (pairs, 3)
+    # The Gaussian estimator with as many pairs misses by far more.
+    rng = np.random.default_rng(0)
+    errs = []
+    for _ in range(20):
+        E = rng.standard_normal((3, 3))
+        est = np.mean([(f(u + 0.02 * e) - f(u - 0.02 * e)) / (2 * 0.02) * e for e in E], axis=0)
+        errs.append(np.linalg.norm(est - 2 * A @ (u - c)) / np.linalg.norm(2 * A @ (u - c)))
+    assert np.median(errs) > 0.2
+
+
+def test_alpha_skips_the_first_order_gradient_where_it_weighed_nothing_and_counts_it():
+    """A surrogate gradient that is wrong (a fixed bias of ten times the gradient's norm,
+    with spread between draws): the bias guard rejects it, so the next LAZY estimates skip
+    it; the grad rollouts counted are those of the estimates that computed it, the
+    descent still converges on the zeroth-order estimates."""
+    from ehss_jax.tune.methods import LAZY
+
+    f, gq = quad([0.6, 0.4])
+    bias = np.array([3.0, -3.0])
+    o = Oracle(config(steps=30, optimizer="bfgs", zo_pairs=2, sigma=0.01), f, lambda u: gq(u) + bias,
+               [0.2, 0.8], spread=0.01)
+    st = run_method(o, Alpha(), None, False)
+    lazy = [r.get("lazy", 0) for r in st.history]
+    assert max(lazy) == LAZY and sum(x > 0 for x in lazy) >= len(lazy) // 2
+    assert all(r["alpha"] == 0.0 for r in st.history if r.get("lazy", 0) > 0)
+    # The oracle's own count: one gradient per estimate that computed it (and the final
+    # check's, counted with the check when the last estimate skipped it).
+    extra = o.n if "lazy" in st.info and st.info["lazy"] > 0 else 0
+    assert o.count["grad"] == st.grad_rollouts + extra
+    assert st.fd_rollouts == o.count["fd"] + (math.ceil(o.n * o.fpe_per_grad) if extra else 0)
+    assert st.best_J < 1e-4

@@ -38,7 +38,7 @@ TUNE_KEYS = ("steps", "optimizer", "learning_rate", "schedule", "clip", "gradien
              "checkpoint_every", "baseline", "fd_step", "grad_outlier", "params", "objective", "method", "budget",
              "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos", "starts", "constraint", "front", "penalty")
 # optax optimisers that take a learning rate as their first argument.
-OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb")
+OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb", "bfgs")
 REDUCES = ("mean", "max", "quantile", "cvar")
 BASELINES = ("cmaes", "random", "none")
 # The tuner's methods (``ehss_jax.tune.methods``): gradient-informed on the law as deployed, and the

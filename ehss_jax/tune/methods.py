@@ -41,6 +41,10 @@ MAX_TRIES = 4
 # The bias guard of the alpha-order estimator: the first-order gradient is rejected when it
 # lies this many standard errors from the zeroth-order one (Suh et al. 2022, section 4).
 BIAS_GUARD = 3.0
+# Estimates the alpha-order method takes without the first-order gradient after one where it
+# weighed under ALPHA_LAZY (or the bias guard rejected it), before it computes it again.
+LAZY = 3
+ALPHA_LAZY = 0.1
 
 
 def norm(g) -> float:
@@ -67,6 +71,19 @@ def trusted(oracle, ev) -> bool:
     return bool(np.all(np.isfinite(np.asarray(ev.g))) and int(ev.n_used) >= oracle.n / 2)
 
 
+def directions(pairs: int, P: int, rng) -> np.ndarray:
+    """``pairs`` perturbation directions ``(pairs, P)``, each block of ``P`` the rows of a
+    uniformly random rotation scaled by ``sqrt(P)`` (orthogonal ES: Choromanski et al., ICML
+    2018). Like Gaussian ones they satisfy ``E[e e^T] = I``, so the antithetic estimate is
+    unbiased for the smoothed gradient; with a full block it is the central difference in a
+    rotated frame, exact for a quadratic, where ``P`` Gaussian pairs miss directions."""
+    blocks = []
+    for _ in range(-(-pairs // P)):
+        Q, R = np.linalg.qr(rng.standard_normal((P, P)))
+        blocks.append(math.sqrt(P) * (Q * np.sign(np.diag(R))).T)  # Haar-distributed (Mezzadri 2007)
+    return np.concatenate(blocks)[:pairs]
+
+
 def zeroth_order(oracle, u, pairs: int, sigma: float, rng) -> tuple[np.ndarray, np.ndarray, int]:
     """Antithetic zeroth-order estimate of the deployed objective's gradient at ``u``:
     ``(mean estimate, the per-pair estimates (pairs, P), rollouts spent)``. Each pair
@@ -75,7 +92,7 @@ def zeroth_order(oracle, u, pairs: int, sigma: float, rng) -> tuple[np.ndarray, 
     Gaussian-smoothed objective, defined where the loop is not smooth. A pair with a
     non-finite objective counts zero."""
     P = np.asarray(u).shape[0]
-    e = rng.standard_normal((pairs, P))
+    e = directions(pairs, P, rng)
     up = np.clip(u[None] + sigma * e, 0.0, 1.0)
     dn = np.clip(u[None] - sigma * e, 0.0, 1.0)
     J = np.asarray(oracle.deployed(np.concatenate([up, dn])), float)
@@ -200,8 +217,9 @@ class Gradient:
 
     # -- what the descent methods differ in: the direction estimate at a point
 
-    def estimate(self, oracle, u, step, steps, seed) -> tuple[np.ndarray, dict, int, int, bool]:
-        """``(g, info, rollouts, grad_rollouts, ok)`` of the direction estimate at ``u``."""
+    def estimate(self, oracle, u, step, steps, seed, prev=None) -> tuple[np.ndarray, dict, int, int, bool]:
+        """``(g, info, rollouts, grad_rollouts, ok)`` of the direction estimate at ``u``;
+        ``prev``, the info of the estimate at the point the step left."""
         ev = oracle.surrogate(u, step, steps)
         return np.asarray(ev.g, float), self._info(oracle, ev), 0, oracle.n, trusted(oracle, ev)
 
@@ -242,10 +260,11 @@ class Gradient:
             return state.step >= state.steps
         if fpe(oracle, state) + self.step_cost(oracle) > state.budget:
             return True
-        # A budget plans its steps at full cost; rejected trials cost less, so a constant
-        # learning rate steps on (to a cap) until the budget is spent. A cosine one has
-        # decayed to zero by then.
-        return state.step >= state.steps * (1 if oracle.cfg.schedule == "cosine" else 4)
+        # A budget plans its steps at full cost; rejected trials (and alpha's lazy estimates)
+        # cost less, so a constant learning rate steps on (to a cap) until the budget is
+        # spent. A cosine one has decayed to zero by then; BFGS has no schedule.
+        decays = oracle.cfg.schedule == "cosine" and oracle.cfg.optimizer != "bfgs"
+        return state.step >= state.steps * (1 if decays else 4)
 
     def checkpoint_due(self, oracle, state: GradientState) -> bool:
         return state.step % oracle.cfg.checkpoint_every == 0 or self.done(oracle, state)
@@ -255,6 +274,22 @@ class Gradient:
 
     def progress(self, state: GradientState) -> str:
         return f"J={state.J:.4g} best={state.best_J:.4g} scale={state.scale:.2g}"
+
+    @staticmethod
+    def _check(oracle, st, k) -> tuple[float, int]:
+        """The finite-difference check of the first-order gradient at the last point; where
+        the step skipped it (:data:`LAZY`), it is evaluated for the check, its cost counted
+        with the check's in forward-rollout equivalents."""
+        u, extra = np.asarray(st.u), 0
+        if "g1" in st.info:
+            g1 = st.info["g1"]
+        elif "lazy" in st.info:
+            g1 = oracle.surrogate(u, k, st.steps).g
+            extra = math.ceil(oracle.n * oracle.fpe_per_grad)
+        else:
+            g1 = st.g
+        fd, r = oracle.fd_check(u, np.asarray(g1), k, st.steps)
+        return fd, r + extra
 
     @staticmethod
     def _zo_move(oracle, trial, Jt, info, seed: list):
@@ -283,7 +318,7 @@ class Gradient:
             Jt = float(np.asarray(oracle.deployed([trial]))[0])
             rollouts += n
             if math.isfinite(Jt) and (Jt <= state.J or (tries == MAX_TRIES and force)):
-                gt, info, r, gr, ok = self.estimate(oracle, trial, k + 1, state.steps, state.seed)
+                gt, info, r, gr, ok = self.estimate(oracle, trial, k + 1, state.steps, state.seed, state.info)
                 rollouts, grad_rollouts = rollouts + r, grad_rollouts + gr
                 if ok:
                     moved = (trial, Jt, gt, info)
@@ -350,7 +385,7 @@ class Gradient:
             new = dict(scale=scale)
         st = dataclasses.replace(state, step=k + 1, **cost, **new)
         if st.step == st.steps:
-            fd, fd_r = oracle.fd_check(np.asarray(st.u), np.asarray(st.info.get("g1", st.g)), k, st.steps)
+            fd, fd_r = self._check(oracle, st, k)
             st = dataclasses.replace(st, fd_last=fd, fd_rollouts=st.fd_rollouts + fd_r)
         vals = oracle.values(np.asarray(st.u))
         row = {"step": k, **state.info, "grad": list(state.g), "skipped": moved is None, "tries": tries,
@@ -381,15 +416,25 @@ class Alpha(Gradient):
     def step_cost(self, oracle) -> float:
         return oracle.n * (1 + oracle.fpe_per_grad + 2 * oracle.cfg.zo_pairs)
 
-    def estimate(self, oracle, u, step, steps, seed):
+    def estimate(self, oracle, u, step, steps, seed, prev=None):
         cfg = oracle.cfg
-        ev = oracle.surrogate(u, step, steps)
         g0, G0, r = zeroth_order(oracle, u, cfg.zo_pairs, cfg.sigma, np.random.default_rng([seed, step]))
+        lazy = prev.get("lazy", 0) if prev else 0
+        if prev and prev.get("alpha", 1.0) < ALPHA_LAZY and lazy < LAZY:
+            # The first-order gradient weighed almost nothing at the last point (its variance,
+            # or the bias guard): near there the tangents are as wrong (a chaotic loop's, Metz
+            # et al. 2021), and they cost as much as the zeroth-order estimate. Skip them for
+            # LAZY estimates.
+            info = {**{k: math.nan for k in prev if k.startswith("term_")}, "objective": math.nan,
+                    "grad_norm": math.nan, "grad_snr": math.nan, "n_masked": 0, "n_grad_dropped": 0,
+                    "alpha": 0.0, "bias_guard": True, "lazy": lazy + 1}
+            return g0, info, r, 0, bool(np.all(np.isfinite(g0)))
+        ev = oracle.surrogate(u, step, steps)
         g1 = np.asarray(ev.g, float)
         a, biased = alpha_weight(g1, ev.C, G0) if trusted(oracle, ev) else (0.0, True)
         g = a * g1 + (1 - a) * g0 if a > 0 else g0
         # g1: the first-order gradient, the one the finite-difference checks judge.
-        info = {**self._info(oracle, ev), "alpha": a, "bias_guard": biased, "g1": g1.tolist()}
+        info = {**self._info(oracle, ev), "alpha": a, "bias_guard": biased, "g1": g1.tolist(), "lazy": 0}
         return g, info, r, oracle.n, bool(np.all(np.isfinite(g)))
 
 

@@ -54,7 +54,13 @@ def build_optimizer(cfg: TuneConfig, steps: int | None = None):
     steps = steps or cfg.steps
     lr = (optax.cosine_decay_schedule(cfg.learning_rate, steps) if cfg.schedule == "cosine"
           else cfg.learning_rate)
-    inner = optax.chain(optax.clip_by_global_norm(cfg.clip), getattr(optax, cfg.optimizer)(lr))
+    if cfg.optimizer == "bfgs":
+        from .quasi_newton import bfgs
+
+        # Clipping the gradient would falsify the secant pairs; the step is capped instead.
+        inner = bfgs(cfg.learning_rate)
+    else:
+        inner = optax.chain(optax.clip_by_global_norm(cfg.clip), getattr(optax, cfg.optimizer)(lr))
     # The line search follows only trusted gradients; this guard keeps the moments clean
     # should a non-finite one ever reach the optimiser.
     return optax.apply_if_finite(inner, max_consecutive_errors=steps + 1)
