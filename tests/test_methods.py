@@ -299,3 +299,59 @@ def test_alpha_skips_the_first_order_gradient_where_it_weighed_nothing_and_count
     assert o.count["grad"] == st.grad_rollouts + extra
     assert st.fd_rollouts == o.count["fd"] + (math.ceil(o.n * o.fpe_per_grad) if extra else 0)
     assert st.best_J < 1e-4
+
+
+def test_a_stalled_descent_restarts_from_the_next_explored_start():
+    """The best explored start lies in a shallow basin (minimum 0.1 at a); the deep, narrow one
+    (minimum -0.5 at b) holds explored starts of higher objective. After STALL steps without a
+    better point the descent moves to the next start, best first, until one lies in the deep
+    basin; every restart is at an explored point, with the best point so far kept."""
+    from ehss_jax.tune.methods import explore_ranked
+
+    a, b = np.array([0.25, 0.3]), np.array([0.75, 0.7])
+
+    def f(u):
+        u = np.asarray(u, float)
+        return float(min(0.1 + 4 * np.sum((u - a) ** 2), -0.5 + 30 * np.sum((u - b) ** 2)))
+
+    def g(u):
+        u = np.asarray(u, float)
+        la, lb = 0.1 + 4 * np.sum((u - a) ** 2), -0.5 + 30 * np.sum((u - b) ** 2)
+        return 8 * (u - a) if la < lb else 60 * (u - b)
+
+    cfg = config(steps=10_000, starts=16, optimizer="bfgs")
+    o = Oracle(cfg, f, g, [0.3, 0.35])
+    ranked, _, _ = explore_ranked(Oracle(cfg, f, g, [0.3, 0.35]), 16, seed=24)
+    # The premise: the best start is in the shallow basin, a later one in the deep basin.
+    assert f(ranked[0][0]) == pytest.approx(0.1 + 4 * np.sum((ranked[0][0] - a) ** 2))
+    assert any(np.linalg.norm(u - b) < 0.15 for u, _ in ranked[1:])
+    st = run_method(o, METHODS["gradient"](), None, False, budget=3000, seed=24)
+    restarts = [r for r in st.history if r["restart"]]
+    assert st.restarts == len(restarts) >= 1
+    starts = {tuple(np.round(u, 12)) for u, _ in ranked}
+    for r in restarts:
+        assert tuple(round(r[f"param:k{i}"], 12) for i in range(2)) in starts
+    assert st.best_J < -0.49 and np.allclose(st.best_u, b, atol=0.01)
+    # Without the other starts (starts = 0) it stays in the shallow basin.
+    o0 = Oracle(config(steps=10_000, starts=0, optimizer="bfgs"), f, g, ranked[0][0])
+    st0 = run_method(o0, METHODS["gradient"](), None, False, budget=3000, seed=24)
+    assert st0.best_J > 0.09 and st0.restarts == 0
+
+
+def test_a_descent_state_resumes_through_its_json_meta_to_the_same_result():
+    """A checkpoint's meta (JSON) keeps the explored starts still queued, the stall count and
+    the restarts: a run resumed from it at every step ends where the uninterrupted one does."""
+    import json
+
+    from ehss_jax.tune.methods import GradientState
+
+    f, g = two_basins()
+    cfg = config(steps=10_000, starts=8, optimizer="bfgs")
+    ref = run_method(Oracle(cfg, f, g, [0.25, 0.3]), METHODS["gradient"](), None, False, budget=2000, seed=2)
+    o, m = Oracle(cfg, f, g, [0.25, 0.3]), METHODS["gradient"]()
+    st = m.init(o, 2000, 2)
+    while not m.done(o, st):
+        st = m.step(o, st, lambda: 0.0)
+        st = GradientState.from_meta(json.loads(json.dumps(st.meta())), st.u, st.opt_state)
+    assert st.best_u == ref.best_u and st.best_J == ref.best_J and st.queue == ref.queue
+    assert (st.restarts, st.stall, st.step) == (ref.restarts, ref.stall, ref.step)

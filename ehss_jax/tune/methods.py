@@ -45,6 +45,10 @@ BIAS_GUARD = 3.0
 # weighed under ALPHA_LAZY (or the bias guard rejected it), before it computes it again.
 LAZY = 3
 ALPHA_LAZY = 0.1
+# A descent restarts from its next explored start after STALL steps in a row that did not lower
+# the best deployed training objective by a relative STALL_RTOL.
+STALL = 3
+STALL_RTOL = 1e-6
 
 
 def norm(g) -> float:
@@ -102,13 +106,14 @@ def zeroth_order(oracle, u, pairs: int, sigma: float, rng) -> tuple[np.ndarray, 
     return G.mean(axis=0), G, 2 * pairs * oracle.n
 
 
-def explore(oracle, starts: int, seed: int) -> tuple[np.ndarray, float, float, int]:
+def explore_ranked(oracle, starts: int, seed: int) -> tuple[list, float, int]:
     """The start of a gradient-informed method: the initial gains and ``starts`` scrambled
     Sobol points of the normalised box, each evaluated on the law as deployed and the
-    training draws; ``(u, J)`` of the best finite one, the initial gains' ``J0`` and the
-    rollouts spent (``(starts + 1) * n``). A local method started at the thesis's gains
-    finds the basin nearest them; the optima of the shipped configs lie elsewhere (README,
-    "Tuning methods at equal cost"). With ``starts = 0`` it is the initial gains."""
+    training draws; ``(ranked, J0, rollouts)``: the finite points as ``(u, J)``, best first
+    (the initial gains alone if none is finite), the initial gains' ``J0`` and the rollouts
+    spent (``(starts + 1) * n``). A local method started at the thesis's gains finds the
+    basin nearest them; the optima of the shipped configs lie elsewhere (README, "Tuning
+    methods at equal cost"). With ``starts = 0`` it is the initial gains."""
     u0 = np.asarray(oracle.u0, float)
     us = [u0]
     if starts > 0:
@@ -120,9 +125,15 @@ def explore(oracle, starts: int, seed: int) -> tuple[np.ndarray, float, float, i
             warnings.simplefilter("ignore", UserWarning)
             us += list(sob.random(starts))
     J = np.asarray(oracle.deployed(np.asarray(us)), float)
-    Jr = np.where(np.isfinite(J), J, np.inf)
-    i = int(np.argmin(Jr)) if np.isfinite(Jr).any() else 0
-    return np.asarray(us[i], float), float(J[i]), float(J[0]), len(us) * oracle.n
+    order = [int(i) for i in np.argsort(np.where(np.isfinite(J), J, np.inf), kind="stable") if np.isfinite(J[i])]
+    ranked = [(np.asarray(us[i], float), float(J[i])) for i in order] or [(u0, float(J[0]))]
+    return ranked, float(J[0]), len(us) * oracle.n
+
+
+def explore(oracle, starts: int, seed: int) -> tuple[np.ndarray, float, float, int]:
+    """:func:`explore_ranked`'s best point: ``(u, J, J0, rollouts)``."""
+    ranked, J0, r = explore_ranked(oracle, starts, seed)
+    return ranked[0][0], ranked[0][1], J0, r
 
 
 def alpha_weight(g1, C, G0) -> tuple[float, bool]:
@@ -183,20 +194,24 @@ class GradientState:
     best_step: int
     fd_first: float = math.nan
     fd_last: float = math.nan
+    queue: tuple = ()  # the other explored starts, best first: ((u, J), ...)
+    stall: int = 0  # steps in a row that did not improve the best deployed objective
+    restarts: int = 0
 
     ARRAYS = ("u", "opt_state")  # what a checkpoint stores as arrays; the rest is its JSON meta
 
     def meta(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in self.ARRAYS}
         return {**d, "history": list(self.history), "curve": list(self.curve), "best_u": list(self.best_u),
-                "g": list(self.g)}
+                "g": list(self.g), "queue": [[list(u), J] for u, J in self.queue]}
 
     @classmethod
     def from_meta(cls, meta: dict, u, opt_state) -> "GradientState":
         names = {f.name for f in dataclasses.fields(cls)} - set(cls.ARRAYS)
         kw = {k: v for k, v in meta.items() if k in names}
         return cls(u=u, opt_state=opt_state, **{**kw, "history": tuple(kw["history"]), "curve": tuple(kw["curve"]),
-                                                "best_u": tuple(kw["best_u"]), "g": tuple(kw["g"])})
+                                                "best_u": tuple(kw["best_u"]), "g": tuple(kw["g"]),
+                                                "queue": tuple((tuple(u), J) for u, J in kw.get("queue", ()))})
 
 
 class Gradient:
@@ -239,21 +254,40 @@ class Gradient:
     def init(self, oracle, budget=None, seed=None) -> GradientState:
         cfg = oracle.cfg
         seed = cfg.seed if seed is None else seed
-        u0, J, J0, r_start = explore(oracle, cfg.starts, seed)
+        ranked, J0, r_start = explore_ranked(oracle, cfg.starts, seed)
+        u0, J = ranked[0]
         steps = cfg.steps if budget is None else max(1, int((budget - r_start) // self.step_cost(oracle)))
-        g, info, r, gr, ok = self.estimate(oracle, u0, 0, steps, seed)
-        if not ok:
-            # No trusted gradient at the start and no earlier point to back off to: the
-            # zeroth-order estimate on the deployed law gives the first direction.
-            g, _, r0 = zeroth_order(oracle, u0, cfg.zo_pairs, cfg.sigma, np.random.default_rng([seed, 0]))
-            info, r = {**info, "fallback": "zeroth-order"}, r + r0
+        g, info, r, gr = self._first_estimate(oracle, u0, 0, steps, seed)
         fd, fd_r = oracle.fd_check(u0, np.asarray(info.get("g1", g)), 0, steps)
         st = GradientState(step=0, steps=steps, budget=budget, seed=seed, u=oracle.place(jnp.asarray(u0)),
                            g=tuple(g.tolist()), info=info, opt_state=oracle.place(oracle.opt(steps).init(jnp.asarray(u0))),
                            J=J, scale=1.0, history=(), curve=(), wall_s=0.0, train_initial=J0, rollouts=r_start + r,
                            grad_rollouts=gr, fd_rollouts=fd_r, best_J=J, best_u=tuple(u0.tolist()), best_step=0,
-                           fd_first=fd)
+                           fd_first=fd, queue=tuple((tuple(u.tolist()), Jq) for u, Jq in ranked[1:]))
         return dataclasses.replace(st, curve=({"fpe": fpe(oracle, st), "best_train": J, "best_u": list(st.best_u)},))
+
+    def _first_estimate(self, oracle, u, step, steps, seed):
+        """``(g, info, rollouts, grad_rollouts)`` at a start, where there is no earlier point
+        to back off to: the zeroth-order estimate on the deployed law gives the first
+        direction if the surrogate's cannot be trusted."""
+        cfg = oracle.cfg
+        g, info, r, gr, ok = self.estimate(oracle, u, step, steps, seed)
+        if not ok:
+            g, _, r0 = zeroth_order(oracle, u, cfg.zo_pairs, cfg.sigma, np.random.default_rng([seed, step, 3]))
+            info, r = {**info, "fallback": "zeroth-order"}, r + r0
+        return g, info, r, gr
+
+    def _restart(self, oracle, st: GradientState) -> GradientState:
+        """The descent from the next explored start (best first): after :data:`STALL` steps
+        without a better deployed objective the basin is spent, and the budget is better
+        used in another; the best point so far is kept."""
+        (u, J), queue = st.queue[0], st.queue[1:]
+        u = np.asarray(u, float)
+        g, info, r, gr = self._first_estimate(oracle, u, st.step, st.steps, st.seed)
+        return dataclasses.replace(st, u=oracle.place(jnp.asarray(u)), J=J, g=tuple(g.tolist()), info=info,
+                                   opt_state=oracle.place(oracle.opt(st.steps).init(jnp.asarray(u))), scale=1.0,
+                                   queue=queue, stall=0, restarts=st.restarts + 1, rollouts=st.rollouts + r,
+                                   grad_rollouts=st.grad_rollouts + gr)
 
     def done(self, oracle, state: GradientState) -> bool:
         if state.budget is None:
@@ -387,6 +421,12 @@ class Gradient:
         if st.step == st.steps:
             fd, fd_r = self._check(oracle, st, k)
             st = dataclasses.replace(st, fd_last=fd, fd_rollouts=st.fd_rollouts + fd_r)
+        better = st.best_J < state.best_J * (1 - STALL_RTOL)
+        st = dataclasses.replace(st, stall=0 if better else state.stall + 1)
+        restart = (st.stall >= STALL and bool(st.queue) and not self.done(oracle, st)
+                   and (state.budget is None or fpe(oracle, st) + 2 * self.step_cost(oracle) <= state.budget))
+        if restart:
+            st = self._restart(oracle, st)
         vals = oracle.values(np.asarray(st.u))
         row = {"step": k, **state.info, "grad": list(state.g), "skipped": moved is None, "tries": tries,
                "scale": scale, "horizon": cfg.horizon_at(k, state.steps),
@@ -400,6 +440,8 @@ class Gradient:
         row["zeroth_order"] = moved is not None and "fallback" in moved[3]
         # Moved along the zeroth-order estimate after the surrogate's direction failed.
         row["zeroth_order_search"] = zo_search
+        # Left the basin: the next step starts from the next explored start (these params).
+        row["restart"] = restart
         return dataclasses.replace(st, history=state.history + (row,), wall_s=row["wall_s"],
                                    curve=state.curve + ({"fpe": row["fpe"], "best_train": st.best_J,
                                                          "best_u": list(st.best_u)},))
