@@ -225,7 +225,8 @@ class Gradient:
     zeroth-order estimate there if its gradient cannot be trusted), so that no point is
     repeated for more than a step (a non-monotone search: the selected gains are the best
     deployed training objective over every accepted point). A successful first try doubles
-    the scale back towards 1."""
+    the scale back towards 1. After :data:`STALL` steps without a better deployed objective
+    the descent restarts from the next explored start (:func:`explore_ranked`), best first."""
 
     name = "gradient"
     checkpointed = True
