@@ -63,7 +63,7 @@ def _one(tuner, name: str, seed: int, budget: float, progress: bool) -> dict:
             "params": dict(zip(tuner.cfg.keys, tuner.values(u).tolist())),
             "curve": [{"fpe": c["fpe"], "test": float(t)} for c, t in zip(pts, test)],
             "skipped": int(sum(r["skipped"] for r in getattr(st, "history", ()))),
-            "steps": int(getattr(st, "steps", getattr(st, "generations", 0)))}
+            "steps": int(getattr(st, "step", getattr(st, "generation", 0)))}  # taken, not planned
 
 
 def _fpe_to(run: dict, target: float) -> float:

@@ -636,7 +636,9 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "backtracked_steps": int(sum(r["tries"] > 1 for r in history)),
         "gradient_snr": _snr_summary(history),
         "rollouts": int(state.rollouts), "grad_rollouts": int(state.grad_rollouts),
-        "steps": state.steps if descent else state.generations,
+        # Taken, not planned: a budget plans a descent's steps at full cost, and cheaper steps
+        # (lazy estimates, short line searches) let it take more.
+        "steps": state.step if descent else state.generation,
         "n_train": cfg.n_train, "n_test": cfg.n_test,
         "phi_deployed": {k: float(np.ravel(getter(k)(tuner.problem.host_batch(TEST)))[0]) for k in cfg.phi_train},
         "wall_s": method_wall + (time.perf_counter() - t0),
