@@ -470,7 +470,7 @@ class Alpha(Gradient):
             # LAZY estimates.
             info = {**{k: math.nan for k in prev if k.startswith("term_")}, "objective": math.nan,
                     "grad_norm": math.nan, "grad_snr": math.nan, "n_masked": 0, "n_grad_dropped": 0,
-                    "alpha": 0.0, "bias_guard": True, "lazy": lazy + 1}
+                    "alpha": 0.0, "bias_guard": None, "lazy": lazy + 1}
             return g0, info, r, 0, bool(np.all(np.isfinite(g0)))
         ev = oracle.surrogate(u, step, steps)
         g1 = np.asarray(ev.g, float)

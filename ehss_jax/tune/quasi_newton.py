@@ -1,12 +1,13 @@
 """A dense BFGS direction as an optax transform, for the descent's few gains.
 
-Adam scales each gain by its own gradient history, which in a narrow curved valley (the
-smooth backstepping laws' ``lam_max`` against ``eps1``, README "Tuning methods at equal
-cost") zig-zags across the valley at the learning rate. BFGS learns the valley's
-curvature from the secant pairs of the accepted steps (Nocedal and Wright, *Numerical
-Optimization*, 2nd ed., algorithm 6.1 and eq. 6.17), so that a unit step along its
-direction is a Newton step once the pairs have seen the valley. With at most a few gains
-the P x P inverse Hessian is cheaper than any limited-memory form.
+Adam scales each gain by its own gradient history and moves at most about its learning
+rate per step; BFGS learns the objective's curvature from the secant pairs of the accepted
+steps (Nocedal and Wright, *Numerical Optimization*, 2nd ed., algorithm 6.1 and eq. 6.17),
+so that a unit step along its direction is a Newton step once the pairs have seen a
+valley, however it lies across the gains. With at most a few gains the P x P inverse
+Hessian is cheaper than any limited-memory form. What it did on the shipped configs is
+measured in the README ("Tuning methods at equal cost"); a test checks its convergence on
+an ill-conditioned quadratic and the secant condition.
 
 The transform returns the step (the negative direction, to be added to the parameters);
 the caller's line search scales it down. A pair whose curvature ``s.y`` is not positive (a
