@@ -56,7 +56,7 @@ def criteria(summary: dict) -> dict:
     return {"best_gradient_informed": best, "best_test": gi[best]["test_final_median"],
             "cmaes_test": c["test_final_median"], "no_worse": gi[best]["test_final_median"] <= c["test_final_median"],
             "fpe_fraction_to_cmaes": None if f is None else f / summary["budget_fpe"],
-            "max_skipped_fraction": max(v["skipped_steps"] / max(v["steps"], 1) for k, v in gi.items()
+            "max_skipped_fraction": max(v["skipped_fraction"] for k, v in gi.items()
                                         if k != "guided_es")}
 
 

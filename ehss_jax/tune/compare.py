@@ -87,7 +87,9 @@ def summarise(runs: dict, budget: float) -> dict:
                      "test_final_max": float(t.max()), "fpe": float(np.median([r["fpe"] for r in rs])),
                      "fpe_to_cmaes": med if med is not None and math.isfinite(med) else None,
                      "wall_s": float(np.median([r["wall_s"] for r in rs])), "seeds": len(rs),
-                     "skipped_steps": int(max(r["skipped"] for r in rs)), "steps": int(rs[0]["steps"])}
+                     "skipped_steps": int(max(r["skipped"] for r in rs)), "steps": int(rs[0]["steps"]),
+                     # per seed: its own skipped steps over its own steps taken
+                     "skipped_fraction": float(max(r["skipped"] / max(r["steps"], 1) for r in rs))}
     return {"budget_fpe": budget, "cmaes_target": target, "methods": out}
 
 
