@@ -49,6 +49,8 @@ ALPHA_LAZY = 0.1
 # the best deployed training objective by a relative STALL_RTOL.
 STALL = 3
 STALL_RTOL = 1e-6
+# The most steps a budgeted descent without a decaying schedule takes, in its planned steps.
+STEP_CAP = 4
 
 
 def norm(g) -> float:
@@ -299,7 +301,7 @@ class Gradient:
         # cost less, so a constant learning rate steps on (to a cap) until the budget is
         # spent. A cosine one has decayed to zero by then; BFGS has no schedule.
         decays = oracle.cfg.schedule == "cosine" and oracle.cfg.optimizer != "bfgs"
-        return state.step >= state.steps * (1 if decays else 4)
+        return state.step >= state.steps * (1 if decays else STEP_CAP)
 
     def checkpoint_due(self, oracle, state: GradientState) -> bool:
         return state.step % oracle.cfg.checkpoint_every == 0 or self.done(oracle, state)

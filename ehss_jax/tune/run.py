@@ -39,7 +39,7 @@ from ..runspec import paired, scores, test_hook, wins
 from ..scenarios import getter
 from . import objective as O
 from .config import TEST, TRAIN, TuneConfig
-from .methods import METHODS, GradientState, fpe, norm
+from .methods import METHODS, STEP_CAP, GradientState, fpe, norm
 from .problem import Problem, make_grad_fn, make_objective_many
 
 CHECKPOINT = "checkpoint.npz"
@@ -114,8 +114,7 @@ def _read_checkpoint(out: str, cfg: TuneConfig) -> tuple[dict, dict] | None:
     R.check_code(meta, out, "--resume", CHECKPOINT)
     P = len(cfg.params)
     bad_field = [k for k, t in _META_FIELDS.items() if not isinstance(meta.get(k), t) or isinstance(meta.get(k), bool)]
-    # A budgeted descent without a decaying schedule steps on to four times its planned steps.
-    if bad_field or not 0 < meta["step"] <= 4 * meta["steps"] or len(meta["history"]) != meta["step"] \
+    if bad_field or not 0 < meta["step"] <= STEP_CAP * meta["steps"] or len(meta["history"]) != meta["step"] \
             or len(meta["best_u"]) != P or len(meta["g"]) != P or not 1 <= meta["fpe_per_grad"] <= 1e3 \
             or (cfg.budget is None and meta["steps"] != cfg.steps) \
             or not all(isinstance(x, _NUMBER) and not isinstance(x, bool) for x in meta["g"] + meta["best_u"]) \
