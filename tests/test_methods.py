@@ -126,34 +126,6 @@ def test_the_line_search_backs_off_a_wall_where_the_gradient_is_not_finite():
     assert st.best_J < 0.02
 
 
-@pytest.mark.parametrize("lr", [0.01, 0.2])
-def test_a_first_trial_that_improved_doubles_while_the_objective_falls(lr):
-    """The line search's growth: from u0 along the exact gradient step d = -lr g of a
-    quadratic, the accepted point is the best of u0 + 2^j d, j = 0..MAX_GROW, stopping at
-    the first doubling that does not improve (computed here independently), and each
-    doubling tried is one batch of rollouts counted by the oracle."""
-    from ehss_jax.tune.methods import MAX_GROW
-
-    f, g = quad([0.6, 0.4])
-    u0 = np.array([0.2, 0.8])
-    o = Oracle(config(steps=5, optimizer="sgd", learning_rate=lr, clip=100.0), f, g, u0)
-    m = METHODS["gradient"]()
-    st = m.init(o)
-    before = o.count["deployed"]
-    st = m.step(o, st, lambda: 0.0)
-    d = -lr * g(u0)
-    best, tried = u0 + d, 1
-    for j in range(1, MAX_GROW + 1):
-        tried += 1
-        if not f(u0 + 2**j * d) < f(best):
-            break
-        best = u0 + 2**j * d
-    np.testing.assert_allclose(np.asarray(st.u), best, rtol=1e-12)
-    assert st.history[0]["grew"] == round(math.log2(np.linalg.norm(best - u0) / np.linalg.norm(d)))
-    assert o.count["deployed"] - before == tried * o.n
-    assert (lr == 0.01) == (st.history[0]["grew"] == MAX_GROW)
-
-
 def test_guided_es_converges_where_a_biased_gradient_stalls():
     c = np.array([0.5, 0.5, 0.5])
     u0 = np.array([0.2, 0.2, 0.2])

@@ -38,9 +38,6 @@ import numpy as np
 
 # Halvings of the step a line search tries before it moves anyway (to the last finite trial).
 MAX_TRIES = 4
-# Doublings of a first trial that improved the deployed objective that a line search tries,
-# while they keep improving it (a trial costs one batch, an estimate several).
-MAX_GROW = 3
 # The bias guard of the alpha-order estimator: the first-order gradient is rejected when it
 # lies this many standard errors from the zeroth-order one (Suh et al. 2022, section 4).
 BIAS_GUARD = 3.0
@@ -229,9 +226,8 @@ class Gradient:
     estimate of the deployed objective instead, and its last trial is taken anyway (on the
     zeroth-order estimate there if its gradient cannot be trusted), so that no point is
     repeated for more than a step (a non-monotone search: the selected gains are the best
-    deployed training objective over every accepted point). A first trial that improved is
-    doubled while the deployed objective keeps falling (:meth:`_grow`), and the scale of
-    the next step doubles back towards 1. After :data:`STALL` steps without a better deployed objective
+    deployed training objective over every accepted point). A successful first try doubles
+    the scale back towards 1. After :data:`STALL` steps without a better deployed objective
     the descent restarts from the next explored start (:func:`explore_ranked`), best first."""
 
     name = "gradient"
@@ -343,12 +339,11 @@ class Gradient:
 
     def _search(self, oracle, state: GradientState, u, updates, left: float, force: bool):
         """The backtracking line search along ``updates`` from ``u``: ``(moved, improved,
-        tries, scale, rollouts, grad_rollouts, grew)``. ``moved`` is ``(trial, J, g, info)`` of
-        the accepted trial (or None); ``improved``, a better trial whose gradient could not be
-        trusted; ``grew``, the doublings of a first trial that improved (:meth:`_grow`).
-        ``force`` takes the last trial even if worse (a non-monotone search)."""
+        tries, scale, rollouts, grad_rollouts)``. ``moved`` is ``(trial, J, g, info)`` of the
+        accepted trial (or None); ``improved``, a better trial whose gradient could not be
+        trusted. ``force`` takes the last trial even if worse (a non-monotone search)."""
         k, n, zo_cost = state.step, oracle.n, 2 * oracle.cfg.zo_pairs * oracle.n
-        rollouts, grad_rollouts, scale, moved, tries, improved, grew = 0, 0, state.scale, None, 0, None, 0
+        rollouts, grad_rollouts, scale, moved, tries, improved = 0, 0, state.scale, None, 0, None
         spent = lambda: rollouts + oracle.fpe_per_grad * grad_rollouts  # noqa: E731
         for tries in range(1, MAX_TRIES + 1):
             if spent() + self.step_cost(oracle) > left:
@@ -359,9 +354,6 @@ class Gradient:
                 break
             Jt = float(np.asarray(oracle.deployed([trial]))[0])
             rollouts += n
-            if tries == 1 and math.isfinite(Jt) and Jt < state.J:
-                trial, Jt, r, grew = self._grow(oracle, u, scale * updates, trial, Jt, left - spent())
-                rollouts += r
             if math.isfinite(Jt) and (Jt <= state.J or (tries == MAX_TRIES and force)):
                 gt, info, r, gr, ok = self.estimate(oracle, trial, k + 1, state.steps, state.seed, state.info)
                 rollouts, grad_rollouts = rollouts + r, grad_rollouts + gr
@@ -382,28 +374,7 @@ class Gradient:
                         break
                     improved = (Jt, tuple(trial), info)
             scale *= 0.5
-        return moved, improved, tries, scale, rollouts, grad_rollouts, grew
-
-    def _grow(self, oracle, u, d, trial, Jt, left: float):
-        """``(trial, J, rollouts, doublings)``: the first trial ``u + d`` improved, so the
-        step doubles (``u + 2^j d``, at most :data:`MAX_GROW` times) while the deployed
-        objective keeps falling, each doubling one batch of rollouts and the budget kept
-        for the estimate at the point it stops. With noisy estimates a quasi-Newton step
-        is often short by a large factor (its secant pairs see the noise as curvature),
-        and a trial costs a fraction of an estimate."""
-        r, grew = 0, 0
-        for j in range(1, MAX_GROW + 1):
-            if r + oracle.n + self.step_cost(oracle) > left:
-                break
-            t2 = np.clip(u + 2**j * d, 0.0, 1.0)
-            if np.array_equal(t2, trial):
-                break  # clipped onto the box's edge: no further along
-            J2 = float(np.asarray(oracle.deployed([t2]))[0])
-            r += oracle.n
-            if not (math.isfinite(J2) and J2 < Jt):
-                break
-            trial, Jt, grew = t2, J2, j
-        return trial, Jt, r, grew
+        return moved, improved, tries, scale, rollouts, grad_rollouts
 
     def step(self, oracle, state: GradientState, clock) -> GradientState:
         cfg, k, n = oracle.cfg, state.step, oracle.n
@@ -414,7 +385,7 @@ class Gradient:
         # The last trial is taken even if worse only along a zeroth-order direction, or when no
         # budget is left for one.
         zo_next = "fallback" not in state.info and self.step_cost(oracle) + zo_cost <= left
-        moved, improved, tries, scale, rollouts, grad_rollouts, grew = self._search(
+        moved, improved, tries, scale, rollouts, grad_rollouts = self._search(
             oracle, state, u, np.asarray(updates, float), left, force=not zo_next)
         spent = lambda: rollouts + oracle.fpe_per_grad * grad_rollouts  # noqa: E731
         zo_search = False
@@ -425,8 +396,8 @@ class Gradient:
             # zeroth-order estimate of the deployed objective at this point instead.
             g0, _, r = zeroth_order(oracle, u, cfg.zo_pairs, cfg.sigma, np.random.default_rng([state.seed, k + 1, 1]))
             updates, opt_new = oracle.update(state.steps)(jnp.asarray(g0), state.opt_state, jnp.asarray(u))
-            m2, improved, tries2, scale, r2, gr2, grew = self._search(oracle, state, u, np.asarray(updates, float),
-                                                                      left - spent() - r, force=True)
+            m2, improved, tries2, scale, r2, gr2 = self._search(oracle, state, u, np.asarray(updates, float),
+                                                                left - spent() - r, force=True)
             rollouts, grad_rollouts, tries = rollouts + r + r2, grad_rollouts + gr2, tries + tries2
             moved, zo_search = m2, m2 is not None
         if moved is None and improved is not None and spent() + zo_cost <= left:
@@ -460,7 +431,7 @@ class Gradient:
         if restart:
             st = self._restart(oracle, st)
         vals = oracle.values(np.asarray(st.u))
-        row = {"step": k, **state.info, "grad": list(state.g), "skipped": moved is None, "tries": tries, "grew": grew,
+        row = {"step": k, **state.info, "grad": list(state.g), "skipped": moved is None, "tries": tries,
                "scale": scale, "horizon": cfg.horizon_at(k, state.steps),
                **{f"param:{key}": float(v) for key, v in zip(cfg.keys, vals)},
                **{f"phi_train:{key}": float(v) for key, v in cfg.phi_at(k, state.steps).items()},
