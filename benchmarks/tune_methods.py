@@ -42,6 +42,7 @@ def _options(p):
 
 ARGS = parse_args(__doc__, _options) if __name__ == "__main__" else None
 
+from ehss_jax.errors import ConfigError  # noqa: E402
 from ehss_jax.tune.compare import GRADIENT_INFORMED, compare  # noqa: E402
 from ehss_jax.tune.config import load  # noqa: E402
 from ehss_jax.tune.run import prepare_dir, run_devices  # noqa: E402
@@ -60,14 +61,30 @@ def criteria(summary: dict) -> dict:
                                         if k != "guided_es")}
 
 
-def main(a) -> int:
-    rows = {}
+def _plan(a) -> list:
+    """``(path, cfg, out, resume)`` per config, every config and folder checked before any
+    run starts (a bad one is refused in one line, nothing written)."""
+    plan = []
     for path in a.configs:
         cfg = load(path)
         if a.budget is not None:
             cfg = dataclasses.replace(cfg, budget=a.budget)
         out = os.path.join(a.out, cfg.name)
-        resume = a.resume and os.path.exists(os.path.join(out, "config.toml"))
+        held = os.path.exists(os.path.join(out, "config.toml"))
+        if held and not a.resume:
+            raise ConfigError(f"--out {a.out}: {cfg.name} already holds a run; allowed: a new folder, or --resume")
+        plan.append((path, cfg, out, held))
+    return plan
+
+
+def main(a) -> int:
+    try:
+        plan = _plan(a)
+    except ConfigError as e:
+        print(f"tune_methods: {e}", file=sys.stderr)
+        return 2
+    rows = {}
+    for path, cfg, out, resume in plan:
         prepare_dir(cfg, out, resume, run_devices())
         s = compare(cfg, out, resume=resume, progress=not a.json, prepared=True)
         rows[cfg.name] = {"config": os.path.relpath(path), **criteria(s), "compare": s}
