@@ -126,6 +126,29 @@ def test_the_line_search_backs_off_a_wall_where_the_gradient_is_not_finite():
     assert st.best_J < 0.02
 
 
+@pytest.mark.parametrize("name", ["gradient", "alpha"])
+def test_a_budgeted_descent_on_a_rough_objective_never_skips_a_step(name):
+    """A quadratic under deterministic noise of 0.02 (a rough objective: most trials near
+    its minimum are worse): every step of a budgeted descent moves, to the last trial its
+    budget can pay for if no trial improved (a non-monotone search), down to the budget's
+    last step; the line search's scale, halved to nothing, starts again (before, the steps
+    rounded to zero and the point repeated for hundreds of steps, uncounted); no point is
+    repeated, and the best point is kept."""
+    fq, g = quad([0.6, 0.4])
+
+    def f(u):
+        h = np.frombuffer(np.asarray(u, float).tobytes(), np.uint32).sum()
+        return fq(u) + 0.02 * np.random.default_rng(int(h)).random()
+
+    for budget in (1500, 2300, 3100):
+        o = Oracle(config(steps=10_000, starts=4), f, g, [0.2, 0.8])
+        st = run_method(o, METHODS[name](), None, False, budget=budget, seed=0)
+        assert sum(r["skipped"] for r in st.history) == 0, (budget, [r["tries"] for r in st.history])
+        assert fpe(o, st) <= budget and st.best_J <= min(r["train_deployed_after"] for r in st.history)
+        pts = [tuple(r[f"param:k{i}"] for i in range(2)) for r in st.history]
+        assert all(a != b for a, b in zip(pts, pts[1:]))
+
+
 def test_guided_es_converges_where_a_biased_gradient_stalls():
     c = np.array([0.5, 0.5, 0.5])
     u0 = np.array([0.2, 0.2, 0.2])

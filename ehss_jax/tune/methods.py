@@ -49,6 +49,9 @@ ALPHA_LAZY = 0.1
 # the best deployed training objective by a relative STALL_RTOL.
 STALL = 3
 STALL_RTOL = 1e-6
+# The line search's scale below which a descent stops halving: it restarts (or, with no start
+# left, takes full steps again) rather than repeat its point.
+MIN_SCALE = 2.0**-10
 # The most steps a budgeted descent without a decaying schedule takes, in its planned steps.
 STEP_CAP = 4
 
@@ -350,11 +353,13 @@ class Gradient:
                 break  # no budget for another trial and its estimate
             trial = np.clip(u + scale * updates, 0.0, 1.0)
             if np.array_equal(trial, u):
-                moved = (trial, state.J, np.asarray(state.g), state.info)  # on the box's edge: nothing to try
-                break
+                break  # a step that rounds to nothing (on the box's edge, or a spent scale): not a move
             Jt = float(np.asarray(oracle.deployed([trial]))[0])
             rollouts += n
-            if math.isfinite(Jt) and (Jt <= state.J or (tries == MAX_TRIES and force)):
+            # The last trial: the search's last halving, or the last the budget can pay for
+            # with the estimate after it.
+            last = tries == MAX_TRIES or spent() + n + self.step_cost(oracle) > left
+            if math.isfinite(Jt) and (Jt <= state.J or (last and force)):
                 gt, info, r, gr, ok = self.estimate(oracle, trial, k + 1, state.steps, state.seed, state.info)
                 rollouts, grad_rollouts = rollouts + r, grad_rollouts + gr
                 if ok:
@@ -383,8 +388,9 @@ class Gradient:
         left = math.inf if state.budget is None else state.budget - fpe(oracle, state)
         updates, opt_new = oracle.update(state.steps)(jnp.asarray(state.g), state.opt_state, jnp.asarray(u))
         # The last trial is taken even if worse only along a zeroth-order direction, or when no
-        # budget is left for one.
-        zo_next = "fallback" not in state.info and self.step_cost(oracle) + zo_cost <= left
+        # budget is left for one after this search's own trials.
+        zo_next = ("fallback" not in state.info
+                   and MAX_TRIES * n + zo_cost + self.step_cost(oracle) <= left)
         moved, improved, tries, scale, rollouts, grad_rollouts = self._search(
             oracle, state, u, np.asarray(updates, float), left, force=not zo_next)
         spent = lambda: rollouts + oracle.fpe_per_grad * grad_rollouts  # noqa: E731
@@ -426,6 +432,10 @@ class Gradient:
             st = dataclasses.replace(st, fd_last=fd, fd_rollouts=st.fd_rollouts + fd_r)
         better = st.best_J < state.best_J * (1 - STALL_RTOL)
         st = dataclasses.replace(st, stall=0 if better else state.stall + 1)
+        if st.scale < MIN_SCALE:
+            # Halved to nothing: this point's directions are spent. Restart from the next
+            # start if one is left, and take full steps again (on the next estimate's direction).
+            st = dataclasses.replace(st, scale=1.0, stall=max(st.stall, STALL))
         restart = (st.stall >= STALL and bool(st.queue) and not self.done(oracle, st)
                    and (state.budget is None or fpe(oracle, st) + 2 * self.step_cost(oracle) <= state.budget))
         if restart:
