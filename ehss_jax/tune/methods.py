@@ -230,8 +230,11 @@ class Gradient:
     zeroth-order estimate there if its gradient cannot be trusted), so that no point is
     repeated for more than a step (a non-monotone search: the selected gains are the best
     deployed training objective over every accepted point). A successful first try doubles
-    the scale back towards 1. After :data:`STALL` steps without a better deployed objective
-    the descent restarts from the next explored start (:func:`explore_ranked`), best first."""
+    the scale back towards 1. After :data:`STALL` steps without a better deployed objective,
+    or once the scale has halved below :data:`MIN_SCALE` (then back to full steps), the
+    descent restarts from the next explored start (:func:`explore_ranked`), best first. Near
+    the budget's end the last trial it can pay for is taken even if worse, so a budgeted run
+    does not end on skipped steps."""
 
     name = "gradient"
     checkpointed = True
