@@ -359,8 +359,10 @@ class Gradient:
                 break  # a step that rounds to nothing (on the box's edge, or a spent scale): not a move
             Jt = float(np.asarray(oracle.deployed([trial]))[0])
             rollouts += n
-            # The last trial: the search's last halving, or the last the budget can pay for
-            # with the estimate after it.
+            # The last trial: the search's last halving, or the budget left after it could not
+            # pay for one more trial and a whole step (its trial and estimate) beyond that: a
+            # trial's margin over the loop's own check above, so the forced trial's estimate is
+            # always paid for.
             last = tries == MAX_TRIES or spent() + n + self.step_cost(oracle) > left
             if math.isfinite(Jt) and (Jt <= state.J or (last and force)):
                 gt, info, r, gr, ok = self.estimate(oracle, trial, k + 1, state.steps, state.seed, state.info)
