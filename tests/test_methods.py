@@ -28,8 +28,10 @@ class Oracle:
     """``f`` on the box, with a surrogate gradient ``grad`` (NaN where it is not defined) split
     over ``n`` draws; every evaluation counted."""
 
-    def __init__(self, cfg, f, grad, u0, ratio=3.0, spread=0.0):
+    def __init__(self, cfg, f, grad, u0, ratio=3.0, spread=0.0, screen_f=None):
         self.cfg, self.f, self.grad, self.n = cfg, f, grad, cfg.n_train
+        self.screen_f = screen_f or f  # the objective on the first few draws only
+        self.calls = []  # (points, draws) of every deployed evaluation
         self.u0 = np.asarray(u0, float)
         self.fpe_per_grad = ratio
         self.writer = False
@@ -37,10 +39,11 @@ class Oracle:
         self.count = {"deployed": 0, "grad": 0, "fd": 0}
         self._opt = {}
 
-    def deployed(self, us):
+    def deployed(self, us, n=None):
         us = np.atleast_2d(np.asarray(us, float))
-        self.count["deployed"] += len(us) * self.n
-        return np.array([self.f(u) for u in us])
+        self.count["deployed"] += len(us) * (self.n if n is None else n)
+        self.calls.append((us.copy(), n))
+        return np.array([(self.f if n is None else self.screen_f)(u) for u in us])
 
     def surrogate(self, u, step, steps=None):
         self.count["grad"] += self.n
@@ -140,8 +143,11 @@ def test_a_budgeted_descent_on_a_rough_objective_never_skips_a_step(name):
         h = np.frombuffer(np.asarray(u, float).tobytes(), np.uint32).sum()
         return fq(u) + 0.02 * np.random.default_rng(int(h)).random()
 
-    for budget in (1500, 2300, 3100):
-        o = Oracle(config(steps=10_000, starts=4), f, g, [0.2, 0.8])
+    # Past the wall u0 > 0.5 (the minimum is there) the surrogate's gradient is not finite, so
+    # every point there needs a zeroth-order estimate, which the budget's last steps cannot pay.
+    walled = lambda u: g(u) if u[0] < 0.5 else np.full(2, np.nan)  # noqa: E731
+    for grad, budget in itertools.product((g, walled), (1500, 2300, 3100, 1700, 2500)):
+        o = Oracle(config(steps=10_000, starts=4), f, grad, [0.2, 0.8])
         st = run_method(o, METHODS[name](), None, False, budget=budget, seed=0)
         assert sum(r["skipped"] for r in st.history) == 0, (budget, [r["tries"] for r in st.history])
         assert fpe(o, st) <= budget and st.best_J <= min(r["train_deployed_after"] for r in st.history)
@@ -238,6 +244,58 @@ def test_explore_keeps_the_initial_gains_when_they_are_best_and_counts_each_poin
     o = Oracle(config(starts=4), lambda u: math.nan if u[0] > 0.5 else float(u[1]), g, [0.4, 0.9])
     u, J, _, _ = explore(o, 4, seed=1)
     assert math.isfinite(J) and J <= 0.9 and u[0] <= 0.5 and J == u[1]
+
+
+def test_a_screen_ranks_the_starts_on_a_few_draws_and_the_best_of_them_on_all():
+    """Successive halving: the 12 Sobol points on 4 of the 16 training draws (a screen whose
+    objective misranks them), the best ceil(12 * 4 / 16) = 3 of those and the initial gains on
+    all 16; the start is the best of these on all draws, the other points follow unevaluated
+    in the screen's order; every evaluation counted."""
+    from ehss_jax.tune.methods import explore_ranked
+
+    f, g = quad([0.6, 0.4])
+    screen_f = lambda u: f(u) + 0.2 * math.cos(25 * u[0])  # noqa: E731
+    o = Oracle(config(starts=12, screen=4, n_train=16), f, g, [0.1, 0.9], screen_f=screen_f)
+    ranked, J0, r = explore_ranked(o, 12, seed=5)
+    (pts, n1), (full, n2) = o.calls
+    assert (len(pts), n1, len(full), n2) == (12, 4, 4, None)
+    by_screen = sorted(range(12), key=lambda i: screen_f(pts[i]))
+    assert np.array_equal(full[0], o.u0) and np.array_equal(full[1:], pts[by_screen[:3]])
+    best_full = min(full, key=f)
+    # The premise: the screen alone would have picked another start.
+    assert not np.array_equal(pts[by_screen[0]], best_full)
+    assert np.array_equal(ranked[0][0], best_full) and ranked[0][1] == f(best_full)
+    assert [J for _, J in ranked[:4]] == sorted(f(u) for u in full) and J0 == f(o.u0)
+    assert all(J is None for _, J in ranked[4:])
+    assert np.array_equal(np.array([u for u, _ in ranked[4:]]), pts[by_screen[3:]])
+    assert r == 12 * 4 + 4 * 16 == o.count["deployed"]
+
+
+def test_a_restart_from_a_screened_start_evaluates_it_on_every_draw():
+    """The stalled descent of the restart test below, its starts screened on 2 of 16 draws (2
+    promoted): restarts past them take screened points, each evaluated on every draw first,
+    its objective the one the line search compares against; the costs add up."""
+    a, b = np.array([0.25, 0.3]), np.array([0.75, 0.7])
+
+    def f(u):
+        u = np.asarray(u, float)
+        return float(min(0.1 + 4 * np.sum((u - a) ** 2), -0.5 + 30 * np.sum((u - b) ** 2)))
+
+    def g(u):
+        u = np.asarray(u, float)
+        la, lb = 0.1 + 4 * np.sum((u - a) ** 2), -0.5 + 30 * np.sum((u - b) ** 2)
+        return 8 * (u - a) if la < lb else 60 * (u - b)
+
+    o = Oracle(config(steps=10_000, starts=16, screen=2, n_train=16, optimizer="bfgs"), f, g, [0.3, 0.35],
+               screen_f=lambda u: -f(u))  # a screen that ranks the starts upside down
+    st = run_method(o, METHODS["gradient"](), None, False, budget=20_000, seed=24)
+    restarts = [row for row in st.history if row["restart"]]
+    assert len(restarts) > 2  # the premise: past the promoted starts
+    for row in restarts:
+        u = np.array([row["param:k0"], row["param:k1"]])
+        assert row["train_deployed_after"] == f(u)  # on every draw, not the screen's value
+    assert st.best_J == f(np.asarray(st.best_u)) < -0.49
+    assert st.rollouts + o.fpe_per_grad * st.grad_rollouts == o.count["deployed"] + o.fpe_per_grad * o.count["grad"]
 
 
 def test_bfgs_converges_on_an_ill_conditioned_quadratic_where_adam_does_not():

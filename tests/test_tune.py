@@ -136,6 +136,21 @@ def test_gradient_matches_central_differences(mode):
     assert np.isclose(J, J0[0], rtol=1e-12)
 
 
+def test_a_screen_evaluates_the_first_training_draws_alone():
+    """``deployed(us, m)``: the objective of the first ``m`` training draws, computed here from
+    the full batch's per-rollout metrics (mean rms error + 0.5 CVaR(50 %) of the steady-state
+    maximum over those draws)."""
+    tu = Tuner(small())
+    us = np.array([[0.4, 0.3], [0.7, 0.6]])
+    b, real, _ = tu.problem.batch(TRAIN)
+    _, M = tu.evaluate(us, b, real)
+    for m in (2, 4, None):  # None: all 6
+        n = tu.n if m is None else m
+        rms, mx = np.asarray(M.rms_error)[:, :n], np.asarray(M.max_abs_error_ss)[:, :n]
+        ref = rms.mean(axis=1) + 0.5 * np.sort(mx, axis=1)[:, -(n // 2):].mean(axis=1)  # alpha n whole
+        assert np.allclose(tu.deployed(us, m), ref, rtol=1e-12), m
+
+
 def test_forward_and_reverse_agree_and_values_do_not_retrace():
     grads = {}
     for mode in ("forward", "reverse"):
@@ -410,6 +425,9 @@ def _bad_config(extra_params="", **tune):
     (_bad_config(chaos='"yes"'), "tune.chaos"),
     (_bad_config(starts=-1), "tune.starts"),
     (_bad_config(starts=2.0), "tune.starts"),
+    (_bad_config(starts=4, screen=2), "tune.screen"),  # n_train = 2: nothing left to screen out
+    (_bad_config(screen=1), "tune.screen"),  # no starts to screen
+    (_bad_config(starts=4, screen=-1), "tune.screen"),
 ])
 def test_bad_configs_are_refused(tmp_path, refused, text, needle):
     p = tmp_path / "bad.toml"

@@ -36,7 +36,7 @@ TOP_KEYS = ("name", "scenario", "controller", "seed", "set", "set_file", "sample
             "provenance")
 TUNE_KEYS = ("steps", "optimizer", "learning_rate", "schedule", "clip", "gradient", "phi_train", "curriculum",
              "checkpoint_every", "baseline", "fd_step", "grad_outlier", "params", "objective", "method", "budget",
-             "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos", "starts", "constraint", "front", "penalty")
+             "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos", "starts", "screen", "constraint", "front", "penalty")
 # optax optimisers that take a learning rate as their first argument.
 OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb", "bfgs")
 REDUCES = ("mean", "max", "quantile", "cvar")
@@ -145,6 +145,7 @@ class TuneConfig:
     sigma: float = 0.05  # their perturbation, a fraction of the normalised box
     chaos: bool = True  # measure the gradient's growth with the horizon at the initial gains
     starts: int = 0  # Sobol points of the box a gradient-informed method starts from the best of
+    screen: int = 0  # training draws the starts are screened on first (0: every start on all of them)
     constraints: tuple = ()  # Constraint, ...
     front: Front | None = None
     penalty: float = 100.0  # rho of the exact penalty (ehss_jax.tune.objective)
@@ -210,6 +211,9 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
         raise ConfigError("tune: missing; add a [tune] table with steps, optimizer, learning_rate and "
                           "[tune.params.\"KEY\"] entries")
     opts = _options(tune)
+    if opts["screen"] >= n_train:
+        raise ConfigError(f"tune.screen: {opts['screen']} of n_train = {n_train} training draws; allowed: 0 (no screen) "
+                          f"or 1 to {n_train - 1}")
 
     # The structure this run builds: fixed structural keys plus the law.
     struct = {k: v for k, v in fixed.items() if k in STRUCTURAL or k in STRUCTURAL_NUMERIC}
@@ -318,10 +322,17 @@ def _options(tune: dict) -> dict:
     if isinstance(starts, bool) or not isinstance(starts, int) or not 0 <= starts <= 4096:
         raise ConfigError(f"tune.starts: {starts!r}; allowed: an integer from 0 to 4096 (Sobol points of the box "
                           "the gradient-informed methods start from the best of)")
+    screen = tune.get("screen", 0)
+    if isinstance(screen, bool) or not isinstance(screen, int) or screen < 0:
+        raise ConfigError(f"tune.screen: {screen!r}; allowed: 0 (no screen) or a number of training draws from 1 "
+                          "to n_train - 1 to rank the starts on first")
+    if screen and not starts:
+        raise ConfigError(f"tune.screen: {screen} without tune.starts; allowed: a screen only with starts >= 1 "
+                          "(it ranks the explored starts)")
     return dict(steps=steps, optimizer=optimizer, learning_rate=lr, schedule=schedule, clip=clip, gradient=gradient,
                 checkpoint_every=ckpt, baseline=baseline, fd_step=fd_step, grad_outlier=outlier, method=method,
                 budget=budget, fpe_per_grad_rollout=ratio, zo_pairs=pairs, sigma=sigma, chaos=chaos, starts=starts,
-                penalty=penalty)
+                screen=screen, penalty=penalty)
 
 
 def _params(params_raw, known, fixed, sample, explicit, scn, controller, scenario) -> list:

@@ -111,28 +111,53 @@ def zeroth_order(oracle, u, pairs: int, sigma: float, rng) -> tuple[np.ndarray, 
     return G.mean(axis=0), G, 2 * pairs * oracle.n
 
 
-def explore_ranked(oracle, starts: int, seed: int) -> tuple[list, float, int]:
-    """The start of a gradient-informed method: the initial gains and ``starts`` scrambled
-    Sobol points of the normalised box, each evaluated on the law as deployed and the
-    training draws; ``(ranked, J0, rollouts)``: the finite points as ``(u, J)``, best first
-    (the initial gains alone if none is finite), the initial gains' ``J0`` and the rollouts
-    spent (``(starts + 1) * n``). A local method started at the thesis's gains finds the
-    basin nearest them; the optima of the shipped configs lie elsewhere (README, "Tuning
-    methods at equal cost"). With ``starts = 0`` it is the initial gains."""
-    u0 = np.asarray(oracle.u0, float)
-    us = [u0]
+def start_points(u0, starts: int, seed: int) -> list:
+    """The initial gains ``u0`` and ``starts`` scrambled Sobol points of the normalised box."""
+    us = [np.asarray(u0, float)]
     if starts > 0:
         from scipy.stats import qmc
 
-        sob = qmc.Sobol(d=u0.size, scramble=True, seed=np.random.default_rng([seed, 2]))
+        sob = qmc.Sobol(d=us[0].size, scramble=True, seed=np.random.default_rng([seed, 2]))
         with warnings.catch_warnings():
             # Sobol is balanced at powers of two; any count is still a low-discrepancy prefix.
             warnings.simplefilter("ignore", UserWarning)
             us += list(sob.random(starts))
-    J = np.asarray(oracle.deployed(np.asarray(us)), float)
+    return us
+
+
+def explore_ranked(oracle, starts: int, seed: int) -> tuple[list, float, int]:
+    """The start of a gradient-informed method: the initial gains and ``starts`` scrambled
+    Sobol points of the normalised box, each evaluated on the law as deployed and the
+    training draws; ``(ranked, J0, rollouts)``: the points as ``(u, J)``, best first (the
+    initial gains alone if none is finite), the initial gains' ``J0`` and the rollouts spent.
+    A local method started at the thesis's gains finds the basin nearest them; the optima of
+    the shipped configs lie elsewhere (README, "Tuning methods at equal cost"). With
+    ``starts = 0`` it is the initial gains.
+
+    Without a screen every point costs ``n`` rollouts. With ``cfg.screen = m`` (successive
+    halving: Jamieson and Talwalkar, AISTATS 2016) the Sobol points are ranked on the first
+    ``m`` training draws, and the best ``ceil(starts m / n)`` of them, with the initial gains,
+    on all ``n`` (each rung the same rollouts); the others follow them in the ranking with
+    ``J = None``, to be evaluated on all draws when a restart takes one
+    (``starts m + (ceil(starts m / n) + 1) n`` rollouts)."""
+    u0 = np.asarray(oracle.u0, float)
+    us = start_points(u0, starts, seed)
+    m, n = (getattr(oracle.cfg, "screen", 0) if starts > 0 else 0), oracle.n
+    rest, rollouts = [], 0
+    if m:
+        Jm = np.asarray(oracle.deployed(np.asarray(us[1:]), m), float)
+        screened = [1 + int(i) for i in np.argsort(np.where(np.isfinite(Jm), Jm, np.inf), kind="stable")
+                    if np.isfinite(Jm[i])]
+        k = math.ceil(starts * m / n)
+        full = [0] + screened[:k]
+        rest = [(np.asarray(us[i], float), None) for i in screened[k:]]
+        rollouts = starts * m
+    else:
+        full = list(range(len(us)))
+    J = np.asarray(oracle.deployed(np.asarray([us[i] for i in full])), float)
     order = [int(i) for i in np.argsort(np.where(np.isfinite(J), J, np.inf), kind="stable") if np.isfinite(J[i])]
-    ranked = [(np.asarray(us[i], float), float(J[i])) for i in order] or [(u0, float(J[0]))]
-    return ranked, float(J[0]), len(us) * oracle.n
+    ranked = [(np.asarray(us[full[i]], float), float(J[i])) for i in order] or [(u0, float(J[0]))]
+    return ranked + rest, float(J[0]), rollouts + len(full) * n
 
 
 def explore(oracle, starts: int, seed: int) -> tuple[np.ndarray, float, float, int]:
@@ -233,8 +258,10 @@ class Gradient:
     the scale back towards 1. After :data:`STALL` steps without a better deployed objective,
     or once the scale has halved below :data:`MIN_SCALE` (then back to full steps), the
     descent restarts from the next explored start (:func:`explore_ranked`), best first. Near
-    the budget's end the last trial it can pay for is taken even if worse, so a budgeted run
-    does not end on skipped steps."""
+    the budget's end the last trial it can pay for is taken even if worse, and where the
+    budget cannot pay for the zeroth-order estimate a trial without a trusted gradient needs,
+    the step's direction is kept (:meth:`_last_move`), so a budgeted run does not end on
+    skipped steps."""
 
     name = "gradient"
     checkpointed = True
@@ -291,9 +318,17 @@ class Gradient:
         without a better deployed objective the basin is spent, and the budget is better
         used in another; the best point so far is kept."""
         (u, J), queue = st.queue[0], st.queue[1:]
-        u = np.asarray(u, float)
+        u, r0, best = np.asarray(u, float), 0, {}
+        if J is None:
+            # Screened only (explore_ranked): its objective on every training draw first. A
+            # screen that ranked it low may have been wrong, so it can be the best so far.
+            J, r0 = float(oracle.deployed([u])[0]), oracle.n
+            J = J if math.isfinite(J) else math.inf
+            if J < st.best_J:
+                best = dict(best_J=J, best_u=tuple(u.tolist()), best_step=st.step)
         g, info, r, gr = self._first_estimate(oracle, u, st.step, st.steps, st.seed)
-        return dataclasses.replace(st, u=oracle.place(jnp.asarray(u)), J=J, g=tuple(g.tolist()), info=info,
+        r += r0
+        return dataclasses.replace(st, **best, u=oracle.place(jnp.asarray(u)), J=J, g=tuple(g.tolist()), info=info,
                                    opt_state=oracle.place(oracle.opt(st.steps).init(jnp.asarray(u))), scale=1.0,
                                    queue=queue, stall=0, restarts=st.restarts + 1, rollouts=st.rollouts + r,
                                    grad_rollouts=st.grad_rollouts + gr)
@@ -343,6 +378,14 @@ class Gradient:
         g0, _, r = zeroth_order(oracle, trial, cfg.zo_pairs, cfg.sigma, np.random.default_rng(seed))
         return (trial, Jt, g0, {**info, "fallback": "zeroth-order"}), r
 
+    @staticmethod
+    def _last_move(state, trial, Jt, info):
+        """A move to ``trial`` at the budget's end, where its gradient cannot be trusted and
+        the budget cannot pay for the zeroth-order estimate there: the direction this step
+        came along is kept for the last forced searches, so that the budget's last steps
+        neither repeat the point nor lose a better one."""
+        return np.asarray(trial, float), Jt, np.asarray(state.g, float), {**info, "fallback": "previous"}
+
     def _search(self, oracle, state: GradientState, u, updates, left: float, force: bool):
         """The backtracking line search along ``updates`` from ``u``: ``(moved, improved,
         tries, scale, rollouts, grad_rollouts)``. ``moved`` is ``(trial, J, g, info)`` of the
@@ -370,11 +413,15 @@ class Gradient:
                 if ok:
                     moved = (trial, Jt, gt, info)
                     break
-                if Jt > state.J and spent() + zo_cost <= left:
+                if Jt > state.J:
                     # The forced last trial, its gradient not to be trusted either: move there on
-                    # the zeroth-order estimate rather than repeat this point.
-                    moved, r = self._zo_move(oracle, trial, Jt, info, [state.seed, k + 1, 2])
-                    rollouts += r
+                    # the zeroth-order estimate (at the budget's end, on this step's direction)
+                    # rather than repeat this point.
+                    if spent() + zo_cost <= left:
+                        moved, r = self._zo_move(oracle, trial, Jt, info, [state.seed, k + 1, 2])
+                        rollouts += r
+                    else:
+                        moved = self._last_move(state, trial, Jt, info)
                     break
                 if Jt <= state.J:
                     # Better, but its gradient cannot be trusted: one half step back, where it
@@ -418,6 +465,9 @@ class Gradient:
             Jt, trial, info = improved
             moved, r = self._zo_move(oracle, trial, Jt, info, [state.seed, k + 1])
             rollouts += r
+        elif moved is None and improved is not None:
+            Jt, trial, info = improved
+            moved = self._last_move(state, trial, Jt, info)
         cost = dict(rollouts=state.rollouts + rollouts, grad_rollouts=state.grad_rollouts + grad_rollouts)
         new = {}
         if moved is not None:
@@ -455,7 +505,7 @@ class Gradient:
         row.pop("fallback", None)
         row.pop("g1", None)
         # Moved to a point whose gradient could not be trusted, on the zeroth-order estimate.
-        row["zeroth_order"] = moved is not None and "fallback" in moved[3]
+        row["zeroth_order"] = moved is not None and moved[3].get("fallback") == "zeroth-order"
         # Moved along the zeroth-order estimate after the surrogate's direction failed.
         row["zeroth_order_search"] = zo_search
         # Left the basin: the next step starts from the next explored start (these params).

@@ -88,19 +88,23 @@ class Problem:
     def width(self, n: int) -> int:
         return self.place.width(n)
 
-    def _key(self, stream: str, horizon: float | None) -> tuple:
-        return stream, round(self.cfg.t_final() if horizon is None else horizon, 12)
+    def _key(self, stream: str, horizon: float | None, n: int | None = None) -> tuple:
+        return stream, round(self.cfg.t_final() if horizon is None else horizon, 12), n
 
-    def batch(self, stream: str, horizon: float | None = None):
-        """``(scenario batch, real mask, draws)`` for the train or test draws at a horizon [s]."""
+    def batch(self, stream: str, horizon: float | None = None, n: int | None = None):
+        """``(scenario batch, real mask, draws)`` for the train or test draws at a horizon [s];
+        with ``n``, the first ``n`` of the stream's draws (a screen of the training draws)."""
         cfg = self.cfg
-        key = self._key(stream, horizon)
+        key = self._key(stream, horizon, n)
         horizon = cfg.t_final() if horizon is None else horizon
         if key in self._batches:
             return self._batches[key]
-        n = cfg.n_train if stream == TRAIN else cfg.n_test
+        full = cfg.n_train if stream == TRAIN else cfg.n_test
+        d = draws(cfg, stream, full)
+        if n is not None and n < full:
+            d = {k: v[:n] for k, v in d.items()}
+        n = full if n is None else min(n, full)
         w = self.width(n)
-        d = draws(cfg, stream, n)
         b = R.make_batch(cfg.scenario, cfg.fixed, {"sim.t_final": horizon, "controller.kind": cfg.controller}, d,
                          np.arange(n), w, list(d), extra={p.key: p.init for p in cfg.params})
         # The tuned gains and boundary layers are set per rollout (reverse mode differentiates

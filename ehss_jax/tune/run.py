@@ -254,9 +254,10 @@ class Tuner:
 
     # ------------------------------------------------------------ the oracle
 
-    def deployed(self, us) -> np.ndarray:
-        """The deployed law's training objective at each row of ``us``."""
-        b, real, _ = self.problem.batch(TRAIN)
+    def deployed(self, us, n: int | None = None) -> np.ndarray:
+        """The deployed law's training objective at each row of ``us``; with ``n``, on the
+        first ``n`` training draws only (``len(us) * n`` rollouts)."""
+        b, real, _ = self.problem.batch(TRAIN, None, n)
         return np.asarray(self.evaluate(list(us), b, real)[0], float)
 
     def deployed_train(self, u) -> float:
