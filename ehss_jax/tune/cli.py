@@ -147,7 +147,7 @@ def _dry_run(cfg, n_devices) -> int:
     steps = cfg.steps if cfg.budget is None else None
     info = {"controller": cfg.controller, "scenario": cfg.scenario, "method": cfg.method, "params": cfg.keys,
             "gradient_mode": tuner.problem.mode, "steps": steps, "budget_fpe": cfg.budget, "n_train": cfg.n_train,
-            "n_test": cfg.n_test, "sample_periods": int(round(spec_tf / ts)), "baseline": cfg.baseline,
+            "n_test": cfg.n_test, "starts": cfg.starts, "screen": cfg.screen, "sample_periods": int(round(spec_tf / ts)), "baseline": cfg.baseline,
             "devices": len(tuner.devices), "calibration_s_per_gradient": t_grad,
             "calibration_compile_s": t_compile,
             "estimated_s": (cfg.steps * t_step if steps else cfg.budget * t_grad / 4 / cfg.n_train) * 2.3
