@@ -7,6 +7,11 @@ import argparse
 import importlib.util
 import os
 
+# The shipped sweep configs, and the five tune configs of issue 17's criterion.
+SWEEPS = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "sweeps"))
+CRITERION_CONFIGS = ["tune-bs-tv.toml", "tune-bs-tv-smooth.toml", "tune-bs-const-smooth.toml", "tune-smc-smooth.toml",
+                     "tune-smcd-smooth.toml"]
+
 # The independent yardstick (outside the repository, beside it): every speed is a ratio to it.
 YARDSTICK = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared",
                                           "bench", "yardstick.py"))

@@ -18,12 +18,8 @@ import math
 import os
 import sys
 
-from _common import parse_args
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-SWEEPS = os.path.join(HERE, "..", "sweeps")
-DEFAULT = ["tune-bs-tv.toml", "tune-bs-tv-smooth.toml", "tune-bs-const-smooth.toml", "tune-smc-smooth.toml",
-           "tune-smcd-smooth.toml"]
+from _common import CRITERION_CONFIGS as DEFAULT
+from _common import SWEEPS, parse_args
 
 
 def _options(p):
