@@ -9,8 +9,9 @@
 A method sees the problem only through an *oracle* (:class:`ehss_jax.tune.run.Tuner`, or a
 synthetic one in the tests), in the normalised box ``u in [0, 1]^P``:
 
-- ``oracle.deployed(us)``: the training objective of the law as deployed at each row of
-  ``us``; costs ``len(us) * oracle.n`` rollouts;
+- ``oracle.deployed(us, n=None)``: the training objective of the law as deployed at each row
+  of ``us``; costs ``len(us) * oracle.n`` rollouts (with ``n``, on the first ``n`` training
+  draws only, ``len(us) * n``: the screen of :func:`explore_ranked`);
 - ``oracle.surrogate(u, step, steps)``: a :class:`~ehss_jax.tune.problem.GradEval` of the
   surrogate (the training boundary layers and horizon of that step); costs ``oracle.n``
   gradient rollouts;
