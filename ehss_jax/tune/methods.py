@@ -138,7 +138,7 @@ def explore_ranked(oracle, starts: int, seed: int) -> tuple[list, float, int]:
     Without a screen every point costs ``n`` rollouts. With ``cfg.screen = m`` (successive
     halving: Jamieson and Talwalkar, AISTATS 2016) the Sobol points are ranked on the first
     ``m`` training draws, and the best ``ceil(starts m / n)`` of them, with the initial gains,
-    on all ``n`` (each rung the same rollouts); the others follow them in the ranking with
+    on all ``n`` (each rung about the same rollouts); the others follow them in the ranking with
     ``J = None``, to be evaluated on all draws when a restart takes one
     (``starts m + (ceil(starts m / n) + 1) n`` rollouts)."""
     u0 = np.asarray(oracle.u0, float)
