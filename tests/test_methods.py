@@ -220,6 +220,23 @@ def two_basins():
     return f, g
 
 
+def shallow_and_deep():
+    """``(f, g, a, b)``: a shallow basin (minimum 0.1 at ``a``) and a deep, narrow one (minimum
+    -0.5 at ``b``), with the gradient of whichever is lower."""
+    a, b = np.array([0.25, 0.3]), np.array([0.75, 0.7])
+
+    def f(u):
+        u = np.asarray(u, float)
+        return float(min(0.1 + 4 * np.sum((u - a) ** 2), -0.5 + 30 * np.sum((u - b) ** 2)))
+
+    def g(u):
+        u = np.asarray(u, float)
+        la, lb = 0.1 + 4 * np.sum((u - a) ** 2), -0.5 + 30 * np.sum((u - b) ** 2)
+        return 8 * (u - a) if la < lb else 60 * (u - b)
+
+    return f, g, a, b
+
+
 @pytest.mark.parametrize("name", ["gradient", "alpha", "guided_es"])
 def test_starts_find_the_basin_a_local_method_misses(name):
     f, g = two_basins()
@@ -275,17 +292,7 @@ def test_a_restart_from_a_screened_start_evaluates_it_on_every_draw():
     """The stalled descent of the restart test below, its starts screened on 2 of 16 draws (2
     promoted): restarts past them take screened points, each evaluated on every draw first,
     its objective the one the line search compares against; the costs add up."""
-    a, b = np.array([0.25, 0.3]), np.array([0.75, 0.7])
-
-    def f(u):
-        u = np.asarray(u, float)
-        return float(min(0.1 + 4 * np.sum((u - a) ** 2), -0.5 + 30 * np.sum((u - b) ** 2)))
-
-    def g(u):
-        u = np.asarray(u, float)
-        la, lb = 0.1 + 4 * np.sum((u - a) ** 2), -0.5 + 30 * np.sum((u - b) ** 2)
-        return 8 * (u - a) if la < lb else 60 * (u - b)
-
+    f, g, _, _ = shallow_and_deep()
     o = Oracle(config(steps=10_000, starts=16, screen=2, n_train=16, optimizer="bfgs"), f, g, [0.3, 0.35],
                screen_f=lambda u: -f(u))  # a screen that ranks the starts upside down
     st = run_method(o, METHODS["gradient"](), None, False, budget=20_000, seed=24)
@@ -389,16 +396,7 @@ def test_a_stalled_descent_restarts_from_the_next_explored_start():
     basin; every restart is at an explored point, with the best point so far kept."""
     from ehss_jax.tune.methods import explore_ranked
 
-    a, b = np.array([0.25, 0.3]), np.array([0.75, 0.7])
-
-    def f(u):
-        u = np.asarray(u, float)
-        return float(min(0.1 + 4 * np.sum((u - a) ** 2), -0.5 + 30 * np.sum((u - b) ** 2)))
-
-    def g(u):
-        u = np.asarray(u, float)
-        la, lb = 0.1 + 4 * np.sum((u - a) ** 2), -0.5 + 30 * np.sum((u - b) ** 2)
-        return 8 * (u - a) if la < lb else 60 * (u - b)
+    f, g, a, b = shallow_and_deep()
 
     cfg = config(steps=10_000, starts=16, optimizer="bfgs")
     o = Oracle(cfg, f, g, [0.3, 0.35])

@@ -261,7 +261,7 @@ class Gradient:
     descent restarts from the next explored start (:func:`explore_ranked`), best first. Near
     the budget's end the last trial it can pay for is taken even if worse, and where the
     budget cannot pay for the zeroth-order estimate a trial without a trusted gradient needs,
-    the step's direction is kept (:meth:`_last_move`), so a budgeted run does not end on
+    the step's direction is kept (:meth:`_zo_move`), so a budgeted run does not end on
     skipped steps."""
 
     name = "gradient"
@@ -371,28 +371,24 @@ class Gradient:
         return fd, r + extra
 
     @staticmethod
-    def _zo_move(oracle, trial, Jt, info, seed: list):
+    def _zo_move(oracle, state, trial, Jt, info, seed: list, left: float):
         """``(moved, rollouts)``: a move to ``trial`` whose surrogate gradient cannot be
         trusted, on the zeroth-order estimate of the deployed objective there (its pairs
-        drawn from ``seed``)."""
+        drawn from ``seed``). At the budget's end, where ``left`` [fpe] cannot pay for that
+        estimate, the direction this step came along is kept for the last forced searches,
+        so that the budget's last steps neither repeat the point nor lose a better one."""
         cfg, trial = oracle.cfg, np.asarray(trial, float)
+        if 2 * cfg.zo_pairs * oracle.n > left:
+            return (trial, Jt, np.asarray(state.g, float), {**info, "fallback": "previous"}), 0
         g0, _, r = zeroth_order(oracle, trial, cfg.zo_pairs, cfg.sigma, np.random.default_rng(seed))
         return (trial, Jt, g0, {**info, "fallback": "zeroth-order"}), r
-
-    @staticmethod
-    def _last_move(state, trial, Jt, info):
-        """A move to ``trial`` at the budget's end, where its gradient cannot be trusted and
-        the budget cannot pay for the zeroth-order estimate there: the direction this step
-        came along is kept for the last forced searches, so that the budget's last steps
-        neither repeat the point nor lose a better one."""
-        return np.asarray(trial, float), Jt, np.asarray(state.g, float), {**info, "fallback": "previous"}
 
     def _search(self, oracle, state: GradientState, u, updates, left: float, force: bool):
         """The backtracking line search along ``updates`` from ``u``: ``(moved, improved,
         tries, scale, rollouts, grad_rollouts)``. ``moved`` is ``(trial, J, g, info)`` of the
         accepted trial (or None); ``improved``, a better trial whose gradient could not be
         trusted. ``force`` takes the last trial even if worse (a non-monotone search)."""
-        k, n, zo_cost = state.step, oracle.n, 2 * oracle.cfg.zo_pairs * oracle.n
+        k, n = state.step, oracle.n
         rollouts, grad_rollouts, scale, moved, tries, improved = 0, 0, state.scale, None, 0, None
         spent = lambda: rollouts + oracle.fpe_per_grad * grad_rollouts  # noqa: E731
         for tries in range(1, MAX_TRIES + 1):
@@ -418,11 +414,8 @@ class Gradient:
                     # The forced last trial, its gradient not to be trusted either: move there on
                     # the zeroth-order estimate (at the budget's end, on this step's direction)
                     # rather than repeat this point.
-                    if spent() + zo_cost <= left:
-                        moved, r = self._zo_move(oracle, trial, Jt, info, [state.seed, k + 1, 2])
-                        rollouts += r
-                    else:
-                        moved = self._last_move(state, trial, Jt, info)
+                    moved, r = self._zo_move(oracle, state, trial, Jt, info, [state.seed, k + 1, 2], left - spent())
+                    rollouts += r
                     break
                 if Jt <= state.J:
                     # Better, but its gradient cannot be trusted: one half step back, where it
@@ -459,16 +452,13 @@ class Gradient:
                                                                 left - spent() - r, force=True)
             rollouts, grad_rollouts, tries = rollouts + r + r2, grad_rollouts + gr2, tries + tries2
             moved, zo_search = m2, m2 is not None
-        if moved is None and improved is not None and spent() + zo_cost <= left:
+        if moved is None and improved is not None:
             # The deployed law improved, but its gradient there cannot be trusted (tangents that
             # blew up, too few rollouts): move there anyway, on the zeroth-order estimate of the
             # deployed objective, rather than stand still at a wall.
             Jt, trial, info = improved
-            moved, r = self._zo_move(oracle, trial, Jt, info, [state.seed, k + 1])
+            moved, r = self._zo_move(oracle, state, trial, Jt, info, [state.seed, k + 1], left - spent())
             rollouts += r
-        elif moved is None and improved is not None:
-            Jt, trial, info = improved
-            moved = self._last_move(state, trial, Jt, info)
         cost = dict(rollouts=state.rollouts + rollouts, grad_rollouts=state.grad_rollouts + grad_rollouts)
         new = {}
         if moved is not None:
