@@ -210,10 +210,7 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
     if not isinstance(tune, dict):
         raise ConfigError("tune: missing; add a [tune] table with steps, optimizer, learning_rate and "
                           "[tune.params.\"KEY\"] entries")
-    opts = _options(tune)
-    if opts["screen"] >= n_train:
-        raise ConfigError(f"tune.screen: {opts['screen']} of n_train = {n_train} training draws; allowed: 0 (no screen) "
-                          f"or 1 to {n_train - 1}")
+    opts = _options(tune, n_train)
 
     # The structure this run builds: fixed structural keys plus the law.
     struct = {k: v for k, v in fixed.items() if k in STRUCTURAL or k in STRUCTURAL_NUMERIC}
@@ -267,7 +264,7 @@ def _fixed_and_sampled(raw: dict, base_dir: str, set_file: str | None) -> tuple:
     return fixed, sample, explicit, from_file
 
 
-def _options(tune: dict) -> dict:
+def _options(tune: dict, n_train: int) -> dict:
     """The ``[tune]`` table's scalar options, each checked."""
     bad = set(tune) - set(TUNE_KEYS)
     if bad:
@@ -326,6 +323,9 @@ def _options(tune: dict) -> dict:
     if isinstance(screen, bool) or not isinstance(screen, int) or screen < 0:
         raise ConfigError(f"tune.screen: {screen!r}; allowed: 0 (no screen) or a number of training draws from 1 "
                           "to n_train - 1 to rank the starts on first")
+    if screen >= n_train:
+        raise ConfigError(f"tune.screen: {screen} of n_train = {n_train} training draws; allowed: 0 (no screen) "
+                          f"or 1 to {n_train - 1}")
     if screen and not starts:
         raise ConfigError(f"tune.screen: {screen} without tune.starts; allowed: a screen only with starts >= 1 "
                           "(it ranks the explored starts)")
