@@ -16,7 +16,8 @@ from ehss_jax.tune.run import build_optimizer, run_method
 
 def config(P=2, steps=40, **kw):
     cfg = dict(steps=steps, checkpoint_every=5, seed=0, zo_pairs=4, sigma=0.05, learning_rate=0.05, optimizer="adam",
-               schedule="constant", clip=1.0, starts=0, params=[None] * P, keys=[f"k{i}" for i in range(P)], n_train=4)
+               schedule="constant", clip=1.0, starts=0, params=[None] * P, keys=[f"k{i}" for i in range(P)], n_train=4,
+               objective=[None], constraints=[])
     cfg.update(kw)
     ns = types.SimpleNamespace(**cfg)
     ns.phi_at = lambda step, steps=None: {}

@@ -145,7 +145,8 @@ def _dry_run(cfg, n_devices) -> int:
     # costs about a quarter of the gradient's (the run measures it).
     t_step = 1.25 * t_grad
     steps = cfg.steps if cfg.budget is None else None
-    info = {"controller": cfg.controller, "scenario": cfg.scenario, "method": cfg.method, "params": cfg.keys,
+    info = {"controller": cfg.controller, "scenario": cfg.scenario, "method": cfg.method, "optimizer": cfg.optimizer,
+            "params": cfg.keys,
             "gradient_mode": tuner.problem.mode, "steps": steps, "budget_fpe": cfg.budget, "n_train": cfg.n_train,
             "n_test": cfg.n_test, "starts": cfg.starts, "screen": cfg.screen, "sample_periods": int(round(spec_tf / ts)), "baseline": cfg.baseline,
             "devices": len(tuner.devices), "calibration_s_per_gradient": t_grad,

@@ -37,8 +37,10 @@ TOP_KEYS = ("name", "scenario", "controller", "seed", "set", "set_file", "sample
 TUNE_KEYS = ("steps", "optimizer", "learning_rate", "schedule", "clip", "gradient", "phi_train", "curriculum",
              "checkpoint_every", "baseline", "fd_step", "grad_outlier", "params", "objective", "method", "budget",
              "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos", "starts", "screen", "constraint", "front", "penalty")
-# optax optimisers that take a learning rate as their first argument.
-OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb", "bfgs")
+# optax optimisers that take a learning rate as their first argument; BFGS (quasi_newton.py); and
+# the model-based trust region (trust_region.py), whose initial radius the learning rate is.
+OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb", "bfgs",
+              "trust_region")
 REDUCES = ("mean", "max", "quantile", "cvar")
 BASELINES = ("cmaes", "random", "none")
 # The tuner's methods (``ehss_jax.tune.methods``): gradient-informed on the law as deployed, and the
@@ -312,6 +314,10 @@ def _options(tune: dict, n_train: int) -> dict:
     if not 0 < penalty <= 1e6:
         raise ConfigError(f"tune.penalty: {penalty:g}; allowed: 0 < penalty <= 1e6 (the exact penalty's weight on the "
                           "constraints' relative violation; it must exceed the objective's elasticity to the limit)")
+    if optimizer == "trust_region" and not sigma / 10 <= lr <= 0.5:
+        raise ConfigError(f"tune.learning_rate: {lr:g} with optimizer = \"trust_region\"; allowed: sigma / 10 = "
+                          f"{sigma / 10:g} to 0.5 (the initial trust radius, a fraction of the normalised box; "
+                          "sigma / 10 is its floor)")
     if baseline == method:
         raise ConfigError(f"tune.baseline: {method} is also the method; allowed: "
                           f"{', '.join(b for b in BASELINES if b != method)}")

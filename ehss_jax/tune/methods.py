@@ -37,6 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import trust_region as TR
+
 # Halvings of the step a line search tries before it moves anyway (to the last finite trial).
 MAX_TRIES = 4
 # The bias guard of the alpha-order estimator: the first-order gradient is rejected when it
@@ -55,6 +57,8 @@ STALL_RTOL = 1e-6
 MIN_SCALE = 2.0**-10
 # The most steps a budgeted descent without a decaying schedule takes, in its planned steps.
 STEP_CAP = 4
+# Trials (each with its geometry point) a trust-region step makes before it counts as skipped.
+TR_TRIES = 6
 
 
 def norm(g) -> float:
@@ -180,14 +184,22 @@ def alpha_weight(g1, C, G0) -> tuple[float, bool]:
         return 0.0, True
     G0 = np.asarray(G0, float)
     M = G0.shape[0]
-    g0 = G0.mean(axis=0)
     S0 = np.cov(G0, rowvar=False).reshape(g1.size, g1.size) if M > 1 else np.zeros((g1.size, g1.size))
+    return mix_weight(g1, first_order_variance(C), G0.mean(axis=0), float(np.trace(S0)) / M)
+
+
+def first_order_variance(C) -> float:
+    """``n tr Cov(c)``: the variance of the first-order gradient ``sum_i c_i`` from the spread
+    of its per-draw contributions (rows of ``C``; masked rows, all zero, left out)."""
     rows = np.asarray(C, float)
     rows = rows[np.any(rows != 0, axis=1)]
     n = rows.shape[0]
-    S1 = np.cov(rows, rowvar=False).reshape(g1.size, g1.size) * n if n > 1 else np.zeros_like(S0)
-    var0, var1 = np.trace(S0) / M, np.trace(S1)
-    if norm(g1 - g0) > BIAS_GUARD * math.sqrt(var0 + var1):
+    return float(np.trace(np.cov(rows, rowvar=False).reshape(rows.shape[1], rows.shape[1]) * n)) if n > 1 else 0.0
+
+
+def mix_weight(g1, var1: float, g0, var0: float) -> tuple[float, bool]:
+    """``(alpha, biased)`` of :func:`alpha_weight` from the two estimates and their variances."""
+    if norm(np.asarray(g1, float) - np.asarray(g0, float)) > BIAS_GUARD * math.sqrt(var0 + var1):
         return 0.0, True
     return (1.0 if var0 + var1 == 0 else float(var0 / (var0 + var1))), False
 
@@ -277,6 +289,8 @@ class Gradient:
 
     def step_cost(self, oracle) -> float:
         """A step's cost in fpe when its first trial is accepted."""
+        if oracle.cfg.optimizer == "trust_region":
+            return oracle.n  # the trial; a first-order gradient only where the budget can pay for it
         return oracle.n * (1 + oracle.fpe_per_grad)
 
     @staticmethod
@@ -288,20 +302,52 @@ class Gradient:
 
     # -- the loop's interface
 
+    @staticmethod
+    def _blank_info(oracle) -> dict:
+        """:meth:`_info`'s fields where no surrogate gradient was evaluated."""
+        terms = len(oracle.cfg.objective) + len(oracle.cfg.constraints)
+        return {"objective": math.nan, **{f"term_{i}": math.nan for i in range(terms)}, "grad_norm": math.nan,
+                "grad_snr": math.nan, "n_masked": 0, "n_grad_dropped": 0}
+
     def init(self, oracle, budget=None, seed=None) -> GradientState:
         cfg = oracle.cfg
         seed = cfg.seed if seed is None else seed
         ranked, J0, r_start = explore_ranked(oracle, cfg.starts, seed)
         u0, J = ranked[0]
         steps = cfg.steps if budget is None else max(1, int((budget - r_start) // self.step_cost(oracle)))
-        g, info, r, gr = self._first_estimate(oracle, u0, 0, steps, seed)
+        g, info, r, gr, opt_state = self._start(oracle, u0, J, 0, steps, seed, ranked)
         fd, fd_r = oracle.fd_check(u0, np.asarray(info.get("g1", g)), 0, steps)
         st = GradientState(step=0, steps=steps, budget=budget, seed=seed, u=oracle.place(jnp.asarray(u0)),
-                           g=tuple(g.tolist()), info=info, opt_state=oracle.place(oracle.opt(steps).init(jnp.asarray(u0))),
-                           J=J, scale=1.0, history=(), curve=(), wall_s=0.0, train_initial=J0, rollouts=r_start + r,
+                           g=tuple(g.tolist()), info=info, opt_state=oracle.place(opt_state),
+                           J=J, scale=self._scale0(oracle), history=(), curve=(), wall_s=0.0, train_initial=J0, rollouts=r_start + r,
                            grad_rollouts=gr, fd_rollouts=fd_r, best_J=J, best_u=tuple(u0.tolist()), best_step=0,
                            fd_first=fd, queue=tuple((tuple(u.tolist()), Jq) for u, Jq in ranked[1:]))
         return dataclasses.replace(st, curve=({"fpe": fpe(oracle, st), "best_train": J, "best_u": list(st.best_u)},))
+
+    @staticmethod
+    def _scale0(oracle) -> float:
+        """The step scale a descent starts with: the line search's 1, the trust region's radius."""
+        return oracle.cfg.learning_rate if oracle.cfg.optimizer == "trust_region" else 1.0
+
+    def _start(self, oracle, u, J, step, steps, seed, known=()):
+        """``(g, info, rollouts, grad_rollouts, opt_state)`` of a descent started at ``u``
+        (deployed objective ``J``); ``known``, evaluations ``(u, J)`` on every training draw
+        the trust region's model may use (``J = None``: screened only, left out)."""
+        if oracle.cfg.optimizer != "trust_region":
+            g, info, r, gr = self._first_estimate(oracle, u, step, steps, seed)
+            return g, info, r, gr, oracle.opt(steps).init(jnp.asarray(u))
+        tr = oracle.opt(steps).init(jnp.asarray(u))
+        known = [(np.asarray(q, float), Jq) for q, Jq in known if Jq is not None and not np.array_equal(q, u)]
+        tr = TR.add(tr, [u] + [q for q, _ in known], [J] + [Jq for _, Jq in known])
+        # The first model: the centre and one evaluation along each axis of a random rotated frame
+        # at the initial radius (the model's linear part; its curvature comes with the steps).
+        P = u.size
+        pts = np.clip(u[None] + float(tr.delta) * directions(P, P, np.random.default_rng([seed, step, 4])) / math.sqrt(P),
+                      0.0, 1.0)
+        tr = TR.add(tr, pts, np.asarray(oracle.deployed(pts), float))
+        info, gr = self._tr_first_order(oracle, tr, u, J, step, steps, {}, math.inf)
+        g, _, info = self._tr_direction(oracle, tr, u, J, info)
+        return g, info, P * oracle.n, gr, tr
 
     def _first_estimate(self, oracle, u, step, steps, seed):
         """``(g, info, rollouts, grad_rollouts)`` at a start, where there is no earlier point
@@ -327,10 +373,10 @@ class Gradient:
             J = J if math.isfinite(J) else math.inf
             if J < st.best_J:
                 best = dict(best_J=J, best_u=tuple(u.tolist()), best_step=st.step)
-        g, info, r, gr = self._first_estimate(oracle, u, st.step, st.steps, st.seed)
+        g, info, r, gr, opt_state = self._start(oracle, u, J, st.step, st.steps, st.seed)
         r += r0
         return dataclasses.replace(st, **best, u=oracle.place(jnp.asarray(u)), J=J, g=tuple(g.tolist()), info=info,
-                                   opt_state=oracle.place(oracle.opt(st.steps).init(jnp.asarray(u))), scale=1.0,
+                                   opt_state=oracle.place(opt_state), scale=self._scale0(oracle),
                                    queue=queue, stall=0, restarts=st.restarts + 1, rollouts=st.rollouts + r,
                                    grad_rollouts=st.grad_rollouts + gr)
 
@@ -369,6 +415,137 @@ class Gradient:
             g1 = st.g
         fd, r = oracle.fd_check(u, np.asarray(g1), k, st.steps)
         return fd, r + extra
+
+    # -- the model-based trust region (optimizer = "trust_region"; trust_region.py)
+
+    def _tr_first_order(self, oracle, tr, u, J, step, steps, prev: dict, left: float) -> tuple[dict, int]:
+        """``(info, grad_rollouts)`` at a point the trust region accepted: the surrogate's
+        gradient there (``g1``, with its variance ``var1``) when the method follows it and
+        the budget ``left`` [fpe] can pay for it. The descent (``gradient``) takes it at
+        every point. Alpha takes it once the model has residuals to weigh it against (the
+        bias guard needs them); after a point where it weighed under :data:`ALPHA_LAZY` it
+        skips the next ``LAZY * 2^(r-1)`` points, ``r`` such points in a row (one fit's
+        inputs change by a point, so the weight changes slowly), and carries the weight on."""
+        lazy, run = prev.get("lazy", 0), prev.get("lazy_run", 0)
+        carry = {**self._blank_info(oracle), "alpha": prev.get("alpha", 0.0), "lazy": lazy + 1, "lazy_run": run}
+        if oracle.n * oracle.fpe_per_grad > left:
+            return carry, 0
+        if self.name != "gradient":
+            if TR.fit(tr, u, J)[2] is None:
+                return carry, 0
+            if "alpha" in prev and prev["alpha"] < ALPHA_LAZY and lazy < LAZY * 2 ** max(run - 1, 0):
+                return carry, 0
+        ev = oracle.surrogate(u, step, steps)
+        ok = trusted(oracle, ev)
+        return {**self._info(oracle, ev), "g1": np.asarray(ev.g, float).tolist(), "trusted": ok,
+                "var1": first_order_variance(ev.C) if ok else math.inf, "lazy": 0, "lazy_run": run}, oracle.n
+
+    def _tr_direction(self, oracle, tr, u, J, info: dict, first_order: bool = True
+                      ) -> tuple[np.ndarray, np.ndarray, dict]:
+        """``(g, H, info)``: the model's Hessian and the gradient a trust-region step takes at
+        ``u``: the descent's first-order gradient where it is trusted (and ``first_order``:
+        not yet failed in this step), alpha's mix of it with the model's gradient by inverse
+        variance with the bias guard (:func:`mix_weight`; the model's alone where it has no
+        residuals or no first-order gradient is at hand), else the model's. A first weight at
+        a point is recorded in ``info`` (``lazy_run`` counts the points in a row where it was
+        under :data:`ALPHA_LAZY`)."""
+        g0, H, cov = TR.fit(tr, u, J)
+        g1 = np.asarray(info["g1"], float) if "g1" in info else None
+        if g1 is None or not info.get("trusted") or not first_order:
+            return g0, H, info
+        if self.name == "gradient":
+            return g1, H, info
+        if cov is None:
+            return g0, H, info
+        a, biased = mix_weight(g1, info["var1"], g0, float(np.trace(cov)))
+        if "bias_guard" not in info:
+            info = {**info, "alpha": a, "bias_guard": biased,
+                    "lazy_run": info.get("lazy_run", 0) + 1 if a < ALPHA_LAZY else 0}
+        return (a * g1 + (1 - a) * g0 if a > 0 else g0), H, info
+
+    def _tr_step(self, oracle, state: GradientState, clock) -> GradientState:
+        """One trust-region step: trials of the model's step until one lowers the deployed
+        training objective (after each failure the radius shrinks, or a point restores the
+        model's geometry first: :mod:`~ehss_jax.tune.trust_region`), at most
+        :data:`TR_TRIES`. Where a trial fails at the radius's floor with the points spanning
+        the region, the basin is spent at the resolution the objective allows, and the
+        descent restarts from its next explored start."""
+        cfg, k, n = oracle.cfg, state.step, oracle.n
+        u, J, tr, info = np.asarray(state.u, float), state.J, state.opt_state, dict(state.info)
+        left = math.inf if state.budget is None else state.budget - fpe(oracle, state)
+        floor = cfg.sigma / 10
+        rng = np.random.default_rng([state.seed, k, 5])
+        rollouts, tries, geometry, moved, spent, first_order = 0, 0, 0, None, False, True
+        while tries < TR_TRIES and rollouts + n <= left:
+            g, H, info = self._tr_direction(oracle, tr, u, J, info, first_order)
+            delta = float(tr.delta)
+            s = TR.subproblem(g, H, delta, u)
+            if not np.any(s):
+                # The model is stationary here (or its step leaves the box at a corner): probe a
+                # random direction at the radius, a point that tests the model where it claims
+                # there is nothing to gain, rather than a step that evaluates nothing.
+                e = rng.standard_normal(u.size)
+                e *= delta / np.linalg.norm(e)
+                s = np.clip(u + e, 0.0, 1.0) - u
+                s = s if np.any(s) else np.clip(u - e, 0.0, 1.0) - u
+            trial = u + s
+            Jt = float(np.asarray(oracle.deployed([trial]))[0])
+            rollouts, tries = rollouts + n, tries + 1
+            tr = TR.add(tr, trial, [Jt])
+            pred = -(g @ s + 0.5 * s @ H @ s)
+            rho = (J - Jt) / pred if pred > 0 and math.isfinite(Jt) else -math.inf
+            if math.isfinite(Jt) and Jt < J:
+                moved = (trial, Jt)
+            if rho < TR.SHRINK and self.name == "gradient":
+                # The surrogate's gradient did not predict the deployed law here (a tangent of
+                # the roughness, or of the training boundary layer): the rest of this step follows
+                # the model's, as the line search turns to the zeroth-order estimate.
+                first_order = False
+            c, Jc = moved if moved is not None else (u, J)
+            miss = TR.missing_direction(tr, c, rng)
+            tr = tr._replace(delta=jnp.asarray(TR.radius(delta, rho, norm(s), miss is None, floor), tr.delta.dtype))
+            if rho < TR.SHRINK and miss is not None and rollouts + n <= left:
+                # A poor step where the points no longer span the region: the model, not the
+                # radius, is at fault. One point along the direction they miss.
+                r = float(tr.delta)
+                y = np.clip(c + r * miss, 0.0, 1.0)
+                if norm(y - c) < 0.5 * r:
+                    y = np.clip(c - r * miss, 0.0, 1.0)
+                if norm(y - c) >= 0.5 * r:  # on a face of the box the missing direction may lie outside it
+                    Jy = float(np.asarray(oracle.deployed([y]))[0])
+                    rollouts, geometry = rollouts + n, geometry + 1
+                    tr = TR.add(tr, y, [Jy])
+                    if math.isfinite(Jy) and Jy < Jc:
+                        moved = (y, Jy)
+            if moved is not None:
+                break
+            if miss is None and delta <= floor:
+                spent = True
+                break
+        if spent:
+            # The basin is spent at this resolution: a restart leaves it; without one (no start
+            # left, or no budget for it) the model looks again at the initial radius rather than
+            # repeat the floor's trials.
+            tr = tr._replace(delta=jnp.asarray(cfg.learning_rate, tr.delta.dtype))
+        grad_rollouts, new = 0, dict(opt_state=tr, scale=float(tr.delta))
+        if moved is not None:
+            trial, Jt = moved
+            info, grad_rollouts = self._tr_first_order(oracle, tr, trial, Jt, k + 1, state.steps, info,
+                                                       left - rollouts)
+            g, _, info = self._tr_direction(oracle, tr, trial, Jt, info)
+            new.update(u=oracle.place(jnp.asarray(trial)), J=Jt, g=tuple(g.tolist()), info=info)
+            if Jt < state.best_J:
+                new.update(best_J=Jt, best_u=tuple(trial.tolist()), best_step=k + 1)
+        else:
+            new.update(info=info)
+        st = dataclasses.replace(state, step=k + 1, rollouts=state.rollouts + rollouts,
+                                 grad_rollouts=state.grad_rollouts + grad_rollouts, **new)
+        st = dataclasses.replace(st, opt_state=oracle.place(st.opt_state))
+        return self._close(oracle, state, st, clock, moved is not None, spent,
+                           {"tries": tries, "scale": float(tr.delta), "geometry_points": geometry,
+                            "zeroth_order": False,
+                            # Moved on the model's gradient after the surrogate's failed in this step.
+                            "zeroth_order_search": moved is not None and not first_order})
 
     @staticmethod
     def _zo_move(oracle, state, trial, Jt, info, seed: list, left: float):
@@ -428,6 +605,8 @@ class Gradient:
         return moved, improved, tries, scale, rollouts, grad_rollouts
 
     def step(self, oracle, state: GradientState, clock) -> GradientState:
+        if oracle.cfg.optimizer == "trust_region":
+            return self._tr_step(oracle, state, clock)
         cfg, k, n = oracle.cfg, state.step, oracle.n
         u = np.asarray(state.u, float)
         zo_cost = 2 * cfg.zo_pairs * n
@@ -473,34 +652,44 @@ class Gradient:
         else:
             new = dict(scale=scale)
         st = dataclasses.replace(state, step=k + 1, **cost, **new)
+        spent_scale = st.scale < MIN_SCALE
+        if spent_scale:
+            # Halved to nothing: this point's directions are spent. Restart from the next
+            # start if one is left, and take full steps again (on the next estimate's direction).
+            st = dataclasses.replace(st, scale=1.0)
+        return self._close(oracle, state, st, clock, moved is not None, spent_scale, {
+            "tries": tries, "scale": scale,
+            # Moved to a point whose gradient could not be trusted, on the zeroth-order estimate.
+            "zeroth_order": moved is not None and moved[3].get("fallback") == "zeroth-order",
+            # Moved along the zeroth-order estimate after the surrogate's direction failed.
+            "zeroth_order_search": zo_search})
+
+    def _close(self, oracle, state: GradientState, st: GradientState, clock, moved: bool, spent: bool,
+               row: dict) -> GradientState:
+        """The step from ``state`` that led to ``st``, closed: the last step's gradient check,
+        the stall count (``spent``: this basin is spent now), the restart it calls for, and
+        its history row (``row``, the step's own fields)."""
+        cfg, k = oracle.cfg, state.step
         if st.step == st.steps:
             fd, fd_r = self._check(oracle, st, k)
             st = dataclasses.replace(st, fd_last=fd, fd_rollouts=st.fd_rollouts + fd_r)
         better = st.best_J < state.best_J * (1 - STALL_RTOL)
-        st = dataclasses.replace(st, stall=0 if better else state.stall + 1)
-        if st.scale < MIN_SCALE:
-            # Halved to nothing: this point's directions are spent. Restart from the next
-            # start if one is left, and take full steps again (on the next estimate's direction).
-            st = dataclasses.replace(st, scale=1.0, stall=max(st.stall, STALL))
+        st = dataclasses.replace(st, stall=max(0 if better else state.stall + 1, STALL if spent else 0))
         restart = (st.stall >= STALL and bool(st.queue) and not self.done(oracle, st)
                    and (state.budget is None or fpe(oracle, st) + 2 * self.step_cost(oracle) <= state.budget))
         if restart:
             st = self._restart(oracle, st)
         vals = oracle.values(np.asarray(st.u))
-        row = {"step": k, **state.info, "grad": list(state.g), "skipped": moved is None, "tries": tries,
-               "scale": scale, "horizon": cfg.horizon_at(k, state.steps),
+        row = {"step": k, **state.info, "grad": list(state.g), "skipped": not moved, **row,
+               "horizon": cfg.horizon_at(k, state.steps),
                **{f"param:{key}": float(v) for key, v in zip(cfg.keys, vals)},
                **{f"phi_train:{key}": float(v) for key, v in cfg.phi_at(k, state.steps).items()},
                "rollouts": st.rollouts, "grad_rollouts": st.grad_rollouts, "fpe": fpe(oracle, st),
-               "train_deployed_after": st.J, "wall_s": clock()}
+               "train_deployed_after": st.J, "wall_s": clock(),
+               # Left the basin: the next step starts from the next explored start (these params).
+               "restart": restart}
         row.pop("fallback", None)
         row.pop("g1", None)
-        # Moved to a point whose gradient could not be trusted, on the zeroth-order estimate.
-        row["zeroth_order"] = moved is not None and moved[3].get("fallback") == "zeroth-order"
-        # Moved along the zeroth-order estimate after the surrogate's direction failed.
-        row["zeroth_order_search"] = zo_search
-        # Left the basin: the next step starts from the next explored start (these params).
-        row["restart"] = restart
         return dataclasses.replace(st, history=state.history + (row,), wall_s=row["wall_s"],
                                    curve=state.curve + ({"fpe": row["fpe"], "best_train": st.best_J,
                                                          "best_u": list(st.best_u)},))
@@ -515,6 +704,8 @@ class Alpha(Gradient):
     name = "alpha"
 
     def step_cost(self, oracle) -> float:
+        if oracle.cfg.optimizer == "trust_region":
+            return super().step_cost(oracle)
         return oracle.n * (1 + oracle.fpe_per_grad + 2 * oracle.cfg.zo_pairs)
 
     def estimate(self, oracle, u, step, steps, seed, prev=None):

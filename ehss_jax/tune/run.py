@@ -54,6 +54,12 @@ def build_optimizer(cfg: TuneConfig, steps: int | None = None):
     steps = steps or cfg.steps
     lr = (optax.cosine_decay_schedule(cfg.learning_rate, steps) if cfg.schedule == "cosine"
           else cfg.learning_rate)
+    if cfg.optimizer == "trust_region":
+        from .trust_region import trust_region
+
+        # Not a gradient transform: the descent steps through the model (methods.py); this is
+        # its state, the initial radius the learning rate's fraction of the box.
+        return trust_region(cfg.learning_rate)
     if cfg.optimizer == "bfgs":
         from .quasi_newton import bfgs
 
