@@ -476,6 +476,7 @@ class Gradient:
         floor = cfg.sigma / 10
         rng = np.random.default_rng([state.seed, k, 5])
         rollouts, tries, geometry, moved, spent, first_order = 0, 0, 0, None, False, True
+        tried = []  # this step's finite evaluations: (J, point)
         while tries < TR_TRIES and rollouts + n <= left:
             g, H, info = self._tr_direction(oracle, tr, u, J, info, first_order)
             delta = float(tr.delta)
@@ -492,6 +493,7 @@ class Gradient:
             Jt = float(np.asarray(oracle.deployed([trial]))[0])
             rollouts, tries = rollouts + n, tries + 1
             tr = TR.add(tr, trial, [Jt])
+            tried += [(Jt, tuple(trial))] if math.isfinite(Jt) else []
             pred = -(g @ s + 0.5 * s @ H @ s)
             rho = (J - Jt) / pred if pred > 0 and math.isfinite(Jt) else -math.inf
             if math.isfinite(Jt) and Jt < J:
@@ -515,6 +517,7 @@ class Gradient:
                     Jy = float(np.asarray(oracle.deployed([y]))[0])
                     rollouts, geometry = rollouts + n, geometry + 1
                     tr = TR.add(tr, y, [Jy])
+                    tried += [(Jy, tuple(y))] if math.isfinite(Jy) else []
                     if math.isfinite(Jy) and Jy < Jc:
                         moved = (y, Jy)
             if moved is not None:
@@ -527,6 +530,13 @@ class Gradient:
             # left, or no budget for it) the model looks again at the initial radius rather than
             # repeat the floor's trials.
             tr = tr._replace(delta=jnp.asarray(cfg.learning_rate, tr.delta.dtype))
+        forced = moved is None and bool(tried)
+        if forced:
+            # No trial improved (a rough objective at the radius, or a basin spent without a start
+            # left): move to the best of them anyway, as the line search takes its last trial (a
+            # non-monotone search; the best point is kept), rather than repeat this point.
+            Jt, trial = min(tried)
+            moved = (np.asarray(trial), Jt)
         grad_rollouts, new = 0, dict(opt_state=tr, scale=float(tr.delta))
         if moved is not None:
             trial, Jt = moved
@@ -543,7 +553,7 @@ class Gradient:
         st = dataclasses.replace(st, opt_state=oracle.place(st.opt_state))
         return self._close(oracle, state, st, clock, moved is not None, spent,
                            {"tries": tries, "scale": float(tr.delta), "geometry_points": geometry,
-                            "zeroth_order": False,
+                            "forced": forced, "zeroth_order": False,
                             # Moved on the model's gradient after the surrogate's failed in this step.
                             "zeroth_order_search": moved is not None and not first_order})
 

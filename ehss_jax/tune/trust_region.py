@@ -95,11 +95,12 @@ def _nearest(state: TrustRegionState, x, delta: float) -> np.ndarray:
 
 def fit(state: TrustRegionState, x, Jx: float) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``(g, H, cov_g)``: the quadratic model ``m(s) = Jx + g.s + s.H s / 2`` through the
-    centre, fitted to the nearest evaluations by least squares, the change of ``H`` from the
-    state's the least in Frobenius norm where they do not determine it (min-norm solution,
-    the gradient scaled by the radius so that it is not the part penalised). ``cov_g``: the
-    covariance of ``g`` from the residuals when the fit has degrees of freedom left, else
-    ``None``."""
+    centre, fitted to the nearest evaluations (:func:`_nearest`) by least squares. Where they
+    do not determine it (fewer than ``P (P + 3) / 2``), the minimum-norm solution in the
+    gradient, in units of the radius, and the change of ``H`` from the state's, in Frobenius
+    norm: both kept small, the Hessian remembering the last fit (after Powell's least-change
+    updates, 2004). ``cov_g``: the covariance of ``g`` from the residuals when the fit has
+    degrees of freedom left, else ``None``."""
     x = np.asarray(x, float)
     P, delta, Hp = x.size, float(state.delta), np.asarray(state.H, float)
     idx = _nearest(state, x, delta)
