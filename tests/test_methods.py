@@ -435,3 +435,119 @@ def test_a_descent_state_resumes_through_its_json_meta_to_the_same_result():
         st = GradientState.from_meta(json.loads(json.dumps(st.meta())), st.u, st.opt_state)
     assert st.best_u == ref.best_u and st.best_J == ref.best_J and st.queue == ref.queue
     assert (st.restarts, st.stall, st.step) == (ref.restarts, ref.stall, ref.step)
+
+
+# ------------------------------------------------------------------ the model-based trust region
+
+def ill_conditioned():
+    R = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))[0]
+    A = R @ np.diag([1e3, 10.0, 1.0]) @ R.T
+    c = np.array([0.55, 0.4, 0.6])
+    return (lambda x: float(0.5 * (x - c) @ A @ (x - c))), (lambda x: A @ (x - c)), c
+
+
+@pytest.mark.parametrize("starts", [0, 8])
+@pytest.mark.parametrize("name", ["gradient", "alpha"])
+def test_the_trust_region_counts_every_evaluation_and_keeps_to_its_budget(name, starts):
+    """Each trial, geometry point, start and first-order gradient of a trust-region descent is
+    counted (by the oracle, independently); it spends its budget to within one evaluation."""
+    f, g, _ = ill_conditioned()
+    for budget in (300, 1000):
+        o = Oracle(config(P=3, steps=10_000, starts=starts, optimizer="trust_region", sigma=0.01), f, g,
+                   [0.3, 0.7, 0.3])
+        st = run_method(o, METHODS[name](), None, False, budget=budget, seed=1)
+        assert fpe(o, st) == pytest.approx(o.count["deployed"] + o.fpe_per_grad * o.count["grad"], rel=1e-12)
+        assert st.rollouts == o.count["deployed"] and st.grad_rollouts == o.count["grad"]
+        assert st.fd_rollouts == o.count["fd"]
+        assert budget - o.n < fpe(o, st) <= budget
+
+
+def test_the_trust_region_solves_an_ill_conditioned_quadratic_in_few_evaluations():
+    """A non-separable quadratic of condition 1e3: the model of a quadratic is the quadratic,
+    so once it has its P (P + 3) / 2 points its step is the Newton step. Alpha in the trust
+    region reaches the minimum to 1e-12 within 120 fpe (24 deployed evaluations of 4 draws and
+    its first-order gradients); in the BFGS line search, each step paying a full rotated frame
+    of zeroth-order pairs, it is still above 1e-5 at 400."""
+    f, g, c = ill_conditioned()
+    best = {}
+    for opt, budget in (("trust_region", 120), ("bfgs", 400)):
+        o = Oracle(config(P=3, steps=10_000, optimizer=opt, sigma=0.001, zo_pairs=3), f, g, [0.3, 0.7, 0.3])
+        st = run_method(o, Alpha(), None, False, budget=budget, seed=1)
+        best[opt] = st.best_J
+    assert best["trust_region"] < 1e-12 and best["bfgs"] > 1e-5, best
+
+
+def test_the_trust_region_crosses_a_wall_where_the_gradient_is_not_finite():
+    """Past u0 > 0.6 the surrogate's gradient is NaN; the deployed objective's minimum (0.9,
+    0.3) lies beyond. The descent follows the model of the deployed evaluations there and
+    reaches it; no step repeats its point and none is skipped."""
+    fq, gq = quad([0.9, 0.3])
+    g = lambda u: gq(u) if u[0] <= 0.6 else np.full(2, np.nan)  # noqa: E731
+    o = Oracle(config(steps=10_000, optimizer="trust_region", sigma=0.01), fq, g, [0.1, 0.9])
+    st = run_method(o, METHODS["gradient"](), None, False, budget=800, seed=0)
+    h = st.history
+    assert sum(r["skipped"] for r in h) == 0
+    pts = [tuple(r[f"param:k{i}"] for i in range(2)) for r in h]
+    assert all(a != b for a, b in zip(pts, pts[1:]))
+    assert st.best_J < 1e-8
+
+
+def test_the_trust_region_backs_off_where_the_deployed_law_diverges():
+    """Where the deployed rollouts diverge (objective NaN past u0 > 0.7, the minimum at 0.69 in
+    front of it) a trial there is a failed one: the radius shrinks and the descent converges,
+    every objective it keeps finite."""
+    fq, gq = quad([0.69, 0.5])
+    f = lambda u: fq(u) if u[0] <= 0.7 else math.nan  # noqa: E731
+    o = Oracle(config(steps=10_000, optimizer="trust_region", sigma=0.01, learning_rate=0.3), f, gq, [0.2, 0.2])
+    st = run_method(o, Alpha(), None, False, budget=600, seed=0)
+    assert any(not math.isfinite(f(u)) for us, _ in o.calls for u in us)  # the premise: it tried past the edge
+    assert all(math.isfinite(r["train_deployed_after"]) for r in st.history)
+    assert math.isfinite(st.best_J) and st.best_J < 1e-8
+
+
+def test_alpha_in_the_trust_region_mixes_a_good_gradient_and_guards_against_a_biased_one():
+    """A quadratic under deterministic noise of 1e-3 (the model's residuals give its gradient a
+    variance): an unbiased first-order gradient of small spread weighs most at the first
+    points; one with a fixed bias of ten times the gradient's norm is rejected by the bias
+    guard (weight 0) and then skipped for LAZY points, fewer gradients computed."""
+    fq, gq = quad([0.6, 0.4])
+
+    def f(u):
+        h = np.frombuffer(np.asarray(u, float).tobytes(), np.uint32).sum()
+        return fq(u) + 1e-3 * np.random.default_rng(int(h)).random()
+
+    grads, first = {}, {}
+    for name, bias in (("unbiased", np.zeros(2)), ("biased", np.array([3.0, -3.0]))):
+        o = Oracle(config(steps=10_000, optimizer="trust_region", sigma=0.01), f, lambda u: gq(u) + bias, [0.2, 0.8],
+                   spread=0.001)
+        st = run_method(o, Alpha(), None, False, budget=600, seed=0)
+        weighed = [r for r in st.history if "bias_guard" in r]
+        first[name] = weighed[0]
+        grads[name] = o.count["grad"]
+        assert st.grad_rollouts == o.count["grad"] and st.best_J < 1e-3
+    assert first["unbiased"]["alpha"] > 0.5 and not first["unbiased"]["bias_guard"]
+    assert first["biased"]["alpha"] == 0.0 and first["biased"]["bias_guard"]
+    assert grads["biased"] < grads["unbiased"]
+
+
+def test_a_trust_region_state_resumes_through_its_checkpoint_form_to_the_same_result():
+    """The trust region's state (radius, Hessian, the cloud of evaluations) travels as the
+    optimiser state's leaves, the rest as JSON meta: a run resumed from them at every step ends
+    where the uninterrupted one does, restarts included."""
+    import json
+
+    from ehss_jax.tune.methods import GradientState
+
+    f, g = two_basins()
+    cfg = config(steps=10_000, starts=8, optimizer="trust_region", sigma=0.01)
+    ref = run_method(Oracle(cfg, f, g, [0.25, 0.3]), Alpha(), None, False, budget=1500, seed=2)
+    o, m = Oracle(cfg, f, g, [0.25, 0.3]), Alpha()
+    st = m.init(o, 1500, 2)
+    treedef = jax.tree.structure(build_optimizer(cfg, st.steps).init(jax.numpy.zeros(2)))
+    while not m.done(o, st):
+        st = m.step(o, st, lambda: 0.0)
+        leaves = [jax.numpy.asarray(np.asarray(x)) for x in jax.tree.leaves(st.opt_state)]
+        st = GradientState.from_meta(json.loads(json.dumps(st.meta())), st.u, jax.tree.unflatten(treedef, leaves))
+    assert ref.restarts >= 1
+    assert st.best_u == ref.best_u and st.best_J == ref.best_J and st.queue == ref.queue
+    assert (st.restarts, st.stall, st.step, st.rollouts) == (ref.restarts, ref.stall, ref.step, ref.rollouts)

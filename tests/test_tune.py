@@ -200,6 +200,28 @@ def small_run(tmp_path_factory):
     return cfg, out, result
 
 
+def test_a_trust_region_run_keeps_every_evaluation_in_its_checkpoint(tmp_path):
+    """``optimizer = "trust_region"`` end to end: the run writes its outputs, and its checkpoint
+    (the model's state as the optimiser state's arrays) holds every deployed evaluation the
+    descent counted, each at the objective the history reports for the points it moved to."""
+    out = str(tmp_path / "tr")
+    cfg = small(baseline="none", method="alpha", optimizer="trust_region", sigma=0.01)
+    r = tune(cfg, out, progress=False)
+    assert r["objective"]["train_final"] <= r["objective"]["train_initial"]
+    with np.load(os.path.join(out, "checkpoint.npz")) as z:
+        meta = json.loads(bytes(z["meta"]).decode())
+        X, F, count = z["opt_2"], z["opt_3"], int(z["opt_4"])
+    assert count == meta["rollouts"] // cfg.n_train and meta["rollouts"] % cfg.n_train == 0
+    assert np.isfinite(F).sum() == count
+    h = pq.read_table(os.path.join(out, "history.parquet")).to_pylist()
+    assert len(h) == cfg.steps and not any(row["skipped"] for row in h)
+    box = Tuner(cfg).problem.box
+    for row in h:
+        u = box.encode([row[f"param:{k}"] for k in cfg.keys])
+        i = int(np.argmin(np.linalg.norm(X - np.asarray(u)[None], axis=1)))
+        assert F[i] == pytest.approx(row["train_deployed_after"], rel=1e-9)
+
+
 def test_run_writes_every_output(small_run):
     cfg, out, r = small_run
     for f in ("tune.json", "history.parquet", "heldout.parquet", "tune.md", "gains.toml", "gains-baseline.toml",
@@ -428,6 +450,9 @@ def _bad_config(extra_params="", **tune):
     (_bad_config(starts=4, screen=2), "tune.screen"),  # n_train = 2: nothing left to screen out
     (_bad_config(screen=1), "tune.screen"),  # no starts to screen
     (_bad_config(starts=4, screen=-1), "tune.screen"),
+    # The trust region's initial radius: within the box, above its floor sigma.
+    (_bad_config(optimizer='"trust_region"', learning_rate=0.8), "tune.learning_rate"),
+    (_bad_config(optimizer='"trust_region"', sigma=0.05, learning_rate=0.001), "tune.learning_rate"),
 ])
 def test_bad_configs_are_refused(tmp_path, refused, text, needle):
     p = tmp_path / "bad.toml"

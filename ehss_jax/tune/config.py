@@ -314,10 +314,10 @@ def _options(tune: dict, n_train: int) -> dict:
     if not 0 < penalty <= 1e6:
         raise ConfigError(f"tune.penalty: {penalty:g}; allowed: 0 < penalty <= 1e6 (the exact penalty's weight on the "
                           "constraints' relative violation; it must exceed the objective's elasticity to the limit)")
-    if optimizer == "trust_region" and not sigma / 10 <= lr <= 0.5:
-        raise ConfigError(f"tune.learning_rate: {lr:g} with optimizer = \"trust_region\"; allowed: sigma / 10 = "
-                          f"{sigma / 10:g} to 0.5 (the initial trust radius, a fraction of the normalised box; "
-                          "sigma / 10 is its floor)")
+    if optimizer == "trust_region" and not sigma <= lr <= 0.5:
+        raise ConfigError(f"tune.learning_rate: {lr:g} with optimizer = \"trust_region\"; allowed: sigma = "
+                          f"{sigma:g} to 0.5 (the initial trust radius, a fraction of the normalised box; "
+                          "sigma is its floor)")
     if baseline == method:
         raise ConfigError(f"tune.baseline: {method} is also the method; allowed: "
                           f"{', '.join(b for b in BASELINES if b != method)}")

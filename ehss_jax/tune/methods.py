@@ -315,7 +315,8 @@ class Gradient:
         ranked, J0, r_start = explore_ranked(oracle, cfg.starts, seed)
         u0, J = ranked[0]
         steps = cfg.steps if budget is None else max(1, int((budget - r_start) // self.step_cost(oracle)))
-        g, info, r, gr, opt_state = self._start(oracle, u0, J, 0, steps, seed, ranked)
+        left = math.inf if budget is None else budget - r_start
+        g, info, r, gr, opt_state = self._start(oracle, u0, J, 0, steps, seed, ranked, left)
         fd, fd_r = oracle.fd_check(u0, np.asarray(info.get("g1", g)), 0, steps)
         st = GradientState(step=0, steps=steps, budget=budget, seed=seed, u=oracle.place(jnp.asarray(u0)),
                            g=tuple(g.tolist()), info=info, opt_state=oracle.place(opt_state),
@@ -329,10 +330,19 @@ class Gradient:
         """The step scale a descent starts with: the line search's 1, the trust region's radius."""
         return oracle.cfg.learning_rate if oracle.cfg.optimizer == "trust_region" else 1.0
 
-    def _start(self, oracle, u, J, step, steps, seed, known=()):
+    def _start_cost(self, oracle, screened: bool) -> float:
+        """What a restart costs in fpe before its first step: a direction estimate, or the
+        trust region's first model (one evaluation per gain, and the start's own on every
+        draw if it was ``screened`` only)."""
+        if oracle.cfg.optimizer == "trust_region":
+            return (len(oracle.u0) + screened) * oracle.n
+        return self.step_cost(oracle)
+
+    def _start(self, oracle, u, J, step, steps, seed, known=(), left=math.inf):
         """``(g, info, rollouts, grad_rollouts, opt_state)`` of a descent started at ``u``
         (deployed objective ``J``); ``known``, evaluations ``(u, J)`` on every training draw
-        the trust region's model may use (``J = None``: screened only, left out)."""
+        the trust region's model may use (``J = None``: screened only, left out); ``left``,
+        the budget [fpe] it may spend."""
         if oracle.cfg.optimizer != "trust_region":
             g, info, r, gr = self._first_estimate(oracle, u, step, steps, seed)
             return g, info, r, gr, oracle.opt(steps).init(jnp.asarray(u))
@@ -345,7 +355,7 @@ class Gradient:
         pts = np.clip(u[None] + float(tr.delta) * directions(P, P, np.random.default_rng([seed, step, 4])) / math.sqrt(P),
                       0.0, 1.0)
         tr = TR.add(tr, pts, np.asarray(oracle.deployed(pts), float))
-        info, gr = self._tr_first_order(oracle, tr, u, J, step, steps, {}, math.inf)
+        info, gr = self._tr_first_order(oracle, tr, u, J, step, steps, {}, left - P * oracle.n)
         g, _, info = self._tr_direction(oracle, tr, u, J, info)
         return g, info, P * oracle.n, gr, tr
 
@@ -373,7 +383,8 @@ class Gradient:
             J = J if math.isfinite(J) else math.inf
             if J < st.best_J:
                 best = dict(best_J=J, best_u=tuple(u.tolist()), best_step=st.step)
-        g, info, r, gr, opt_state = self._start(oracle, u, J, st.step, st.steps, st.seed)
+        left = math.inf if st.budget is None else st.budget - fpe(oracle, st) - r0
+        g, info, r, gr, opt_state = self._start(oracle, u, J, st.step, st.steps, st.seed, left=left)
         r += r0
         return dataclasses.replace(st, **best, u=oracle.place(jnp.asarray(u)), J=J, g=tuple(g.tolist()), info=info,
                                    opt_state=oracle.place(opt_state), scale=self._scale0(oracle),
@@ -468,12 +479,13 @@ class Gradient:
         training objective (after each failure the radius shrinks, or a point restores the
         model's geometry first: :mod:`~ehss_jax.tune.trust_region`), at most
         :data:`TR_TRIES`. Where a trial fails at the radius's floor with the points spanning
-        the region, the basin is spent at the resolution the objective allows, and the
-        descent restarts from its next explored start."""
+        the region, the basin is spent at the resolution the objective allows: the descent
+        restarts from its next explored start, or, in the best basin so far, looks again at
+        the initial radius."""
         cfg, k, n = oracle.cfg, state.step, oracle.n
         u, J, tr, info = np.asarray(state.u, float), state.J, state.opt_state, dict(state.info)
         left = math.inf if state.budget is None else state.budget - fpe(oracle, state)
-        floor = cfg.sigma / 10
+        floor = cfg.sigma
         rng = np.random.default_rng([state.seed, k, 5])
         rollouts, tries, geometry, moved, spent, first_order = 0, 0, 0, None, False, True
         tried = []  # this step's finite evaluations: (J, point)
@@ -526,10 +538,13 @@ class Gradient:
                 spent = True
                 break
         if spent:
-            # The basin is spent at this resolution: a restart leaves it; without one (no start
-            # left, or no budget for it) the model looks again at the initial radius rather than
-            # repeat the floor's trials.
+            # The basin is spent at this resolution. Where the descent stands at its best point
+            # (the best basin so far), the model looks again at the initial radius from there, its
+            # points kept (a soft restart: Cartis, Fiala, Marteau and Roberts, ACM TOMS 2019): on
+            # a rough objective a floor reached is no proof of a minimum. A worse basin is left
+            # for the next explored start; with no start left it is looked at again the same way.
             tr = tr._replace(delta=jnp.asarray(cfg.learning_rate, tr.delta.dtype))
+        leave = spent and state.J > state.best_J
         forced = moved is None and bool(tried)
         if forced:
             # No trial improved (a rough objective at the radius, or a basin spent without a start
@@ -551,7 +566,7 @@ class Gradient:
         st = dataclasses.replace(state, step=k + 1, rollouts=state.rollouts + rollouts,
                                  grad_rollouts=state.grad_rollouts + grad_rollouts, **new)
         st = dataclasses.replace(st, opt_state=oracle.place(st.opt_state))
-        return self._close(oracle, state, st, clock, moved is not None, spent,
+        return self._close(oracle, state, st, clock, moved is not None, leave,
                            {"tries": tries, "scale": float(tr.delta), "geometry_points": geometry,
                             "forced": forced, "zeroth_order": False,
                             # Moved on the model's gradient after the surrogate's failed in this step.
@@ -686,7 +701,9 @@ class Gradient:
         better = st.best_J < state.best_J * (1 - STALL_RTOL)
         st = dataclasses.replace(st, stall=max(0 if better else state.stall + 1, STALL if spent else 0))
         restart = (st.stall >= STALL and bool(st.queue) and not self.done(oracle, st)
-                   and (state.budget is None or fpe(oracle, st) + 2 * self.step_cost(oracle) <= state.budget))
+                   and (state.budget is None
+                        or fpe(oracle, st) + self._start_cost(oracle, st.queue[0][1] is None)
+                        + self.step_cost(oracle) <= state.budget))
         if restart:
             st = self._restart(oracle, st)
         vals = oracle.values(np.asarray(st.u))

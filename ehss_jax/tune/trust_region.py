@@ -4,14 +4,15 @@ The line-searched descents spend a direction estimate (``2 zo_pairs`` deployed e
 or a gradient) at every accepted point and keep one secant pair of it. On a 3-gain problem
 every deployed evaluation, on the same training draws, is a sample of one deterministic
 function, so each can inform the model: here a quadratic model of the deployed training
-objective around the current point is fitted to the evaluations nearest it, its Hessian
-changed as little as they allow from the last one (Powell's least-Frobenius-norm updating,
-Math. Program. 2004, as in NEWUOA), and its step solves the trust-region subproblem
-(Moré and Sorensen 1983; Conn, Scheinberg and Vicente, *Introduction to Derivative-Free
-Optimization*, 2009, algorithm 10.1). A step costs one deployed evaluation, plus one to
-restore the points' geometry where they no longer span the region. The radius never
-shrinks below a floor (the config's ``sigma / 10``), under which the deployed objectives
-of the shipped configs are rough (README, "Tuning methods at equal cost").
+objective around the current point is fitted to the evaluations nearest it by least
+squares, where they do not determine it with the least change of the last model's Hessian
+(after Powell's least-Frobenius-norm updating, Math. Program. 2004, as in NEWUOA), and its
+step solves the trust-region subproblem (Moré and Sorensen 1983; Conn, Scheinberg and
+Vicente, *Introduction to Derivative-Free Optimization*, 2009, algorithm 10.1). A step costs
+one deployed evaluation, plus one to restore the points' geometry where they no longer span
+the region. The radius never shrinks below a floor, the config's ``sigma`` (the scale of its
+zeroth-order estimates): below it the deployed objectives of the shipped configs turn rough
+(README, "Tuning methods at equal cost"), and a model fitted there fits the roughness.
 
 The model's gradient is the zeroth-order estimate of the alpha-order method
 (:class:`ehss_jax.tune.methods.Alpha`), its covariance from the fit's residuals the
