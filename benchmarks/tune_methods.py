@@ -12,10 +12,14 @@ training draws, judged on the held-out draws. The criteria:
   at most 1/3 (goal 1/5);
 - ``max_skipped_fraction``: the largest share of steps a descent run did not move (<= 10 %).
 
-    python benchmarks/tune_methods.py [CONFIG.toml ...] [--budget FPE] [--out DIR] [--resume] [--json]
+    python benchmarks/tune_methods.py [CONFIG.toml ...] [--budget FPE] [--seeds N] [--methods M,M]
+                                      [--out DIR] [--resume] [--json]
 
-``--budget`` overrides every config's (the shipped smooth configs name 6000); ``--resume``
-skips the runs ``DIR`` holds already. Expect about ten minutes per config on a 2-core CPU.
+``--budget`` overrides every config's (the shipped smooth configs name 6000); ``--seeds``
+runs the stochastic methods on N seeds (default 3: the config's seed and the next two; more
+seeds say how much a verdict depends on them); ``--methods`` runs only those (CMA-ES and a
+gradient-informed one among them: the criteria need both); ``--resume`` skips the runs ``DIR``
+holds already. Expect about ten minutes per config on a 2-core CPU.
 """
 
 from __future__ import annotations
@@ -34,12 +38,15 @@ def _options(p):
     p.add_argument("--budget", type=int, default=None, help="fpe per method (default: each config's)")
     p.add_argument("--out", default=os.path.join("runs", "tune-methods"))
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--seeds", type=int, default=3, help="seeds of the stochastic methods (default 3)")
+    p.add_argument("--methods", default=None, help="comma-separated methods (default: every one)")
 
 
 ARGS = parse_args(__doc__, _options) if __name__ == "__main__" else None
 
 from ehss_jax.errors import ConfigError  # noqa: E402
 from ehss_jax.tune.compare import GRADIENT_INFORMED, compare  # noqa: E402
+from ehss_jax.tune.methods import METHODS  # noqa: E402
 from ehss_jax.tune.config import load  # noqa: E402
 from ehss_jax.tune.run import prepare_dir, run_devices  # noqa: E402
 
@@ -60,6 +67,14 @@ def criteria(summary: dict) -> dict:
 def _plan(a) -> list:
     """``(path, cfg, out, resume)`` per config, every config and folder checked before any
     run starts (a bad one is refused in one line, nothing written)."""
+    if a.seeds < 1:
+        raise ConfigError(f"--seeds {a.seeds}; allowed: 1 or more")
+    if a.methods is not None:
+        ms = [m for m in a.methods.split(",") if m]
+        bad = [m for m in ms if m not in METHODS]
+        if bad or "cmaes" not in ms or not set(ms) & set(GRADIENT_INFORMED):
+            raise ConfigError(f"--methods {a.methods}: allowed: a comma-separated list of {', '.join(METHODS)} "
+                              "with cmaes and at least one of " + ", ".join(GRADIENT_INFORMED))
     plan = []
     for path in a.configs:
         cfg = load(path)
@@ -82,7 +97,8 @@ def main(a) -> int:
     rows = {}
     for path, cfg, out, resume in plan:
         prepare_dir(cfg, out, resume, run_devices())
-        s = compare(cfg, out, resume=resume, progress=not a.json, prepared=True)
+        s = compare(cfg, out, resume=resume, progress=not a.json, prepared=True, seeds=a.seeds,
+                    methods=tuple(m for m in a.methods.split(",") if m) if a.methods else tuple(METHODS))
         rows[cfg.name] = {"config": os.path.relpath(path), **criteria(s), "compare": s}
         if not a.json:
             print(f"{cfg.name}: {json.dumps(criteria(s))}", file=sys.stderr)
