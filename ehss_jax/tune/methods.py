@@ -57,7 +57,8 @@ STALL_RTOL = 1e-6
 MIN_SCALE = 2.0**-10
 # The most steps a budgeted descent without a decaying schedule takes, in its planned steps.
 STEP_CAP = 4
-# Trials (each with its geometry point) a trust-region step makes before it counts as skipped.
+# Trials (each with its geometry point) a trust-region step makes before it moves to the best of
+# them, improved or not.
 TR_TRIES = 6
 
 
@@ -274,7 +275,8 @@ class Gradient:
     the budget's end the last trial it can pay for is taken even if worse, and where the
     budget cannot pay for the zeroth-order estimate a trial without a trusted gradient needs,
     the step's direction is kept (:meth:`_zo_move`), so a budgeted run does not end on
-    skipped steps."""
+    skipped steps. With ``optimizer = "trust_region"`` a step is a model-based trust-region
+    step on the deployed evaluations instead (:meth:`_tr_step`), with the same restarts."""
 
     name = "gradient"
     checkpointed = True
