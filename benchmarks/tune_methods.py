@@ -69,12 +69,6 @@ def _plan(a) -> list:
     run starts (a bad one is refused in one line, nothing written)."""
     if a.seeds < 1:
         raise ConfigError(f"--seeds {a.seeds}; allowed: 1 or more")
-    if a.methods is not None:
-        ms = [m for m in a.methods.split(",") if m]
-        bad = [m for m in ms if m not in METHODS]
-        if bad or "cmaes" not in ms or not set(ms) & set(GRADIENT_INFORMED):
-            raise ConfigError(f"--methods {a.methods}: allowed: a comma-separated list of {', '.join(METHODS)} "
-                              "with cmaes and at least one of " + ", ".join(GRADIENT_INFORMED))
     plan = []
     for path in a.configs:
         cfg = load(path)
@@ -88,8 +82,21 @@ def _plan(a) -> list:
     return plan
 
 
+def _methods(a) -> tuple:
+    """The methods ``--methods`` names (default every one), checked: the criteria need CMA-ES
+    and a gradient-informed method."""
+    if a.methods is None:
+        return tuple(METHODS)
+    ms = tuple(m for m in a.methods.split(",") if m)
+    if any(m not in METHODS for m in ms) or "cmaes" not in ms or not set(ms) & set(GRADIENT_INFORMED):
+        raise ConfigError(f"--methods {a.methods}: allowed: a comma-separated list of {', '.join(METHODS)} "
+                          "with cmaes and at least one of " + ", ".join(GRADIENT_INFORMED))
+    return ms
+
+
 def main(a) -> int:
     try:
+        methods = _methods(a)
         plan = _plan(a)
     except ConfigError as e:
         print(f"tune_methods: {e}", file=sys.stderr)
@@ -97,8 +104,7 @@ def main(a) -> int:
     rows = {}
     for path, cfg, out, resume in plan:
         prepare_dir(cfg, out, resume, run_devices())
-        s = compare(cfg, out, resume=resume, progress=not a.json, prepared=True, seeds=a.seeds,
-                    methods=tuple(m for m in a.methods.split(",") if m) if a.methods else tuple(METHODS))
+        s = compare(cfg, out, resume=resume, progress=not a.json, prepared=True, seeds=a.seeds, methods=methods)
         rows[cfg.name] = {"config": os.path.relpath(path), **criteria(s), "compare": s}
         if not a.json:
             print(f"{cfg.name}: {json.dumps(criteria(s))}", file=sys.stderr)

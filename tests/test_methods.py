@@ -306,15 +306,20 @@ def test_a_restart_from_a_screened_start_evaluates_it_on_every_draw():
     assert st.rollouts + o.fpe_per_grad * st.grad_rollouts == o.count["deployed"] + o.fpe_per_grad * o.count["grad"]
 
 
+def ill_conditioned():
+    """A non-separable quadratic of condition 1e3 in the box: ``(f, gradient, minimum)``."""
+    R = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))[0]
+    A = R @ np.diag([1e3, 10.0, 1.0]) @ R.T
+    c = np.array([0.55, 0.4, 0.6])
+    return (lambda x: float(0.5 * (x - c) @ A @ (x - c))), (lambda x: A @ (x - c)), c
+
+
 def test_bfgs_converges_on_an_ill_conditioned_quadratic_where_adam_does_not():
     """A non-separable quadratic of condition 1e3 in the box: 25 BFGS steps with a halving
     line search reach its minimum to 1e-8; Adam's 25 steps at the same learning rate do not
     get within 1e-3. After an accepted pair the inverse Hessian satisfies the secant
     condition H y = s (Nocedal and Wright eq. 6.17)."""
-    R = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))[0]
-    A = R @ np.diag([1e3, 10.0, 1.0]) @ R.T
-    c = np.array([0.55, 0.4, 0.6])
-    f = lambda x: float(0.5 * (x - c) @ A @ (x - c))  # noqa: E731
+    f, grad, c = ill_conditioned()
     dist, secant = {}, []
     for opt_name in ("bfgs", "adam"):
         opt = build_optimizer(config(P=3, optimizer=opt_name, learning_rate=0.05), 25)
@@ -322,7 +327,7 @@ def test_bfgs_converges_on_an_ill_conditioned_quadratic_where_adam_does_not():
         s = opt.init(jax.numpy.asarray(x))
         prev = None
         for _ in range(25):
-            g = A @ (x - c)
+            g = grad(x)
             d, s = opt.update(jax.numpy.asarray(g), s, jax.numpy.asarray(x))
             if opt_name == "bfgs" and prev is not None and (x - prev[0]) @ (g - prev[1]) > 0:
                 H = np.asarray(s.inner_state.H)
@@ -438,13 +443,6 @@ def test_a_descent_state_resumes_through_its_json_meta_to_the_same_result():
 
 
 # ------------------------------------------------------------------ the model-based trust region
-
-def ill_conditioned():
-    R = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))[0]
-    A = R @ np.diag([1e3, 10.0, 1.0]) @ R.T
-    c = np.array([0.55, 0.4, 0.6])
-    return (lambda x: float(0.5 * (x - c) @ A @ (x - c))), (lambda x: A @ (x - c)), c
-
 
 @pytest.mark.parametrize("starts", [0, 8])
 @pytest.mark.parametrize("name", ["gradient", "alpha"])

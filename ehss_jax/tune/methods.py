@@ -280,6 +280,9 @@ class Gradient:
 
     name = "gradient"
     checkpointed = True
+    # In the trust region: whether the first-order gradient is mixed with the model's by inverse
+    # variance (alpha) or followed wherever it is trusted (the descent).
+    mixes_first_order = False
 
     # -- what the descent methods differ in: the direction estimate at a point
 
@@ -357,8 +360,9 @@ class Gradient:
         pts = np.clip(u[None] + float(tr.delta) * directions(P, P, np.random.default_rng([seed, step, 4])) / math.sqrt(P),
                       0.0, 1.0)
         tr = TR.add(tr, pts, np.asarray(oracle.deployed(pts), float))
-        info, gr = self._tr_first_order(oracle, tr, u, J, step, steps, {}, left - P * oracle.n)
-        g, _, info = self._tr_direction(oracle, tr, u, J, info)
+        fit = TR.fit(tr, u, J)
+        info, gr = self._tr_first_order(oracle, fit, u, step, steps, {}, left - P * oracle.n)
+        g, _, info = self._tr_direction(fit, info)
         return g, info, P * oracle.n, gr, tr
 
     def _first_estimate(self, oracle, u, step, steps, seed):
@@ -431,20 +435,21 @@ class Gradient:
 
     # -- the model-based trust region (optimizer = "trust_region"; trust_region.py)
 
-    def _tr_first_order(self, oracle, tr, u, J, step, steps, prev: dict, left: float) -> tuple[dict, int]:
-        """``(info, grad_rollouts)`` at a point the trust region accepted: the surrogate's
-        gradient there (``g1``, with its variance ``var1``) when the method follows it and
-        the budget ``left`` [fpe] can pay for it. The descent (``gradient``) takes it at
-        every point. Alpha takes it once the model has residuals to weigh it against (the
-        bias guard needs them); after a point where it weighed under :data:`ALPHA_LAZY` it
+    def _tr_first_order(self, oracle, fit, u, step, steps, prev: dict, left: float) -> tuple[dict, int]:
+        """``(info, grad_rollouts)`` at a point the trust region accepted (``fit``, the
+        model there: :func:`~ehss_jax.tune.trust_region.fit`): the surrogate's gradient there
+        (``g1``, with its variance ``var1``) when the method follows it and the budget
+        ``left`` [fpe] can pay for it. The descent (``gradient``) takes it at every point.
+        Alpha takes it once the model has residuals to weigh it against (the bias guard needs
+        them); after a point where it weighed under :data:`ALPHA_LAZY` it
         skips the next ``LAZY * 2^(r-1)`` points, ``r`` such points in a row (one fit's
         inputs change by a point, so the weight changes slowly), and carries the weight on."""
         lazy, run = prev.get("lazy", 0), prev.get("lazy_run", 0)
         carry = {**self._blank_info(oracle), "alpha": prev.get("alpha", 0.0), "lazy": lazy + 1, "lazy_run": run}
         if oracle.n * oracle.fpe_per_grad > left:
             return carry, 0
-        if self.name != "gradient":
-            if TR.fit(tr, u, J)[2] is None:
+        if self.mixes_first_order:
+            if fit[2] is None:
                 return carry, 0
             if "alpha" in prev and prev["alpha"] < ALPHA_LAZY and lazy < LAZY * 2 ** max(run - 1, 0):
                 return carry, 0
@@ -453,20 +458,19 @@ class Gradient:
         return {**self._info(oracle, ev), "g1": np.asarray(ev.g, float).tolist(), "trusted": ok,
                 "var1": first_order_variance(ev.C) if ok else math.inf, "lazy": 0, "lazy_run": run}, oracle.n
 
-    def _tr_direction(self, oracle, tr, u, J, info: dict, first_order: bool = True
-                      ) -> tuple[np.ndarray, np.ndarray, dict]:
-        """``(g, H, info)``: the model's Hessian and the gradient a trust-region step takes at
-        ``u``: the descent's first-order gradient where it is trusted (and ``first_order``:
+    def _tr_direction(self, fit, info: dict, first_order: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+        """``(g, H, info)``: the Hessian of the model ``fit`` (:func:`~ehss_jax.tune.trust_region.fit`)
+        and the gradient a trust-region step takes at its centre: the descent's first-order gradient where it is trusted (and ``first_order``:
         not yet failed in this step), alpha's mix of it with the model's gradient by inverse
         variance with the bias guard (:func:`mix_weight`; the model's alone where it has no
         residuals or no first-order gradient is at hand), else the model's. A first weight at
         a point is recorded in ``info`` (``lazy_run`` counts the points in a row where it was
         under :data:`ALPHA_LAZY`)."""
-        g0, H, cov = TR.fit(tr, u, J)
+        g0, H, cov = fit
         g1 = np.asarray(info["g1"], float) if "g1" in info else None
         if g1 is None or not info.get("trusted") or not first_order:
             return g0, H, info
-        if self.name == "gradient":
+        if not self.mixes_first_order:
             return g1, H, info
         if cov is None:
             return g0, H, info
@@ -492,7 +496,7 @@ class Gradient:
         rollouts, tries, geometry, moved, spent, first_order = 0, 0, 0, None, False, True
         tried = []  # this step's finite evaluations: (J, point)
         while tries < TR_TRIES and rollouts + n <= left:
-            g, H, info = self._tr_direction(oracle, tr, u, J, info, first_order)
+            g, H, info = self._tr_direction(TR.fit(tr, u, J), info, first_order)
             delta = float(tr.delta)
             s = TR.subproblem(g, H, delta, u)
             if not np.any(s):
@@ -512,7 +516,7 @@ class Gradient:
             rho = (J - Jt) / pred if pred > 0 and math.isfinite(Jt) else -math.inf
             if math.isfinite(Jt) and Jt < J:
                 moved = (trial, Jt)
-            if rho < TR.SHRINK and self.name == "gradient":
+            if rho < TR.SHRINK and not self.mixes_first_order:
                 # The surrogate's gradient did not predict the deployed law here (a tangent of
                 # the roughness, or of the training boundary layer): the rest of this step follows
                 # the model's, as the line search turns to the zeroth-order estimate.
@@ -554,12 +558,12 @@ class Gradient:
             # non-monotone search; the best point is kept), rather than repeat this point.
             Jt, trial = min(tried)
             moved = (np.asarray(trial), Jt)
-        grad_rollouts, new = 0, dict(opt_state=tr, scale=float(tr.delta))
+        grad_rollouts, new = 0, dict(opt_state=oracle.place(tr), scale=float(tr.delta))
         if moved is not None:
             trial, Jt = moved
-            info, grad_rollouts = self._tr_first_order(oracle, tr, trial, Jt, k + 1, state.steps, info,
-                                                       left - rollouts)
-            g, _, info = self._tr_direction(oracle, tr, trial, Jt, info)
+            fit = TR.fit(tr, trial, Jt)
+            info, grad_rollouts = self._tr_first_order(oracle, fit, trial, k + 1, state.steps, info, left - rollouts)
+            g, _, info = self._tr_direction(fit, info)
             new.update(u=oracle.place(jnp.asarray(trial)), J=Jt, g=tuple(g.tolist()), info=info)
             if Jt < state.best_J:
                 new.update(best_J=Jt, best_u=tuple(trial.tolist()), best_step=k + 1)
@@ -567,7 +571,6 @@ class Gradient:
             new.update(info=info)
         st = dataclasses.replace(state, step=k + 1, rollouts=state.rollouts + rollouts,
                                  grad_rollouts=state.grad_rollouts + grad_rollouts, **new)
-        st = dataclasses.replace(st, opt_state=oracle.place(st.opt_state))
         return self._close(oracle, state, st, clock, moved is not None, leave,
                            {"tries": tries, "scale": float(tr.delta), "geometry_points": geometry,
                             "forced": forced, "zeroth_order": False,
@@ -731,6 +734,7 @@ class Alpha(Gradient):
     with the bias guard (:func:`alpha_weight`)."""
 
     name = "alpha"
+    mixes_first_order = True
 
     def step_cost(self, oracle) -> float:
         if oracle.cfg.optimizer == "trust_region":
@@ -746,9 +750,7 @@ class Alpha(Gradient):
             # or the bias guard): near there the tangents are as wrong (a chaotic loop's, Metz
             # et al. 2021), and they cost as much as the zeroth-order estimate. Skip them for
             # LAZY estimates.
-            info = {**{k: math.nan for k in prev if k.startswith("term_")}, "objective": math.nan,
-                    "grad_norm": math.nan, "grad_snr": math.nan, "n_masked": 0, "n_grad_dropped": 0,
-                    "alpha": 0.0, "bias_guard": None, "lazy": lazy + 1}
+            info = {**self._blank_info(oracle), "alpha": 0.0, "bias_guard": None, "lazy": lazy + 1}
             return g0, info, r, 0, bool(np.all(np.isfinite(g0)))
         ev = oracle.surrogate(u, step, steps)
         g1 = np.asarray(ev.g, float)

@@ -141,7 +141,7 @@ def subproblem(g, H, delta: float, x) -> np.ndarray:
         # |s(mu)| falls monotonically for mu > -lam_min: bisect for |s| = delta (the hard
         # case, g orthogonal to the lowest eigenvector, ends at its bracket's top, a shorter step).
         a = max(0.0, -lam.min()) + 1e-12 * max(1.0, float(np.abs(lam).max()))
-        b = a + norm_or_one(g) / delta + float(np.abs(lam).max())
+        b = a + _norm_or_one(g) / delta + float(np.abs(lam).max())
         for _ in range(100):
             m = 0.5 * (a + b)
             a, b = (m, b) if np.linalg.norm(s_of(m)) > delta else (a, m)
@@ -149,7 +149,7 @@ def subproblem(g, H, delta: float, x) -> np.ndarray:
     return np.clip(x + s, 0.0, 1.0) - x
 
 
-def norm_or_one(g) -> float:
+def _norm_or_one(g) -> float:
     n = float(np.linalg.norm(g))
     return n if n > 0 else 1.0
 
