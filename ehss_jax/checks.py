@@ -16,6 +16,10 @@ from .controllers import BacksteppingTimeVarying
 # away from the setpoint (it is not trying), which reads as a plain, bad, tracking result.
 STUCK_FRACTION = 0.5
 STUCK_SATURATION = 0.05
+# The share of sample periods with the commanded current past u_max above which a result is
+# flagged "saturated" in every table (sweep and bench ``saturated_share``): a law that sits
+# on the valve's limit is a bang-bang law whatever its equation says.
+SATURATED_SHARE = 0.05
 
 
 class EhssWarning(UserWarning):
@@ -70,6 +74,26 @@ def result_warnings(metrics: dict, amplitude) -> list[str]:
     return [f"{int(s.sum())} of {s.size} rollouts stayed {1e3 * float(np.median(rms)):.3g} mm (median RMS over the "
             "steady-state window) from the step with the valve unsaturated: not tracking there (stuck at an "
             "equilibrium of the law's gains, or still on its way: a longer horizon tells which)"]
+
+
+def saturated(saturation_fraction, diverged=None, share: float = SATURATED_SHARE) -> bool:
+    """Whether a group of rollouts is saturated: the median ``saturation_fraction`` over its
+    non-diverged rollouts exceeds ``share`` (False when every one diverged)."""
+    v = np.asarray([np.nan if x is None else x for x in np.atleast_1d(saturation_fraction)], float)
+    if diverged is not None:
+        v = v[~np.asarray(np.atleast_1d(diverged), bool)]
+    v = v[np.isfinite(v)]
+    return bool(v.size and float(np.median(v)) > share)
+
+
+def saturation_share(v) -> float:
+    """A config's ``saturated_share``: a number in (0, 1]."""
+    from .errors import ConfigError
+
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1:
+        raise ConfigError(f"saturated_share: {v!r}; allowed: a number in (0, 1] (the median share of sample "
+                          "periods with the valve saturated above which a result is flagged)")
+    return float(v)
 
 
 def warn(lines: list[str]) -> None:

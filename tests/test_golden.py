@@ -69,7 +69,8 @@ def test_sweep_rows_reproduce(runs):
     _close(got["paired"], want["paired"], "paired")
     for g, w in zip(got["groups"], want["groups"], strict=True):
         _close({k: v for k, v in g["metrics"].items() if k not in ADDED}, w["metrics"], "metrics")
-        _close({k: v for k, v in g.items() if k != "metrics"}, {k: v for k, v in w.items() if k != "metrics"}, "group")
+        _close({k: v for k, v in g.items() if k not in ("metrics", "saturated")},
+               {k: v for k, v in w.items() if k != "metrics"}, "group")
 
 
 def test_tune_gains_and_objectives_reproduce(runs):
@@ -107,6 +108,19 @@ def test_bench_rows_and_tables_reproduce(runs):
                   pq.read_table(os.path.join(EXPECTED, "bench-results.parquet")))
     # Every line the old bench.md had is there, in order; the lines added since (best-set pairs,
     # gain sets, warnings) sit between them.
-    got = iter(open(runs / "bench" / "bench.md").read().splitlines())
+    # The per-condition tables' effort columns were rewritten since (saturation in % of periods
+    # with its flag; tests/test_saturation.py checks them against the rows), so those rows
+    # compare on their errors, success and effort; the first paragraph on what it had.
+    got = iter(_md_key(g) for g in open(runs / "bench" / "bench.md").read().splitlines())
     for line in open(os.path.join(EXPECTED, "bench.md")).read().splitlines():
-        assert any(g == line for g in got), line
+        key = _md_key(line)
+        assert any(g == key or key.startswith("^") and g.startswith(key) for g in got), line
+
+
+def _md_key(line: str) -> str:
+    cells = line.strip("|").split("|")
+    if line.startswith("| ") and len(cells) == 8:
+        return "|".join(cells[:5])
+    if " paired draws (seed " in line:
+        return "^" + line
+    return line

@@ -121,6 +121,10 @@ def cmd_bench(args) -> int:
                        "laws": {law: {k: v for k, v in r.items() if k not in ("fingerprint", "u")}
                                 for law, r in tuning.items()}}
     S["warnings"] = bench_warnings(out, ps)
+    if tuning is not None:
+        from .tune import tuning_warnings
+
+        S["warnings"] += tuning_warnings(bt, tuning, S)
     for w in S["warnings"]:
         warning(w)
     S["wall_s"] = time.perf_counter() - t0

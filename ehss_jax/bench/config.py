@@ -19,13 +19,14 @@ from .._validate import laws as valid_laws
 from .._validate import name as valid_name
 from .._validate import read_set_file, sizes
 from .._validate import seed as valid_seed
+from ..checks import SATURATED_SHARE, saturation_share
 from ..errors import ConfigError
 from ..hardware import check as check_hardware
 from ..scenarios import CONTROLLERS, get_spec, known_keys, parse_value
 from ..sweep import config as sweep_config
 
 TOP_KEYS = ("name", "controllers", "gains", "n_samples", "seed", "tolerance", "chunk_size", "condition", "tune",
-            "limits", "rank_by", "hardware", "provenance")
+            "limits", "rank_by", "hardware", "saturated_share", "provenance")
 CONDITION_KEYS = ("name", "scenario", "set", "sample", "hardware")
 THESIS = "thesis"
 
@@ -57,6 +58,7 @@ class BenchConfig:
     limits: tuple = ()  # more limits for the best-law-per-budget table, beside the fronts' own
     rank_by: str = "error"  # the headline's criterion: "error" or "objective" ([[tune.objective]]'s terms)
     rank_terms: tuple = ()  # the objective's terms (ehss_jax.tune.config.Term) when rank_by = "objective"
+    saturated_share: float = SATURATED_SHARE  # an entry above this median saturation is flagged
 
     @property
     def entries(self) -> list[tuple[str, str]]:
@@ -85,7 +87,7 @@ class BenchConfig:
         return None
 
     def fingerprint(self) -> str:
-        return R.fingerprint(self, ("text", "name", "chunk_size", "gain_files"))
+        return R.fingerprint(self, ("text", "name", "chunk_size", "gain_files", "saturated_share"))
 
     def sweeps(self, cond: Condition) -> list[tuple[str, str, object]]:
         """``(gain set, sweep id, SweepConfig)`` of a condition: one sweep of every law
@@ -222,7 +224,7 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
         rank_terms = tuple(objective_terms((raw.get("tune") or {}).get("objective")))
     cfg = BenchConfig(name, tuple(laws), gains, files, n, seed, tol, chunk,
                       tuple(conditions), text, fronts, raw.get("tune"), tuple(float(v) for v in extra), rank_by,
-                      rank_terms)
+                      rank_terms, saturation_share(raw.get("saturated_share", SATURATED_SHARE)))
     for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute
         cfg.sweeps(cond)
     return cfg

@@ -22,6 +22,14 @@ def _g(v, d=3):
     return "-" if v is None else f"{v:.{d}g}"
 
 
+def _pct(v):
+    return "-" if v is None else f"{100 * v:.2g} %"
+
+
+def _satmark(S: dict, c: str, e: str, mark: str = " sat.") -> str:
+    return mark if S["per_condition"][c][e].get("saturated") else ""
+
+
 def _success(s):
     return f"{100 * s['p']:.0f} % [{100 * s['low']:.0f}, {100 * s['high']:.0f}]"
 
@@ -31,7 +39,9 @@ def markdown(cfg, S: dict) -> str:
     L = [f"# Bench `{cfg.name}`", "",
          f"{len(entries)} law / gain-set entries x {len(conds)} conditions x {cfg.n_samples} paired draws "
          f"(seed {cfg.seed}). Success: not diverged and max steady-state error <= {1e3 * cfg.tolerance:g} mm. "
-         "Errors in mm, over the non-diverged rollouts; intervals are 95 %.", "",
+         "Errors in mm, over the non-diverged rollouts; intervals are 95 %. "
+         f"`sat.`: the entry's median share of sample periods with the valve saturated exceeds "
+         f"{100 * cfg.saturated_share:g} % on that condition (a bang-bang result, whatever the law's equation).", "",
          ("## Headline: rank per condition by the tuners' objective (1 = the lowest "
           + " + ".join(S["rank_objective"]) + " over the non-diverged draws, after the fewest diverged ones)"
           if S.get("rank_by") == "objective" else
@@ -41,7 +51,7 @@ def markdown(cfg, S: dict) -> str:
          "|---|" + "---|" * (len(conds) + 2)]
     for e in sorted(entries, key=lambda e: S["headline"][e]["mean_rank"]):
         h = S["headline"][e]
-        L.append(f"| {e} | " + " | ".join(str(h["ranks"][c]) for c in conds)
+        L.append(f"| {e} | " + " | ".join(str(h["ranks"][c]) + _satmark(S, c, e) for c in conds)
                  + f" | {h['mean_rank']:.2f} | {h['worst_condition']} ({_mm(h['worst_median'])}) |")
     L += tuning_lines(S)
     L += front_lines(cfg, S)
@@ -54,21 +64,21 @@ def markdown(cfg, S: dict) -> str:
             s = S["per_condition"][c][e]
             m = s["max_abs_error_ss"]["median"]
             cells.append(("-" if m is None else f"{1e3 * m:.2g}") + f" / {100 * s['success']['p']:.0f}"
-                         + (f" ({s['diverged']} div.)" if s["diverged"] else ""))
+                         + (f" ({s['diverged']} div.)" if s["diverged"] else "") + _satmark(S, c, e))
         L.append(f"| {c} | " + " | ".join(cells) + " |")
     L += ["", "## Per condition", ""]
     for c in conds:
         L += [f"### {c}", "",
               "| entry | max err median / IQM / p95 [mm] | rms err median / IQM / p95 [mm] | success | "
-              "effort [A^2 s] | chattering [A/s] | saturation | diverged |",
+              "effort [A^2 s] | chattering [A/s] | saturation [% of periods] | diverged |",
               "|---|---|---|---|---|---|---|---|"]
         for e in entries:
             s = S["per_condition"][c][e]
             m, r = s["max_abs_error_ss"], s["rms_error"]
             L.append(f"| {e} | {_mm(m['median'])} / {_mm(m['iqm'])} / {_mm(m['p95'])} | "
                      f"{_mm(r['median'])} / {_mm(r['iqm'])} / {_mm(r['p95'])} | {_success(s['success'])} | "
-                     f"{_g(s['control_effort'])} | {_g(s['chattering'])} | {_g(s['saturation_fraction'], 2)} | "
-                     f"{s['diverged']} |")
+                     f"{_g(s['control_effort'])} | {_g(s['chattering'])} | {_pct(s.get('saturation_fraction'))}"
+                     f"{' **saturated**' if s.get('saturated') else ''} | {s['diverged']} |")
         L.append("")
     L += ["## Paired comparisons", "",
           f"P(A beats B) on {PAIR_METRIC} over the same draws (a diverged rollout loses its pair, ties count 1/2), "
@@ -122,6 +132,18 @@ def _lim(x) -> str:
     return "none" if not np.isfinite(x) else f"{x:g}"
 
 
+def failing(p: dict) -> bool:
+    """A best-per-budget pick that fails the tolerance on most of the condition's draws."""
+    return not p.get("success", 1.0) > 0.5
+
+
+def _best_cell(p: dict, bold: bool = True) -> str:
+    name = f"{p['law']} ({p['gains']})" + (" sat." if p.get("saturated") else "")
+    if failing(p):
+        return f"{name}, **failing** ({100 * p.get('success', 0.0):.0f} % hold the tolerance)"
+    return f"**{p['law']}** ({p['gains']})" + (" sat." if p.get("saturated") else "") if bold else name
+
+
 def front_lines(cfg, S: dict) -> list:
     """The best-law-per-budget table and the fronts' figures."""
     if not S.get("best_per_budget"):
@@ -133,7 +155,8 @@ def front_lines(cfg, S: dict) -> list:
          "the limit on that condition's draws with the lowest p95 of max_abs_error_ss (a diverged draw infinite), "
          "the runner-up law (its best set meeting the limit), and P(best beats runner-up) on the paired draws with "
          "its 95 % bootstrap interval. The sets are chosen on these same draws, which favours a law with more sets "
-         "a little.", "",
+         "a little. A law in bold holds the tolerance on most draws; one that does not is marked **failing** "
+         "(the least bad of what meets the limit, not a design to use), and `sat.` marks a saturated set.", "",
          "| limit | condition | best law (gains) | p95 error [mm] | its value | runner-up (gains) | p95 [mm] | "
          "P(beats runner-up) [95 %] |", "|---|---|---|---|---|---|---|---|"]
     for r in S["best_per_budget"]:
@@ -143,8 +166,8 @@ def front_lines(cfg, S: dict) -> list:
             continue
         cell = (f"{r['p_beats_runner_up']['p']:.2f} [{r['p_beats_runner_up']['low']:.2f}, "
                 f"{r['p_beats_runner_up']['high']:.2f}]" if u else "-")
-        L.append(f"| {_lim(r['limit'])} | {r['condition']} | **{b['law']}** ({b['gains']}) | {_mm(b['p95_error'])} | "
-                 f"{_g(b['value'])} | " + (f"{u['law']} ({u['gains']}) | {_mm(u['p95_error'])}" if u else "- | -")
+        L.append(f"| {_lim(r['limit'])} | {r['condition']} | {_best_cell(b)} | {_mm(b['p95_error'])} | "
+                 f"{_g(b['value'])} | " + (f"{_best_cell(u, bold=False)} | {_mm(u['p95_error'])}" if u else "- | -")
                  + f" | {cell} |")
     L += ["", "Fronts per condition: `plots/fronts_<condition>.png` (p95 error against the constrained metric, one "
           "line per law's front, its other gain sets as open markers).", ""]
@@ -157,21 +180,27 @@ def csv_text(S: dict) -> str:
     w.writerow(["table", "condition", "entry", "other", "max_abs_error_ss_median", "max_abs_error_ss_iqm",
                 "max_abs_error_ss_p95", "rms_error_median", "rms_error_iqm", "rms_error_p95", "success",
                 "success_low", "success_high", "control_effort_median", "chattering_median",
-                "saturation_fraction_median", "diverged", "p_a_beats_b", "p_low", "p_high", "wilcoxon_p"])
+                "saturation_fraction_median", "saturated", "diverged", "p_a_beats_b", "p_low", "p_high",
+                "wilcoxon_p"])
     for c in S["conditions"]:
         for e in S["entries"]:
             s = S["per_condition"][c][e]
             w.writerow(["entry", c, e, "", *[s[m][k] for m in ERRORS for k in ("median", "iqm", "p95")],
                         s["success"]["p"], s["success"]["low"], s["success"]["high"], s["control_effort"],
-                        s["chattering"], s["saturation_fraction"], s["diverged"], "", "", "", ""])
+                        s["chattering"], s["saturation_fraction"], int(bool(s.get("saturated"))), s["diverged"],
+                        "", "", "", ""])
     for p in S["pairs"]:
-        w.writerow(["pair", p["condition"], p["a"], p["b"], *[""] * 13, p["p_a_beats_b"], p["low"], p["high"],
+        w.writerow(["pair", p["condition"], p["a"], p["b"], *[""] * 14, p["p_a_beats_b"], p["low"], p["high"],
                     p["wilcoxon_p"]])
     return buf.getvalue()
 
 
 def _tex(s: str) -> str:
     return s.replace("_", r"\_").replace("%", r"\%")
+
+
+def _texpct(v) -> str:
+    return "-" if v is None else f"{100 * v:.2g}"
 
 
 def _label(*parts) -> str:
@@ -195,26 +224,30 @@ def latex(cfg, S: dict) -> str:
          "Entry & " + " & ".join(_tex(c) for c in conds) + r" & Mean & Worst \\", r"\midrule"]
     for e in sorted(entries, key=lambda e: S["headline"][e]["mean_rank"]):
         h = S["headline"][e]
-        L.append(_tex(e) + " & " + " & ".join(str(h["ranks"][c]) for c in conds)
+        L.append(_tex(e) + " & " + " & ".join(str(h["ranks"][c]) + _satmark(S, c, e, r"$^\dagger$") for c in conds)
                  + f" & {h['mean_rank']:.2f} & {_tex(h['worst_condition'])} \\\\")
-    L += [r"\bottomrule", r"\end{tabular}}", r"\end{table}"]
+    L += [r"\bottomrule", r"\end{tabular}}",
+          r"\par\smallskip{\footnotesize $^\dagger$: the valve saturated in more than "
+          + f"{100 * cfg.saturated_share:g}" + r"\,\% of sample periods (median over the draws).}", r"\end{table}"]
     for c in conds:
         chat = "chattering_valve" if all("chattering_valve" in S["per_condition"][c][e] for e in entries) \
             else "chattering"
         L += ["", r"\begin{table}[t]", r"\centering",
               r"\caption{Condition " + _tex(c) + r": steady-state max error [mm] (median, p95, worst; div.: a draw "
               r"diverged), success [\%] with its Wilson 95\,\% interval, median control effort [A$^2$\,s] and "
-              r"median " + _tex(chat) + r" [A/s].}",
+              r"median " + _tex(chat) + r" [A/s], median share of periods with the valve saturated [\%] "
+              r"($^\dagger$: above " + f"{100 * cfg.saturated_share:g}" + r"\,\%).}",
               r"\label{" + _label(cfg.name, c) + "}",
-              fit, r"\begin{tabular}{lrrrrrr}", r"\toprule",
-              r"Entry & Median & p95 & Worst & Success & Effort & Chattering \\", r"\midrule"]
+              fit, r"\begin{tabular}{lrrrrrrr}", r"\toprule",
+              r"Entry & Median & p95 & Worst & Success & Effort & Chattering & Saturation \\", r"\midrule"]
         for e in entries:
             s_ = S["per_condition"][c][e]
             m, su = s_["max_abs_error_ss"], s_["success"]
             worst = "div." if s_.get("worst") is None else _mm(s_["worst"])
             L.append(f"{_tex(e)} & {_mm(m['median'])} & {_mm(m['p95'])} & {worst} & "
                      f"{100 * su['p']:.0f} [{100 * su['low']:.0f}, {100 * su['high']:.0f}] & "
-                     f"{_g(s_['control_effort'])} & {_g(s_[chat])} \\\\")
+                     f"{_g(s_['control_effort'])} & {_g(s_[chat])} & {_texpct(s_.get('saturation_fraction'))}"
+                     + (r"$^\dagger$" if s_.get("saturated") else "") + r" \\")
         L += [r"\bottomrule", r"\end{tabular}}", r"\end{table}"]
     return "\n".join(L) + "\n"
 
@@ -333,7 +366,10 @@ def front_plots(cfg, S: dict, out: str, fmt: str) -> None:
             fr = [p for p in fr if np.isfinite(p["value"]) and np.isfinite(p["p95_error"]) and p["value"] > 0]
             if fr:
                 ax.plot([p["value"] for p in fr], [1e3 * p["p95_error"] for p in fr], "o-", color=colors[law],
-                        label=f"{law} front, in the order of its limits")
+                        label=f"{law} front, each point labelled with its limit")
+                for p in fr:
+                    ax.annotate("<= " + _lim(p["limit"]) if np.isfinite(p["limit"]) else "unconstrained", (p["value"], 1e3 * p["p95_error"]), textcoords="offset points",
+                                xytext=(4, 3), fontsize=6, color=colors[law])
                 ys += [1e3 * p["p95_error"] for p in fr]
             other = [p for p in mine if not p["front"] and np.isfinite(p["value"]) and np.isfinite(p["p95_error"])
                      and p["value"] > 0]

@@ -20,6 +20,7 @@ import math
 import numpy as np
 from scipy import stats
 
+from ..checks import SATURATED_SHARE, saturated
 from ..runspec import paired
 
 ERRORS = ("max_abs_error_ss", "rms_error")
@@ -37,8 +38,9 @@ def iqm(x) -> float:
     return float(stats.trim_mean(np.asarray(x, float), 0.25))
 
 
-def entry_stats(cols: dict, tol: float) -> dict:
-    """Statistics of one entry on one condition; ``cols`` maps metric -> per-sample array."""
+def entry_stats(cols: dict, tol: float, share: float = SATURATED_SHARE) -> dict:
+    """Statistics of one entry on one condition; ``cols`` maps metric -> per-sample array.
+    ``saturated``: the median saturation over the non-diverged draws exceeds ``share``."""
     div = np.asarray(cols["diverged"], bool)
     ok = ~div
     out = {"n": int(len(div)), "diverged": int(div.sum())}
@@ -54,6 +56,7 @@ def entry_stats(cols: dict, tol: float) -> dict:
             continue
         v = np.asarray(cols[m], float)[ok]
         out[m] = float(np.median(v)) if v.size else None
+    out["saturated"] = "saturation_fraction" in cols and saturated(cols["saturation_fraction"], div, share)
     e = np.asarray(cols["max_abs_error_ss"], float)
     out["worst"] = float(np.max(e)) if ok.all() and e.size else None  # None: a draw diverged
     return out
@@ -86,7 +89,8 @@ def summarize(cfg, table) -> dict:
     per, pairs, ranks = {}, {}, {}
     for ci, cond in enumerate(cfg.conditions):
         c = cond.name
-        per[c] = {f"{law}/{gs}": entry_stats(g[(c, law, gs)], cfg.tolerance) for law, gs in entries}
+        per[c] = {f"{law}/{gs}": entry_stats(g[(c, law, gs)], cfg.tolerance, cfg.saturated_share)
+                  for law, gs in entries}
         sc = {f"{law}/{gs}": scores(g[(c, law, gs)]) for law, gs in entries}
         for x, y in itertools.combinations(sc, 2):
             assert np.array_equal(g[(c, *x.split("/"))]["sample_id"], g[(c, *y.split("/"))]["sample_id"])
@@ -116,7 +120,8 @@ def summarize(cfg, table) -> dict:
     labels = [t.label + (f" x {t.weight:g}" if t.weight != 1 else "") for t in cfg.rank_terms]
     return {"rank_by": cfg.rank_by, "rank_objective": labels,
             "entries": [f"{a}/{b}" for a, b in entries], "conditions": [c.name for c in cfg.conditions],
-            "tolerance": cfg.tolerance, "n_samples": cfg.n_samples, "per_condition": per,
+            "tolerance": cfg.tolerance, "saturated_share": cfg.saturated_share, "n_samples": cfg.n_samples,
+            "per_condition": per,
             "pairs": [{"condition": c, "a": a, "b": b, **v} for (c, a, b), v in pairs.items()],
             "best_pairs": best_pairs(cfg, per, pairs), "headline": headline,
             **({} if fm is None else fronts(cfg, g))}
@@ -182,7 +187,10 @@ def fronts(cfg, g) -> dict:
             pts[f"{law}/{gs}"] = {"law": law, "gains": gs, "front": (law, gs) in fsets, "limit": front_limit,
                                   "value": reduce(np.asarray(cols[fm["metric"]], float)[ok], fm["reduce"], fm["level"]),
                                   "p95_error": p95_all(sc), "median_error": float(np.median(sc)),
-                                  "diverged": int((~ok).sum())}
+                                  "diverged": int((~ok).sum()),
+                                  "success": float(np.mean(np.isfinite(sc) & (sc <= cfg.tolerance))),
+                                  "saturated": saturated(cols["saturation_fraction"], ~ok, cfg.saturated_share)
+                                  if "saturation_fraction" in cols else False}
         points[c] = pts
         for lim in limits:
             per_law = {}

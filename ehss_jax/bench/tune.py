@@ -31,7 +31,7 @@ from .._io import atomic_write_text, dumps
 from ..errors import ConfigError
 from ..runspec import number
 
-TUNE_KEYS = ("method", "budget", "n_train", "across", "alpha", "params", "objective")
+TUNE_KEYS = ("method", "budget", "n_train", "across", "alpha", "params", "objective", "max_saturation")
 METHODS = ("cmaes", "random")
 TUNED = "tuned"
 DIR = "tuning"
@@ -47,6 +47,7 @@ class BenchTune:
     params: dict  # law -> {key: box table}
     objective: list  # the [[tune.objective]] tables, as given
     configs: dict  # law -> [TuneConfig per condition]
+    max_saturation: float | None = None  # the constraint on the mean saturation_fraction, per condition
 
 
 def parse(raw: dict | None, cfg) -> BenchTune:
@@ -87,7 +88,7 @@ def parse(raw: dict | None, cfg) -> BenchTune:
         raise ConfigError(f"tune.params: {'no box for ' + missing[0] if missing else extra[0] + ' is not a bench law'}; "
                           f"allowed: one [tune.params.<law>.\"KEY\"] set per law of {', '.join(cfg.controllers)}")
     objective = raw.get("objective")
-    bt = BenchTune(method, budget, n_train, across, alpha, dict(params), objective, {})
+    bt = BenchTune(method, budget, n_train, across, alpha, dict(params), objective, {}, raw.get("max_saturation"))
     for law in cfg.controllers:
         bt.configs[law] = [_condition_config(cfg, bt, law, cond) for cond in cfg.conditions]
     return bt
@@ -99,7 +100,8 @@ def _condition_config(cfg, bt: BenchTune, law: str, cond):
     raw = {"name": f"{cfg.name}-{law}-{cond.name}", "scenario": cond.scenario, "controller": law, "seed": cfg.seed,
            "n_train": bt.n_train, "n_test": 1, "set": dict(cond.fixed), "sample": dict(cond.sample),
            "tune": {"method": bt.method, "baseline": "none", "budget": bt.budget, "chaos": False,
-                    "params": bt.params[law], "objective": bt.objective}}
+                    "params": bt.params[law], "objective": bt.objective,
+                    **({} if bt.max_saturation is None else {"max_saturation": bt.max_saturation})}}
     try:
         return tune_parse(raw, json.dumps(raw), raw["name"])
     except ConfigError as e:
@@ -200,6 +202,29 @@ def run_tuning(cfg, bt: BenchTune, out: str, resume: bool, n_devices=None, progr
             atomic_write_text(path, dumps(r, indent=1))
         results[law] = r
     return results
+
+
+def tuning_warnings(bt: BenchTune, results: dict, S: dict) -> list[str]:
+    """What ``--tune``'s gains need said before a reader trusts them: a gain on its box's bound,
+    and a tuned set that saturates the valve (above the bench's ``saturated_share``, median
+    over the bench's draws) more than the law's thesis gains on a condition."""
+    w = []
+    for law, r in results.items():
+        for p in bt.configs[law][0].params:
+            v = r["gains"].get(p.key)
+            if v is not None and (np.isclose(v, p.low) or np.isclose(v, p.high)):
+                w.append(f"{law}/{TUNED}: {p.key} ended on a bound ({v:.4g} in [{p.low:g}, {p.high:g}]): widen "
+                         "tune.params to see beyond it")
+        worse = []
+        for c, per in S["per_condition"].items():
+            t, th = per.get(f"{law}/{TUNED}"), per.get(f"{law}/thesis")
+            if t and th and t.get("saturated") and (th.get("saturation_fraction") or 0.0) < t["saturation_fraction"]:
+                worse.append(f"{c} {100 * t['saturation_fraction']:.0f} % against {100 * (th.get('saturation_fraction') or 0):.0f} %")
+        if worse:
+            w.append(f"{law}/{TUNED}: the tuned gains saturate the valve more than the thesis gains, above "
+                     f"{100 * S['saturated_share']:g} % of sample periods (median over the draws): " + "; ".join(worse)
+                     + ". A bang-bang result whatever the law's equation; bound it with [tune] max_saturation")
+    return w
 
 
 def with_tuned(cfg, results: dict):

@@ -11,6 +11,7 @@ import itertools
 
 from .. import runspec as R
 from .._validate import laws, sizes
+from ..checks import SATURATED_SHARE, saturation_share
 from ..closed_loop import metric_names
 from ..errors import ConfigError
 from ..metrics import ALL_METRIC_NAMES
@@ -30,7 +31,7 @@ AGGREGATES = ("mean", "median", "max", "cvar")
 TABLE_METRICS = tuple(m for m in ALL_METRIC_NAMES
                       if m not in ("diverged", "diverged_time", "diverged_cause", "theta_final"))
 TOP_KEYS = ("name", "scenario", "controllers", "n_samples", "seed", "tolerance", "quantiles", "metric", "metrics",
-            "aggregate",
+            "aggregate", "saturated_share",
             "chunk_size", "set", "set_file", "sample", "grid", "hardware", "provenance")
 
 
@@ -52,6 +53,7 @@ class SweepConfig:
     set_file: dict = dataclasses.field(default_factory=dict)  # the values a set file contributed
     metrics: tuple = ()  # the summary's tables (default: the one ``metric``)
     aggregate: str = "mean"  # what a heatmap cell shows: mean, median, max or cvar (worst 10 %)
+    saturated_share: float = SATURATED_SHARE  # a group above this median saturation is flagged
 
     @property
     def table_metrics(self) -> tuple:
@@ -63,7 +65,8 @@ class SweepConfig:
 
     def fingerprint(self) -> str:
         """Hash of everything that determines the results (not the chunk size)."""
-        return R.fingerprint(self, ("text", "name", "chunk_size", "set_file", "metrics", "aggregate"))
+        return R.fingerprint(self, ("text", "name", "chunk_size", "set_file", "metrics", "aggregate",
+                                     "saturated_share"))
 
 
 def load(path: str, set_file: str | None = None, hardware: str | None = None) -> SweepConfig:
@@ -96,7 +99,7 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
     sizes(n, n_points, n * n_points * len(controllers), chunk)
     cfg = SweepConfig(head.name, head.scenario, tuple(controllers), n, head.seed, tol, qs,
                       metric, chunk, fixed, sample, grid, text, dict(from_file), tuple(dict.fromkeys(metrics)),
-                      aggregate)
+                      aggregate, saturation_share(raw.get("saturated_share", SATURATED_SHARE)))
     _check_structures(cfg)
     return cfg
 

@@ -13,6 +13,7 @@ import itertools
 
 import numpy as np
 
+from ..checks import SATURATED_SHARE, saturated
 from ..metrics import ALL_METRIC_NAMES, OBSERVER_METRIC_NAMES, display
 from ..runspec import scores, wins
 
@@ -79,6 +80,7 @@ def summarize(cfg, table) -> dict:
             ok[sel] = ~div
             entry = {"controller": ctrl, "grid_point": int(g), "point": point, "rollouts": int(sel.sum()),
                      "diverged": int(div.sum()),
+                     "saturated": saturated(_floats(cols["saturation_fraction"][sel]), div, cfg.saturated_share),
                      "success_probability": float(np.mean((cols["max_abs_error_ss"][sel] <= cfg.tolerance) & ~div))
                      if sel.any() else None,
                      "metrics": {m: _stats(_floats(cols[m][ok]), cfg.quantiles) for m in stat_names}}
@@ -104,7 +106,7 @@ def summarize(cfg, table) -> dict:
                                 "fraction_a_beats_b": float(np.mean(beats)), "pairs": int(len(ma))})
     return {"name": cfg.name, "scenario": cfg.scenario, "controllers": list(cfg.controllers),
             "n_samples": cfg.n_samples, "seed": cfg.seed, "tolerance": cfg.tolerance,
-            "quantiles": list(cfg.quantiles), "metric": cfg.metric, "metrics": list(cfg.table_metrics),
+            "quantiles": list(cfg.quantiles), "metric": cfg.metric, "saturated_share": cfg.saturated_share, "metrics": list(cfg.table_metrics),
             "aggregate": cfg.aggregate,
             "grid": cfg.grid,
             "sample": cfg.sample, "groups": groups, "paired": comparisons, "gains": law_gains_of(cfg)}
@@ -192,11 +194,20 @@ def _pivot(v: _View, m: str) -> list:
     return L + [""]
 
 
+def _sat(g: dict) -> str:
+    st = g["metrics"].get("saturation_fraction") or {}
+    if st.get("median") is None:
+        return ""
+    return f"; sat. {100 * st['median']:.0f} %" + (" **saturated**" if g.get("saturated") else "")
+
+
 def _worst(v: _View) -> list:
     scale, unit = display(v.m0)
-    L = [f"## Worst case of `{v.m0}` [{unit}] and success", "",
-         "Cells: the worst rollout (`diverged` if any did), then P(success) and the diverged count.", "", v.head,
-         v.rule]
+    share = v.s.get("saturated_share", SATURATED_SHARE)
+    L = [f"## Worst case of `{v.m0}` [{unit}], success and saturation", "",
+         "Cells: the worst rollout (`diverged` if any did), then P(success) and the diverged count, then the median "
+         f"share of sample periods with the valve saturated (**saturated** above {100 * share:g} %: a bang-bang "
+         "result, whatever the law's equation).", "", v.head, v.rule]
     for gp in sorted(v.points):
         row = []
         for law in v.laws:
@@ -206,7 +217,7 @@ def _worst(v: _View) -> list:
                 continue
             wv = g["metrics"][v.m0]["worst"]
             wtxt = "diverged" if wv == "diverged" else _cell(wv, scale)
-            row.append(f"{wtxt}; {100 * g['success_probability']:.0f} % ({g['diverged']} div.)")
+            row.append(f"{wtxt}; {100 * g['success_probability']:.0f} % ({g['diverged']} div.){_sat(g)}")
         L.append(f"| {_point(v.points[gp])} | " + " | ".join(row) + " |")
     return L
 

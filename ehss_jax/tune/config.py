@@ -36,7 +36,8 @@ TOP_KEYS = ("name", "scenario", "controller", "seed", "set", "set_file", "sample
             "hardware", "provenance")
 TUNE_KEYS = ("steps", "optimizer", "learning_rate", "schedule", "clip", "gradient", "phi_train", "curriculum",
              "checkpoint_every", "baseline", "fd_step", "grad_outlier", "params", "objective", "method", "budget",
-             "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos", "starts", "screen", "constraint", "front", "penalty")
+             "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos", "starts", "screen", "constraint", "front", "penalty",
+             "max_saturation")
 # optax optimisers that take a learning rate as their first argument; BFGS (quasi_newton.py); and
 # the model-based trust region (trust_region.py), whose initial radius the learning rate is.
 OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb", "bfgs",
@@ -234,7 +235,7 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
     curriculum = _curriculum(tune.get("curriculum", []), fixed, spec)
     measured = set(metric_names(scn))
     terms = objective_terms(tune.get("objective"), measured)
-    constraints = _constraints(tune.get("constraint"), measured)
+    constraints = _constraints(tune.get("constraint"), measured) + _max_saturation(tune.get("max_saturation"))
     front = _front(tune.get("front"), measured)
 
     n_steps = opts["steps"]
@@ -489,6 +490,18 @@ def _constraints(raw, measured: set) -> list:
             raise ConfigError(f"{label}.max: missing; allowed: a number > 0 (the reduction's largest value)")
         out.append(Constraint(metric, red, level, _limit(f"{label}.max", t["max"])))
     return out
+
+
+def _max_saturation(v) -> list:
+    """``[tune] max_saturation = s``: shorthand for ``[[tune.constraint]]`` with ``metric =
+    "saturation_fraction"``, ``reduce = "mean"``, ``max = s`` (the mean share of sample periods
+    with the valve saturated)."""
+    if v is None:
+        return []
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1:
+        raise ConfigError(f"tune.max_saturation: {v!r}; allowed: a number in (0, 1] (the largest mean share of "
+                          "sample periods with the valve saturated)")
+    return [Constraint("saturation_fraction", "mean", 0.0, float(v))]
 
 
 def _front(raw, measured: set) -> Front | None:

@@ -137,7 +137,7 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
     L += ["Held-out objective per term (deployed law):", "", "| term | " + " | ".join(cols) + " |",
           "|---|" + "---|" * len(cols)]
     L += [f"| {t['term']} | " + " | ".join(_fmt(t[c]) for c in cols) + " |" for t in v["terms"]]
-    L += [""]
+    L += [""] + _saturation_lines(result)
     if result.get("constraints"):
         L += [f"Constraints (exact penalty, rho = {cfg.penalty:g}: the objectives above are penalised where a "
               "constraint is violated), held-out draws:", "",
@@ -180,6 +180,21 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
         L.append(f"| {name} | {unit} | {_fmt(sc(ti[name]['median']))} / {_fmt(sc(ti[name]['p95']))} | "
                  f"{_fmt(sc(tf[name]['median']))} / {_fmt(sc(tf[name]['p95']))} |")
     return "\n".join(L) + "\n"
+
+
+def _saturation_lines(result: dict) -> list:
+    """The valve's saturation at the initial and tuned gains, held out (flagged above
+    :data:`ehss_jax.checks.SATURATED_SHARE`)."""
+    from ..checks import SATURATED_SHARE
+
+    tm = result.get("test_metrics") or {}
+    val = {k: ((tm.get(k) or {}).get("saturation_fraction") or {}).get("median") for k in ("initial", "final")}
+    if all(v is None for v in val.values()):
+        return []
+    txt = lambda v: "-" if v is None else f"{100 * v:.2g} %" + (" (**saturated**)" if v > SATURATED_SHARE else "")  # noqa: E731
+    return [f"Valve saturation, the median share of sample periods with the commanded current past u_max over the "
+            f"held-out draws: initial {txt(val['initial'])}, tuned {txt(val['final'])} (saturated: above "
+            f"{100 * SATURATED_SHARE:g} %).", ""]
 
 
 def _cost_lines(cfg: TuneConfig, result: dict) -> list:

@@ -561,7 +561,28 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
     for key, p in r["params"].items():
         if np.isclose(p["final"], p["low"]) or np.isclose(p["final"], p["high"]):
             w.append(f"{key} ended on a bound ({p['final']:.4g}): widen [low, high] to see beyond it")
+    w += saturation_warnings(r.get("test_metrics", {}))
+    if cfg.method in ("gradient", "alpha") and any(c.metric == "saturation_fraction" for c in cfg.constraints):
+        w.append("a constraint on saturation_fraction under a gradient method: the share of saturated periods is "
+                 "piecewise constant in the gains (its gradient is zero), so only the penalty's value steers "
+                 "away from it; method = \"cmaes\" or \"random\" reads it as it is")
     return w
+
+
+def saturation_warnings(test_metrics: dict, share: float | None = None) -> list[str]:
+    """A warning when the tuned gains saturate the valve on more than ``share`` of the sample
+    periods (median over the held-out draws) and more than the initial gains do."""
+    from ..checks import SATURATED_SHARE
+
+    share = SATURATED_SHARE if share is None else share
+    get = lambda k: ((test_metrics.get(k) or {}).get("saturation_fraction") or {}).get("median")  # noqa: E731
+    si, st = get("initial"), get("final")
+    if st is None or not st > share or (si is not None and not st > si):
+        return []
+    return [f"the tuned gains saturate the valve in {100 * st:.0f} % of sample periods (median over the held-out "
+            f"draws) against {'-' if si is None else f'{100 * si:.0f}'} % at the initial gains: above "
+            f"{100 * share:g} %, a bang-bang result whatever the law's equation; bound it with [tune] "
+            "max_saturation"]
 
 
 def _cost(tuner: Tuner, state, wall_s: float) -> dict:
