@@ -354,6 +354,7 @@ def test_best_law_per_budget_recomputed_from_the_results(front_bench):
     assert j["front_limits"] == [1.0, 10.0, None]  # JSON spells inf null
     got = {(r["condition"], r["limit"] if r["limit"] is not None else np.inf): r for r in j["best_per_budget"]}
     assert len(got) == 3 * len(limits)
+    stat_all = {}
     for cond in ("const", "sine", "fast"):
         sets = {k[1:]: sorted(v) for k, v in rows.items() if k[0] == cond}
         stat = {}
@@ -367,6 +368,7 @@ def test_best_law_per_budget_recomputed_from_the_results(front_bench):
             lo, hi = int(np.floor(pos)), int(np.ceil(pos))
             p95 = np.inf if not np.isfinite(e[hi]) else e[lo] + (pos - lo) * (e[hi] - e[lo])
             stat[(law, gs)] = (value, p95, np.median(err), err)
+        stat_all[cond] = {k: v[3] for k, v in stat.items()}
         for lim in limits:
             best = {}
             for (law, gs), (value, p95, med, err) in stat.items():
@@ -389,7 +391,31 @@ def test_best_law_per_budget_recomputed_from_the_results(front_bench):
     assert j["entries"] == ["bs_tv/thesis", "bs_tv/tuned", "smcd/thesis"]
     for cond in ("const", "sine", "fast"):
         assert (out / "plots" / f"fronts_{cond}.png").exists()
-    assert "Best law per budget" in (out / "bench.md").read_text()
+    md = (out / "bench.md").read_text()
+    assert "Best law per budget" in md
+    # A pick that fails the tolerance on most draws is marked failing, never bold.
+    table = md[md.index("## Best law per budget"):]
+    lines = [ln for ln in table[:table.index("\n\n", table.index("|---"))].splitlines() if ln.startswith("| ")][2:]
+    for ln in lines:
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        lim = np.inf if cells[0] == "none" else float(cells[0])
+        r = got[(cells[1], lim)]
+        if r["best"] is None:
+            continue
+        err = stat_all[cells[1]][(r["best"]["law"], r["best"]["gains"])]
+        holds = bool(np.mean(np.isfinite(err) & (err <= j["tolerance"])) > 0.5)
+        assert cells[2].startswith("**") is holds and ("**failing**" in cells[2]) is (not holds), cells
+
+
+def test_a_failing_pick_is_never_bold():
+    from ehss_jax.bench.report import _best_cell
+
+    p = {"law": "smc", "gains": "tuned", "success": 0.9, "saturated": False}
+    assert _best_cell(p) == "**smc** (tuned)" and _best_cell(p, bold=False) == "smc (tuned)"
+    assert _best_cell({**p, "saturated": True}) == "**smc** (tuned) sat."
+    for share in (0.5, 0.1):
+        cell = _best_cell({**p, "success": share})
+        assert not cell.startswith("**") and "**failing**" in cell
 
 
 def test_front_bench_resumes_without_its_front_folders(front_bench, tmp_path):
