@@ -26,14 +26,15 @@ class EhssWarning(UserWarning):
     """A setting or a result that runs but misleads (see :mod:`ehss_jax.checks`)."""
 
 
-def numerical_warnings(scn) -> list[str]:
+def numerical_warnings(scn, scenario: str | None = None) -> list[str]:
     """Settings that run but mislead, one line each (printed once, never refused):
 
     - the steady-state window opens before the time-varying gain (4.30) has reached 95 %
       of ``lam_max`` (at ``ln(20) / eps1``), so the "steady-state" error still carries
       the start-up;
-    - a pure-sign law (``phi = 0``) at ``Ts >= 1e-4``: its control effort is 2-100 times its
-      converged value, and its raw chattering has none (README, convergence in Ts).
+    - a pure-sign law (``phi = 0``) at ``Ts >= 1e-4``: its tracking error, effort and raw
+      chattering move with ``Ts``; for a registry ``scenario`` and law in the shipped table
+      (:mod:`ehss_jax.convergence`) the line quotes what ``1e-4`` s changes against ``1e-5`` s.
     """
     out = []
     ts = float(np.max(np.asarray(scn.sim.ts)))
@@ -47,10 +48,44 @@ def numerical_warnings(scn) -> list[str]:
                        f"of lam_max ({t95:.3g} s = ln 20 / eps1): its errors include the start-up")
     phis = [np.asarray(getattr(c, f)) for f in ("phi", "phi1", "phi2") if hasattr(c, f)]
     if ts >= 1e-4 - 1e-12 and phis and any(np.any(p == 0) for p in phis):
-        out.append(f"Ts = {ts:g} s with a pure-sign law (phi = 0): the control effort is 2-100x its converged value "
-                   "(README, convergence in Ts) and raw chattering has none (it doubles as Ts halves; "
-                   "chattering_valve converges); the tracking errors are not affected")
+        out.append(pure_sign_warning(scenario, law_kind(c), ts))
     return out
+
+
+def law_kind(controller) -> str | None:
+    """The registry's name of a law (``controller.kind``)."""
+    from .scenarios import CONTROLLERS
+
+    return next((k for k, cls in CONTROLLERS.items() if type(controller) is cls), None)
+
+
+def pure_sign_warning(scenario: str | None, law: str | None, ts: float) -> str:
+    """What a pure-sign law's results owe to ``Ts``: the shipped table's numbers for this
+    scenario and law (:func:`ehss_jax.convergence.lookup`), or how to measure them."""
+    from . import convergence as C
+
+    rows = C.lookup(scenario, law, ts)
+    head = f"Ts = {ts:g} s with a pure-sign law (phi = 0): its tracking error, effort and raw chattering move with Ts"
+    check = f"'ehss simulate {scenario or 'NAME'} --set ... --ts-check' measures them for your settings"
+    if not rows:
+        return f"{head} (not measured for {law} on {scenario or 'this scenario'} at this Ts); {check}"
+    t = C.table()["ts"]
+
+    def err(r):
+        a, b = r["max_abs_error_ss"]
+        q = C.ratio(r["max_abs_error_ss"])
+        return ("diverged" if a is None or b is None else
+                f"{1e3 * a:.3g} mm against {1e3 * b:.3g} mm" + (f" ({q:.3g}x)" if q else ""))
+
+    where = {"figure": "the figure's plant", "undisturbed": "the undisturbed nominal plant"}
+    parts = [f"on {where.get(p, p)} max |e| in the steady-state window {err(r)}" for p, r in rows.items()]
+    r0 = rows.get("figure") or next(iter(rows.values()))
+    extra = ", ".join(f"{name} {q:.2g}x" for name, q in
+                      (("control effort", C.ratio(r0["control_effort"])), ("raw chattering", C.ratio(r0["chattering"])),
+                       ("chattering_valve", C.ratio(r0["chattering_valve"]))) if q is not None)
+    return (f"{head}: measured for {law} on {scenario} at Ts = {t[0]:g} s against {t[1]:g} s "
+            f"(results/ts-convergence.md): " + "; ".join(parts) + (f"; {extra} on the figure's plant" if extra else "")
+            + f"; {check}")
 
 
 def stuck(metrics: dict, amplitude) -> np.ndarray:

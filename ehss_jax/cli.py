@@ -49,6 +49,8 @@ def _format_table(metrics: dict) -> str:
 
 
 def cmd_simulate(args) -> int:
+    import numpy as np
+
     from .hardware import expand
     from .scenarios import build
 
@@ -63,10 +65,17 @@ def cmd_simulate(args) -> int:
         check_out_path(args.plot, ".png", "--plot")
         check_out_path(args.save_trajectory, ".npz", "--save-trajectory")
         scn = build(args.name, overrides)
+        fine = None
+        if args.ts_check:
+            from .convergence import FACTOR
+
+            ts = float(np.max(np.asarray(scn.sim.ts)))
+            try:
+                fine = build(args.name, {**overrides, "sim.ts": ts / FACTOR})
+            except ConfigError as e:
+                raise ConfigError(f"--ts-check: at Ts / {FACTOR} = {ts / FACTOR:g} s: {e}") from None
     except ConfigError as e:
         return fail(str(e))
-
-    import numpy as np
 
     from ._io import atomic_write_bytes, dumps
     from .closed_loop import simulate
@@ -74,9 +83,10 @@ def cmd_simulate(args) -> int:
     want_traj = bool(args.plot or args.save_trajectory)
     with say_warnings():
         if want_traj:
-            metrics, traj = simulate(scn, save_every=max(1, scn.n_steps // 5000))
+            metrics, traj = simulate(scn, save_every=max(1, scn.n_steps // 5000), scenario=args.name)
         else:
-            metrics = simulate(scn)
+            metrics = simulate(scn, scenario=args.name)
+    check = None if fine is None else ts_check(metrics, simulate(fine, warn=False), scn, fine)
     result = {}
     for k, v in metrics.as_dict().items():
         v = v.tolist()
@@ -104,13 +114,43 @@ def cmd_simulate(args) -> int:
                              + [f"{k}={v}" for k, v in explicit.items()])
             plot_trajectory(traj, args.name + (f" ({sets})" if sets else ""), args.plot)
     if args.json:
-        print(dumps({"scenario": args.name, "hardware": args.hardware, "overrides": overrides, "metrics": result}))
+        print(dumps({"scenario": args.name, "hardware": args.hardware, "overrides": overrides, "metrics": result,
+                     **({} if check is None else {"ts_check": check})}))
     else:
         profile = {k: v for k, v in overrides.items() if k not in explicit}
         print(f"scenario {args.name}" + (f"\n  --hardware {args.hardware}: " + ", ".join(f"{k}={v}" for k, v in profile.items())
                                         if profile else "") + "".join(f"\n  --set {k}={v}" for k, v in explicit.items()))
         print(_format_table(result))
+        if check is not None:
+            print(ts_check_text(check))
     return 0
+
+
+def ts_check(coarse, fine, scn, fine_scn) -> dict:
+    """``--ts-check``: the metrics of :mod:`ehss_jax.convergence` at the run's Ts and at Ts / 10."""
+    import numpy as np
+
+    from .convergence import METRICS
+
+    val = lambda m, k: (lambda v: v if np.isfinite(v) else None)(float(np.asarray(m.as_dict()[k])))  # noqa: E731
+    return {"ts": [float(np.max(np.asarray(scn.sim.ts))), float(np.max(np.asarray(fine_scn.sim.ts)))],
+            **{k: [val(coarse, k), val(fine, k)] for k in METRICS},
+            "diverged": [bool(np.asarray(coarse.diverged)), bool(np.asarray(fine.diverged))]}
+
+
+def ts_check_text(c: dict) -> str:
+    from .convergence import ratio
+    from .metrics import display
+
+    L = [f"--ts-check: the same run at Ts = {c['ts'][0]:g} s and at Ts = {c['ts'][1]:g} s"
+         + ("" if not any(c["diverged"]) else f" (diverged: {c['diverged'][0]} / {c['diverged'][1]})")]
+    for k, (a, b) in ((k, v) for k, v in c.items() if k not in ("ts", "diverged")):
+        sc, unit = display(k)
+        q = ratio((a, b))
+        fa = "-" if a is None else f"{sc * a:.4g}"
+        fb = "-" if b is None else f"{sc * b:.4g}"
+        L.append(f"  {k:<18} {fa:>11} {fb:>11} {unit:<6}" + ("" if q is None else f" ratio {q:.3g}"))
+    return "\n".join(L)
 
 
 def cmd_show(args) -> int:
@@ -199,6 +239,8 @@ def _main(argv=None) -> int:
     add_hardware_flag(p)
     p.add_argument("--plot", metavar="FILE.png")
     p.add_argument("--save-trajectory", metavar="FILE.npz")
+    p.add_argument("--ts-check", action="store_true",
+                   help="also run at Ts / 10 and print what the sample period changes (error, effort, chattering)")
     p.set_defaults(func=cmd_simulate)
     p = sub.add_parser("show", help="every parameter of a scenario: value, unit, meaning, source")
     p.add_argument("name")

@@ -492,7 +492,7 @@ def _single(scn, save_every, block, unroll):
 
 
 def simulate_batch(scenarios: Scenario | SplitBatch, save_every: int = 0, block: int = DEFAULT_BLOCK,
-                   unroll: int = 1, warn: bool = True):
+                   unroll: int = 1, warn: bool = True, scenario: str | None = None):
     """Batch API: a :class:`Scenario` whose leaves carry a leading batch axis in,
     batched ``Metrics`` (and ``Trajectory``) out. One compiled program per
     structure and per split into shared and per-rollout leaves (:func:`split_batch`, done
@@ -500,25 +500,27 @@ def simulate_batch(scenarios: Scenario | SplitBatch, save_every: int = 0, block:
     devices and the computation follows.
 
     With ``warn`` the CLI's checks (:mod:`ehss_jax.checks`) are raised as ``EhssWarning``:
-    misleading settings before the run, stuck equilibria after it."""
+    misleading settings before the run, stuck equilibria after it; ``scenario`` (the registry
+    name the batch was built from) lets a warning quote that scenario's measured tables."""
     b = split_batch(canonical(scenarios))
-    return _checked(lambda: _batch(b, save_every, block, unroll), b.whole(), save_every, warn)
+    return _checked(lambda: _batch(b, save_every, block, unroll), b.whole(), save_every, warn, scenario)
 
 
-def simulate(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1, warn: bool = True):
+def simulate(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unroll: int = 1, warn: bool = True,
+             scenario: str | None = None):
     """One rollout, compiled: ``Metrics`` (and ``Trajectory`` if ``save_every > 0``); ``warn``
-    as in :func:`simulate_batch`."""
+    and ``scenario`` as in :func:`simulate_batch`."""
     scn = canonical(scn)
-    return _checked(lambda: _single(scn, save_every, block, unroll), scn, save_every, warn)
+    return _checked(lambda: _single(scn, save_every, block, unroll), scn, save_every, warn, scenario)
 
 
-def _checked(run, scn, save_every, warn):
+def _checked(run, scn, save_every, warn, scenario=None):
     """``run()``, with the checks of ``scn`` around it when ``warn``."""
     if not warn:
         return run()
     from . import checks
 
-    checks.warn(checks.numerical_warnings(scn))
+    checks.warn(checks.numerical_warnings(scn, scenario))
     out = run()
     m = out[0] if save_every > 0 else out
     checks.warn(checks.result_warnings(m.as_dict(), checks.reference_amplitude(scn)))

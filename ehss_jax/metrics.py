@@ -112,7 +112,8 @@ class Metrics(eqx.Module):
     second: for a switching law it grows as ``Ts`` shrinks and has no converged value;
     ``chattering_valve`` [A/s], the total variation per second of that current through the
     valve spool's first-order lag (bandwidth ``plant.valve_bandwidth``, an assumption): what a
-    spool that cannot follow the sample rate sees, converged in ``Ts``; with a valve that has
+    spool that cannot follow the sample rate sees, converging as ``Ts`` shrinks (at ``1e-4`` s
+    not yet for every law: ``results/ts-convergence.md``); with a valve that has
     dynamics (:mod:`ehss_jax.valve`), of the spool's own current at the samples; ``saturation_fraction``: share
     of samples whose commanded current exceeded ``u_max``; ``max_pressure_ratio =
     max |x1|/Pd``; ``settling_time`` [s]: the time after which ``|e|`` stays within

@@ -36,8 +36,8 @@ __all__ = ["ConfigError", "one_line", "numerical_warnings", *_WHERE]
 __getattr__, __dir__ = exports(__name__, _WHERE)
 
 
-def numerical_warnings(scn) -> list[str]:
+def numerical_warnings(scn, scenario: str | None = None) -> list[str]:
     """Settings that run but mislead (:func:`ehss_jax.checks.numerical_warnings`)."""
     from ..checks import numerical_warnings as check
 
-    return check(scn)
+    return check(scn, scenario)

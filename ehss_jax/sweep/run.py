@@ -240,7 +240,7 @@ def sweep_warnings(plan: Plan) -> list[str]:
         rows = np.asarray(sorted(pick))
         scn = R.make_batch(cfg.scenario, cfg.fixed, {**dict(st), "controller.kind": ctrl}, plan.columns, rows,
                            len(rows), keys + ["disturbance.seed"], skip_missing=True)
-        for w in numerical_warnings(scn):
+        for w in numerical_warnings(scn, cfg.scenario):
             w = f"{ctrl}: {w}"
             if w not in out:
                 out.append(w)

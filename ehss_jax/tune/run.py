@@ -496,7 +496,7 @@ def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, resu
     scn = R.make_batch(cfg.scenario, cfg.fixed, {"controller.kind": cfg.controller}, d, np.arange(n), n, list(d),
                        extra=dict(zip(cfg.keys, tuner.values(us[1]))))
     row = {k: np.asarray(v)[1] for k, v in m.as_dict().items()}
-    found = checks.numerical_warnings(scn) + checks.result_warnings(row, checks.reference_amplitude(scn))
+    found = checks.numerical_warnings(scn, cfg.scenario) + checks.result_warnings(row, checks.reference_amplitude(scn))
     return {"no_better_gains": bool(np.array_equal(np.asarray(us[1]), np.asarray(us[0]))),
             "checks_at_tuned_gains": found,
             "paired_win": {"fraction": pw["p_a_beats_b"], "low": pw["low"], "high": pw["high"], "n": pw["n"]},
