@@ -30,8 +30,9 @@ def numerical_warnings(scn, scenario: str | None = None) -> list[str]:
     """Settings that run but mislead, one line each (printed once, never refused):
 
     - the steady-state window opens before the time-varying gain (4.30) has reached 95 %
-      of ``lam_max`` (at ``ln(20) / eps1``), so the "steady-state" error still carries
-      the start-up;
+      of ``lam_max`` (at ``ln(20) / eps1``), so the "steady-state" error and the chattering
+      (whole horizon and ``*_ss``) still carry the start-up: the gain is still ramping, and a
+      longer horizon chatters more;
     - a pure-sign law (``phi = 0``) at ``Ts >= 1e-4``: its tracking error, effort and raw
       chattering move with ``Ts``; for a registry ``scenario`` and law in the shipped table
       (:mod:`ehss_jax.convergence`) the line quotes what ``1e-4`` s changes against ``1e-5`` s.
@@ -45,7 +46,9 @@ def numerical_warnings(scn, scenario: str | None = None) -> list[str]:
         t95 = math.log(20.0) / float(np.min(np.asarray(c.eps1)))
         if t95 > start:
             out.append(f"the steady-state window opens at {start:g} s, before the time-varying gain reaches 95 % "
-                       f"of lam_max ({t95:.3g} s = ln 20 / eps1): its errors include the start-up")
+                       f"of lam_max ({t95:.3g} s = ln 20 / eps1): its errors and its chattering (over the horizon "
+                       "and in the window, chattering_valve_ss) are those of a gain still ramping up, so a longer "
+                       "horizon chatters more")
     phis = [np.asarray(getattr(c, f)) for f in ("phi", "phi1", "phi2") if hasattr(c, f)]
     if ts >= 1e-4 - 1e-12 and phis and any(np.any(p == 0) for p in phis):
         out.append(pure_sign_warning(scenario, law_kind(c), ts))

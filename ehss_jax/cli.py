@@ -29,7 +29,7 @@ def _format_table(metrics: dict) -> str:
     reached, no divergence time)."""
     import math
 
-    from .metrics import CAUSES, display
+    from .metrics import CAUSES, display, label
 
     lines = []
     for k, v in metrics.items():
@@ -44,7 +44,7 @@ def _format_table(metrics: dict) -> str:
             s = "[" + ", ".join(f"{a * scale:.6g}" for a in v) + "]"
         else:
             s = f"{v * scale:.6g}"
-        lines.append(f"  {k:<20} {s} {unit}".rstrip())
+        lines.append(f"  {label(k):<20} {s} {unit}".rstrip())
     return "\n".join(lines)
 
 
@@ -140,7 +140,7 @@ def ts_check(coarse, fine, scn, fine_scn) -> dict:
 
 def ts_check_text(c: dict) -> str:
     from .convergence import ratio
-    from .metrics import display
+    from .metrics import display, label
 
     L = [f"--ts-check: the same run at Ts = {c['ts'][0]:g} s and at Ts = {c['ts'][1]:g} s"
          + ("" if not any(c["diverged"]) else f" (diverged: {c['diverged'][0]} / {c['diverged'][1]})")]
@@ -149,7 +149,7 @@ def ts_check_text(c: dict) -> str:
         q = ratio((a, b))
         fa = "-" if a is None else f"{sc * a:.4g}"
         fb = "-" if b is None else f"{sc * b:.4g}"
-        L.append(f"  {k:<18} {fa:>11} {fb:>11} {unit:<6}" + ("" if q is None else f" ratio {q:.3g}"))
+        L.append(f"  {label(k):<20} {fa:>11} {fb:>11} {unit:<6}" + ("" if q is None else f" ratio {q:.3g}"))
     return "\n".join(L)
 
 

@@ -31,6 +31,8 @@ METRIC_NAMES = (
     "max_abs_u",
     "chattering",
     "chattering_valve",
+    "chattering_ss",
+    "chattering_valve_ss",
     "saturation_fraction",
     "max_pressure_ratio",
     "settling_time",
@@ -47,7 +49,8 @@ ALL_METRIC_NAMES = METRIC_NAMES + OBSERVER_METRIC_NAMES + ADAPTIVE_METRIC_NAMES
 # in mm and currents in mA, the units a servo engineer reads them in.
 UNITS = {
     "rms_error": "m", "max_abs_error_ss": "m", "iae": "m s", "ise": "m^2 s", "control_effort": "A^2 s",
-    "max_abs_u": "A", "chattering": "A/s", "chattering_valve": "A/s", "saturation_fraction": "-", "max_pressure_ratio": "-",
+    "max_abs_u": "A", "chattering": "A/s", "chattering_valve": "A/s",
+    "chattering_ss": "A/s", "chattering_valve_ss": "A/s", "saturation_fraction": "-", "max_pressure_ratio": "-",
     "settling_time": "s", "diverged": "", "diverged_time": "s", "diverged_cause": "",
     "est_rms_position": "m", "est_rms_velocity": "m/s", "est_rms_pressure": "Pa",
     "theta_final": "-", "theta_max_abs": "-",
@@ -55,6 +58,16 @@ UNITS = {
 DISPLAY = {"rms_error": (1e3, "mm"), "max_abs_error_ss": (1e3, "mm"), "iae": (1e3, "mm s"),
            "est_rms_position": (1e3, "mm"), "est_rms_velocity": (1e3, "mm/s"), "max_abs_u": (1e3, "mA"),
            "est_rms_pressure": (1e-5, "bar")}
+
+
+# How a table names a metric: the raw chattering, a property of the sample period as much as of
+# the law, is called raw wherever it is shown beside the valve-side one.
+LABELS = {"chattering": "chattering (raw)", "chattering_ss": "chattering_ss (raw)"}
+
+
+def label(name: str) -> str:
+    """The name a table shows for metric ``name`` (:data:`LABELS`)."""
+    return LABELS.get(name, name)
 
 
 def display(name: str) -> tuple[float, str]:
@@ -96,7 +109,7 @@ class Accumulator(eqx.Module):
     theta_max: jnp.ndarray | None = None  # running max |theta_hat|
 
 
-_SUMS = ("e2_ss", "n_ss", "abs_e", "e2", "u2", "du", "sat", "n", "dv")
+_SUMS = ("e2_ss", "n_ss", "abs_e", "e2", "u2", "du", "sat", "n", "dv", "du_ss", "dv_ss")
 _MAXES = ("e_ss", "u", "p")
 _S = {k: i for i, k in enumerate(_SUMS)}
 _M = {k: i for i, k in enumerate(_MAXES)}
@@ -114,7 +127,11 @@ class Metrics(eqx.Module):
     valve spool's first-order lag (bandwidth ``plant.valve_bandwidth``, an assumption): what a
     spool that cannot follow the sample rate sees, converging as ``Ts`` shrinks (at ``1e-4`` s
     not yet for every law: ``results/ts-convergence.md``); with a valve that has
-    dynamics (:mod:`ehss_jax.valve`), of the spool's own current at the samples; ``saturation_fraction``: share
+    dynamics (:mod:`ehss_jax.valve`), of the spool's own current at the samples; ``chattering_ss``,
+    ``chattering_valve_ss`` [A/s]: the same two over the steady-state window only (its total
+    variation over the window's duration; NaN when the rollout diverged before it), without the
+    start-up transient, which is what a limit on a law's chattering in operation should read;
+    ``saturation_fraction``: share
     of samples whose commanded current exceeded ``u_max``; ``max_pressure_ratio =
     max |x1|/Pd``; ``settling_time`` [s]: the time after which ``|e|`` stays within
     ``settle_band`` (``t_final`` if it is outside at the end); ``diverged``,
@@ -131,6 +148,8 @@ class Metrics(eqx.Module):
     max_abs_u: jnp.ndarray
     chattering: jnp.ndarray
     chattering_valve: jnp.ndarray
+    chattering_ss: jnp.ndarray
+    chattering_valve_ss: jnp.ndarray
     saturation_fraction: jnp.ndarray
     max_pressure_ratio: jnp.ndarray
     settling_time: jnp.ndarray
@@ -267,7 +286,7 @@ def reduce_block(acc: Accumulator, s: Sample, k0, ts, t_ss, band) -> Accumulator
     # The _SUMS, then the last live current and the squared estimation errors.
     sum_terms = [on(in_ss, e2), on(in_ss, 1.0), on(live, ae), on(live, e2), on(u_ok, u * u),
                  on(du_ok & (k > 0), du), on(live & s.saturated, 1.0), on(live, 1.0), on(u_ok, s.dv),
-                 on(is_last & u_ok, u)]
+                 on(du_ok & (k > 0) & in_ss, du), on(u_ok & in_ss, s.dv), on(is_last & u_ok, u)]
     if acc.est2_ss is not None:
         sum_terms += [on(in_ss, s.est_err[:, i] ** 2) for i in range(3)]
     # The _MAXES, then the end of the last period out of the band and the largest estimate.
@@ -307,6 +326,8 @@ def finalize(acc: Accumulator, cause, ts, t_final, theta_final=None) -> Metrics:
         max_abs_u=M["u"],
         chattering=S["du"] / t_final,
         chattering_valve=S["dv"] / t_final,
+        chattering_ss=jnp.where(reached, S["du_ss"] / (jnp.maximum(S["n_ss"], 1.0) * ts), jnp.nan),
+        chattering_valve_ss=jnp.where(reached, S["dv_ss"] / (jnp.maximum(S["n_ss"], 1.0) * ts), jnp.nan),
         saturation_fraction=S["sat"] / jnp.maximum(S["n"], 1.0),
         max_pressure_ratio=M["p"],
         settling_time=settling,

@@ -24,7 +24,7 @@ HERE = os.path.join(os.path.dirname(__file__), "golden")
 EXPECTED = os.path.join(HERE, "expected")
 
 
-ADDED = ("chattering_valve",)
+ADDED = ("chattering_valve", "chattering_ss", "chattering_valve_ss")
 RTOL = 1e-9
 
 
@@ -119,7 +119,7 @@ def test_bench_rows_and_tables_reproduce(runs):
 
 def _md_key(line: str) -> str:
     cells = line.strip("|").split("|")
-    if line.startswith("| ") and len(cells) == 8:
+    if line.startswith("| ") and len(cells) in (8, 9):
         return "|".join(cells[:5])
     if " paired draws (seed " in line:
         return "^" + line

@@ -11,16 +11,21 @@ from ehss_jax.metrics import ALIVE, STROKE
 from ehss_jax.scenarios import build
 
 
-def _valve_variation(u, ts, f_v):
-    """Total variation of the spool current, a first-order lag of the held current (exact per
-    period), started at the first command: one period at a time."""
+def _valve_steps(u, ts, f_v):
+    """Per period, the change of the spool current, a first-order lag of the held current
+    (exact per period), started at the first command: one period at a time."""
     a = np.exp(-2 * np.pi * f_v * ts)
-    i, tv = u[0], 0.0
+    i, out = u[0], []
     for uk in u:
         nxt = a * i + (1 - a) * uk
-        tv += abs(nxt - i)
+        out.append(abs(nxt - i))
         i = nxt
-    return tv
+    return np.asarray(out)
+
+
+def _valve_variation(u, ts, f_v):
+    """Total variation of the spool current (:func:`_valve_steps`)."""
+    return float(np.sum(_valve_steps(u, ts, f_v)))
 
 
 def numpy_metrics(scn, traj):
@@ -49,6 +54,10 @@ def numpy_metrics(scn, traj):
         "max_abs_u": np.max(np.abs(u)),
         "chattering": np.sum(np.abs(np.diff(u))) / T,
         "chattering_valve": _valve_variation(u, ts, float(p.valve_bandwidth)) / T,
+        # The same over the steady-state window, per second of it.
+        "chattering_ss": np.sum(np.abs(np.diff(u))[ss[1:]]) / (ss.sum() * ts) if ss.any() else np.nan,
+        "chattering_valve_ss": np.sum(_valve_steps(u, ts, float(p.valve_bandwidth))[ss]) / (ss.sum() * ts)
+        if ss.any() else np.nan,
         # |u| sits at u_max exactly when the command exceeded it.
         "saturation_fraction": np.mean(np.abs(u) >= float(p.u_max)),
         "max_pressure_ratio": np.max(np.abs(x[:live, 0])) / float(p.Ps - p.Pr),

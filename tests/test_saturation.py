@@ -96,7 +96,7 @@ def test_bench_flags_saturated_entries_in_every_table(sat_bench):
         sec = sec[:sec.index("\n\n", sec.index("|---"))]
         for row in [ln for ln in sec.splitlines() if ln.startswith("| ") and "/" in ln.split("|")[1]]:
             cells = [x.strip() for x in row.strip("|").split("|")]
-            e, sat = cells[0], cells[6]
+            e, sat = cells[0], cells[7]
             assert sat.startswith(f"{100 * medians[(c, e)]:.2g} %"), (c, e, sat)
             assert ("**saturated**" in sat) is flags[(c, e)], (c, e, sat)
     # The headline marks a flagged entry's rank on that condition, and only there.

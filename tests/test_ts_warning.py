@@ -72,3 +72,20 @@ def test_ts_check_refuses_a_fine_period_past_the_step_limit(refused, tmp_path):
     tf = 2 * MAX_STEPS * 1e-6  # fine at 1e-5 s, past the limit at 1e-6 s
     argv = ["simulate", "fig4.16-tv", "--set", "sim.ts=1e-5", "--set", f"sim.t_final={tf:g}"]
     refused([*argv, "--ts-check", "--plot", str(tmp_path / "p.png")], tmp_path / "p.png", "--ts-check")
+
+
+def test_the_horizon_warning_covers_chattering_and_its_claim_holds():
+    """A slowly ramping bs_tv (eps1 = 0.3: 95 % of lam_max at 10 s) on a 2 s horizon: the warning
+    names the chattering, and a longer horizon does chatter more, in both the whole-horizon and
+    the steady-state valve-side chattering."""
+    ov = {"controller.eps1": 0.3, "sim.ts": 1e-4}
+    (w,) = [x for x in checks.numerical_warnings(build("fig4.16-tv", {**ov, "sim.t_final": 2.0}), "fig4.16-tv")
+            if "ramping" in x]
+    assert "chattering" in w and "longer horizon chatters more" in w
+    m = {tf: simulate(build("fig4.16-tv", {**ov, "sim.t_final": tf}), warn=False) for tf in (2.0, 6.0)}
+    for k in ("chattering_valve", "chattering_valve_ss"):
+        assert float(getattr(m[6.0], k)) > 3 * float(getattr(m[2.0], k)), k
+    # A gain that has ramped before the window opens: no such warning.
+    assert not [x for x in checks.numerical_warnings(build("fig4.16-tv", {**ov, "controller.eps1": 10.0,
+                                                                            "sim.t_final": 2.0}), "fig4.16-tv")
+                if "ramping" in x]

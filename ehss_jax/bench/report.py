@@ -70,14 +70,16 @@ def markdown(cfg, S: dict) -> str:
     for c in conds:
         L += [f"### {c}", "",
               "| entry | max err median / IQM / p95 [mm] | rms err median / IQM / p95 [mm] | success | "
-              "effort [A^2 s] | chattering [A/s] | saturation [% of periods] | diverged |",
-              "|---|---|---|---|---|---|---|---|"]
+              "effort [A^2 s] | chattering_valve, horizon / steady state [A/s] | chattering (raw) [A/s] | "
+              "saturation [% of periods] | diverged |",
+              "|---|---|---|---|---|---|---|---|---|"]
         for e in entries:
             s = S["per_condition"][c][e]
             m, r = s["max_abs_error_ss"], s["rms_error"]
             L.append(f"| {e} | {_mm(m['median'])} / {_mm(m['iqm'])} / {_mm(m['p95'])} | "
                      f"{_mm(r['median'])} / {_mm(r['iqm'])} / {_mm(r['p95'])} | {_success(s['success'])} | "
-                     f"{_g(s['control_effort'])} | {_g(s['chattering'])} | {_pct(s.get('saturation_fraction'))}"
+                     f"{_g(s['control_effort'])} | {_g(s.get('chattering_valve'))} / {_g(s.get('chattering_valve_ss'))} | "
+                     f"{_g(s['chattering'])} | {_pct(s.get('saturation_fraction'))}"
                      f"{' **saturated**' if s.get('saturated') else ''} | {s['diverged']} |")
         L.append("")
     L += ["## Paired comparisons", "",
@@ -179,7 +181,8 @@ def csv_text(S: dict) -> str:
     w = csv.writer(buf)
     w.writerow(["table", "condition", "entry", "other", "max_abs_error_ss_median", "max_abs_error_ss_iqm",
                 "max_abs_error_ss_p95", "rms_error_median", "rms_error_iqm", "rms_error_p95", "success",
-                "success_low", "success_high", "control_effort_median", "chattering_median",
+                "success_low", "success_high", "control_effort_median", "chattering_valve_median",
+                "chattering_valve_ss_median", "chattering_raw_median",
                 "saturation_fraction_median", "saturated", "diverged", "p_a_beats_b", "p_low", "p_high",
                 "wilcoxon_p"])
     for c in S["conditions"]:
@@ -187,10 +190,11 @@ def csv_text(S: dict) -> str:
             s = S["per_condition"][c][e]
             w.writerow(["entry", c, e, "", *[s[m][k] for m in ERRORS for k in ("median", "iqm", "p95")],
                         s["success"]["p"], s["success"]["low"], s["success"]["high"], s["control_effort"],
-                        s["chattering"], s["saturation_fraction"], int(bool(s.get("saturated"))), s["diverged"],
+                        s.get("chattering_valve"), s.get("chattering_valve_ss"), s["chattering"],
+                        s["saturation_fraction"], int(bool(s.get("saturated"))), s["diverged"],
                         "", "", "", ""])
     for p in S["pairs"]:
-        w.writerow(["pair", p["condition"], p["a"], p["b"], *[""] * 14, p["p_a_beats_b"], p["low"], p["high"],
+        w.writerow(["pair", p["condition"], p["a"], p["b"], *[""] * 16, p["p_a_beats_b"], p["low"], p["high"],
                     p["wilcoxon_p"]])
     return buf.getvalue()
 

@@ -24,7 +24,8 @@ from ..checks import SATURATED_SHARE, saturated
 from ..runspec import paired
 
 ERRORS = ("max_abs_error_ss", "rms_error")
-EFFORTS = ("control_effort", "chattering", "chattering_valve", "saturation_fraction")
+EFFORTS = ("control_effort", "chattering", "chattering_valve", "chattering_ss", "chattering_valve_ss",
+           "saturation_fraction")
 PAIR_METRIC = "max_abs_error_ss"
 
 

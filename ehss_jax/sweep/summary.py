@@ -14,7 +14,7 @@ import itertools
 import numpy as np
 
 from ..checks import SATURATED_SHARE, saturated
-from ..metrics import ALL_METRIC_NAMES, OBSERVER_METRIC_NAMES, display
+from ..metrics import ALL_METRIC_NAMES, OBSERVER_METRIC_NAMES, display, label
 from ..runspec import scores, wins
 
 _NOT_STATS = ("diverged", "diverged_time", "diverged_cause", "theta_final")
@@ -177,7 +177,7 @@ def _head(v: _View) -> list:
 def _pivot(v: _View, m: str) -> list:
     scale, unit = display(m)
     what = "value" if v.single else f"median [q{v.lo:g}, q{v.hi:g}]"
-    L = [f"## `{m}` [{unit}]: {what}", "", v.head, v.rule]
+    L = [f"## `{m}`{label(m)[len(m):]} [{unit}]: {what}", "", v.head, v.rule]
     for gp in sorted(v.points):
         row = []
         for law in v.laws:

@@ -169,7 +169,7 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
           "## Held-out metrics (median / p95 over non-diverged rollouts)", "",
           "| metric | unit | initial | tuned |", "|---|---|---|---|"]
     ti, tf = result["test_metrics"]["initial"], result["test_metrics"]["final"]
-    from ..metrics import display
+    from ..metrics import display, label
 
     for name in ti:
         if name == "diverged":
@@ -177,7 +177,7 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
             continue
         k, unit = display(name)
         sc = lambda v: None if v is None else v * k  # noqa: E731
-        L.append(f"| {name} | {unit} | {_fmt(sc(ti[name]['median']))} / {_fmt(sc(ti[name]['p95']))} | "
+        L.append(f"| {label(name)} | {unit} | {_fmt(sc(ti[name]['median']))} / {_fmt(sc(ti[name]['p95']))} | "
                  f"{_fmt(sc(tf[name]['median']))} / {_fmt(sc(tf[name]['p95']))} |")
     return "\n".join(L) + "\n"
 
