@@ -528,3 +528,16 @@ def test_compare_runs_every_method_on_one_budget(tmp_path, capsys):
     # The curve's last point is the run's final gains, judged the same way.
     for r in runs.values():
         assert np.isclose(r["curve"][-1]["test"], r["test_final"], rtol=1e-9)
+    # A seed that ended worse than its start is named, every one of them and no other.
+    worse = sorted((f.rsplit("-", 1)[0], r["seed"]) for f, r in runs.items() if not r["test_final"] <= j["test_initial"])
+    assert sorted((w["method"], w["seed"]) for w in j["worse_than_initial"]) == worse
+    md = (out / "compare.md").read_text()
+    for m, s in worse:
+        assert f"**{m} seed {s} ended worse than the initial gains**" in md
+    # The verdict between the best gradient-informed method and CMA-ES carries its paired share,
+    # and says "no difference" exactly when the interval holds one half.
+    vs = j["versus"]
+    gi = {k: v["test_final_median"] for k, v in j["methods"].items() if k in ("gradient", "guided_es", "alpha")}
+    assert vs["a"] == min(gi, key=gi.get) and vs["low"] <= vs["p_a_beats_b"] <= vs["high"]
+    word = "no difference from" if vs["low"] <= 0.5 <= vs["high"] else "better than" if vs["low"] > 0.5 else "worse than"
+    assert f"{vs['a']}, ends {word} CMA-ES" in md and f"P({vs['a']} beats CMA-ES) = {vs['p_a_beats_b']:.2f}" in md

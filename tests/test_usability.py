@@ -234,6 +234,18 @@ def test_baseline_overfit_is_named_only_when_train_and_held_out_part():
     assert not baseline_overfit(o, {"train_final": 0.05, "test_final": 0.15})    # better on both: it won
     assert not baseline_overfit(o, {"train_final": 0.15, "test_final": 0.30})    # worse on both: it lost
     assert not baseline_overfit(o, {"train_final": None, "test_final": None})    # no baseline
+    # Held out, the gap must lie beyond the paired interval of P(baseline beats tuner).
+    assert baseline_overfit(o, {"train_final": 0.05, "test_final": 0.30}, {"low": 0.1, "high": 0.4})
+    assert not baseline_overfit(o, {"train_final": 0.05, "test_final": 0.30}, {"low": 0.4, "high": 0.6})
+
+
+def test_difference_words_follow_the_interval():
+    from ehss_jax.tune.run import difference_word
+
+    assert difference_word({"low": 0.55, "high": 0.9}) == "better"
+    assert difference_word({"low": 0.1, "high": 0.45}) == "worse"
+    for lo, hi in ((0.45, 0.55), (0.5, 0.8), (0.2, 0.5)):
+        assert difference_word({"low": lo, "high": hi}) == "no difference"
 
 
 def test_tune_and_bench_apply_the_checks(stuck_run, bench_run):

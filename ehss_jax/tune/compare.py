@@ -108,17 +108,49 @@ def to_markdown(cfg: TuneConfig, summary: dict, fpe_per_grad: float) -> str:
         L.append(f"| {name} | {m['seeds']} | {m['test_final_median']:.4g}{rng} | {m['fpe']:.0f} | {to} | "
                  f"{m['wall_s']:.1f} |")
     L.append("")
-    gi = {k: v for k, v in ms.items() if k in GRADIENT_INFORMED}
-    if gi and "cmaes" in ms:
-        best = min(gi, key=lambda k: gi[k]["test_final_median"])
-        b, c = gi[best], ms["cmaes"]
-        verdict = "no worse than" if b["test_final_median"] <= c["test_final_median"] else "worse than"
-        L.append(f"The best gradient-informed method, {best}, ends {verdict} CMA-ES on the held-out draws at equal fpe "
-                 f"({b['test_final_median']:.4g} against {c['test_final_median']:.4g})"
-                 + (f", and reached CMA-ES's final value after {b['fpe_to_cmaes'] / summary['budget_fpe']:.2f} of the "
+    vs = summary.get("versus")
+    if vs:
+        best, b, c = vs["a"], ms[vs["a"]], ms["cmaes"]
+        share = f"P({best} beats CMA-ES) = {vs['p_a_beats_b']:.2f} [{vs['low']:.2f}, {vs['high']:.2f}]"
+        overlap = not (b["test_final_max"] < c["test_final_min"] or c["test_final_max"] < b["test_final_min"])
+        how = ("no difference from" if vs["low"] <= 0.5 <= vs["high"] else
+               "better than" if vs["low"] > 0.5 else "worse than")
+        L.append(f"The best gradient-informed method, {best}, ends {how} CMA-ES on the held-out draws at equal fpe: "
+                 f"{share} per held-out draw (each method's median seed, on the per-draw weighted objective, a "
+                 f"95 % bootstrap interval; \"no difference\" where it holds 0.5); held-out objective "
+                 f"{b['test_final_median']:.4g} against {c['test_final_median']:.4g}, the seeds' ranges "
+                 + ("overlapping" if overlap else "apart")
+                 + (f"; it reached CMA-ES's final value after {b['fpe_to_cmaes'] / summary['budget_fpe']:.2f} of the "
                     "budget." if b["fpe_to_cmaes"] is not None else "; it never reached CMA-ES's final value."))
         L.append("")
+    for w in summary.get("worse_than_initial", []):
+        L.append(f"- **{w['method']} seed {w['seed']} ended worse than the initial gains** on the held-out draws "
+                 f"({w['test_final']:.4g} against {summary['test_initial']:.4g}).")
     return "\n".join(L) + "\n"
+
+
+def versus(tuner, runs: dict, summary: dict) -> dict | None:
+    """The best gradient-informed method (lowest median held-out objective) against CMA-ES on
+    the held-out draws: ``P(it beats CMA-ES)`` per draw with its bootstrap interval, each with
+    its median seed's gains (reported, not counted in any budget)."""
+    from ..runspec import paired, scores
+    from . import objective as O
+
+    ms = summary["methods"]
+    gi = [k for k in ms if k in GRADIENT_INFORMED]
+    if not gi or "cmaes" not in runs:
+        return None
+    best = min(gi, key=lambda k: ms[k]["test_final_median"])
+
+    def median_run(name):
+        rs = sorted(runs[name], key=lambda r: r["test_final"])
+        return rs[(len(rs) - 1) // 2]
+
+    a, b = median_run(best), median_run("cmaes")
+    _, m = tuner.held_out([np.asarray(a["u"], float), np.asarray(b["u"], float)])
+    sc = np.asarray(O.per_sample_score(tuner.cfg.objective, m))
+    pw = paired(scores(sc[0]), scores(sc[1]), seed=tuner.cfg.seed)
+    return {"a": best, "b": "cmaes", "a_seed": a["seed"], "b_seed": b["seed"], **pw}
 
 
 def plot(cfg: TuneConfig, out: str, runs: dict, budget: float, fmt: str = "png") -> None:
@@ -187,7 +219,11 @@ def compare(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | No
             runs.setdefault(name, []).append(run)
     summary = summarise(runs, budget)
     J0 = float(tuner.held_out([tuner.u0])[0][0])
-    summary.update(fpe_per_grad_rollout=tuner.fpe_per_grad, test_initial=J0)
+    summary.update(fpe_per_grad_rollout=tuner.fpe_per_grad, test_initial=J0,
+                   worse_than_initial=[{"method": n, "seed": r["seed"], "test_final": r["test_final"]}
+                                       for n, rs in runs.items() for r in rs
+                                       if not r["test_final"] <= J0],
+                   versus=versus(tuner, runs, summary))
     if tuner.writer:
         for name, rs in runs.items():
             what = f"{name} (seed {rs[0]['seed']}), held-out objective {J0:.6g} -> {rs[0]['test_final']:.6g}"

@@ -130,9 +130,12 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
         L += ["**No better gains were found**: no checkpoint improved the deployed training objective, so the "
               "tuned gains are the initial ones.", ""]
     else:
-        L += [f"Tuned beats initial on {100 * pw['fraction']:.1f} % of the held-out draws (95 % bootstrap interval "
+        word = ("better than" if pw["low"] > 0.5 else "worse than" if pw["high"] < 0.5 else
+                "**no different** from")
+        L += [f"Tuned against initial, paired on the held-out draws: the tuned gains are {word} the initial ones, "
+              f"beating them on {100 * pw['fraction']:.1f} % of the draws (95 % bootstrap interval "
               f"{100 * pw['low']:.1f}-{100 * pw['high']:.1f} %; paired on the per-draw weighted metric sum; a "
-              "diverged rollout loses its pair, a tie counts one half).", ""]
+              "diverged rollout loses its pair, a tie counts one half; no different: the interval holds 50 %).", ""]
     cols = [c for c in ("initial", "tuned", "baseline") if c in v["terms"][0]]
     L += ["Held-out objective per term (deployed law):", "", "| term | " + " | ".join(cols) + " |",
           "|---|" + "---|" * len(cols)]
@@ -147,10 +150,15 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
             for c in result["constraints"]]
         L += [""]
     if b["train_final"] is not None:
+        vb = v.get("baseline_vs_tuned")
+        stat = ("" if not vb else
+                f"; P(baseline beats tuner) = {vb['fraction']:.2f} [{vb['low']:.2f}, {vb['high']:.2f}] per held-out "
+                f"draw (95 % bootstrap), " + ("**no difference**" if vb["verdict"] == "no difference" else
+                                             f"the baseline is {vb['verdict']}"))
         L += [f"Baseline against tuner: training draws {_fmt(b['train_final'])} against {_fmt(o['train_final'])}, "
-              f"held out {_fmt(b['test_final'])} against {_fmt(o['test_final'])}"
-              + (" (**the baseline overfit**: better on the training draws, worse held out)." if v["baseline_overfit"]
-                 else "."), ""]
+              f"held out {_fmt(b['test_final'])} against {_fmt(o['test_final'])}{stat}"
+              + (" (**the baseline overfit**: better on the training draws, worse held out beyond the interval)."
+                 if v["baseline_overfit"] else "."), ""]
     L += [
           f"Baseline: {b['method']}" + (f", population {b['population']} x {b['generations']} generations, "
                                         f"{b['rollouts']} rollouts" if b['method'] != "none" else "") + ".", "",

@@ -439,11 +439,20 @@ def _snr_summary(history: list) -> dict:
             "steps_below_1": int(np.sum(snr[ok] < 1.0)), "steps_with_value": int(ok.sum())}
 
 
-def baseline_overfit(objective: dict, baseline: dict) -> bool:
-    """The baseline beat the tuner on the training draws and lost to it on the held-out ones."""
+def baseline_overfit(objective: dict, baseline: dict, versus: dict | None = None) -> bool:
+    """The baseline beat the tuner on the training draws and lost to it on the held-out ones,
+    by more than chance: with ``versus`` (``P(baseline beats tuner)`` per held-out draw and its
+    bootstrap interval), only where that interval lies below one half."""
     b_train, b_test = baseline.get("train_final"), baseline.get("test_final")
+    lost = versus is None or versus["high"] < 0.5
     return (b_train is not None and b_test is not None and b_train < objective["train_final"]
-            and b_test > objective["test_final"])
+            and b_test > objective["test_final"] and lost)
+
+
+def difference_word(pw: dict) -> str:
+    """``better``, ``worse`` or ``no difference``: where the bootstrap interval of ``P(A beats
+    B)`` lies, above, below or around one half."""
+    return "better" if pw["low"] > 0.5 else "worse" if pw["high"] < 0.5 else "no difference"
 
 
 def heldout_values(cfg: TuneConfig, m, i: int) -> list[float]:
@@ -483,7 +492,8 @@ def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, resu
     if base["u"] is not None:
         rows["baseline"] = heldout_values(cfg, m, 3)[:T]
     pw = paired(scores(score[1]), scores(score[0]), seed=cfg.seed)
-    overfit = baseline_overfit(result["objective"], result["baseline"])
+    vb = paired(scores(score[3]), scores(score[1]), seed=cfg.seed) if base["u"] is not None else None
+    overfit = baseline_overfit(result["objective"], result["baseline"], vb)
     tuned = {p.key for p in cfg.params}
     batch = tuner.problem.host_batch(TEST)
     pure = [k for k in ("controller.phi", "controller.phi1", "controller.phi2")
@@ -500,6 +510,9 @@ def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, resu
     return {"no_better_gains": bool(np.array_equal(np.asarray(us[1]), np.asarray(us[0]))),
             "checks_at_tuned_gains": found,
             "paired_win": {"fraction": pw["p_a_beats_b"], "low": pw["low"], "high": pw["high"], "n": pw["n"]},
+            "baseline_vs_tuned": None if vb is None else {"fraction": vb["p_a_beats_b"], "low": vb["low"],
+                                                          "high": vb["high"], "n": vb["n"],
+                                                          "verdict": difference_word(vb)},
             "terms": [{"term": lab, **{k: v[i] for k, v in rows.items()}} for i, lab in enumerate(labels)],
             "trained_on_pure_sign": pure, "baseline_overfit": bool(overfit)}
 
@@ -515,10 +528,14 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
     for key in v.get("trained_on_pure_sign", []):
         w.append(f"{key} = 0 (the pure sign) was trained on as deployed: its gradient sees no switching; continue a "
                  f"boundary layer with tune.phi_train, or tune {key} itself")
+    vb = v.get("baseline_vs_tuned")
+    share = "" if not vb else (f"P(baseline beats tuner) = {vb['fraction']:.2f} [{vb['low']:.2f}, {vb['high']:.2f}] "
+                               f"per held-out draw")
     if v.get("baseline_overfit"):
         o, b = r["objective"], r["baseline"]
         w.append(f"the baseline ({b['method']}) overfit the training draws: {b['train_final']:.4g} there against the "
-                 f"tuner's {o['train_final']:.4g}, but {b['test_final']:.4g} held out against {o['test_final']:.4g}")
+                 f"tuner's {o['train_final']:.4g}, but {b['test_final']:.4g} held out against {o['test_final']:.4g}"
+                 + (f" ({share})" if share else ""))
     gc = r["gradient_check"]
     for when in ("first", "last"):
         e = gc[f"rel_error_{when}"]
@@ -554,10 +571,10 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
     if not o["test_final"] < o["test_initial"]:
         w.append("tuning did not improve the held-out objective")
     b = r["baseline"]
-    if b["test_final"] is not None and b["test_final"] < o["test_final"]:
+    if b["test_final"] is not None and b["test_final"] < o["test_final"] and (not vb or vb["low"] > 0.5):
         w.append(f"the gradient-free baseline ({b['method']}) beat the tuner ({r['method']}) on the held-out draws "
-                 "at equal cost in forward-pass equivalents; "
-                 "its gains are in gains-baseline.toml (apply with --set-file)")
+                 f"at equal cost in forward-pass equivalents ({b['test_final']:.4g} against {o['test_final']:.4g}"
+                 + (f"; {share}" if share else "") + "); its gains are in gains-baseline.toml (apply with --set-file)")
     for key, p in r["params"].items():
         if np.isclose(p["final"], p["low"]) or np.isclose(p["final"], p["high"]):
             w.append(f"{key} ended on a bound ({p['final']:.4g}): widen [low, high] to see beyond it")
