@@ -40,6 +40,8 @@ METRIC_NAMES = (
     "diverged_time",
     "diverged_cause",
 )
+# The metrics of the steady-state window: NaN for a rollout that diverged before it opened.
+WINDOW_METRICS = ("rms_error", "max_abs_error_ss", "chattering_ss", "chattering_valve_ss")
 # Added when an observer runs, and when a law (or observer) adapts parameters.
 OBSERVER_METRIC_NAMES = ("est_rms_position", "est_rms_velocity", "est_rms_pressure")
 ADAPTIVE_METRIC_NAMES = ("theta_final", "theta_max_abs")

@@ -106,7 +106,9 @@ def test_divergence_is_flagged_with_time_and_stays_finite():
     assert 0 < t_div < 0.5 and np.isinf(float(m.diverged_time[1]))
     # Every metric finite except those of the steady-state window, which the rollout
     # never reached (it diverged before 0.7 t_final): those are NaN, not a perfect 0.
-    window = ("rms_error", "max_abs_error_ss")
+    from ehss_jax.metrics import WINDOW_METRICS as window
+
+    assert len(window) == 4
     assert t_div < 0.7 * 0.5
     for k, v in _metrics_np(m).items():
         if k in window:
@@ -123,7 +125,9 @@ def test_unstable_gain_diverges_without_nan():
     assert float(m.diverged_time) == pytest.approx(1e-3)
     for k, v in _metrics_np(m).items():
         # Diverged in the first period: the steady-state window was never reached.
-        assert np.isnan(float(v)) if k in ("rms_error", "max_abs_error_ss") else np.isfinite(float(v)), k
+        from ehss_jax.metrics import WINDOW_METRICS
+
+        assert np.isnan(float(v)) if k in WINDOW_METRICS else np.isfinite(float(v)), k
 
 
 def test_trajectory_decimation_and_metrics_unchanged():

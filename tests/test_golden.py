@@ -89,7 +89,8 @@ def test_tune_gains_and_objectives_reproduce(runs):
     _close(got["objective"], old["objective"], "objective")
     _close(got["params"], old["params"], "params")
     for which in ("initial", "final"):
-        _close(got["test_metrics"][which], want["test_metrics"][which], which)
+        _close({k: v for k, v in got["test_metrics"][which].items() if k in want["test_metrics"][which]
+                or k not in ADDED}, want["test_metrics"][which], which)
         _close({k: v for k, v in got["test_metrics"][which].items() if k not in ADDED}, old["test_metrics"][which], which)
     # The baseline's gains agree to RTOL, but its held-out objective is the pure-sign law's at
     # lam_max = 200, eps1 = 10, where one ulp of lam_max moves it by 1.2 % (199.99999999999991:
@@ -119,7 +120,7 @@ def test_bench_rows_and_tables_reproduce(runs):
 
 def _md_key(line: str) -> str:
     cells = line.strip("|").split("|")
-    if line.startswith("| ") and len(cells) in (8, 9):
+    if line.startswith("|") and len(cells) in (8, 9):
         return "|".join(cells[:5])
     if " paired draws (seed " in line:
         return "^" + line

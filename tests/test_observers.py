@@ -151,12 +151,14 @@ def test_unstable_observer_discretisation_is_flagged_not_crashed():
     m = simulate_batch(set_leaves(scn, {"observer.omega": np.array([1e6, 1000.0])}, batch=2))
     assert list(np.asarray(m.diverged)) == [True, False]
     assert 0 < float(m.diverged_time[0]) < 0.5 and np.isinf(float(m.diverged_time[1]))
+    from ehss_jax.metrics import WINDOW_METRICS
+
     reached = float(m.diverged_time[0]) >= 0.7 * 0.5  # the steady-state window opens at 0.35 s
     for k, v in m.as_dict().items():
         if k in ("diverged", "diverged_time"):
             continue
         v = np.asarray(v)
-        if k in ("rms_error", "max_abs_error_ss") or k.startswith("est_rms"):
+        if k in WINDOW_METRICS or k.startswith("est_rms"):
             # Metrics of the window: NaN exactly when the rollout never reached it.
             assert np.isfinite(v[1]) and (np.isfinite(v[0]) == reached), k
         else:
