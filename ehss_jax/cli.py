@@ -156,18 +156,20 @@ def ts_check_text(c: dict) -> str:
 def cmd_show(args) -> int:
     from ._io import dumps
     from ._validate import read_set_file
-    from .show import demand, resolve
+    from .show import demand, resolve, solve
 
     try:
         overrides = parse_sets(args.set)
         if args.set_file:
             overrides = {**read_set_file(args.set_file), **overrides}
         params, scn = resolve(args.name, overrides, args.hardware)
+        solved = None if args.solve is None else solve(scn, args.solve)
     except ConfigError as e:
         return fail(str(e))
     dem = demand(scn)
     if args.json:
-        print(dumps({"scenario": args.name, "parameters": params, "demand": dem}))
+        print(dumps({"scenario": args.name, "parameters": params, "demand": dem,
+                     **({} if solved is None else {"solve": solved})}))
         return 0
     from .scenarios import get_spec
 
@@ -186,7 +188,20 @@ def cmd_show(args) -> int:
         print(f"  {verdict}: with the load pressure across the valve the sine needs {1e3 * dem['current_needed_A']:.3g} mA "
               f"(u_max {1e3 * dem['u_max_A']:.3g} mA); the largest amplitude this frequency admits is "
               f"{1e3 * dem['largest_amplitude_m']:.3g} mm (limited by the {dem['limited_by']})")
+    if solved is not None:
+        print(solve_text(solved))
     return 0
+
+
+def solve_text(s: dict) -> str:
+    unit = {"reference.frequency": (1.0, "Hz"), "reference.amplitude": (1e3, "mm"), "plant.u_max": (1e3, "mA")}
+    sc, u = unit.get(s["key"], (1.0, ""))
+    which = "largest" if s["direction"] == "max" else "smallest"
+    if s["value"] is None:
+        return f"  --solve {s['key']}: no feasible value (limited by the {s['limited_by']}), every other number as shown"
+    v = "unbounded" if s["value"] == float("inf") else f"{s['value'] * sc:.6g} {u}"
+    return (f"  --solve {s['key']}: the {which} feasible value is {v}, limited by the {s['limited_by']} "
+            "(necessary conditions at no disturbance, every other number as shown)")
 
 
 def _claims(args) -> int:
@@ -247,6 +262,9 @@ def _main(argv=None) -> int:
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter")
     p.add_argument("--set-file", metavar="FILE.toml", help="a [set] table of overrides; --set wins")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--solve", metavar="KEY",
+                   help="the largest reference.frequency or reference.amplitude, or the smallest plant.u_max, "
+                        "at which the sine is feasible")
     add_hardware_flag(p)
     p.set_defaults(func=cmd_show)
     p = sub.add_parser("claims", help="measure the thesis's Chapter 4 claims")

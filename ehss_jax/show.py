@@ -135,6 +135,67 @@ def _sine_limits(A, w, beta, mt, b, S, k, Pd, u_max, n=4096):
     return current(A), lo, limit
 
 
+# ``ehss show --solve KEY``: the keys a sine's feasibility bounds, and which way.
+SOLVE = {"reference.frequency": "max", "reference.amplitude": "max", "plant.u_max": "min"}
+F_LOW, F_HIGH = 1e-3, 1e4  # the frequency search's range [Hz]
+
+
+def solve(scn, key: str) -> dict:
+    """The largest (``reference.frequency``, ``reference.amplitude``) or smallest
+    (``plant.u_max``) value of ``key`` at which the sine reference is feasible by
+    :func:`demand`'s necessary conditions, every other number as in ``scn``:
+    ``{"key", "direction", "value", "limited_by"}``; ``value`` None where no value is
+    feasible. The frequency is the largest up to which every lower one is feasible (a scan of
+    a log grid, then bisection); feasibility falls monotonically with amplitude and rises with
+    ``u_max``, so those two are closed-form bisections of :func:`_sine_limits`."""
+    from .errors import ConfigError
+    from .references import Sine
+
+    if key not in SOLVE:
+        raise ConfigError(f"--solve: {key!r}; allowed: {', '.join(SOLVE)}")
+    ref = scn.reference
+    if not isinstance(ref, Sine):
+        raise ConfigError(f"--solve {key}: the scenario's reference is not a sine; allowed: a sine reference "
+                          "(fig4.10 to fig4.13)")
+    p = scn.plant
+    A = abs(float(ref.amplitude))
+    args = (float(p.beta), float(p.mt_true), float(p.b_true), float(p.S), float(p.k), float(p.Pd))
+
+    def limits(w, u_max):
+        return _sine_limits(A, w, *args[:4], args[4], args[5], u_max)
+
+    u_max = float(p.u_max)
+    w0 = 2 * math.pi * float(ref.frequency)
+    out = {"key": key, "direction": SOLVE[key], "value": None, "limited_by": None}
+    if key == "reference.amplitude":
+        _, largest, lim = limits(w0, u_max)
+        out.update(value=largest, limited_by=lim)
+    elif key == "plant.u_max":
+        need, largest, lim = limits(w0, math.inf)
+        if A <= largest and math.isfinite(need):
+            out.update(value=need, limited_by="valve current")
+        else:
+            out.update(limited_by="supply pressure")
+    else:
+        def ok(f):
+            return A <= limits(2 * math.pi * f, u_max)[1]
+
+        grid = np.logspace(math.log10(F_LOW), math.log10(F_HIGH), 400)
+        good = np.array([ok(f) for f in grid])
+        if not good[0]:
+            return out
+        if good.all():
+            out.update(value=math.inf, limited_by=f"none below {F_HIGH:g} Hz")
+            return out
+        i = int(np.argmin(good))  # the first infeasible grid frequency
+        lo, hi = float(grid[i - 1]), float(grid[i])
+        for _ in range(100):
+            mid = math.sqrt(lo * hi)
+            lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+        out.update(value=lo, limited_by=limits(2 * math.pi * hi, u_max)[2])
+    return out
+
+
 def law_gains(scenario: str, law: str, fixed: dict | None = None, swept: tuple = ()) -> list[dict]:
     """Each numeric ``controller.*`` value a law runs with on a scenario under ``fixed`` (a
     config's ``[set]``, a gain file's values): ``{key, value, source, untuned}`` each; a key in
