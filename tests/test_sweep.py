@@ -170,6 +170,10 @@ BAD_CONFIGS = [
     ('scenario = "fig4.99"\n', "unknown scenario"),
     ('scenario = "fig4.6"\ncontrollers = ["pid"]\n', "controllers"),
     ('scenario = "fig4.6"\nbogus = 1\n', "bogus"),
+    # A gain one law lacks, in a sweep of two laws: refused, naming the law that lacks it.
+    ('scenario = "fig4.16-tv"\ncontrollers = ["bs_tv", "smc"]\n[set]\n"controller.W" = 1e7\n', "bs_tv lacks it"),
+    ('scenario = "fig4.16-tv"\ncontrollers = ["bs_tv", "smc", "smcd"]\n[grid]\n"controller.lam_max" = [50.0]\n',
+     "smc, smcd lack it"),
     ('scenario = "fig4.6"\n[set]\n"sim.ts" = 20.0\n', "sim.ts"),
     ('scenario = "fig4.6"\n[sample."plant.u_max"]\ndist = "loguniform"\nlow = 0.0\nhigh = 0.1\n', "low"),
     ('scenario = "fig4.6"\n[grid\n', "TOML"),

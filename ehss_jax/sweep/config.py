@@ -190,6 +190,7 @@ def _check_structures(cfg: SweepConfig) -> None:
     known = all_keys()
     struct_choices = [{k: v} for k, s in cfg.sample.items() if k in STRUCTURAL for v in s["values"]] or [{}]
     have_keys, measured, seen = set(), set(), set()
+    law_keys = {c: set() for c in cfg.controllers}
     for point in grid_points(cfg):
         for c in cfg.controllers:
             for choice in struct_choices:
@@ -202,12 +203,25 @@ def _check_structures(cfg: SweepConfig) -> None:
                 # Keys and metrics depend on the structure only; a numeric grid repeats it.
                 if tuple(sorted(st.items())) not in seen:
                     seen.add(tuple(sorted(st.items())))
-                    have_keys |= known_keys(spec, c, st.get("disturbance.kind"), st.get("observer.kind"))
+                    mine = known_keys(spec, c, st.get("disturbance.kind"), st.get("observer.kind"))
+                    have_keys |= mine
+                    law_keys[c] |= mine
                     measured |= set(metric_names(structure(cfg.scenario, st)))
     for key in list(cfg.fixed) + list(cfg.grid) + list(cfg.sample):
         if key.split(".")[0] in ("observer", "sensor", "contact") and key not in have_keys:
             raise ConfigError(f"{key}: no rollout of scenario {cfg.scenario} has it (no observer or contact "
                               "model there); allowed: set or grid observer.kind first, or pick a scenario that has it")
+    for sec, keys in (("set", cfg.fixed), ("grid", cfg.grid), ("sample", cfg.sample)):
+        for key in keys:
+            if key.split(".")[0] != "controller" or key in STRUCTURAL:
+                continue
+            lack = [c for c in cfg.controllers if key not in law_keys[c]]
+            if lack:
+                have = [c for c in cfg.controllers if c not in lack]
+                raise ConfigError(f"{sec}.{key}: {', '.join(lack)} {'lacks' if len(lack) == 1 else 'lack'} it"
+                                  + (f" (a key of {', '.join(have)})" if have else "")
+                                  + "; allowed: the keys every listed law has (a law's own gains in a sweep of that "
+                                  "law alone, or as a bench gain set)")
     for label, m in [("metric", cfg.metric)] + [("metrics", x) for x in cfg.metrics]:
         if m not in measured:
             raise ConfigError(f"{label}: {m!r} is not measured by any rollout of scenario {cfg.scenario}; "
