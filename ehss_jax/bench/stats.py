@@ -21,17 +21,12 @@ import numpy as np
 from scipy import stats
 
 from ..checks import SATURATED_SHARE, saturated
-from ..runspec import paired
+from ..runspec import paired, wilson
 
 ERRORS = ("max_abs_error_ss", "rms_error")
 EFFORTS = ("control_effort", "chattering", "chattering_valve", "chattering_ss", "chattering_valve_ss",
            "saturation_fraction")
 PAIR_METRIC = "max_abs_error_ss"
-
-
-def wilson(k: int, n: int) -> tuple[float, float]:
-    ci = stats.binomtest(int(k), int(n)).proportion_ci(0.95, method="wilson")
-    return float(ci.low), float(ci.high)
 
 
 def iqm(x) -> float:

@@ -7,7 +7,7 @@ execution (:mod:`ehss_jax.sweep.run`) runs on these pieces, and the bench runs s
 """
 
 from ._batch import Devices, make_batch, pad_rows, split
-from ._compare import N_BOOT, paired, scores, wins
+from ._compare import N_BOOT, paired, scores, wilson, wins
 from ._draws import check_draws, draw, stream_key
 from ._hooks import test_hook
 from ._folder import check_code, claim, code_version, lock, read_config, read_meta, set_file_tables, table_bytes, write_config, write_table

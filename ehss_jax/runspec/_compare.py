@@ -23,6 +23,16 @@ def wins(a, b) -> np.ndarray:
     return np.where(a < b, 1.0, np.where(a > b, 0.0, 0.5))
 
 
+def wilson(k: int, n: int) -> tuple[float, float]:
+    """The Wilson score 95 % interval of ``k`` successes in ``n`` (``scipy.stats.binomtest``)."""
+    from scipy import stats
+
+    if n <= 0:
+        return 0.0, 1.0
+    ci = stats.binomtest(int(k), int(n)).proportion_ci(0.95, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
 def paired(a, b, seed: int = 0) -> dict:
     """P(A beats B) with a bootstrap 95 % interval, and a Wilcoxon signed-rank p-value."""
     from scipy import stats

@@ -137,6 +137,7 @@ def _finish(plan, out, fmt: str = "png", warnings: list | None = None) -> int:
     from .plots import make_plots
     from .run import merge, result_warnings, sweep_warnings
     from .summary import summarize, to_markdown
+    from .tables import csv_text, latex
 
     table = merge(plan, out)
     summary = summarize(plan.cfg, table)
@@ -146,6 +147,8 @@ def _finish(plan, out, fmt: str = "png", warnings: list | None = None) -> int:
     summary["warnings"] = (sweep_warnings(plan) if warnings is None else warnings) + late
     atomic_write_text(os.path.join(out, "summary.json"), dumps(summary, indent=1))
     atomic_write_text(os.path.join(out, "summary.md"), to_markdown(summary))
+    atomic_write_text(os.path.join(out, "summary.csv"), csv_text(summary))
+    atomic_write_text(os.path.join(out, "summary.tex"), latex(summary))
     make_plots(plan.cfg, table, out, fmt)
     return 0
 

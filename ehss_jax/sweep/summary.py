@@ -15,7 +15,7 @@ import numpy as np
 
 from ..checks import SATURATED_SHARE, saturated
 from ..metrics import ALL_METRIC_NAMES, OBSERVER_METRIC_NAMES, display, label
-from ..runspec import scores, wins
+from ..runspec import paired, scores, wilson, wins
 
 _NOT_STATS = ("diverged", "diverged_time", "diverged_cause", "theta_final")
 
@@ -83,6 +83,8 @@ def summarize(cfg, table) -> dict:
                      "saturated": saturated(_floats(cols["saturation_fraction"][sel]), div, cfg.saturated_share),
                      "success_probability": float(np.mean((cols["max_abs_error_ss"][sel] <= cfg.tolerance) & ~div))
                      if sel.any() else None,
+                     "success_interval": list(wilson(int(np.sum((_floats(cols["max_abs_error_ss"][sel]) <= cfg.tolerance)
+                                                               & ~div)), int(sel.sum()))),
                      "metrics": {m: _stats(_floats(cols[m][ok]), cfg.quantiles) for m in stat_names}}
             for m in stat_names:
                 entry["metrics"][m]["worst"] = "diverged" if div.any() else entry["metrics"][m]["max"]
@@ -91,7 +93,7 @@ def summarize(cfg, table) -> dict:
                     entry["metrics"][m]["cvar10"] = "diverged" if cv == np.inf else cv
             groups.append(entry)
         # Paired: same sample_id, same grid point, two controllers.
-    comparisons = []
+    comparisons, pooled = [], {}
     for a, b in itertools.permutations(cfg.controllers, 2):
         for g in range(n_grid):
             sa = (gp == g) & (cols["controller"] == a)
@@ -102,14 +104,33 @@ def summarize(cfg, table) -> dict:
             ma, mb = _floats(cols[cfg.metric][sa][ia]), _floats(cols[cfg.metric][sb][ib])
             da, db = cols["diverged"][sa][ia].astype(bool), cols["diverged"][sb][ib].astype(bool)
             beats = wins(scores(ma, da), scores(mb, db))
+            pw = paired(scores(ma, da), scores(mb, db), seed=cfg.seed + g)
             comparisons.append({"a": a, "b": b, "grid_point": int(g), "metric": cfg.metric,
-                                "fraction_a_beats_b": float(np.mean(beats)), "pairs": int(len(ma))})
+                                "fraction_a_beats_b": float(np.mean(beats)), "pairs": int(len(ma)),
+                                "low": pw["low"], "high": pw["high"]})
+            pooled.setdefault((a, b), ([], []))
+            pooled[(a, b)][0].append(scores(ma, da))
+            pooled[(a, b)][1].append(scores(mb, db))
     return {"name": cfg.name, "scenario": cfg.scenario, "controllers": list(cfg.controllers),
             "n_samples": cfg.n_samples, "seed": cfg.seed, "tolerance": cfg.tolerance,
             "quantiles": list(cfg.quantiles), "metric": cfg.metric, "saturated_share": cfg.saturated_share, "metrics": list(cfg.table_metrics),
             "aggregate": cfg.aggregate,
             "grid": cfg.grid,
-            "sample": cfg.sample, "groups": groups, "paired": comparisons, "gains": law_gains_of(cfg)}
+            "sample": cfg.sample, "groups": groups, "paired": comparisons,
+            "paired_pooled": _pooled(pooled, cfg),
+            "gains": law_gains_of(cfg)}
+
+
+def _pooled(pooled: dict, cfg) -> list:
+    """Each pair of laws once (in the order first met): P(A beats B) over every grid point's
+    draws together, with its percentile-bootstrap 95 % interval (:func:`ehss_jax.runspec.paired`)."""
+    out, seen = [], set()
+    for (a, b), (x, y) in pooled.items():
+        if (b, a) in seen:
+            continue
+        seen.add((a, b))
+        out.append({"a": a, "b": b, "metric": cfg.metric, **paired(np.concatenate(x), np.concatenate(y), seed=cfg.seed)})
+    return out
 
 
 def law_gains_of(cfg) -> dict:
@@ -205,7 +226,8 @@ def _worst(v: _View) -> list:
     scale, unit = display(v.m0)
     share = v.s.get("saturated_share", SATURATED_SHARE)
     L = [f"## Worst case of `{v.m0}` [{unit}], success and saturation", "",
-         "Cells: the worst rollout (`diverged` if any did), then P(success) and the diverged count, then the median "
+         "Cells: the worst rollout (`diverged` if any did), then P(success) with its Wilson 95 % interval and the "
+         "diverged count, then the median "
          f"share of sample periods with the valve saturated (**saturated** above {100 * share:g} %: a bang-bang "
          "result, whatever the law's equation).", "", v.head, v.rule]
     for gp in sorted(v.points):
@@ -217,7 +239,9 @@ def _worst(v: _View) -> list:
                 continue
             wv = g["metrics"][v.m0]["worst"]
             wtxt = "diverged" if wv == "diverged" else _cell(wv, scale)
-            row.append(f"{wtxt}; {100 * g['success_probability']:.0f} % ({g['diverged']} div.){_sat(g)}")
+            lo, hi = g.get("success_interval") or (None, None)
+            ci = "" if lo is None else f" [{100 * lo:.0f}, {100 * hi:.0f}]"
+            row.append(f"{wtxt}; {100 * g['success_probability']:.0f} %{ci} ({g['diverged']} div.){_sat(g)}")
         L.append(f"| {_point(v.points[gp])} | " + " | ".join(row) + " |")
     return L
 
@@ -227,20 +251,15 @@ def _paired(v: _View) -> list:
     if not paired:
         return []
     L = ["", f"## Paired: share of draws where A beats B on `{v.m0}`", "",
-         "A diverged rollout loses its pair (two divergences tie, one half each). Pooled over the grid points; the "
-         "range is over the points (per point in `summary.json`).", "",
-         "| A | B | A beats B | range over grid points |", "|---|---|---|---|"]
-    seen = set()
-    for c in paired:
-        key = (c["a"], c["b"])
-        if key in seen or (c["b"], c["a"]) in seen:
-            continue
-        seen.add(key)
-        rows = [x for x in paired if (x["a"], x["b"]) == key]
-        n = sum(x["pairs"] for x in rows)
-        pooled = sum(x["fraction_a_beats_b"] * x["pairs"] for x in rows) / max(n, 1)
-        fr = [x["fraction_a_beats_b"] for x in rows]
-        L.append(f"| {c['a']} | {c['b']} | {pooled:.2f} | {min(fr):.2f}-{max(fr):.2f} |")
+         "A diverged rollout loses its pair (two divergences tie, one half each). Pooled over the grid points, with "
+         "its percentile-bootstrap 95 % interval (`no difference`: the interval holds one half); the range is over "
+         "the points (per point, each with its interval, in `summary.json`).", "",
+         "| A | B | A beats B [95 %] | verdict | range over grid points |", "|---|---|---|---|---|"]
+    for c in v.s.get("paired_pooled", []):
+        fr = [x["fraction_a_beats_b"] for x in paired if (x["a"], x["b"]) == (c["a"], c["b"])]
+        word = ("A better" if c["low"] > 0.5 else "B better" if c["high"] < 0.5 else "no difference")
+        L.append(f"| {c['a']} | {c['b']} | {c['p_a_beats_b']:.2f} [{c['low']:.2f}, {c['high']:.2f}] | {word} | "
+                 f"{min(fr):.2f}-{max(fr):.2f} |")
     return L
 
 
