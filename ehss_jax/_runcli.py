@@ -90,8 +90,29 @@ def add_run_flags(p, devices_help="local devices to shard over (CPU: host device
     p.add_argument("--devices", type=int, metavar="N", help=devices_help)
     p.add_argument("--dry-run", action="store_true", help=dry_run_help)
     p.add_argument("--format", choices=("png", "svg", "pdf"), default="png", help="figure format (default png)")
+    add_dpi_flag(p)
     p.add_argument("--no-progress", action="store_true")
     add_distributed(p)
+
+
+def dpi_value(text: str) -> int:
+    """``--dpi``: an integer in :data:`ehss_jax.plotting.DPI_RANGE`."""
+    import argparse
+
+    from .plotting import DPI_RANGE
+
+    lo, hi = DPI_RANGE
+    try:
+        v = int(text)
+    except ValueError:
+        v = None
+    if v is None or not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: an integer from {lo} to {hi} (dots per inch)")
+    return v
+
+
+def add_dpi_flag(p) -> None:
+    p.add_argument("--dpi", type=dpi_value, metavar="N", help="raster figure resolution (default 300 dpi)")
 
 
 def add_distributed(p) -> None:

@@ -12,7 +12,7 @@ import sys
 
 from .errors import ConfigError
 
-from ._runcli import Parser, add_hardware_flag, check_out_path, fail, parse_sets, say_warnings
+from ._runcli import Parser, add_dpi_flag, add_hardware_flag, check_out_path, fail, parse_sets, say_warnings
 
 
 def cmd_list(args) -> int:
@@ -253,6 +253,7 @@ def _main(argv=None) -> int:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     add_hardware_flag(p)
     p.add_argument("--plot", metavar="FILE.png")
+    add_dpi_flag(p)
     p.add_argument("--save-trajectory", metavar="FILE.npz")
     p.add_argument("--ts-check", action="store_true",
                    help="also run at Ts / 10 and print what the sample period changes (error, effort, chattering)")
@@ -284,6 +285,10 @@ def _main(argv=None) -> int:
         add_tune(sub)
         add_bench(sub)
     args = parser.parse_args(argv)
+    if getattr(args, "dpi", None) is not None:
+        from .plotting import set_dpi
+
+        set_dpi(args.dpi)
     return args.func(args)
 
 

@@ -9,10 +9,22 @@ import numpy as np
 from ._io import atomic_write_bytes
 
 
+# Raster resolution of every figure [dots per inch]: print quality by default; a command's
+# --dpi sets it (set_dpi) before it draws anything.
+DPI = [300]
+DPI_RANGE = (50, 1200)
+
+
+def set_dpi(dpi: int | None) -> None:
+    if dpi is not None:
+        DPI[0] = int(dpi)
+
+
 def save_figure(fig, path: str) -> None:
-    """Render to memory in the format of the path's extension, then write atomically."""
+    """Render to memory in the format of the path's extension (PNG at :data:`DPI`), then write
+    atomically."""
     buf = io.BytesIO()
-    fig.savefig(buf, dpi=110, format=path.rsplit(".", 1)[-1].lower(), bbox_inches="tight")
+    fig.savefig(buf, dpi=DPI[0], format=path.rsplit(".", 1)[-1].lower(), bbox_inches="tight")
     atomic_write_bytes(path, buf.getvalue())
 
 

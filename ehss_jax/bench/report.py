@@ -299,31 +299,14 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     if S.get("front_points"):
         front_plots(cfg, S, out, fmt)
 
-    # Win probability, averaged over the conditions.
-    n = len(labels)
-    W = np.full((n, n), np.nan)
-    acc = {}
-    for p in S["pairs"]:
-        acc.setdefault((p["a"], p["b"]), []).append(p["p_a_beats_b"])
-    idx = {e: i for i, e in enumerate(labels)}
-    for (a, b), v in acc.items():
-        W[idx[a], idx[b]] = np.mean(v)
-        W[idx[b], idx[a]] = 1 - np.mean(v)
-    fig, ax = plt.subplots(figsize=(0.8 * n + 3, 0.7 * n + 2))
-    im = ax.imshow(W, cmap="RdBu", vmin=0, vmax=1)
-    for i in range(n):
-        for j in range(n):
-            if i != j:
-                ax.text(j, i, f"{W[i, j]:.2f}", ha="center", va="center", fontsize=7,
-                        color="w" if abs(W[i, j] - 0.5) > 0.3 else "k")
-    ax.set_xticks(range(n), labels, rotation=45, ha="right", fontsize=8)
-    ax.set_yticks(range(n), labels, fontsize=8)
-    ax.set_xlabel("B")
-    ax.set_ylabel("A")
-    fig.colorbar(im, ax=ax, label="P(A beats B), mean over conditions")
-    ax.set_title(f"{cfg.name}: win probability on {PAIR_METRIC}")
-    save_figure(fig, os.path.join(out, "plots", f"win_matrix.{fmt}"))
-    plt.close(fig)
+    # Win probability: averaged over the conditions, and one matrix per condition.
+    W = win_matrix(S, labels)
+    _win_plot(plt, W, labels, "P(A beats B), mean over conditions", f"{cfg.name}: win probability on {PAIR_METRIC}",
+              os.path.join(out, "plots", f"win_matrix.{fmt}"))
+    for c in S["conditions"]:
+        _win_plot(plt, win_matrix(S, labels, c), labels, "P(A beats B) on this condition's draws",
+                  f"{cfg.name}: {c}, win probability on {PAIR_METRIC}",
+                  os.path.join(out, "plots", f"win_matrix_{c}.{fmt}"))
 
     # Performance profile over every (condition, draw).
     E = np.stack([np.concatenate([scores(g[(c, law, gs)]) for c in S["conditions"]]) for law, gs in entries])
@@ -341,6 +324,41 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     ax.set_title(f"{cfg.name}: performance profile ({len(S['conditions'])} conditions x {cfg.n_samples} draws)")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     save_figure(fig, os.path.join(out, "plots", f"profile.{fmt}"))
+    plt.close(fig)
+
+
+def win_matrix(S: dict, labels: list, condition: str | None = None) -> np.ndarray:
+    """``W[i, j] = P(entry i beats entry j)`` from the bench's pairs: on one condition, or
+    averaged over the conditions (``condition`` None); NaN on the diagonal."""
+    n = len(labels)
+    W = np.full((n, n), np.nan)
+    acc = {}
+    for p in S["pairs"]:
+        if condition is None or p["condition"] == condition:
+            acc.setdefault((p["a"], p["b"]), []).append(p["p_a_beats_b"])
+    idx = {e: i for i, e in enumerate(labels)}
+    for (a, b), v in acc.items():
+        W[idx[a], idx[b]] = np.mean(v)
+        W[idx[b], idx[a]] = 1 - np.mean(v)
+    return W
+
+
+def _win_plot(plt, W, labels, bar: str, title: str, path: str) -> None:
+    n = len(labels)
+    fig, ax = plt.subplots(figsize=(0.8 * n + 3, 0.7 * n + 2))
+    im = ax.imshow(W, cmap="RdBu", vmin=0, vmax=1)
+    for i in range(n):
+        for j in range(n):
+            if i != j and np.isfinite(W[i, j]):
+                ax.text(j, i, f"{W[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                        color="w" if abs(W[i, j] - 0.5) > 0.3 else "k")
+    ax.set_xticks(range(n), labels, rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(range(n), labels, fontsize=8)
+    ax.set_xlabel("B")
+    ax.set_ylabel("A")
+    fig.colorbar(im, ax=ax, label=bar)
+    ax.set_title(title)
+    save_figure(fig, path)
     plt.close(fig)
 
 
