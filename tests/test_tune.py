@@ -541,3 +541,29 @@ def test_compare_runs_every_method_on_one_budget(tmp_path, capsys):
     assert vs["a"] == min(gi, key=gi.get) and vs["low"] <= vs["p_a_beats_b"] <= vs["high"]
     word = "no difference from" if vs["low"] <= 0.5 <= vs["high"] else "better than" if vs["low"] > 0.5 else "worse than"
     assert f"{vs['a']}, ends {word} CMA-ES" in md and f"P({vs['a']} beats CMA-ES) = {vs['p_a_beats_b']:.2f}" in md
+
+
+def test_tune_states_units_totals_and_its_whole_wall_time(tmp_path):
+    """The objective's unit, the total fpe of every method together, and the wall time from
+    start to end (compiles included) with a split that adds up, measured around the call."""
+    import time
+
+    from ehss_jax.tune import config as C
+    from ehss_jax.tune.run import tune
+
+    p = tmp_path / "u.toml"
+    p.write_text(SMALL.format(mode="forward", baseline="random", scale="log")
+                 .replace("steps = 6", "steps = 2\nchaos = false\nfpe_per_grad_rollout = 3.0"))
+    cfg = C.load(str(p))
+    t0 = time.perf_counter()
+    r = tune(cfg, str(tmp_path / "out"), progress=False)
+    elapsed = time.perf_counter() - t0
+    assert 0.8 * elapsed <= r["wall_total_s"] <= elapsed
+    assert sum(r["wall_split_s"].values()) == pytest.approx(r["wall_total_s"], rel=1e-9)
+    assert all(v >= 0 for v in r["wall_split_s"].values())
+    md = (tmp_path / "out" / "tune.md").read_text()
+    assert C.objective_unit(cfg.objective) == "m" and " [m], every objective below in that unit" in md
+    mixed = (C.Term("rms_error", "mean", 0.0, 1.0), C.Term("control_effort", "mean", 0.0, 10.0))
+    assert C.objective_unit(mixed) == "m + 10 x A^2 s"
+    total = sum(c["fpe"] for c in r["cost"].values() if isinstance(c, dict) and "fpe" in c)
+    assert f"spent in total, every method together: {total:.0f} fpe" in md

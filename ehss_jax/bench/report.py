@@ -117,7 +117,8 @@ def tuning_lines(S: dict) -> list:
     how = "mean" if T["across"] == "mean" else f"CVaR of the worst {T['alpha']:g} of conditions"
     L = ["", "## Tuning inside the bench (--tune)", "",
          f"Every law tuned by {T['method']} with {T['budget_fpe']} forward-pass equivalents (one rollout on any "
-         f"condition = 1), on {T['n_train']} training draws per condition (the `train/` stream of the bench's seed; "
+         f"condition = 1; {len(T['laws'])} laws x {T['budget_fpe']} = {len(T['laws']) * T['budget_fpe']} fpe budgeted "
+         f"in total, {sum(r['cost']['fpe'] for r in T['laws'].values()):.0f} spent), on {T['n_train']} training draws per condition (the `train/` stream of the bench's seed; "
          f"every other number in this file is on the bench's own draws), objective {' + '.join(T['objective'])} per condition, "
          f"combined over the conditions by their {how}. The tuned gains are the `tuned` set.", "",
          "| law | fpe spent | generations x population | training objective, thesis -> tuned | wall [s] | "

@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from .._io import atomic_write_text, dumps
-from .config import TuneConfig
+from .config import TuneConfig, objective_unit
 from .methods import METHODS, STOCHASTIC, default_budget, fpe
 from .report import gains_text
 
@@ -100,7 +100,8 @@ def to_markdown(cfg: TuneConfig, summary: dict, fpe_per_grad: float) -> str:
          f"one gradient rollout {fpe_per_grad:g}, measured in this run), on the same {cfg.n_train} training draws; "
          f"judged on {cfg.n_test} held-out draws with the law as deployed. Stochastic methods: {SEEDS} seeds "
          f"(median, and range in brackets). The initial gains: {summary['test_initial']:.4g}.", "",
-         "| method | seeds | held-out objective | fpe spent | fpe to reach CMA-ES's final | wall [s] |",
+         f"| method | seeds | held-out objective [{objective_unit(cfg.objective)}] | fpe spent | fpe to reach "
+         "CMA-ES's final | wall [s] |",
          "|---|---|---|---|---|---|"]
     for name, m in ms.items():
         rng = f" [{m['test_final_min']:.4g}, {m['test_final_max']:.4g}]" if m["seeds"] > 1 else ""
@@ -185,7 +186,7 @@ def plot(cfg: TuneConfig, out: str, runs: dict, budget: float, fmt: str = "png")
             series += [list(zip(x[ok], lo)), list(zip(x[ok], hi))]  # the axis holds the bands too
     log_panel(ax, series, "no finite held-out objective")
     ax.set_xlabel("forward-pass equivalents spent (training)")
-    ax.set_ylabel("held-out objective of the best-so-far gains")
+    ax.set_ylabel(f"held-out objective of the best-so-far gains [{objective_unit(cfg.objective)}]")
     ax.set_title(f"{cfg.controller} on {cfg.scenario}: methods at equal cost")
     ax.legend(fontsize=8)
     save_figure(fig, os.path.join(out, "plots", f"compare.{fmt}"))

@@ -88,6 +88,17 @@ class Term:
         return f"{self.reduce}({self.metric})"
 
 
+def objective_unit(terms) -> str:
+    """The objective's SI unit: the terms' shared unit, or each weighted term's where they
+    differ (``m + 10 x A^2 s``: a sum a reader must weigh as the config did)."""
+    from ..metrics import UNITS
+
+    units = [UNITS.get(t.metric, "-") or "-" for t in terms]
+    if len(set(units)) == 1:
+        return units[0]
+    return " + ".join(f"{t.weight:g} x {u}" if t.weight != 1 else u for t, u in zip(terms, units))
+
+
 @dataclasses.dataclass(frozen=True)
 class Constraint:
     """``reduce(metric) <= max`` on the law as deployed (``ehss_jax.tune.objective``)."""

@@ -32,7 +32,7 @@ from ..plotting import save_figure
 from ..runspec import write_table
 from ..metrics import UNITS
 from ..scenarios import get_spec
-from .config import TRAIN, TuneConfig
+from .config import TRAIN, TuneConfig, objective_unit
 from .methods import METHODS, fpe
 from .report import gains_text
 from .run import Tuner, heldout_values, run_method
@@ -240,7 +240,7 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
     f = result["front"]
     ts = result["sample_period_s"]
     L = [f"# Front `{cfg.name}`: {cfg.controller} on {cfg.scenario}", "",
-         f"Objective (minimised): {' + '.join(result['objective'])}, subject to {f['label']} <= limit "
+         f"Objective (minimised): {' + '.join(result['objective'])} [{objective_unit(cfg.objective)}], subject to {f['label']} <= limit "
          f"(sample period {ts:g} s; exact penalty, rho = {cfg.penalty:g})"
          + (", and " + ", ".join(f"{c['constraint']} <= {c['max']:g}" for c in result["constraints"])
             if result["constraints"] else "") + ". "
@@ -296,9 +296,7 @@ def plot(cfg: TuneConfig, result: dict, path: str) -> None:
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel(f"held-out {f['label']} [{UNITS.get(f['metric'], '-')}] (Ts = {result['sample_period_s']:g} s)")
-    units = {UNITS.get(t.metric, "") for t in cfg.objective}
-    ax.set_ylabel("held-out objective: " + " + ".join(result["objective"])
-                  + (f" [{units.pop()}]" if len(units) == 1 else ""))
+    ax.set_ylabel("held-out objective: " + " + ".join(result["objective"]) + f" [{objective_unit(cfg.objective)}]")
     ax.set_title(f"{cfg.controller} on {cfg.scenario}: {cfg.method}, {cfg.budget} fpe per point")
     ax.legend(fontsize=8)
     save_figure(fig, path)

@@ -11,7 +11,7 @@ import numpy as np
 from .._io import atomic_write_text, dumps, toml_value
 from ..plotting import save_figure
 from ..runspec import write_table
-from .config import TEST, TuneConfig
+from .config import TEST, TuneConfig, objective_unit
 
 LABELS = ("initial", "tuned", "last", "baseline")
 
@@ -98,10 +98,11 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
            f"{result['steps']} line-searched {cfg.optimizer} steps ({result['method']}), learning rate "
            f"{cfg.learning_rate:g} of the normalised box, {result['gradient_mode']}-mode gradients")
     L = [f"# Tuning `{cfg.name}`: {cfg.controller} on {cfg.scenario}", "",
-         f"Objective (minimised): {terms}. Training draws: {cfg.n_train}, held-out draws: {cfg.n_test} "
+         f"Objective (minimised): {terms} [{objective_unit(cfg.objective)}], every objective below in that "
+         f"unit. Training draws: {cfg.n_train}, held-out draws: {cfg.n_test} "
          f"(another stream of seed {cfg.seed}). {how}; {mc['fpe']:.0f} forward-pass equivalents "
          f"({result['rollouts']} deployed rollouts, {result['grad_rollouts']} gradient rollouts at "
-         f"{mc['fpe_per_grad_rollout']:g} each), {result['wall_s']:.1f} s.", ""]
+         f"{mc['fpe_per_grad_rollout']:g} each), {result['wall_s']:.1f} s." + _wall_line(result), ""]
     if cfg.phi_train:
         pt = ", ".join(f"`{k}` {s:g} -> {e:g}" for k, (s, e) in cfg.phi_train.items())
         dep = ", ".join(f"`{k}` = {v:g}" for k, v in result["phi_deployed"].items())
@@ -190,6 +191,19 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
     return "\n".join(L) + "\n"
 
 
+def _total_fpe(cost: dict) -> float:
+    return float(sum(c["fpe"] for c in cost.values() if isinstance(c, dict) and "fpe" in c))
+
+
+def _wall_line(result: dict) -> str:
+    """The run's wall time from start to end, compiles included, and its split."""
+    tot, sp = result.get("wall_total_s"), result.get("wall_split_s")
+    if tot is None or not sp:
+        return ""
+    return (f" This run took {tot:.1f} s from start to end, compiles included: "
+            + ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in sp.items()) + ".")
+
+
 def _saturation_lines(result: dict) -> list:
     """The valve's saturation at the initial and tuned gains, held out (flagged above
     :data:`ehss_jax.checks.SATURATED_SHARE`)."""
@@ -214,8 +228,9 @@ def _cost_lines(cfg: TuneConfig, result: dict) -> list:
            f"measured in this run: gradient call {meas['gradient_s']:.3g} s against forward call "
            f"{meas['forward_s']:.3g} s, ratio {meas['ratio']:.3g}, rounded up to a quarter")
     L = ["## Cost", "", f"One deployed rollout is 1 fpe; one gradient rollout {result['cost'][result['method']]['fpe_per_grad_rollout']:g} "
-         f"fpe ({how}). " + (f"Budget: {cost['budget_fpe']} fpe for every method." if cost["budget_fpe"] else
-                             "The baseline gets what the tuner spent."), "",
+         f"fpe ({how}). " + (f"Budget: {cost['budget_fpe']} fpe for every method" if cost["budget_fpe"] else
+                             "The baseline gets what the tuner spent")
+         + f"; spent in total, every method together: {_total_fpe(cost):.0f} fpe.", "",
          "| method | fpe | deployed rollouts | gradient rollouts | wall [s] |", "|---|---|---|---|---|"]
     for name, c in cost.items():
         if isinstance(c, dict) and "fpe" in c:

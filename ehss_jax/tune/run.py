@@ -611,6 +611,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
          progress: bool = True, fmt: str = "png", prepared: bool = False) -> dict:
     """Run (or resume) a tuning config into ``out``; returns ``tune.json``'s content.
     ``prepared``: the caller has taken the folder already (:func:`prepare_dir`)."""
+    t_start = time.perf_counter()
     tuner = Tuner(cfg, n_devices)
     if tuner.writer and not prepared:
         prepare_dir(cfg, out, resume, tuner.devices)
@@ -692,6 +693,12 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
                                                                                 else {})})
     result["verdict"] = _verdict(cfg, tuner, us, base, m, score, result)
     result["warnings"] = warnings(cfg, result)
+    # This invocation's wall time from start to end, compiles included (a resumed run's
+    # earlier invocations are not in it), and where it went.
+    end = time.perf_counter()
+    result["wall_total_s"] = end - t_start
+    result["wall_split_s"] = {"setup_cost_probe_and_chaos": t_method - t_start, "method": t0 - t_method,
+                              "baseline": base_wall, "held_out_and_checks": end - t0 - base_wall}
     from .report import write_outputs
 
     if tuner.writer:
