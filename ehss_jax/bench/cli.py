@@ -27,6 +27,8 @@ def _dry_run(cfg, ps, n_devices, bt=None) -> int:
     """The plan, plus an estimate: one calibration run of the first sweep's first structure
     stands in for every structure's speed and compile time. Every sweep of a bench has the
     config's chunk size, so one runner's width holds for all."""
+    import numpy as np
+
     from ..sweep.run import Runner, calibrate, padded_steps, structures
 
     runner = Runner(ps[0][3], n_devices)
@@ -45,6 +47,17 @@ def _dry_run(cfg, ps, n_devices, bt=None) -> int:
         # The tuned gain set adds one sweep per law and condition, like the thesis one.
         info.update(tuning_estimated_s=t_tune, tuning_budget_fpe_per_law=bt.budget, tuning_method=bt.method,
                     estimated_s=2 * est + t_tune)
+    if cfg.margin is not None:
+        from .margin import rollouts
+
+        # The margin's sweeps: at most the grid and every bisection round, each at the
+        # calibrated rate (one compile more per structure, the key's values a structure each
+        # where the key is structural, as sim.delay is).
+        steps = float(np.mean([p.rollout_steps / p.rollouts for *_, p in ps]))
+        n_struct = len(structs) * (len(cfg.margin.grid()) if cfg.margin.key == "sim.delay" else 1)
+        t_margin = rollouts(cfg) * steps / rate + n_struct * t_compile
+        info.update(margin_rollouts_at_most=rollouts(cfg), margin_estimated_s=t_margin,
+                    estimated_s=info["estimated_s"] + t_margin)
     print(json.dumps(info, indent=1))
     return 0
 
@@ -120,6 +133,10 @@ def cmd_bench(args) -> int:
                                      for t in bt.configs[cfg.controllers[0]][0].objective],
                        "laws": {law: {k: v for k, v in r.items() if k not in ("fingerprint", "u")}
                                 for law, r in tuning.items()}}
+    if cfg.margin is not None:
+        from .margin import run as run_margin
+
+        S["margins"] = run_margin(cfg, out, args.devices, progress=not args.no_progress)
     S["warnings"] = bench_warnings(out, ps)
     if tuning is not None:
         from .tune import tuning_warnings

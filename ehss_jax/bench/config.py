@@ -20,13 +20,14 @@ from .._validate import name as valid_name
 from .._validate import read_set_file, sizes
 from .._validate import seed as valid_seed
 from ..checks import SATURATED_SHARE, saturation_share
+from .margin import parse as margin_parse
 from ..errors import ConfigError
 from ..hardware import check as check_hardware
 from ..scenarios import CONTROLLERS, get_spec, known_keys, parse_value
 from ..sweep import config as sweep_config
 
 TOP_KEYS = ("name", "controllers", "gains", "n_samples", "seed", "tolerance", "chunk_size", "condition", "tune",
-            "limits", "rank_by", "hardware", "saturated_share", "provenance")
+            "limits", "rank_by", "hardware", "saturated_share", "margin", "provenance")
 CONDITION_KEYS = ("name", "scenario", "set", "sample", "hardware")
 THESIS = "thesis"
 
@@ -59,6 +60,7 @@ class BenchConfig:
     rank_by: str = "error"  # the headline's criterion: "error" or "objective" ([[tune.objective]]'s terms)
     rank_terms: tuple = ()  # the objective's terms (ehss_jax.tune.config.Term) when rank_by = "objective"
     saturated_share: float = SATURATED_SHARE  # an entry above this median saturation is flagged
+    margin: object = None  # the [margin] search (ehss_jax.bench.margin.Margin), or None
 
     @property
     def entries(self) -> list[tuple[str, str]]:
@@ -224,9 +226,15 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
         rank_terms = tuple(objective_terms((raw.get("tune") or {}).get("objective")))
     cfg = BenchConfig(name, tuple(laws), gains, files, n, seed, tol, chunk,
                       tuple(conditions), text, fronts, raw.get("tune"), tuple(float(v) for v in extra), rank_by,
-                      rank_terms, saturation_share(raw.get("saturated_share", SATURATED_SHARE)))
+                      rank_terms, saturation_share(raw.get("saturated_share", SATURATED_SHARE)),
+                      margin_parse(raw.get("margin"), conditions))
     for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute
         cfg.sweeps(cond)
+        if cfg.margin is not None:
+            from .margin import margin_sweep
+
+            for g, _, sc in cfg.sweeps(cond):
+                margin_sweep(cfg, cond, list(sc.controllers), g, cfg.margin.grid())
     return cfg
 
 
