@@ -209,10 +209,12 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
                           "constrained metric (the best-law-per-budget table compares them at the same limits)")
     sizes(n, 1, n * len(conditions) * sum(len(gains[c]) for c in laws), chunk)
     extra = raw.get("limits", [])
-    if not isinstance(extra, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
-                                          or v != v for v in extra):
-        raise ConfigError(f"limits: {extra!r}; allowed: a list of numbers > 0 (limits on the fronts' constrained "
+    if not isinstance(extra, list) or len(extra) > 64:
+        raise ConfigError("limits: expected a list of at most 64 numbers > 0 (limits on the fronts' constrained "
                           "metric for the best-law-per-budget table)")
+    from ..tune.config import limit_value
+
+    extra = [limit_value(f"limits[{i}]", v) for i, v in enumerate(extra)]
     if extra and not fronts:
         raise ConfigError("limits: no gain set is a front; allowed: limits only with a front folder among the gains")
     if "tune" in raw and not isinstance(raw["tune"], dict):
@@ -223,7 +225,7 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
                           "[[tune.objective]] terms, the tuners' criterion)")
     rank_terms = ()
     if rank_by == "objective":
-        rank_terms = tuple(objective_terms((raw.get("tune") or {}).get("objective")))
+        rank_terms = tuple(objective_terms((raw.get("tune") or {}).get("objective"), measured_by_all(laws, conditions)))
     cfg = BenchConfig(name, tuple(laws), gains, files, n, seed, tol, chunk,
                       tuple(conditions), text, fronts, raw.get("tune"), tuple(float(v) for v in extra), rank_by,
                       rank_terms, saturation_share(raw.get("saturated_share", SATURATED_SHARE)),
@@ -277,10 +279,13 @@ def read_front_dir(label: str, path: str) -> tuple[dict, dict]:
         raw, _ = read_toml(f, f"{label}: ")
         fr = raw.get("front")
         if not isinstance(fr, dict) or any(not isinstance(fr.get(k), t) or isinstance(fr.get(k), bool)
-                                           for k, t in FRONT_KEYS.items()) \
-                or not (fr["limit"] > 0 or math.isinf(fr["limit"])):
+                                           for k, t in FRONT_KEYS.items()):
             raise ConfigError(f"{label}: {f} has no whole [front] table ({', '.join(FRONT_KEYS)}); allowed: the "
                               "gains-<limit>.toml files of an 'ehss tune' front")
+        from ..tune.config import limit_value
+
+        if not (isinstance(fr["limit"], float) and math.isinf(fr["limit"]) and fr["limit"] > 0):
+            fr["limit"] = limit_value(f"{label}: {f} [front].limit", fr["limit"])
         m = {k: fr[k] for k in ("metric", "reduce", "level", "label")}
         if meta is not None and m != meta:
             raise ConfigError(f"{label}: {f} belongs to another front ({fr['label']}, not {meta['label']}); allowed: "
@@ -299,12 +304,28 @@ def _saved_front(prov: dict, law: str, gname: str, saved: dict) -> tuple[dict, d
     return meta, {pt: (lim, dict(sets[f"{gname}-{pt}"])) for pt, lim in sorted(pts.items(), key=lambda kv: kv[1])}
 
 
-def objective_terms(raw) -> list:
-    """The ``[[tune.objective]]`` terms the headline ranks by (``rank_by = "objective"``)."""
+def objective_terms(raw, measured: set | None = None) -> list:
+    """The ``[[tune.objective]]`` terms the headline ranks by (``rank_by = "objective"``), each
+    a metric that every rollout of the bench measures (``measured``)."""
     from ..metrics import ALL_METRIC_NAMES
     from ..tune.config import objective_terms as terms
 
     if raw is None:
         raise ConfigError("rank_by: objective needs the [[tune.objective]] terms under [tune]; allowed: rank_by = "
                           "\"error\", or a [tune] table with [[tune.objective]]")
-    return terms(raw, set(ALL_METRIC_NAMES))
+    return terms(raw, set(ALL_METRIC_NAMES) if measured is None else measured)
+
+
+def measured_by_all(laws, conditions) -> set:
+    """The metrics every law measures on every condition (an observer's and an adaptive law's
+    estimates only where each structure has them)."""
+    from ..closed_loop import metric_names
+    from ..scenarios import STRUCTURAL, structure
+
+    out = None
+    for cond in conditions:
+        for law in laws:
+            st = {k: v for k, v in cond.fixed.items() if k in STRUCTURAL}
+            names = set(metric_names(structure(cond.scenario, {**st, "controller.kind": law})))
+            out = names if out is None else out & names
+    return out or set()

@@ -67,9 +67,13 @@ def parse(raw: dict | None, cfg) -> BenchTune:
     if method not in METHODS:
         raise ConfigError(f"tune.method: {method!r}; allowed: {', '.join(METHODS)} (each condition is its own compiled "
                           "program; these need only the objective)")
+    from ..tune.config import MAX_BUDGET
+
     budget = raw.get("budget")
-    if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
-        raise ConfigError(f"tune.budget: {budget!r}; allowed: an integer >= 1 (forward-pass equivalents per law)")
+    if isinstance(budget, bool) or not isinstance(budget, int) or not 1 <= budget <= MAX_BUDGET:
+        shown = budget if not isinstance(budget, int) or abs(budget) < 1e20 else f"a {len(str(budget))}-digit integer"
+        raise ConfigError(f"tune.budget: {shown!r}; allowed: an integer from 1 to {MAX_BUDGET:.0e} (forward-pass "
+                          "equivalents per law)")
     n_train = raw.get("n_train", 16)
     if isinstance(n_train, bool) or not isinstance(n_train, int) or n_train < 1:
         raise ConfigError(f"tune.n_train: {n_train!r}; allowed: an integer >= 1 (training draws per condition)")

@@ -61,6 +61,13 @@ TUNABLE_SECTIONS = ("controller", "observer")
 # in an overflow after its compute (a weight of 1e308 made the objective infinite).
 MAX_WEIGHT = 1e12
 MAX_BOUND = 1e30
+# The smallest limit a constraint or front may set: below it the relative violation overflows
+# the objective (5e-324 made every objective infinite), and no measured metric is that small
+# without being exactly zero.
+MIN_LIMIT = 1e-100
+# The largest budget [fpe]: the rollouts a run may plan (``ehss_jax._validate.MAX_ROLLOUTS``),
+# weeks of this 2-core machine at the shipped configs' rate.
+MAX_BUDGET = 100_000_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -307,6 +314,10 @@ def _options(tune: dict, n_train: int) -> dict:
     budget = tune.get("budget")
     if budget is not None:
         budget = _int("tune.budget", budget)
+        if budget > MAX_BUDGET:
+            shown = f"{budget:.3g}" if budget < 1e20 else f"a {len(str(budget))}-digit integer of"
+            raise ConfigError(f"tune.budget: {shown} fpe; allowed: at most {MAX_BUDGET:.0e} (a forward-pass "
+                              "equivalent is one rollout; that many is weeks of compute here)")
     ratio = tune.get("fpe_per_grad_rollout")
     if ratio is not None:
         ratio = number("tune.fpe_per_grad_rollout", ratio)
@@ -464,11 +475,20 @@ def _allowed(measured: set) -> list:
     return [m for m in ALL_METRIC_NAMES if m in measured and m not in NO_GRADIENT]
 
 
-def _limit(label: str, v) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0 or v > MAX_BOUND:
-        raise ConfigError(f"{label}: {v!r}; allowed: a number > 0 and <= {MAX_BOUND:g} (the constrained "
-                          "reduction's largest value, in the metric's unit)")
-    return float(v)
+def limit_value(label: str, v) -> float:
+    """A constraint's or front's limit: a finite number in ``[MIN_LIMIT, MAX_BOUND]`` (an integer
+    too large for a float included, refused not crashed; a denormal limit can never be met)."""
+    ok = not isinstance(v, bool) and isinstance(v, (int, float))
+    if ok:
+        try:
+            f = float(v)
+        except OverflowError:
+            ok = False
+    if not ok or not math.isfinite(f) or not MIN_LIMIT <= f <= MAX_BOUND:
+        raise ConfigError(f"{label}: {v if not isinstance(v, int) or abs(v) < 1e20 else 'a ' + str(len(str(v))) + '-digit integer'!r}; "
+                          f"allowed: a number from {MIN_LIMIT:g} to {MAX_BOUND:g} (the constrained reduction's largest "
+                          "value, in the metric's unit)")
+    return f
 
 
 def objective_terms(obj_raw, measured: set) -> list:
@@ -499,7 +519,7 @@ def _constraints(raw, measured: set) -> list:
         metric, red, level = _reduction(label, t, _allowed(measured), ("max",), "metric, reduce and max")
         if "max" not in t:
             raise ConfigError(f"{label}.max: missing; allowed: a number > 0 (the reduction's largest value)")
-        out.append(Constraint(metric, red, level, _limit(f"{label}.max", t["max"])))
+        out.append(Constraint(metric, red, level, limit_value(f"{label}.max", t["max"])))
     return out
 
 
@@ -523,7 +543,15 @@ def _front(raw, measured: set) -> Front | None:
     limits = raw.get("limits")
     if not isinstance(limits, list) or not limits or len(limits) > 64:
         raise ConfigError(f"tune.front.limits: {limits!r}; allowed: a list of 1 to 64 numbers > 0")
-    vals = tuple(_limit(f"tune.front.limits[{i}]", v) for i, v in enumerate(limits))
+    vals = tuple(limit_value(f"tune.front.limits[{i}]", v) for i, v in enumerate(limits))
     if list(vals) != sorted(set(vals)):
         raise ConfigError(f"tune.front.limits: {list(vals)}; allowed: increasing, each once")
+    from .front import limit_name
+
+    names = [limit_name(v) for v in vals]
+    dup = next((n for n in names if names.count(n) > 1), None)
+    if dup is not None:
+        raise ConfigError(f"tune.front.limits: two limits are both named {dup!r} in the front's files "
+                          f"({', '.join(repr(v) for v, n in zip(vals, names) if n == dup)}); allowed: limits that "
+                          "differ in their first six significant digits")
     return Front(metric, red, level, vals)
