@@ -36,6 +36,16 @@ class TraceCounter:
         return self._single(self._canonical(scn))
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop every compiled program after each test module. Each one holds about 165 memory
+    mappings on the CPU backend (measured: 8 structures took 435 -> 1759 mappings of the
+    process, ``jax.clear_caches()`` gave them back), and the whole suite in one process passed
+    Linux's default limit of 65530 (``vm.max_map_count``): XLA's compiler segfaulted at 93 %."""
+    yield
+    jax.clear_caches()
+
+
 @pytest.fixture
 def trace_counter():
     return TraceCounter()

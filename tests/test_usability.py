@@ -145,20 +145,27 @@ def test_a_sweep_checks_every_grid_value_and_its_results(tmp_path):
 
     cfg = tmp_path / "s.toml"
     # The scenario's own eps1 (0.9) reaches 95 % of lam_max at 3.3 s, before the window opens at
-    # 14 s; the grid's 0.1 does not (30 s).
-    cfg.write_text('scenario = "fig4.16-tv"\ncontrollers = ["bs_tv", "smc"]\nn_samples = 1\n'
-                   '[set]\n"sim.ts" = 1e-3\n"sim.t_final" = 20.0\n"controller.phi" = 1e5\n"controller.W" = 1e3\n'
+    # 14 s; the grid's 0.1 does not (30 s). One law per sweep: a key one listed law lacks is
+    # refused (tests/test_sweep.py).
+    cfg.write_text('scenario = "fig4.16-tv"\ncontrollers = ["bs_tv"]\nn_samples = 1\n'
+                   '[set]\n"sim.ts" = 1e-3\n"sim.t_final" = 20.0\n"controller.phi" = 1e5\n'
                    '[grid]\n"controller.eps1" = [0.1, 3.0]\n')
     out = tmp_path / "o"
     assert main(["sweep", str(cfg), "--out", str(out), "--no-progress"]) == 0
     w = json.load(open(out / "summary.json"))["warnings"]
     assert any(x.startswith("bs_tv: the steady-state window opens") for x in w), w
+    cfg.write_text('scenario = "fig4.16-tv"\ncontrollers = ["smc"]\nn_samples = 1\n'
+                   '[set]\n"sim.ts" = 1e-3\n"sim.t_final" = 20.0\n"controller.phi" = 1e5\n"controller.W" = 1e3\n'
+                   '[grid]\n"plant.dkl" = [0.0, 1000.0]\n')
+    out = tmp_path / "o2"
+    assert main(["sweep", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    w = json.load(open(out / "summary.json"))["warnings"]
     assert any(x.startswith("smc: 2 of 2 rollouts stayed") for x in w), w  # one draw per grid point
     md = (out / "summary.md").read_text()
     assert "stuck" in md
     # Each law's gains, the untuned default marked and the swept one named.
     assert "| smc | lam_s=20*, W=1000, phi=1e+05, eps=0.001 |" in md, md
-    assert "eps1=swept" in md
+    assert "eps1=swept" in (tmp_path / "o" / "summary.md").read_text()
 
 
 def test_metrics_to_table_holds_the_inputs():
