@@ -191,8 +191,10 @@ def test_bench_equals_sweep_row_for_row(bench_run, tmp_path):
     d, out = bench_run
     bench = pq.read_table(out / "results.parquet")
     b = bench.to_pydict()
-    (tmp_path / "s.toml").write_text(SWEEP)
     for gains, extra in (("thesis", []), ("tuned", ["--set-file", str(d / "g.toml")])):
+        # A law's gain file goes with a sweep of that law alone (a key a listed law lacks is refused).
+        (tmp_path / "s.toml").write_text(SWEEP if gains == "thesis" else
+                                         SWEEP.replace('controllers = ["bs_tv", "smcd"]', 'controllers = ["bs_tv"]'))
         so = tmp_path / f"sweep-{gains}"
         assert main(["sweep", str(tmp_path / "s.toml"), "--out", str(so), "--no-progress", *extra]) == 0
         s = pq.read_table(so / "results.parquet").to_pydict()
