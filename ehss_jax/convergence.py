@@ -2,9 +2,10 @@
 
 A switching (pure-sign, ``phi = 0``) law has no converged value in ``Ts``: its tracking error,
 its control effort and its raw chattering all move with the sample period, by how much depends
-on the scenario and the law. :func:`measure` runs both periods on the same plant and horizon;
-``ehss simulate NAME --ts-check`` prints it for any settings. The shipped table
-(``ehss_jax/data/ts_convergence.json``, rewritten by ``python -m ehss_jax.convergence``, with
+on the scenario and the law. :func:`ehss_jax.ts_check.measure` runs both periods on the same
+plant and horizon; ``ehss simulate NAME --ts-check`` prints it for any settings. This module is
+the shipped table's data and lookup only (no simulation: :mod:`ehss_jax.checks` reads it). The
+table (``ehss_jax/data/ts_convergence.json``, rewritten by ``python -m ehss_jax.ts_check``, with
 its Markdown copy ``results/ts-convergence.md``) holds it for the scenarios and laws the shipped
 sweeps and benches run, at ``Ts = 1e-4`` s against ``1e-5`` s, on two plants: the figure's
 (its stiffness error and disturbance) and the undisturbed nominal one (``plant.dkl = 0``,
@@ -30,27 +31,6 @@ PAIRS = (
     ("fig6.2", "adaptive"),
 )
 TABLE = os.path.join(os.path.dirname(__file__), "data", "ts_convergence.json")
-
-
-def measure(scenario: str, overrides: dict | None = None, ts: float | None = None, factor: int = FACTOR) -> dict:
-    """The rollout's metrics at ``ts`` (default: the overrides' ``sim.ts``, else the
-    scenario's) and at ``ts / factor``, same plant and horizon: ``{"ts": [coarse, fine],
-    metric: [coarse, fine], "diverged": [..]}``. Warnings are not raised (this is the check)."""
-    import numpy as np
-
-    from .closed_loop import simulate
-    from .scenarios import build, get_spec
-
-    overrides = dict(overrides or {})
-    ts = float(overrides.get("sim.ts", get_spec(scenario).ts) if ts is None else ts)
-    out = {"ts": [ts, ts / factor], "diverged": []}
-    for t in out["ts"]:
-        m = simulate(build(scenario, {**overrides, "sim.ts": t}), warn=False).as_dict()
-        out["diverged"].append(bool(np.asarray(m["diverged"])))
-        for k in METRICS:
-            v = float(np.asarray(m[k]))
-            out.setdefault(k, []).append(v if np.isfinite(v) else None)
-    return out
 
 
 def ratio(pair) -> float | None:
@@ -80,7 +60,7 @@ def lookup(scenario: str | None, law: str, ts: float) -> dict:
 
 def markdown(t: dict) -> str:
     L = ["# What Ts = 1e-4 s changes against 1e-5 s, per scenario and law", "",
-         "Written by `python -m ehss_jax.convergence` (the data: `ehss_jax/data/ts_convergence.json`, which the "
+         "Written by `python -m ehss_jax.ts_check` (the data: `ehss_jax/data/ts_convergence.json`, which the "
          "pure-sign warning quotes). One rollout per period, each scenario's own horizon and gains, the pure-sign "
          "laws as the thesis gives them (phi = 0); `figure`: the figure's plant, `undisturbed`: plant.dkl = 0 and "
          "disturbance.amplitude = 0. Cells: the value at 1e-4 s / at 1e-5 s (their ratio). Errors in mm, effort "
@@ -97,29 +77,3 @@ def markdown(t: dict) -> str:
                          f"{sc * a:.3g} / {sc * b:.3g}")
         L.append(f"| {r['scenario']} | {r['law']} | {r['plant']} | " + " | ".join(cells) + " |")
     return "\n".join(L) + "\n"
-
-
-def write(path: str = TABLE, md: str | None = None) -> dict:
-    from ._io import atomic_write_text, dumps
-
-    from .scenarios import get_spec, known_keys
-
-    rows = []
-    for scenario, law in PAIRS:
-        keys = known_keys(get_spec(scenario), law, None, None)
-        for plant, ov in PLANTS.items():
-            m = measure(scenario, {"controller.kind": law, **{k: v for k, v in ov.items() if k in keys}}, ts=TS_COARSE)
-            rows.append({"scenario": scenario, "law": law, "plant": plant, **{k: m[k] for k in METRICS},
-                         "diverged": m["diverged"]})
-    t = {"ts": [TS_COARSE, TS_COARSE / FACTOR], "metrics": list(METRICS), "rows": rows}
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    atomic_write_text(path, dumps(t, indent=1))
-    if md:
-        atomic_write_text(md, markdown(t))
-    table.cache_clear()
-    return t
-
-
-if __name__ == "__main__":
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    write(TABLE, os.path.join(here, "results", "ts-convergence.md"))

@@ -435,7 +435,7 @@ def test_front_bench_resumes_without_its_front_folders(front_bench, tmp_path):
 @pytest.mark.parametrize("files,needle", [
     ({}, "holds no gains-*.toml"),
     ({"gains-1.toml": '[set]\n"controller.W" = 1e6\n'}, "no whole [front] table"),
-    ({"gains-1.toml": FRONT_FILE.format(values='"controller.W" = 1e6', point="1", limit="-1.0")}, "[front] table"),
+    ({"gains-1.toml": FRONT_FILE.format(values='"controller.W" = 1e6', point="1", limit="-1.0")}, "[front].limit"),
     ({"gains-1.toml": FRONT_FILE.format(values='"controller.W" = 1e6', point="1", limit="1.0"),
       "gains-2.toml": FRONT_FILE.format(values='"controller.W" = 1e7', point="2", limit="2.0").replace(
           "level = 0.5", "level = 0.9")}, "belongs to another front"),

@@ -66,10 +66,11 @@ def test_sweep_rows_reproduce(runs):
                   pq.read_table(os.path.join(EXPECTED, "sweep-results.parquet")))
     got = json.load(open(runs / "sweep" / "summary.json"))
     want = json.load(open(os.path.join(EXPECTED, "sweep-summary.json")))
-    _close(got["paired"], want["paired"], "paired")
+    # The paired rows gained their bootstrap interval (low, high) since.
+    _close([{k: v for k, v in g.items() if k not in ("low", "high")} for g in got["paired"]], want["paired"], "paired")
     for g, w in zip(got["groups"], want["groups"], strict=True):
         _close({k: v for k, v in g["metrics"].items() if k not in ADDED}, w["metrics"], "metrics")
-        _close({k: v for k, v in g.items() if k not in ("metrics", "saturated")},
+        _close({k: v for k, v in g.items() if k not in ("metrics", "saturated", "success_interval")},
                {k: v for k, v in w.items() if k != "metrics"}, "group")
 
 

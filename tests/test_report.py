@@ -8,7 +8,8 @@ import pytest
 
 from ehss_jax import PlantParams, build, build_batch, simulate_batch
 from ehss_jax.cli import main
-from ehss_jax.scenarios import ConfigError, numerical_warnings
+from ehss_jax.checks import numerical_warnings
+from ehss_jax.scenarios import ConfigError
 
 
 def _show(capsys, *args):

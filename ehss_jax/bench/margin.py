@@ -103,7 +103,6 @@ def parse(raw, conditions) -> Margin | None:
 def margin_sweep(cfg, cond, laws: list, gain_set: str, values: list):
     """The sweep of ``laws`` with ``gain_set`` on condition ``cond`` over the key's ``values``."""
     from ..sweep import config as sweep_config
-    from .config import THESIS
 
     m = cfg.margin
     raw = {"name": f"{cond.name}-{gain_set}-margin", "scenario": cond.scenario, "controllers": laws,
@@ -111,9 +110,8 @@ def margin_sweep(cfg, cond, laws: list, gain_set: str, values: list):
            "chunk_size": cfg.chunk_size, "set": {k: v for k, v in cond.fixed.items() if k != m.key},
            "sample": dict(cond.sample), "grid": {m.key: [int(v) if m.integer else v for v in values]},
            "hardware": cond.hardware}
-    if gain_set != THESIS:
-        (law,) = laws
-        raw["set"] = {**cfg.gains[law][gain_set], **raw["set"]}
+    if len(laws) == 1:  # a named set is one law's (the thesis set is {} for every law)
+        raw["set"] = {**cfg.gains[laws[0]][gain_set], **raw["set"]}
     import json
 
     try:

@@ -7,8 +7,8 @@ One topic per private module, re-exported here:
 - ``_keys``: every key's range, the structural keys, parsing, the true plant's cross-field
   rules, :func:`validate`;
 - ``_meta``: each key's unit, meaning and source;
-- ``_build``: :func:`structure`, :func:`set_leaves`, :func:`build`, :func:`build_batch` and
-  the numerical warnings.
+- ``_build``: :func:`structure`, :func:`set_leaves`, :func:`build`, :func:`build_batch`
+  (the numerical warnings are :func:`ehss_jax.checks.numerical_warnings`).
 
 Names load on first use, so that ``ehss list`` and ``ehss --help`` import no jax.
 """
@@ -32,12 +32,5 @@ _EXPORTS = {
 }
 _WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
 
-__all__ = ["ConfigError", "one_line", "numerical_warnings", *_WHERE]
+__all__ = ["ConfigError", "one_line", *_WHERE]
 __getattr__, __dir__ = exports(__name__, _WHERE)
-
-
-def numerical_warnings(scn, scenario: str | None = None) -> list[str]:
-    """Settings that run but mislead (:func:`ehss_jax.checks.numerical_warnings`)."""
-    from ..checks import numerical_warnings as check
-
-    return check(scn, scenario)

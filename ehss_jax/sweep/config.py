@@ -211,10 +211,14 @@ def _check_structures(cfg: SweepConfig) -> None:
         if key.split(".")[0] in ("observer", "sensor", "contact") and key not in have_keys:
             raise ConfigError(f"{key}: no rollout of scenario {cfg.scenario} has it (no observer or contact "
                               "model there); allowed: set or grid observer.kind first, or pick a scenario that has it")
+    from ..scenarios import is_oracle
+
     for sec, keys in (("set", cfg.fixed), ("grid", cfg.grid), ("sample", cfg.sample)):
         for key in keys:
             if key.split(".")[0] != "controller" or key in STRUCTURAL:
                 continue
+            if sec == "set" and is_oracle(key, keys[key]):
+                continue  # the oracle is a mode of the laws that have the bound, not a number
             lack = [c for c in cfg.controllers if key not in law_keys[c]]
             if lack:
                 have = [c for c in cfg.controllers if c not in lack]

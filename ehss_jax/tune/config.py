@@ -475,6 +475,14 @@ def _allowed(measured: set) -> list:
     return [m for m in ALL_METRIC_NAMES if m in measured and m not in NO_GRADIENT]
 
 
+UNCONSTRAINED = "unconstrained"  # the name of a front's point without a limit
+
+
+def limit_name(limit: float) -> str:
+    """A front point's name in file names: ``100``, ``0.3``, ``1e05``; ``unconstrained`` for inf."""
+    return UNCONSTRAINED if math.isinf(limit) else format(limit, "g").replace("+", "")
+
+
 def limit_value(label: str, v) -> float:
     """A constraint's or front's limit: a finite number in ``[MIN_LIMIT, MAX_BOUND]`` (an integer
     too large for a float included, refused not crashed; a denormal limit can never be met)."""
@@ -546,8 +554,6 @@ def _front(raw, measured: set) -> Front | None:
     vals = tuple(limit_value(f"tune.front.limits[{i}]", v) for i, v in enumerate(limits))
     if list(vals) != sorted(set(vals)):
         raise ConfigError(f"tune.front.limits: {list(vals)}; allowed: increasing, each once")
-    from .front import limit_name
-
     names = [limit_name(v) for v in vals]
     dup = next((n for n in names if names.count(n) > 1), None)
     if dup is not None:

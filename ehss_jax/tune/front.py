@@ -32,19 +32,13 @@ from ..plotting import save_figure
 from ..runspec import write_table
 from ..metrics import UNITS
 from ..scenarios import get_spec
-from .config import TRAIN, TuneConfig, objective_unit
+from .config import TRAIN, UNCONSTRAINED, TuneConfig, limit_name, objective_unit
 from .methods import METHODS, fpe
 from .report import gains_text
 from .run import Tuner, heldout_values, run_method
 
-UNCONSTRAINED = "unconstrained"
 INITIAL = "initial"
 POINTS = "points"
-
-
-def limit_name(limit: float) -> str:
-    """A point's name in file names: ``100``, ``0.3``, ``1e05``; ``unconstrained`` for inf."""
-    return UNCONSTRAINED if math.isinf(limit) else format(limit, "g").replace("+", "")
 
 
 def point_config(cfg: TuneConfig, limit: float) -> TuneConfig:
