@@ -24,6 +24,7 @@ import os
 import numpy as np
 
 from ..errors import ConfigError
+from .stats import p95_all
 
 MARGIN_KEYS = ("key", "low", "high", "share", "direction", "points", "bisections")
 DIR = "margins"
@@ -142,12 +143,7 @@ def _judge(cfg, t: dict, law: str) -> dict:
         rows = [i for i in range(len(t[key])) if t["controller"][i] == law and t[key][i] == v]
         e = np.array([np.inf if t["diverged"][i] or t["max_abs_error_ss"][i] is None else t["max_abs_error_ss"][i]
                       for i in rows], float)
-        ok = np.mean(e <= cfg.tolerance)
-        srt = np.sort(e)
-        pos = 0.95 * (srt.size - 1)
-        lo, hi = int(math.floor(pos)), int(math.ceil(pos))
-        p95 = math.inf if not np.isfinite(srt[hi]) else float(srt[lo] + (pos - lo) * (srt[hi] - srt[lo]))
-        out[float(v)] = (bool(ok >= cfg.margin.share), p95)
+        out[float(v)] = (bool(np.mean(e <= cfg.tolerance) >= cfg.margin.share), p95_all(e))
     return out
 
 
