@@ -76,12 +76,14 @@ def toml_table(name: str, values: dict) -> str:
     return f"[{name}]\n" + "".join(f"{json.dumps(k)} = {toml_value(v)}\n" for k, v in values.items())
 
 
-def provenance(tool: str, seed: int, fingerprint: str, devices: list) -> str:
-    """The ``[provenance]`` table a run appends to its copy of the config."""
+def provenance(tool: str, seed: int, fingerprint: str, devices: list, kind: str | None = None) -> str:
+    """The ``[provenance]`` table a run appends to its copy of the config; ``kind``: the
+    run's kind (default ``tool``), which alone may resume the folder."""
     import jax
 
     from . import __version__
 
-    return (f"\n\n# --- provenance, added by ehss {tool} ---\n[provenance]\nversion = \"{__version__}\"\n"
+    return (f"\n\n# --- provenance, added by ehss {tool} ---\n[provenance]\nkind = \"{kind or tool}\"\n"
+            f"version = \"{__version__}\"\n"
             f"seed = {seed}\nfingerprint = \"{fingerprint}\"\n"
             f"devices = {json.dumps([str(d) for d in devices])}\nplatform = \"{jax.default_backend()}\"\n")

@@ -141,6 +141,12 @@ def run_folder(args, command: str) -> tuple:
             raise ConfigError("--resume DIR and --out DIR name different folders; give one")
         out = args.resume
         cfg_path = cfg_path or os.path.join(out, "config.toml")
+        from .runspec import check_kind, folder_kind
+
+        have = folder_kind(out)
+        family = {"tune": ("tune", "compare", "front"), "bench": ("bench", "bench-tune")}[command]
+        if have is not None and have not in family:
+            check_kind(out, command)  # refuses, naming the command that resumes it
     if cfg_path is None:
         raise ConfigError(f"{command}: give CONFIG.toml (or --resume DIR)")
     return out, cfg_path

@@ -224,3 +224,72 @@ def finite(key: str, v) -> float:
     if not math.isfinite(f):
         raise ConfigError(f"{key}: {v!r}; allowed: a finite number")
     return f
+
+
+# ------------------------------------------------------------------ records read back on resume
+# A resumable file's schema: field -> predicate. Each reader states its fields once, beside
+# the writer of the file, and refuses the file whole where any predicate fails.
+
+def _real(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def num(low: float = -math.inf, high: float = math.inf, inf: bool = False, null: bool = False):
+    """A finite number in ``[low, high]``; ``inf``: ``+inf`` too (JSON's ``Infinity``, or
+    ``null`` where the outputs' writer spells an infinity so, with ``null``)."""
+    def ok(v) -> bool:
+        if v is None:
+            return null
+        if not _real(v):
+            return False
+        try:
+            f = float(v)
+        except OverflowError:
+            return False
+        return (inf and f == math.inf) or (math.isfinite(f) and low <= f <= high)
+    return ok
+
+
+def count(low: int = 0, high: int | None = None):
+    """An integer (not a bool) in ``[low, high]``."""
+    return lambda v: (isinstance(v, int) and not isinstance(v, bool) and v >= low
+                      and (high is None or v <= high))
+
+
+def text(allowed=None):
+    return lambda v: isinstance(v, str) and (allowed is None or v in allowed)
+
+
+def list_of(item, n: int | None = None, low: int = 0):
+    """A list of at least ``low`` items (exactly ``n`` where given), each passing ``item``."""
+    return lambda v: (isinstance(v, list) and (len(v) == n if n is not None else len(v) >= low)
+                      and all(item(x) for x in v))
+
+
+def record(fields: dict, exact_keys: bool = False):
+    """A dict holding every field of ``fields`` (name -> predicate), each passing; with
+    ``exact_keys`` no other key either."""
+    def ok(v) -> bool:
+        return (isinstance(v, dict) and all(k in v and p(v[k]) for k, p in fields.items())
+                and (not exact_keys or set(v) == set(fields)))
+    return ok
+
+
+def mapping(keys, value):
+    """A dict whose keys are exactly ``keys``, each value passing ``value``."""
+    return lambda v: isinstance(v, dict) and set(v) == set(keys) and all(value(x) for x in v.values())
+
+
+def read_record(path: str, schema, corrupt: str):
+    """The JSON file at ``path`` if it passes ``schema`` (a predicate); else ``ConfigError(corrupt)``."""
+    import json
+
+    try:
+        with open(path) as f:
+            v = json.load(f)
+        good = schema(v)
+    except (OSError, ValueError, RecursionError):
+        good = False
+    if not good:
+        raise ConfigError(corrupt)
+    return v

@@ -93,7 +93,11 @@ def cmd_bench(args) -> int:
         from .run import prepare_dir
 
         if jax.process_index() == 0:
-            prepare_dir(cfg, out, args.resume is not None, jax.devices(), ps)
+            prepare_dir(cfg, out, args.resume is not None, jax.devices(), ps, tuned=bt is not None)
+            if bt is not None and args.resume is not None:
+                from .tune import check_resume
+
+                check_resume(cfg, bt, out)
     except ConfigError as e:
         return fail(str(e))
 

@@ -207,6 +207,12 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
     if len(metas) > 1:
         raise ConfigError("gains: the fronts constrain different metrics or reductions; allowed: fronts of one "
                           "constrained metric (the best-law-per-budget table compares them at the same limits)")
+    if metas:
+        metric = json.loads(next(iter(metas)))["metric"]
+        measured = measured_by_all(list(fronts), conditions)
+        if metric not in measured:
+            raise ConfigError(f"gains: the fronts constrain {metric!r}, which not every condition measures for "
+                              f"{', '.join(fronts)}; allowed: a front on a metric every condition measures")
     sizes(n, 1, n * len(conditions) * sum(len(gains[c]) for c in laws), chunk)
     extra = raw.get("limits", [])
     if not isinstance(extra, list) or len(extra) > 64:
@@ -282,16 +288,20 @@ def read_front_dir(label: str, path: str) -> tuple[dict, dict]:
                                            for k, t in FRONT_KEYS.items()):
             raise ConfigError(f"{label}: {f} has no whole [front] table ({', '.join(FRONT_KEYS)}); allowed: the "
                               "gains-<limit>.toml files of an 'ehss tune' front")
-        from ..tune.config import limit_value
+        from ..tune.config import limit_value, saved_reduction
 
         if not (isinstance(fr["limit"], float) and math.isinf(fr["limit"]) and fr["limit"] > 0):
             fr["limit"] = limit_value(f"{label}: {f} [front].limit", fr["limit"])
+        saved_reduction(f"{label}: {f} [front]", fr)
         m = {k: fr[k] for k in ("metric", "reduce", "level", "label")}
         if meta is not None and m != meta:
             raise ConfigError(f"{label}: {f} belongs to another front ({fr['label']}, not {meta['label']}); allowed: "
                               "the files of one front")
         meta = m
         valid_name(f"{label}: {f} [front].point", fr["point"])
+        if fr["point"] in points:
+            raise ConfigError(f"{label}: {f} names point {fr['point']!r}, as another file of the folder does; allowed: "
+                              "one file per point, as 'ehss tune' writes them")
         points[fr["point"]] = (float(fr["limit"]), read_set_file(f))
     return meta, dict(sorted(points.items(), key=lambda kv: kv[1][0]))
 

@@ -31,9 +31,13 @@ def plans(cfg: BenchConfig) -> list:
     return [(cond, g, sid, make_plan(sc)) for cond in cfg.conditions for g, sid, sc in cfg.sweeps(cond)]
 
 
-def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list, ps: list = ()) -> None:
+def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list, ps: list = (), tuned: bool = False) -> None:
     """Create (or, resuming, check) the bench folder and lock it. Resuming, every sweep folder
-    already there (``ps``: the :func:`plans`) is checked too, before anything runs."""
+    already there (``ps``: the :func:`plans`) is checked too, before anything runs; ``tuned``:
+    a bench under ``--tune``, a kind of its own (``runspec.KINDS``)."""
+    kind = "bench-tune" if tuned else "bench"
+    if resume:
+        R.check_kind(out, kind)
     R.claim(out, resume, "bench-plan.json", "bench")
     if resume:
         meta = R.read_meta(out, "bench-plan.json", "--resume", "bench", {"fingerprint": str})
@@ -47,7 +51,7 @@ def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list, ps: lis
         return
     atomic_write_text(os.path.join(out, "bench-plan.json"),
                       json.dumps({"fingerprint": cfg.fingerprint(), "code": R.code_version()}))
-    R.write_config(out, "bench", cfg.text, cfg.seed, cfg.fingerprint(), devices,
+    R.write_config(out, kind, cfg.text, cfg.seed, cfg.fingerprint(), devices,
                    [(path, f"provenance.gains.{law}.{json.dumps(g)}", cfg.gains[law][g])
                     for law, sets in cfg.gain_files.items() for g, path in sets.items()]
                    + [(None, f"provenance.fronts.{law}.{json.dumps(name)}",

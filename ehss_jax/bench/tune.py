@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 
+from .. import _validate as V
 from .._io import atomic_write_text, dumps
 from ..errors import ConfigError
 from ..runspec import number
@@ -48,6 +49,7 @@ class BenchTune:
     objective: list  # the [[tune.objective]] tables, as given
     configs: dict  # law -> [TuneConfig per condition]
     max_saturation: float | None = None  # the constraint on the mean saturation_fraction, per condition
+    conditions: tuple = ()  # the bench's condition names, in the order of each law's configs
 
 
 def parse(raw: dict | None, cfg) -> BenchTune:
@@ -92,9 +94,14 @@ def parse(raw: dict | None, cfg) -> BenchTune:
         raise ConfigError(f"tune.params: {'no box for ' + missing[0] if missing else extra[0] + ' is not a bench law'}; "
                           f"allowed: one [tune.params.<law>.\"KEY\"] set per law of {', '.join(cfg.controllers)}")
     objective = raw.get("objective")
-    bt = BenchTune(method, budget, n_train, across, alpha, dict(params), objective, {}, raw.get("max_saturation"))
+    bt = BenchTune(method, budget, n_train, across, alpha, dict(params), objective, {}, raw.get("max_saturation"),
+                   tuple(c.name for c in cfg.conditions))
+    from ..tune.config import check_budget
+
     for law in cfg.controllers:
         bt.configs[law] = [_condition_config(cfg, bt, law, cond) for cond in cfg.conditions]
+        # A candidate costs n_train rollouts on every condition.
+        check_budget(bt.configs[law][0], (method,), bt.n_train * len(cfg.conditions), f"tune.budget ({law})")
     return bt
 
 
@@ -161,7 +168,7 @@ def tune_law(bt: BenchTune, law: str, n_devices=None, progress=False) -> dict:
     u, J = method.best(state)
     wall = time.perf_counter() - t0
     per = oracle.per_condition(np.stack([oracle.u0, np.asarray(u, float)]))  # reported, not counted
-    conds = [t.cfg.name.split(f"{law}-", 1)[1] for t in oracle.tuners]
+    conds = bt.conditions  # not parsed from the configs' names, which may hold the law's name twice
     return {"law": law, "method": bt.method, "budget_fpe": bt.budget,
             "gains": dict(zip(oracle.cfg.keys, oracle.values(u).tolist())),
             "initial_gains": dict(zip(oracle.cfg.keys, oracle.values(oracle.u0).tolist())),
@@ -174,6 +181,45 @@ def tune_law(bt: BenchTune, law: str, n_devices=None, progress=False) -> dict:
             "u": np.asarray(u, float).tolist()}
 
 
+def result_schema(cfg, bt: BenchTune, law: str):
+    """What ``tuning/<law>.json`` (:func:`tune_law`'s record and the bench's fingerprint)
+    holds: this law, method and budget; gains inside the law's box; counts and finite costs."""
+    tc = bt.configs[law][0]
+    keys = [p.key for p in tc.params]
+    in_box = {p.key: V.num(p.low * (1 - 1e-9) - 1e-300, p.high * (1 + 1e-9) + 1e-300) for p in tc.params}
+    objective = V.num(inf=True, null=True)
+    pair = V.record({"initial": objective, "tuned": objective}, exact_keys=True)
+    conds = [c.name for c in cfg.conditions]
+    return V.record({
+        "law": V.text({law}), "method": V.text({bt.method}), "budget_fpe": lambda v: v == bt.budget,
+        "gains": lambda v: isinstance(v, dict) and set(v) == set(keys) and all(in_box[k](v[k]) for k in keys),
+        "initial_gains": V.mapping(keys, V.num()), "train_objective": pair,
+        "train_per_condition": V.mapping(conds, pair),
+        "cost": V.record({"fpe": V.num(0), "rollouts": V.count(), "wall_s": V.num(0), "report_rollouts": V.count()},
+                         exact_keys=True),
+        "generations": V.count(), "population": V.count(), "u": V.list_of(V.num(0, 1), len(keys)),
+        "fingerprint": V.text({cfg.fingerprint()})}, exact_keys=True)
+
+
+def read_result(cfg, bt: BenchTune, out: str, law: str) -> dict | None:
+    """The finished tuning of ``law`` in ``out`` (``None``: not run yet), checked whole."""
+    path = os.path.join(out, DIR, f"{law}.json")
+    if not os.path.exists(path):
+        return None
+    r = V.read_record(path, result_schema(cfg, bt, law),
+                      f"--resume {out}: {DIR}/{law}.json is corrupt; allowed: a folder an earlier 'ehss bench "
+                      "--tune' of this config wrote (or start afresh with a new --out)")
+    inf = (lambda p: {k: float("inf") if v is None else v for k, v in p.items()})  # the outputs' null
+    return {**r, "train_objective": inf(r["train_objective"]),
+            "train_per_condition": {c: inf(p) for c, p in r["train_per_condition"].items()}}
+
+
+def check_resume(cfg, bt: BenchTune, out: str) -> None:
+    """Refuse, before anything runs, a bench folder any of whose finished tunings is corrupt."""
+    for law in cfg.controllers:
+        read_result(cfg, bt, out, law)
+
+
 def run_tuning(cfg, bt: BenchTune, out: str, resume: bool, n_devices=None, progress=True) -> dict:
     """Every law's tuning, resumed law by law; ``law -> result``."""
     from ..tune.report import gains_text
@@ -182,15 +228,7 @@ def run_tuning(cfg, bt: BenchTune, out: str, resume: bool, n_devices=None, progr
     results = {}
     for law in cfg.controllers:
         path = os.path.join(out, DIR, f"{law}.json")
-        r = None
-        if resume and os.path.exists(path):
-            try:
-                with open(path) as f:
-                    r = json.load(f)
-                if not isinstance(r, dict) or r.get("fingerprint") != cfg.fingerprint():
-                    r = None
-            except (OSError, ValueError):
-                r = None
+        r = read_result(cfg, bt, out, law) if resume else None
         if r is None:
             if progress:
                 import sys

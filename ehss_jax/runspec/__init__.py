@@ -10,7 +10,7 @@ from ._batch import Devices, make_batch, pad_rows, split
 from ._compare import N_BOOT, paired, scores, wilson, wins
 from ._draws import check_draws, draw, stream_key
 from ._hooks import test_hook
-from ._folder import check_code, claim, code_version, lock, read_config, read_meta, set_file_tables, table_bytes, write_config, write_table
+from ._folder import KINDS, check_code, check_kind, claim, folder_kind, code_version, lock, read_config, read_meta, set_file_tables, table_bytes, write_config, write_table
 from ._schema import (
     DISTRIBUTIONS,
     SEED_KEYS,
@@ -29,7 +29,7 @@ from ._schema import (
     with_hardware,
 )
 
-__all__ = ["Devices", "make_batch", "pad_rows", "split", "N_BOOT", "paired", "scores", "wins", "check_draws", "draw", "stream_key", "check_code", "claim", "code_version", "lock", "test_hook", "read_config",
+__all__ = ["Devices", "make_batch", "pad_rows", "split", "N_BOOT", "paired", "scores", "wins", "check_draws", "draw", "stream_key", "KINDS", "check_code", "check_kind", "folder_kind", "claim", "code_version", "lock", "test_hook", "read_config",
            "read_meta", "set_file_tables", "table_bytes", "write_config", "write_table", "DISTRIBUTIONS",
            "SEED_KEYS", "Header", "check_top_keys", "fingerprint", "header", "merged_set", "number",
            "sample_spec", "samples", "scenario_name", "tables", "value", "with_hardware", "hardware_profile"]

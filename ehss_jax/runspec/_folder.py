@@ -65,12 +65,53 @@ def claim(out_dir: str, resume: bool, marker: str, what: str) -> None:
     lock(out_dir)
 
 
-def write_config(out_dir: str, tool: str, text: str, seed: int, fingerprint: str, devices: list,
+# Every kind of run folder, and the command that resumes it.
+KINDS = {"sweep": "ehss sweep --resume {out}", "tune": "ehss tune --resume {out}",
+         "compare": "ehss tune --resume {out} --compare", "front": "ehss tune --resume {out}",
+         "bench": "ehss bench --resume {out}", "bench-tune": "ehss bench --resume {out} --tune"}
+
+
+def folder_kind(out_dir: str) -> str | None:
+    """The kind of run ``out_dir`` holds (:data:`KINDS`): its ``config.toml``'s
+    ``provenance.kind``, or, in a folder written before kinds were recorded, what its files
+    say; ``None`` where no run is there (or its ``config.toml`` does not parse)."""
+    from .._validate import read_toml
+
+    path = os.path.join(out_dir, "config.toml")
+    if not os.path.exists(path):
+        return None
+    try:
+        prov = read_toml(path)[0].get("provenance")
+    except ConfigError:
+        return None
+    kind = prov.get("kind") if isinstance(prov, dict) else None
+    if kind is not None:
+        return kind
+    if os.path.exists(os.path.join(out_dir, "bench-plan.json")):
+        return "bench-tune" if os.path.isdir(os.path.join(out_dir, "tuning")) else "bench"
+    for marker, k in (("plan.json", "sweep"), ("compare-runs", "compare"), ("points", "front")):
+        if os.path.exists(os.path.join(out_dir, marker)):
+            return k
+    return "tune"
+
+
+def check_kind(out_dir: str, want: str) -> None:
+    """Refuse to resume ``out_dir`` as a ``want`` run when it holds another kind, naming the
+    command that resumes it."""
+    have = folder_kind(out_dir)
+    if have is not None and have != want:
+        how = KINDS.get(have)
+        allowed = f"'{how.format(out=out_dir)}'" if how else "a new --out"
+        raise ConfigError(f"--resume {out_dir}: it holds a {have} run, not a {want} run; allowed: {allowed}")
+
+
+def write_config(out_dir: str, kind: str, text: str, seed: int, fingerprint: str, devices: list,
                  tables: list = ()) -> None:
-    """``config.toml``: the config as given plus a ``[provenance]`` table (version, seed,
-    fingerprint, devices) and ``tables``, ``(comment or None, name, values)`` each: what a
-    resume needs without the files the config named (a set file's values, gain files)."""
-    prov = provenance(tool, seed, fingerprint, devices)
+    """``config.toml``: the config as given plus a ``[provenance]`` table (the run's kind,
+    version, seed, fingerprint, devices) and ``tables``, ``(comment or None, name, values)``
+    each: what a resume needs without the files the config named (a set file's values, gain
+    files)."""
+    prov = provenance(kind.split("-")[0] if kind in KINDS else kind, seed, fingerprint, devices, kind)
     for comment, name, values in tables:
         prov += "\n" + (f"# {comment}\n" if comment else "") + toml_table(name, values)
     atomic_write_text(os.path.join(out_dir, "config.toml"), text.rstrip() + prov)

@@ -136,6 +136,7 @@ def prepare_dir(plan: Plan, out_dir: str, resume: bool, devices: list, owner: bo
     distributed run only check."""
     meta_path = os.path.join(out_dir, "plan.json")
     if resume:
+        R.check_kind(out_dir, "sweep")
         check_matches(plan, out_dir, "--resume")
     elif os.path.exists(meta_path):
         raise ConfigError(f"--out {out_dir}: already holds a sweep; allowed: a new folder, or --resume")

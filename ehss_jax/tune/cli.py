@@ -39,12 +39,25 @@ def cmd_tune(args) -> int:
         if cfg.front is not None and (args.compare or args.gains):
             raise ConfigError(f"{'--compare' if args.compare else '--gains'}: not with a [tune.front] config; allowed: "
                               "the front alone (it writes gains-<limit>.toml per point)")
+        if args.compare:
+            from .config import check_budget
+            from .methods import METHODS
+
+            check_budget(cfg, METHODS)  # every method runs within the same budget
         if out is None:
             out = default_out(cfg.name)
         if args.resume is not None:
             from .run import check_resume
 
-            check_resume(out, cfg)
+            check_resume(out, cfg, args.compare)
+            if cfg.front is not None:
+                from .front import check_resume as check_points
+
+                check_points(out, cfg)
+            elif args.compare:
+                from .compare import check_resume as check_runs
+
+                check_runs(out, cfg)
         first = args.process_id in (None, 0)  # under jax.distributed, process 0 owns the folder
         if first and args.resume is None and os.path.exists(os.path.join(out, "config.toml")):
             raise ConfigError(f"--out {out}: already holds a tuning run; allowed: a new folder, or --resume {out}")
@@ -70,7 +83,7 @@ def cmd_tune(args) -> int:
     try:
         # The folder is taken (locked, its config written) before the banner, so that a refusal
         # (another process holds it) is the only line.
-        prepare_dir(cfg, out, args.resume is not None, run_devices(args.devices))
+        prepare_dir(cfg, out, args.resume is not None, run_devices(args.devices), args.compare)
     except ConfigError as e:
         return fail(str(e))
     RUN[0] = ("tune", out)

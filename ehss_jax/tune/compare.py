@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from .. import _validate as V
 from .._io import atomic_write_text, dumps
 from .config import TuneConfig, objective_unit
 from .methods import METHODS, STOCHASTIC, default_budget, fpe
@@ -66,6 +67,58 @@ def _one(tuner, name: str, seed: int, budget: float, progress: bool) -> dict:
             "steps": int(getattr(st, "step", getattr(st, "generation", 0)))}  # taken, not planned
 
 
+def run_schema(cfg: TuneConfig, name: str, seed: int):
+    """What ``compare-runs/<name>-<i>.json`` (:func:`_one`'s record) holds; an infinite
+    objective is written as null."""
+    objective = V.num(inf=True, null=True)
+    return V.record({"method": V.text({name}), "seed": V.count(seed, seed), "fpe": V.num(0), "rollouts": V.count(),
+                     "grad_rollouts": V.count(), "wall_s": V.num(0), "train_final": objective,
+                     "test_final": objective, "u": V.list_of(V.num(0, 1), len(cfg.params)),
+                     "params": V.mapping(cfg.keys, V.num()),
+                     "curve": V.list_of(V.record({"fpe": V.num(0), "test": objective}, exact_keys=True)),
+                     "skipped": V.count(), "steps": V.count()}, exact_keys=True)
+
+
+RATIO_SCHEMA = V.record({"fpe_per_grad": V.num(1, 1e3)}, exact_keys=True)
+
+
+def _corrupt(out: str, file: str) -> str:
+    return (f"--resume {out}: {RUNS}/{file} is corrupt; allowed: a folder an earlier 'ehss tune --compare' wrote "
+            "(or start afresh with a new --out)")
+
+
+def read_run(out: str, cfg: TuneConfig, name: str, seed: int) -> dict | None:
+    """A finished run of ``name`` with ``seed`` in ``out`` (``None``: not run yet), checked
+    whole; its nulls read back as the infinities they were."""
+    file = f"{name}-{seed - cfg.seed}.json"
+    path = os.path.join(out, RUNS, file)
+    if not os.path.exists(path):
+        return None
+    run = V.read_record(path, run_schema(cfg, name, seed), _corrupt(out, file))
+    inf = (lambda v: math.inf if v is None else v)
+    return {**run, "train_final": inf(run["train_final"]), "test_final": inf(run["test_final"]),
+            "curve": [{"fpe": c["fpe"], "test": inf(c["test"])} for c in run["curve"]]}
+
+
+def read_ratio(out: str) -> float | None:
+    path = os.path.join(out, RUNS, "fpe_per_grad.json")
+    if not os.path.exists(path):
+        return None
+    return float(V.read_record(path, RATIO_SCHEMA, _corrupt(out, "fpe_per_grad.json"))["fpe_per_grad"])
+
+
+def planned(methods=tuple(METHODS), seeds: int = SEEDS) -> list:
+    """``(method, seed index)`` of every run of a comparison."""
+    return [(name, s) for name in methods for s in range(seeds if name in STOCHASTIC else 1)]
+
+
+def check_resume(out: str, cfg: TuneConfig) -> None:
+    """Refuse, before anything runs, a comparison folder whose files any run would read corrupt."""
+    read_ratio(out)
+    for name, s in planned():
+        read_run(out, cfg, name, cfg.seed + s)
+
+
 def _fpe_to(run: dict, target: float) -> float:
     """The fpe at which a run's held-out best-so-far first reached ``target`` (inf: never)."""
     for c in run["curve"]:
@@ -78,6 +131,8 @@ def summarise(runs: dict, budget: float) -> dict:
     """``compare.json``'s content from every run (``{method: [run, ...]}``)."""
     cm = runs.get("cmaes")
     target = float(np.median([r["test_final"] for r in cm])) if cm else None
+    if target is not None and not math.isfinite(target):
+        target = None  # every CMA-ES seed diverged: nothing to reach
     out = {}
     for name, rs in runs.items():
         t = np.array([r["test_final"] for r in rs], float)
@@ -105,7 +160,8 @@ def to_markdown(cfg: TuneConfig, summary: dict, fpe_per_grad: float) -> str:
          "|---|---|---|---|---|---|"]
     for name, m in ms.items():
         rng = f" [{m['test_final_min']:.4g}, {m['test_final_max']:.4g}]" if m["seeds"] > 1 else ""
-        to = "never" if m["fpe_to_cmaes"] is None else f"{m['fpe_to_cmaes']:.0f}"
+        to = ("-" if summary["cmaes_target"] is None else "never" if m["fpe_to_cmaes"] is None
+              else f"{m['fpe_to_cmaes']:.0f}")
         L.append(f"| {name} | {m['seeds']} | {m['test_final_median']:.4g}{rng} | {m['fpe']:.0f} | {to} | "
                  f"{m['wall_s']:.1f} |")
     L.append("")
@@ -121,7 +177,9 @@ def to_markdown(cfg: TuneConfig, summary: dict, fpe_per_grad: float) -> str:
                  f"95 % bootstrap interval; \"no difference\" where it holds 0.5); held-out objective "
                  f"{b['test_final_median']:.4g} against {c['test_final_median']:.4g}, the seeds' ranges "
                  + ("overlapping" if overlap else "apart")
-                 + (f"; it reached CMA-ES's final value after {b['fpe_to_cmaes'] / summary['budget_fpe']:.2f} of the "
+                 + ("; CMA-ES's median final value is not finite (its held-out rollouts diverged), so there is "
+                    "nothing to reach." if summary["cmaes_target"] is None else
+                    f"; it reached CMA-ES's final value after {b['fpe_to_cmaes'] / summary['budget_fpe']:.2f} of the "
                     "budget." if b["fpe_to_cmaes"] is not None else "; it never reached CMA-ES's final value."))
         L.append("")
     for w in summary.get("worse_than_initial", []):
@@ -200,24 +258,21 @@ def compare(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | No
 
     tuner = Tuner(cfg, n_devices)
     if tuner.writer and not prepared:
-        prepare_dir(cfg, out, resume, tuner.devices)
+        prepare_dir(cfg, out, resume, tuner.devices, compare=True)
     os.makedirs(os.path.join(out, RUNS), exist_ok=True)
     ratio_file = os.path.join(out, RUNS, "fpe_per_grad.json")
-    if resume and os.path.exists(ratio_file):
-        tuner.fpe_per_grad = json.load(open(ratio_file))["fpe_per_grad"]
+    if resume and read_ratio(out) is not None:
+        tuner.fpe_per_grad = read_ratio(out)
     tuner.measure_cost()
     atomic_write_text(ratio_file, json.dumps({"fpe_per_grad": tuner.fpe_per_grad}))
     budget = cfg.budget if cfg.budget is not None else default_budget(tuner)
     runs = {}
-    for name in methods:
-        for s in range(seeds if name in STOCHASTIC else 1):
-            path = os.path.join(out, RUNS, f"{name}-{s}.json")
-            if resume and os.path.exists(path):
-                run = json.load(open(path))
-            else:
-                run = _one(tuner, name, cfg.seed + s, budget, progress)
-                atomic_write_text(path, dumps(run, indent=1))
-            runs.setdefault(name, []).append(run)
+    for name, s in planned(methods, seeds):
+        run = read_run(out, cfg, name, cfg.seed + s) if resume else None
+        if run is None:
+            run = _one(tuner, name, cfg.seed + s, budget, progress)
+            atomic_write_text(os.path.join(out, RUNS, f"{name}-{s}.json"), dumps(run, indent=1))
+        runs.setdefault(name, []).append(run)
     summary = summarise(runs, budget)
     J0 = float(tuner.held_out([tuner.u0])[0][0])
     summary.update(fpe_per_grad_rollout=tuner.fpe_per_grad, test_initial=J0,

@@ -261,9 +261,28 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
     # The training and held-out draws pass the sweep's checks: ranges and the true plant.
     for stream, n in ((TRAIN, n_train), (TEST, n_test)):
         R.check_draws(fixed, R.draw(sample, head.seed, n, stream))
-    return TuneConfig(head.name, spec.name, controller, head.seed, fixed, sample, n_train, n_test,
-                      phi_train=phi_train, curriculum=curriculum, params=tuple(params), objective=tuple(terms),
-                      text=text, set_file=dict(from_file), constraints=tuple(constraints), front=front, **opts)
+    cfg = TuneConfig(head.name, spec.name, controller, head.seed, fixed, sample, n_train, n_test,
+                     phi_train=phi_train, curriculum=curriculum, params=tuple(params), objective=tuple(terms),
+                     text=text, set_file=dict(from_file), constraints=tuple(constraints), front=front, **opts)
+    check_budget(cfg, (cfg.method,))
+    return cfg
+
+
+def check_budget(cfg: TuneConfig, methods, n: int | None = None, label: str = "tune.budget") -> None:
+    """Refuse a ``budget`` below what one of ``methods`` must spend on ``n`` training draws
+    (default the config's) before it can stop (:func:`ehss_jax.tune.methods.minimum_budget`):
+    it would be overspent, not honoured."""
+    if cfg.budget is None:
+        return
+    from .methods import minimum_budget
+
+    n = cfg.n_train if n is None else n
+    need = {m: minimum_budget(m, cfg, n) for m in methods}
+    worst = max(need, key=need.get)
+    if cfg.budget < need[worst]:
+        raise ConfigError(f"{label}: {cfg.budget} fpe is less than {worst} spends before it can stop "
+                          f"({need[worst]:g} fpe: its start and one {'step' if worst in ('gradient', 'alpha') else 'generation'} "
+                          f"on {n} training draws); allowed: at least {math.ceil(need[worst])}")
 
 
 def _fixed_and_sampled(raw: dict, base_dir: str, set_file: str | None) -> tuple:
@@ -469,6 +488,28 @@ def _reduction(label: str, t: dict, allowed: list, extra_keys: tuple, what: str)
             raise ConfigError(f"{label}.{other}: only for reduce = "
                               f"\"{'cvar' if other == 'alpha' else 'quantile'}\"")
     return metric, red, level
+
+
+def saved_reduction(label: str, fr: dict, measured: set | None = None) -> tuple[str, str, float]:
+    """``(metric, reduce, level)`` of a front's saved ``[front]`` table (what
+    :func:`ehss_jax.tune.front.point_gains_toml` writes: ``level`` is the cvar's alpha or the
+    quantile's q, 0 otherwise), checked as the ``[tune.front]`` that wrote it was."""
+    red = fr.get("reduce")
+    if red not in REDUCES:
+        raise ConfigError(f"{label}.reduce: {red!r}; allowed: {', '.join(REDUCES)}")
+    level = fr.get("level")
+    if red not in ("cvar", "quantile"):
+        if level != 0:
+            raise ConfigError(f"{label}.level: {level!r}; allowed: 0 for reduce = {red!r} (a level is a cvar's alpha "
+                              "or a quantile's q)")
+        table = {"metric": fr.get("metric"), "reduce": red}
+    else:
+        if not isinstance(level, (int, float)) or isinstance(level, bool) or not math.isfinite(level):
+            raise ConfigError(f"{label}.level: {level!r}; allowed: a finite number (the "
+                              f"{'cvar alpha, 0 < alpha <= 1' if red == 'cvar' else 'quantile q, 0 <= q <= 1'})")
+        table = {"metric": fr.get("metric"), "reduce": red, ("alpha" if red == "cvar" else "q"): level}
+    return _reduction(label, table, _allowed(set(ALL_METRIC_NAMES) if measured is None else measured), (),
+                      "metric, reduce and level")
 
 
 def _allowed(measured: set) -> list:

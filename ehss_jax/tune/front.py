@@ -27,6 +27,7 @@ import time
 import jax
 import numpy as np
 
+from .. import _validate as V
 from .._io import atomic_write_text, dumps, toml_value
 from ..plotting import save_figure
 from ..runspec import write_table
@@ -89,14 +90,37 @@ def train_values(tuner: Tuner, u) -> tuple[float, list]:
     return float(np.asarray(J)[0]), heldout_values(tuner.cfg, m_host, 0)
 
 
-def _load_point(path: str, cfg: TuneConfig) -> dict | None:
-    """A finished point of this config, or None (absent, unreadable or another config's)."""
-    try:
-        with open(path) as f:
-            row = json.load(f)
-    except (OSError, ValueError):
+def point_schema(cfg: TuneConfig, name: str, limit: float):
+    """What ``points/<name>.json`` (:func:`run_point`'s record, with its limit, start and
+    fingerprint) holds: this point's name and exact limit (an infinite one written as null),
+    gains inside the box, costs that are counts and non-negative numbers."""
+    P = len(cfg.params)
+    box = V.list_of(V.num(0, 1), P)
+    objective = V.num(inf=True, null=True)
+    return V.record({
+        "point": V.text({name}), "limit": (lambda v: v is None) if math.isinf(limit) else (lambda v: v == limit),
+        "u": box, "start": box, "train_penalised": objective, "fingerprint": V.text({cfg.fingerprint()}),
+        "cost": V.record({"fpe": V.num(0), "rollouts": V.count(), "grad_rollouts": V.count(), "wall_s": V.num(0),
+                          "start_rollouts": V.count()}, exact_keys=True),
+        "curve": V.list_of(V.record({"fpe": V.num(0), "best_train": objective, "best_u": box}))}, exact_keys=True)
+
+
+def _load_point(out: str, cfg: TuneConfig, limit: float) -> dict | None:
+    """The finished point at ``limit`` in ``out`` (``None``: not run yet), checked whole."""
+    name = limit_name(limit)
+    path = os.path.join(out, POINTS, f"{name}.json")
+    if not os.path.exists(path):
         return None
-    return row if isinstance(row, dict) and row.get("fingerprint") == cfg.fingerprint() else None
+    row = V.read_record(path, point_schema(cfg, name, limit),
+                        f"--resume {out}: {POINTS}/{name}.json is corrupt; allowed: a folder an earlier front of this "
+                        "config wrote (or start afresh with a new --out)")
+    return {**row, "train_penalised": math.inf if row["train_penalised"] is None else row["train_penalised"]}
+
+
+def check_resume(out: str, cfg: TuneConfig) -> None:
+    """Refuse, before anything runs, a front folder any of whose finished points is corrupt."""
+    for limit in [math.inf] + list(cfg.front.limits):
+        _load_point(out, cfg, limit)
 
 
 def run_front(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None = None,
@@ -122,7 +146,7 @@ def run_front(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | 
     for limit in sorted(limits):
         name = limit_name(limit)
         path = os.path.join(out, POINTS, f"{name}.json")
-        row = _load_point(path, cfg) if resume else None
+        row = _load_point(out, cfg, limit) if resume else None
         if row is None:
             tuner = base.for_config(point_config(cfg, limit))
             cands = [base.u0] + ([np.asarray(prev, float)] if prev is not None else [])

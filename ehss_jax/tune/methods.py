@@ -76,6 +76,23 @@ def fpe(oracle, state) -> float:
     return state.rollouts + oracle.fpe_per_grad * state.grad_rollouts
 
 
+def minimum_budget(name: str, cfg, n: int) -> float:
+    """The fewest fpe method ``name`` spends on ``n`` training draws before it can stop, a
+    lower bound: a gradient-informed method's start (the initial gains and the explored
+    starts, :func:`explore_ranked`) and one step; a population's one generation. A gradient
+    rollout costs the config's ``fpe_per_grad_rollout``, else its floor of 1 (the run
+    measures it)."""
+    r = cfg.fpe_per_grad_rollout or 1.0
+    s, m = cfg.starts, (cfg.screen if cfg.starts else 0)
+    explore_cost = s * m + (math.ceil(s * m / n) + 1) * n if m else (s + 1) * n
+    if name in ("gradient", "alpha"):
+        return explore_cost + (n if cfg.optimizer == "trust_region" else n * (1 + r))
+    pop = METHODS[name].population(len(cfg.params), cfg)
+    if name == "guided_es":
+        return (explore_cost if s else 0) + n * (pop + r)
+    return pop * n
+
+
 def default_budget(oracle) -> float:
     """The budget [fpe] when a config names none: what ``steps`` unbacktracked gradient steps cost."""
     return oracle.n + oracle.cfg.steps * oracle.n * (1 + oracle.fpe_per_grad)
@@ -789,7 +806,8 @@ class _Population:
 
     checkpointed = False
 
-    def population(self, P: int, cfg) -> int:
+    @staticmethod
+    def population(P: int, cfg) -> int:
         return 4 + int(3 * math.log(P))  # CMA-ES's default population size
 
     def generation_cost(self, oracle, pop: int) -> float:
@@ -872,7 +890,8 @@ class GuidedES(_Population):
 
     name = "guided_es"
 
-    def population(self, P, cfg):
+    @staticmethod
+    def population(P, cfg):
         return 2 * cfg.zo_pairs
 
     def generation_cost(self, oracle, pop):

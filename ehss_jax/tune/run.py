@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _validate as V
 from .. import runspec as R
 from .._io import atomic_write_bytes
 from ..errors import ConfigError
@@ -90,17 +91,94 @@ def _save_checkpoint(out: str, cfg: TuneConfig, state: GradientState, fpe_per_gr
 
 
 _NUMBER = (int, float)
-# What a checkpoint's meta must hold, and of which type (fd_last only after the last step).
-_META_FIELDS = {"step": int, "steps": int, "seed": int, "history": list, "curve": list, "g": list, "info": dict,
-                "J": _NUMBER, "scale": _NUMBER, "wall_s": _NUMBER, "train_initial": _NUMBER, "rollouts": int,
-                "grad_rollouts": int, "fd_rollouts": int, "best_J": _NUMBER, "best_u": list, "best_step": int,
-                "fingerprint": str, "code": str, "fd_first": _NUMBER, "fpe_per_grad": _NUMBER}
+PROBE_KEYS = ("forward_s", "gradient_s", "ratio", "rollouts", "grad_rollouts")  # the cost measurement's record
+
+
+def _real(v) -> bool:
+    """Any float a step may record (NaN where nothing was measured)."""
+    return isinstance(v, _NUMBER) and not isinstance(v, bool) and not (isinstance(v, int) and abs(v) > 2**63)
+
+
+def _info_ok(P: int):
+    """A step's gradient-estimate record (methods.Gradient._info and what each method adds)."""
+    fields = {"objective": _real, "grad_norm": _real, "grad_snr": _real, "n_masked": V.count(),
+              "n_grad_dropped": V.count(), "g1": V.list_of(_real, P), "trusted": lambda v: isinstance(v, bool),
+              "var1": V.num(0, inf=True), "lazy": V.count(), "lazy_run": V.count(), "alpha": V.num(0, 1),
+              "bias_guard": lambda v: isinstance(v, bool), "fallback": V.text({"zeroth-order", "previous"})}
+
+    always = ("objective", "grad_norm", "grad_snr", "n_masked", "n_grad_dropped")  # _info and _blank_info
+
+    def ok(info) -> bool:
+        return isinstance(info, dict) and all(k in info for k in always) and all(
+            fields[k](v) if k in fields else (k.startswith("term_") and k[5:].isdigit() and _real(v))
+            for k, v in info.items())
+    return ok
+
+
+def _row_ok(row, i: int) -> bool:
+    """A history row: its step's index, and only numbers, flags and lists of numbers."""
+    def field(v) -> bool:
+        return v is None or isinstance(v, bool) or _real(v) or (isinstance(v, list) and all(map(_real, v)))
+    return (isinstance(row, dict) and row.get("step") == i and V.num(0)(row.get("fpe"))
+            and V.count()(row.get("rollouts")) and isinstance(row.get("skipped"), bool)
+            and all(isinstance(k, str) and field(v) for k, v in row.items()))
+
+
+def _meta_schema(cfg: TuneConfig):
+    """What a checkpoint's meta holds (GradientState.meta plus the file's provenance)."""
+    P = len(cfg.params)
+    box = V.list_of(V.num(0, 1), P)
+    objective = V.num(inf=True)  # +inf where every rollout diverged; never NaN or -inf
+    return V.record({
+        "step": V.count(1), "steps": V.count(1), "seed": V.count(), "budget": lambda v: v is None or _real(v),
+        "g": V.list_of(_real, P), "info": _info_ok(P), "J": objective, "scale": lambda v: V.num(0, 1e3)(v) and v > 0,
+        "history": lambda v: isinstance(v, list) and all(_row_ok(r, i) for i, r in enumerate(v)),
+        "curve": V.list_of(V.record({"fpe": V.num(0), "best_train": objective, "best_u": box})),
+        "wall_s": V.num(0), "train_initial": objective, "rollouts": V.count(), "grad_rollouts": V.count(),
+        "fd_rollouts": V.count(), "best_J": objective, "best_u": box, "best_step": V.count(),
+        "fd_first": _real, "fd_last": _real, "stall": V.count(), "restarts": V.count(),
+        "queue": V.list_of(lambda q: isinstance(q, list) and len(q) == 2 and box(q[0])
+                           and (q[1] is None or objective(q[1]))),
+        "fingerprint": V.text(), "code": V.text(), "fpe_per_grad": V.num(1, 1e3),
+        "cost_probe": lambda v: v is None or V.record({k: V.num(0) for k in PROBE_KEYS}, exact_keys=True)(v)})
+
+
+def _opt_leaf_ok(path: str, a, like, cfg: TuneConfig) -> bool:
+    """One leaf of the optimiser's state: its shape and kind, finite (the trust region's empty
+    ring slots hold +inf), counts non-negative, the radius positive and within the box's scale,
+    a Hessian symmetric, second moments non-negative, points inside the box."""
+    like = np.asarray(like)
+    if np.shape(a) != like.shape or a.dtype.kind != like.dtype.kind:
+        return False
+    if a.dtype.kind == "b":
+        return True
+    if a.dtype.kind in "iu":
+        return bool(np.all(a >= 0))
+    if a.dtype.kind != "f":
+        return False
+    name = path.rsplit(".", 1)[-1]
+    if name == "F":
+        return not np.any(np.isnan(a) | (a == -np.inf))
+    if not np.all(np.isfinite(a)):
+        return False
+    from .trust_region import MAX_RADIUS
+
+    if name == "delta":
+        return bool(0 < a <= max(MAX_RADIUS, cfg.learning_rate))
+    if name == "H":
+        return bool(np.allclose(a, a.T, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(a).max()))))
+    if name == "nu":
+        return bool(np.all(a >= 0))
+    if name in ("X", "params"):
+        return bool(np.all((a >= 0) & (a <= 1)))
+    return True
 
 
 def _read_checkpoint(out: str, cfg: TuneConfig) -> tuple[dict, dict] | None:
     """``(meta, arrays)`` of the checkpoint in ``out`` (``None`` if there is none), checked
-    whole: every field of its type, the gains' and the optimiser state's shapes, the config
-    and the code that wrote it. Anything else is refused in one line."""
+    whole: every field of its type and range (:func:`_meta_schema`), the gains inside the
+    box, every leaf of the optimiser's state (:func:`_opt_leaf_ok`), the config and the code
+    that wrote it. Anything else is refused in one line."""
     path = os.path.join(out, CHECKPOINT)
     if not os.path.exists(path):
         return None
@@ -119,32 +197,40 @@ def _read_checkpoint(out: str, cfg: TuneConfig) -> tuple[dict, dict] | None:
         raise ConfigError(f"--resume {out}: its checkpoint is of another config; allowed: the same config")
     R.check_code(meta, out, "--resume", CHECKPOINT)
     P = len(cfg.params)
-    bad_field = [k for k, t in _META_FIELDS.items() if not isinstance(meta.get(k), t) or isinstance(meta.get(k), bool)]
-    if bad_field or not 0 < meta["step"] <= STEP_CAP * meta["steps"] or len(meta["history"]) != meta["step"] \
-            or len(meta["best_u"]) != P or len(meta["g"]) != P or not 1 <= meta["fpe_per_grad"] <= 1e3 \
-            or (cfg.budget is None and meta["steps"] != cfg.steps) \
-            or not all(isinstance(x, _NUMBER) and not isinstance(x, bool) for x in meta["g"] + meta["best_u"]) \
-            or not all(0 <= x <= 1 for x in meta["best_u"]) or meta["scale"] <= 0:
-        raise corrupt
-    if u.shape != (P,) or u.dtype.kind != "f" or not np.all((u >= 0) & (u <= 1)):
+    meta.setdefault("fd_last", math.nan)  # written after the last step only
+    try:
+        good = (_meta_schema(cfg)(meta) and meta["step"] <= STEP_CAP * meta["steps"]
+                and len(meta["history"]) == meta["step"] and meta["best_step"] <= meta["step"]
+                and (cfg.budget is not None or meta["steps"] == cfg.steps)
+                and u.shape == (P,) and u.dtype.kind == "f" and bool(np.all((u >= 0) & (u <= 1))))
+    except (TypeError, ValueError, OverflowError):
+        good = False
+    if not good:
         raise corrupt
     like = build_optimizer(cfg, meta["steps"]).init(jnp.zeros(P))
-    leaves = jax.tree.leaves(like)
+    named = [(jax.tree_util.keystr(p), leaf) for p, leaf in jax.tree_util.tree_flatten_with_path(like)[0]]
     try:
-        opt = [arrays[f"opt_{i}"] for i in range(len(leaves))]
+        opt = [arrays[f"opt_{i}"] for i in range(len(named))]
     except KeyError:
         raise corrupt from None
-    if len(arrays) != 1 + len(leaves) or any(np.shape(a) != np.shape(b) for a, b in zip(opt, leaves)):
+    if len(arrays) != 1 + len(named) or not all(_opt_leaf_ok(p, a, b, cfg) for (p, b), a in zip(named, opt)):
         raise corrupt
     return meta, arrays
 
 
-def check_resume(out: str, cfg: TuneConfig) -> None:
-    """Refuse, before anything runs, a folder this config cannot resume: its ``config.toml``
-    of another config (even before its first checkpoint), or a checkpoint that is corrupt,
-    foreign or written by other code."""
+def run_kind(cfg: TuneConfig, compare: bool = False) -> str:
+    """The kind of folder (``runspec.KINDS``) a tuning run of ``cfg`` writes."""
+    return "front" if cfg.front is not None else "compare" if compare else "tune"
+
+
+def check_resume(out: str, cfg: TuneConfig, compare: bool = False) -> None:
+    """Refuse, before anything runs, a folder this config cannot resume: one of another kind
+    (a plain run, a ``--compare`` or a front), its ``config.toml`` of another config (even
+    before its first checkpoint), or a checkpoint that is corrupt, foreign or written by
+    other code. (A comparison's runs and a front's points: their own ``check_resume``.)"""
     from .._validate import read_toml
 
+    R.check_kind(out, run_kind(cfg, compare))
     if _read_checkpoint(out, cfg) is not None:
         return  # the checkpoint's own fingerprint binds the folder to its config
     prov = (read_toml(os.path.join(out, "config.toml"), "--resume ")[0].get("provenance") or {})
@@ -168,10 +254,7 @@ def _load_checkpoint(out: str, cfg: TuneConfig) -> tuple[GradientState, float, d
 
 def _probe(p) -> dict | None:
     """A checkpoint's record of the cost measurement, if it is whole."""
-    keys = ("forward_s", "gradient_s", "ratio", "rollouts", "grad_rollouts")
-    if isinstance(p, dict) and all(isinstance(p.get(k), _NUMBER) and not isinstance(p.get(k), bool) for k in keys):
-        return {k: p[k] for k in keys}
-    return None
+    return {k: p[k] for k in PROBE_KEYS} if isinstance(p, dict) else None
 
 
 def run_devices(n_devices: int | None = None) -> list:
@@ -179,11 +262,11 @@ def run_devices(n_devices: int | None = None) -> list:
     return jax.devices() if jax.process_count() > 1 else jax.local_devices()[: n_devices or None]
 
 
-def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list) -> None:
+def prepare_dir(cfg: TuneConfig, out: str, resume: bool, devices: list, compare: bool = False) -> None:
     """Create (or, resuming, check) the run folder and lock it: one writer at a time."""
     R.claim(out, resume, "config.toml", "tuning run")
     if not resume:
-        R.write_config(out, "tune", cfg.text, cfg.seed, cfg.fingerprint(), devices, R.set_file_tables(cfg.set_file))
+        R.write_config(out, run_kind(cfg, compare), cfg.text, cfg.seed, cfg.fingerprint(), devices, R.set_file_tables(cfg.set_file))
 
 
 # ------------------------------------------------------------------ the run
