@@ -250,8 +250,8 @@ def num(low: float = -math.inf, high: float = math.inf, inf: bool = False, null:
     return ok
 
 
-def count(low: int = 0, high: int | None = None):
-    """An integer (not a bool) in ``[low, high]``."""
+def count(low: int = 0, high: int | None = 2**62):
+    """An integer (not a bool) in ``[low, high]`` (by default far below any float overflow)."""
     return lambda v: (isinstance(v, int) and not isinstance(v, bool) and v >= low
                       and (high is None or v <= high))
 
@@ -266,12 +266,15 @@ def list_of(item, n: int | None = None, low: int = 0):
                       and all(item(x) for x in v))
 
 
-def record(fields: dict, exact_keys: bool = False):
-    """A dict holding every field of ``fields`` (name -> predicate), each passing; with
-    ``exact_keys`` no other key either."""
+def record(fields: dict, exact_keys: bool = False, optional: dict | None = None):
+    """A dict holding every field of ``fields`` (name -> predicate), each passing, and those
+    of ``optional`` that it holds; with ``exact_keys`` no other key."""
+    optional = optional or {}
+
     def ok(v) -> bool:
         return (isinstance(v, dict) and all(k in v and p(v[k]) for k, p in fields.items())
-                and (not exact_keys or set(v) == set(fields)))
+                and all(p(v[k]) for k, p in optional.items() if k in v)
+                and (not exact_keys or set(v) <= set(fields) | set(optional)))
     return ok
 
 

@@ -65,6 +65,10 @@ def _dry_run(cfg, ps, n_devices, bt=None) -> int:
 def cmd_bench(args) -> int:
     try:
         out, cfg_path = run_folder(args, "bench")
+        if args.resume is not None:
+            from ..runspec import check_kind
+
+            check_kind(out, "bench-tune" if args.tune else "bench")
         resolve_devices(args)
         from .config import load
         from .run import plans

@@ -102,7 +102,8 @@ def point_schema(cfg: TuneConfig, name: str, limit: float):
         "u": box, "start": box, "train_penalised": objective, "fingerprint": V.text({cfg.fingerprint()}),
         "cost": V.record({"fpe": V.num(0), "rollouts": V.count(), "grad_rollouts": V.count(), "wall_s": V.num(0),
                           "start_rollouts": V.count()}, exact_keys=True),
-        "curve": V.list_of(V.record({"fpe": V.num(0), "best_train": objective, "best_u": box}))}, exact_keys=True)
+        "curve": V.list_of(V.record({"fpe": V.num(0), "best_train": objective, "best_u": box}, exact_keys=True,
+                                    optional={"rollouts": V.count()}))}, exact_keys=True)
 
 
 def _load_point(out: str, cfg: TuneConfig, limit: float) -> dict | None:

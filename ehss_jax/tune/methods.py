@@ -79,14 +79,17 @@ def fpe(oracle, state) -> float:
 def minimum_budget(name: str, cfg, n: int) -> float:
     """The fewest fpe method ``name`` spends on ``n`` training draws before it can stop, a
     lower bound: a gradient-informed method's start (the initial gains and the explored
-    starts, :func:`explore_ranked`) and one step; a population's one generation. A gradient
+    starts, :func:`explore_ranked`, then its first direction or model) and one step; a
+    population's one generation. A gradient
     rollout costs the config's ``fpe_per_grad_rollout``, else its floor of 1 (the run
     measures it)."""
     r = cfg.fpe_per_grad_rollout or 1.0
     s, m = cfg.starts, (cfg.screen if cfg.starts else 0)
     explore_cost = s * m + (math.ceil(s * m / n) + 1) * n if m else (s + 1) * n
     if name in ("gradient", "alpha"):
-        return explore_cost + (n if cfg.optimizer == "trust_region" else n * (1 + r))
+        if cfg.optimizer == "trust_region":
+            return explore_cost + len(cfg.params) * n + n  # the first model, one trial
+        return explore_cost + n * r + n * (1 + r)  # the first direction, one step
     pop = METHODS[name].population(len(cfg.params), cfg)
     if name == "guided_es":
         return (explore_cost if s else 0) + n * (pop + r)
