@@ -3,7 +3,8 @@
 
     python tests/fuzz_cli.py 600        # examples; runs in a scratch folder, prints the failures
 
-Not collected by pytest (a valid draw may run a real dry-run calibration, which is slow)."""
+A resume command first corrupts one field of one of its folder's resumable files (restored
+after). Not collected by pytest (a valid draw may run a real dry-run calibration, which is slow)."""
 
 import contextlib
 import io
@@ -25,6 +26,7 @@ COMMANDS = ["sweep a\x00.toml", "tune a\x00b", "bench \x00", "simulate fig4.10",
             "show", "simulate nope", "sweep sweeps/default.toml", "tune sweeps/tune-bs-tv.toml",
             "bench sweeps/bench-smc-vs-backstepping.toml", "tune tiny-tune.toml", "bench tiny-bench.toml",
             "tune --resume tuned", "bench --resume benched", "tune tiny-tune.toml --resume tuned",
+            "tune --resume compared --compare", "tune --resume compared", "tune --resume tuned --compare",
             "tune mutated-tune.toml", "bench mutated-bench.toml"]
 # Small configs, so that a valid draw's dry run is quick; "mutated" ones get a random value in
 # one of their numeric fields per example.
@@ -71,6 +73,27 @@ VALUES = st.one_of(st.text(max_size=20), st.sampled_from([
     "sweeps/default.toml"]))
 
 
+def corrupt_one(folder: str, where: int, which: int):
+    """Replace one field of one resumable JSON file of ``folder`` (as the property tests of
+    tests/test_resume_files.py do); returns ``(path, original text)`` to restore, or None."""
+    import json
+
+    from test_resume_files import CORRUPT, fields, replaced
+
+    files = sorted(os.path.join(r, f) for r, _, fs in os.walk(folder) for f in fs
+                   if f.endswith(".json") and os.path.basename(r) in ("compare-runs", "points", "tuning"))
+    if not files:
+        return None
+    path = files[which % len(files)]
+    with open(path) as f:
+        good = f.read()
+    value = json.loads(good)
+    paths = list(fields(value))
+    with open(path, "w") as f:
+        f.write(json.dumps(replaced(value, paths[where % len(paths)], CORRUPT[where % len(CORRUPT)])))
+    return path, good
+
+
 def run(n: int) -> list:
     bad = []
 
@@ -92,6 +115,8 @@ def run(n: int) -> list:
             args.append("--dry-run")  # refusals are the point; never minutes of compute
         if args[0] == "simulate":
             args += ["--set", "sim.t_final=0.01"]
+        restore = corrupt_one(args[args.index("--resume") + 1], where, len(flag_values)) \
+            if "--resume" in args[:3] else None
         err = io.StringIO()
         try:
             with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
@@ -101,6 +126,10 @@ def run(n: int) -> list:
         except BaseException as e:  # noqa: BLE001 -- any escape is what we hunt
             bad.append((args, f"raised {e!r}"[:300]))
             return
+        finally:
+            if restore is not None:
+                with open(restore[0], "w") as f:
+                    f.write(restore[1])
         text = err.getvalue().strip()
         if rc == 2 and (len(text.splitlines()) != 1 or "Traceback" in text):
             bad.append((args, f"not one line: {text[:300]}"))
@@ -131,6 +160,11 @@ if __name__ == "__main__":
                         "--no-progress"], env=env, capture_output=True)
         subprocess.run([sys.executable, "-m", "ehss_jax.cli", "bench", "tiny-bench.toml", "--out", "benched",
                         "--no-progress"], capture_output=True)
+        # A finished --compare, whose compare-runs/*.json the resume commands corrupt one field at a time.
+        with open("compare-tune.toml", "w") as f:
+            f.write(TINY_TUNE.replace("steps = 2", "budget = 60"))
+        subprocess.run([sys.executable, "-m", "ehss_jax.cli", "tune", "compare-tune.toml", "--compare", "--out",
+                        "compared", "--no-progress"], capture_output=True)
         failures = run(int(sys.argv[1]) if len(sys.argv) > 1 else 300)
     for args, why in failures:
         print(args, why)

@@ -135,18 +135,18 @@ def _json_files(kind: str, folder) -> list:
     return sorted(os.path.join(sub, f) for f in os.listdir(folder / sub) if f.endswith(".json"))
 
 
-def _paths(v, pre=()):
+def fields(v, pre=()):
     """Every field of a JSON value, nested ones included (the root too)."""
     yield pre
     if isinstance(v, dict):
         for k, x in v.items():
-            yield from _paths(x, pre + (k,))
+            yield from fields(x, pre + (k,))
     elif isinstance(v, list):
         for i, x in enumerate(v):
-            yield from _paths(x, pre + (i,))
+            yield from fields(x, pre + (i,))
 
 
-def _set(v, path, new):
+def replaced(v, path, new):
     if not path:
         return new
     v = copy.deepcopy(v)
@@ -189,10 +189,10 @@ def test_any_field_of_a_result_file_corrupted_is_refused_whole(folders, capsys, 
     path = folder / rel
     good = path.read_text()
     value = json.loads(good)
-    paths = list(_paths(value))
+    paths = list(fields(value))
     field = paths[where % len(paths)]
     try:
-        path.write_text(json.dumps(_set(value, field, bad)))
+        path.write_text(json.dumps(replaced(value, field, bad)))
         err = _refused(capsys, argv, folder)
     finally:
         path.write_text(good)
@@ -205,10 +205,10 @@ def test_any_field_of_a_checkpoint_corrupted_is_refused_whole(folders, capsys, w
     folder, argv = folders["tune"]
     good = (folder / "checkpoint.npz").read_bytes()
     arrays, meta = _checkpoint(folder)
-    paths = [p for p in _paths(meta) if p]
+    paths = [p for p in fields(meta) if p]
     field = paths[where % len(paths)]
     try:
-        _write_checkpoint(folder, arrays, _set(meta, field, bad))
+        _write_checkpoint(folder, arrays, replaced(meta, field, bad))
         err = _refused(capsys, argv, folder)
     finally:
         (folder / "checkpoint.npz").write_bytes(good)
@@ -408,3 +408,53 @@ def test_a_front_folder_with_a_point_twice_is_refused(folders, capsys, tmp_path)
     assert main(["bench", str(cfg), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "as another file of the folder does" in err and err.count("\n") == 1, err
+
+
+@pytest.mark.parametrize("kind,phase", [("compare", "compare_run"), ("front", "front_point"),
+                                        ("bench", "bench_tuning")])
+def test_kill_and_resume_gives_the_uninterrupted_result(tmp_path, kind, phase):
+    """SIGKILL where the first result file was written, then --resume: every gain file and
+    result the same bytes as an uninterrupted run's (timings aside)."""
+    text = {"compare": TUNE.format(tune="budget = 60"), "front": TUNE.format(tune='method = "cmaes"\nbudget = 36')
+            + FRONT, "bench": BENCH}[kind]
+    flags = {"compare": ["--compare"], "front": [], "bench": ["--tune"]}[kind]
+    cmd = "bench" if kind == "bench" else "tune"
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+
+    def run(out, env=None, resume=False):
+        argv = [cmd, "--resume", str(out)] if resume else [cmd, str(p), "--out", str(out)]
+        return subprocess.run([sys.executable, "-m", "ehss_jax.cli", *argv, "--no-progress", *flags],
+                              capture_output=True, text=True, env=env, timeout=900)
+
+    ref, out = tmp_path / "ref", tmp_path / "run"
+    assert run(ref).returncode == 0
+    r = run(out, env=dict(os.environ, EHSS_TEST_KILL_AT=phase))
+    assert r.returncode == -9, r.stderr[-2000:]
+    r = run(out, resume=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+    def results(d):
+        got = {}
+        for root, _, files in os.walk(d):
+            for f in files:
+                rel = os.path.relpath(os.path.join(root, f), d)
+                if f.endswith(".toml") and f != "config.toml" or f.endswith(".csv"):
+                    got[rel] = open(os.path.join(root, f), "rb").read()
+                elif f.endswith(".json") and not f.startswith("."):
+                    got[rel] = json.dumps(_no_walls(json.load(open(os.path.join(root, f)))))
+        return got
+
+    a, b = results(out), results(ref)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k] == b[k], k
+
+
+def _no_walls(v):
+    """A result without its wall times and the folder paths it names."""
+    if isinstance(v, dict):
+        return {k: _no_walls(x) for k, x in v.items() if "wall" not in k and k not in ("out", "path", "estimated_s")}
+    if isinstance(v, list):
+        return [_no_walls(x) for x in v]
+    return v

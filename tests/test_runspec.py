@@ -145,9 +145,13 @@ def _checkpoint_state(cfg, **over):
     from ehss_jax.tune.run import build_optimizer
 
     u = jnp.full(len(cfg.params), 0.5)
-    state = GradientState(step=1, steps=cfg.steps, budget=None, seed=0, u=u, g=(0.1,), info={"objective": 0.1},
+    # Shaped as a real step's: the estimate's record and a history row (what the checkpoint
+    # reader checks).
+    info = {"objective": 0.1, "grad_norm": 0.1, "grad_snr": 2.0, "n_masked": 0, "n_grad_dropped": 0}
+    state = GradientState(step=1, steps=cfg.steps, budget=None, seed=0, u=u, g=(0.1,), info=info,
                           opt_state=build_optimizer(cfg).init(u), J=0.1, scale=1.0,
-                          history=({"grad_norm": math.inf},), curve=(), wall_s=1.0, train_initial=0.1, rollouts=4,
+                          history=({"step": 0, "fpe": 4.0, "rollouts": 4, "skipped": False, "grad_norm": math.inf},),
+                          curve=(), wall_s=1.0, train_initial=0.1, rollouts=4,
                           grad_rollouts=4, fd_rollouts=0, best_J=0.1, best_u=(0.5,), best_step=0, fd_first=math.inf)
     return dataclasses.replace(state, **over)
 

@@ -30,7 +30,7 @@ import numpy as np
 from .. import _validate as V
 from .._io import atomic_write_text, dumps
 from ..errors import ConfigError
-from ..runspec import number
+from ..runspec import number, test_hook
 
 TUNE_KEYS = ("method", "budget", "n_train", "across", "alpha", "params", "objective", "max_saturation")
 METHODS = ("cmaes", "random")
@@ -242,6 +242,7 @@ def run_tuning(cfg, bt: BenchTune, out: str, resume: bool, n_devices=None, progr
                                          f"{len(cfg.conditions)} conditions, training objective "
                                          f"{r['train_objective']['initial']:.6g} -> {r['train_objective']['tuned']:.6g}"))
             atomic_write_text(path, dumps(r, indent=1))
+            test_hook("bench_tuning", out)
         results[law] = r
     return results
 

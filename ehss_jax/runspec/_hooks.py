@@ -13,7 +13,9 @@ def test_hook(phase: str, where: str | None = None) -> None:
     write ``<where>/.held-<phase>`` and wait here until a signal ends the process.
 
     Phases: ``chunk`` (a sweep chunk was written), ``checkpoint`` (a tuning checkpoint was
-    written), ``baseline``, ``held_out`` and ``outputs`` (a tuning run's later phases)."""
+    written), ``baseline``, ``held_out`` and ``outputs`` (a tuning run's later phases),
+    ``compare_run``, ``front_point`` and ``bench_tuning`` (a ``--compare`` run, a front's point
+    or a bench's law tuning was written)."""
     if os.environ.get("EHSS_TEST_KILL_AT") == phase:
         import signal
 

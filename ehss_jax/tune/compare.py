@@ -23,6 +23,7 @@ import numpy as np
 
 from .. import _validate as V
 from .._io import atomic_write_text, dumps
+from ..runspec import test_hook
 from .config import TuneConfig, objective_unit
 from .methods import METHODS, STOCHASTIC, default_budget, fpe
 from .report import gains_text
@@ -272,6 +273,7 @@ def compare(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | No
         if run is None:
             run = _one(tuner, name, cfg.seed + s, budget, progress)
             atomic_write_text(os.path.join(out, RUNS, f"{name}-{s}.json"), dumps(run, indent=1))
+            test_hook("compare_run", out)
         runs.setdefault(name, []).append(run)
     summary = summarise(runs, budget)
     J0 = float(tuner.held_out([tuner.u0])[0][0])

@@ -30,7 +30,7 @@ import numpy as np
 from .. import _validate as V
 from .._io import atomic_write_text, dumps, toml_value
 from ..plotting import save_figure
-from ..runspec import write_table
+from ..runspec import test_hook, write_table
 from ..metrics import UNITS
 from ..scenarios import get_spec
 from .config import TRAIN, UNCONSTRAINED, TuneConfig, limit_name, objective_unit
@@ -160,6 +160,7 @@ def run_front(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | 
             row = {**row, "limit": limit, "start": np.asarray(start, float).tolist(), "fingerprint": cfg.fingerprint()}
             if base.writer:
                 atomic_write_text(path, dumps(row, indent=1))
+                test_hook("front_point", out)
         raw.append({**row, "limit": limit})  # the file spells an infinite limit null
         prev = row["u"]
     rows += select(cfg, base, raw)
