@@ -85,6 +85,7 @@ scenario = "fig4.10"
 "sim.ts" = 1e-3
 "sim.t_final" = 0.05
 """
+SWEEP = 'name = "sw"\nscenario = "fig4.10"\nn_samples = 2\n[set]\n"sim.t_final" = 0.01\n"sim.ts" = 1e-3\n'
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +105,10 @@ def folders(tmp_path_factory):
     p.write_text(BENCH)
     assert main(["bench", str(p), "--tune", "--out", str(d / "bench"), "--no-progress"]) == 0
     out["bench"] = (d / "bench", ["bench", "--resume", str(d / "bench"), "--tune", "--no-progress"])
+    p = d / "sweep.toml"
+    p.write_text(SWEEP)
+    assert main(["sweep", str(p), "--out", str(d / "sweep"), "--no-progress"]) == 0
+    out["sweep"] = (d / "sweep", ["sweep", "--resume", str(d / "sweep"), "--no-progress"])
     return out
 
 
@@ -278,10 +283,8 @@ def test_a_folder_resumes_only_as_its_kind(folders, capsys, tmp_path):
              (["tune", "--resume", str(bench)], bench, f"'ehss bench --resume {bench} --tune'"),
              (["bench", "--resume", str(tune)], tune, f"'ehss tune --resume {tune}'"),
              (["bench", "--resume", str(bench)], bench, f"'ehss bench --resume {bench} --tune'")]
-    sweep = tmp_path / "sw.toml"
-    sweep.write_text('name = "sw"\nscenario = "fig4.10"\nn_samples = 1\n[set]\n"sim.t_final" = 0.01\n"sim.ts" = 1e-3\n')
-    assert main(["sweep", str(sweep), "--out", str(tmp_path / "sw"), "--no-progress"]) == 0
-    cases.append((["tune", "--resume", str(tmp_path / "sw")], tmp_path / "sw", f"'ehss sweep --resume {tmp_path / 'sw'}'"))
+    sw = folders["sweep"][0]
+    cases.append((["tune", "--resume", str(sw)], sw, f"'ehss sweep --resume {sw}'"))
     for argv, folder, how in cases:
         err = _refused(capsys, argv + ["--no-progress"], folder)
         assert "it holds a" in err and how in err, (argv, err)
@@ -458,3 +461,42 @@ def _no_walls(v):
     if isinstance(v, list):
         return [_no_walls(x) for x in v]
     return v
+
+
+@SETTINGS
+@given(st.sampled_from(["sweep", "bench"]), st.integers(0, 10**6), st.sampled_from(CORRUPT))
+def test_any_field_of_a_plan_corrupted_is_refused_whole(folders, capsys, tmp_path_factory, which, where, bad):
+    """A sweep's plan.json and a bench's bench-plan.json, one field replaced."""
+    folder, argv = folders[which]
+    path = folder / ("plan.json" if which == "sweep" else "bench-plan.json")
+    good = path.read_text()
+    value = json.loads(good)
+    paths = list(fields(value))
+    try:
+        path.write_text(json.dumps(replaced(value, paths[where % len(paths)], bad)))
+        err = _refused(capsys, argv, folder)
+    finally:
+        path.write_text(good)
+    assert path.name in err or "differs" in err
+
+
+def test_an_edited_chunk_is_run_again_not_merged(folders, tmp_path):
+    """A chunk whose value was changed (still a readable Parquet file with its rows) does not
+    match its digest: the resume runs it again, and results.parquet is the uninterrupted one."""
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    src = folders["sweep"][0]
+    d = tmp_path / "sweep"
+    shutil.copytree(src, d)
+    os.unlink(d / ".lock")
+    chunk = next((d / "chunks").glob("*.parquet"))
+    t = pq.read_table(chunk)
+    col = t.column_names.index("rms_error")
+    pq.write_table(t.set_column(col, "rms_error", pa.array(np.asarray(t.column(col)) * 2)), chunk)
+    os.unlink(d / "results.parquet")
+    assert main(["sweep", "--resume", str(d), "--no-progress"]) == 0
+    assert pq.read_table(d / "results.parquet").equals(pq.read_table(src / "results.parquet"))
+    assert pq.read_table(chunk).equals(pq.read_table(src / "chunks" / chunk.name))

@@ -44,6 +44,9 @@ def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list, ps: lis
         if meta["fingerprint"] != cfg.fingerprint():
             raise ConfigError(f"--resume {out}: its config differs from this one; allowed: the same config")
         R.check_code(meta, out, "--resume", "bench-plan.json")
+        if set(meta) != {"fingerprint", "code"}:
+            raise ConfigError(f"--resume {out}: bench-plan.json is corrupt; allowed: a folder an earlier bench of "
+                              "this config wrote (or start afresh with a new --out)")
         for cond, _, sid, plan in ps:
             d = sub_dir(out, cond, sid)
             if os.path.exists(os.path.join(d, "plan.json")):

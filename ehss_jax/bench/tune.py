@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from .. import _validate as V
+from .. import records as V
 from .._io import atomic_write_text, dumps
 from ..errors import ConfigError
 from ..runspec import number, test_hook

@@ -8,7 +8,7 @@ import sys
 import time
 
 from .._runcli import add_hardware_flag, add_run_flags, default_out, fail, resolve_devices, wait_for, warning
-from .._validate import out_dir, sizes
+from .._validate import MAX_CHUNK, out_dir, sizes
 from ..errors import ConfigError
 
 
@@ -78,7 +78,7 @@ def cmd_sweep(args) -> int:
             from .run import read_plan_meta
 
             chunk_size = read_plan_meta(out).get("chunk_size")  # resume with the chunking it started with
-            if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+            if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or not 1 <= chunk_size <= MAX_CHUNK:
                 raise ConfigError(f"--resume {out}: plan.json is corrupt; allowed: a folder an earlier sweep wrote")
         if chunk_size:
             import dataclasses

@@ -62,6 +62,22 @@ def chunk_path(out_dir: str, chunk: Chunk) -> str:
     return os.path.join(out_dir, "chunks", f"{chunk.id}.parquet")
 
 
+def _digest_path(out_dir: str, chunk: Chunk) -> str:
+    return os.path.join(out_dir, "chunks", f"{chunk.id}.sha256")
+
+
+def write_chunk(out_dir: str, chunk: Chunk, table) -> None:
+    """A chunk's Parquet file and, first, the SHA-256 of its bytes (both atomic): a resume
+    trusts a chunk only where the two agree, so an edited value is run again, not merged."""
+    import hashlib
+
+    data = R.table_bytes(table)
+    atomic_write_text(_digest_path(out_dir, chunk), hashlib.sha256(data).hexdigest())
+    from .._io import atomic_write_bytes
+
+    atomic_write_bytes(chunk_path(out_dir, chunk), data)
+
+
 def swept_columns(plan: Plan) -> list[str]:
     cols = plan.cfg.swept_keys
     if plan.uses_random_disturbance() or plan.uses_sensor():
@@ -123,11 +139,17 @@ def read_plan_meta(out_dir: str, flag: str = "--resume") -> dict:
 
 
 def check_matches(plan: Plan, out_dir: str, flag: str) -> None:
+    """``plan.json`` is this plan's, field for field (:func:`_meta`): another config, chunk
+    size or code is refused as such, any other difference as a corrupt file."""
     old = read_plan_meta(out_dir, flag)
     if old.get("fingerprint") != plan.cfg.fingerprint() or old.get("chunk_size") != plan.cfg.chunk_size:
         raise ConfigError(f"{flag} {out_dir}: its config differs from this one (other values, seed or "
                           "chunk size); allowed: the same config and --chunk-size")
     R.check_code(old, out_dir, flag, "plan.json")
+    want = _meta(plan)
+    if set(old) != set(want) or any(type(old[k]) is not type(want[k]) or old[k] != want[k] for k in want):
+        raise ConfigError(f"{flag} {out_dir}: plan.json is corrupt; allowed: a folder an earlier sweep of this config "
+                          "wrote (or start afresh with a new --out)")
 
 
 def prepare_dir(plan: Plan, out_dir: str, resume: bool, devices: list, owner: bool = True) -> None:
@@ -167,7 +189,7 @@ def execute(plan: Plan, out_dir: str, runner: Runner, process_index: int = 0, pr
                    dynamic_ncols=True, smoothing=0.1)
     for c in todo:
         table = runner.run_chunk(c)
-        R.write_table(chunk_path(out_dir, c), table)
+        write_chunk(out_dir, c, table)
         R.test_hook("chunk", out_dir)
         if bar is not None:
             bar.update(len(c.rows))
@@ -177,14 +199,22 @@ def execute(plan: Plan, out_dir: str, runner: Runner, process_index: int = 0, pr
 
 
 def chunk_ok(out_dir: str, chunk: Chunk) -> bool:
-    """A finished chunk: a readable Parquet file with its rows. Anything else (garbage, an
-    empty file, a truncated one) is removed, to be run again."""
-    path = chunk_path(out_dir, chunk)
+    """A finished chunk: a readable Parquet file with its rows, whose bytes have the digest
+    written beside it (:func:`write_chunk`). Anything else (garbage, an empty file, a
+    truncated or edited one, one without its digest) is removed, to be run again: the rerun
+    gives the bytes an uninterrupted run writes."""
+    import hashlib
+
+    path, digest = chunk_path(out_dir, chunk), _digest_path(out_dir, chunk)
     if not os.path.exists(path):
         return False
     try:
-        ok = pq.ParquetFile(path).metadata.num_rows == len(chunk.rows)
-    except Exception:  # noqa: BLE001  (pyarrow raises several kinds on a bad file)
+        with open(path, "rb") as f:
+            data = f.read()
+        with open(digest) as f:
+            ok = f.read().strip() == hashlib.sha256(data).hexdigest()
+        ok = ok and pq.ParquetFile(path).metadata.num_rows == len(chunk.rows)
+    except Exception:  # noqa: BLE001  (a missing digest, and pyarrow's several kinds on a bad file)
         ok = False
     if not ok:
         os.unlink(path)

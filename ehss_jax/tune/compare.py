@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from .. import _validate as V
+from .. import records as V
 from .._io import atomic_write_text, dumps
 from ..runspec import test_hook
 from .config import TuneConfig, objective_unit

@@ -27,7 +27,7 @@ import time
 import jax
 import numpy as np
 
-from .. import _validate as V
+from .. import records as V
 from .._io import atomic_write_text, dumps, toml_value
 from ..plotting import save_figure
 from ..runspec import test_hook, write_table

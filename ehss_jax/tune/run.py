@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _validate as V
+from .. import records as V
 from .. import runspec as R
 from .._io import atomic_write_bytes
 from ..errors import ConfigError
