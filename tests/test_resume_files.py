@@ -500,3 +500,26 @@ def test_an_edited_chunk_is_run_again_not_merged(folders, tmp_path):
     assert main(["sweep", "--resume", str(d), "--no-progress"]) == 0
     assert pq.read_table(d / "results.parquet").equals(pq.read_table(src / "results.parquet"))
     assert pq.read_table(chunk).equals(pq.read_table(src / "chunks" / chunk.name))
+
+
+def test_another_points_file_or_a_tuning_without_gains_is_refused(folders, capsys):
+    """The faults found: a front resumed silently from another point's file (wrong gains, or a
+    point lost); bench --tune's tuning/<law>.json without "gains" ended in a traceback."""
+    folder, argv = folders["front"]
+    pts = folder / "points"
+    good = (pts / "unconstrained.json").read_text()
+    try:
+        (pts / "unconstrained.json").write_text((pts / "30.json").read_text())
+        assert "points/unconstrained.json is corrupt" in _refused(capsys, argv, folder)
+    finally:
+        (pts / "unconstrained.json").write_text(good)
+    folder, argv = folders["bench"]
+    path = folder / "tuning" / "smc.json"
+    good = path.read_text()
+    try:
+        r = json.loads(good)
+        del r["gains"]
+        path.write_text(json.dumps(r))
+        assert "tuning/smc.json is corrupt" in _refused(capsys, argv, folder)
+    finally:
+        path.write_text(good)
