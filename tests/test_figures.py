@@ -48,3 +48,15 @@ def test_win_matrix_per_condition_uses_that_conditions_pairs():
     assert win_matrix(S, labels, "y")[0, 1] == pytest.approx(0.3)
     assert win_matrix(S, labels)[0, 1] == pytest.approx(0.6)
     assert np.isnan(win_matrix(S, labels)[0, 0])
+
+
+def test_win_matrix_marks_the_entries_that_saturate():
+    """The axis names an entry saturated on that condition, and over the conditions on how many."""
+    from ehss_jax.bench.report import win_labels
+
+    S = {"conditions": ["x", "y"],
+         "per_condition": {"x": {"p": {"saturated": True}, "q": {"saturated": False}},
+                           "y": {"p": {"saturated": False}, "q": {"saturated": False}}}}
+    assert win_labels(S, ["p", "q"], "x") == ["p (sat.)", "q"]
+    assert win_labels(S, ["p", "q"], "y") == ["p", "q"]
+    assert win_labels(S, ["p", "q"]) == ["p (sat. 1/2)", "q"]

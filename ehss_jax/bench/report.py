@@ -387,14 +387,17 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     if S.get("margins"):
         margin_plots(cfg, S, out, fmt)
 
-    # Win probability: averaged over the conditions, and one matrix per condition.
+    # Win probability: averaged over the conditions, and one matrix per condition; an entry
+    # that saturates the valve is marked on its axis (a win of a bang-bang law is no finding).
     W = win_matrix(S, labels)
-    _win_plot(plt, W, labels, "P(A beats B), mean over conditions", f"{cfg.name}: win probability on {PAIR_METRIC}",
-              os.path.join(out, "plots", f"win_matrix.{fmt}"))
+    share = f"sat.: the valve saturated in more than {100 * cfg.saturated_share:g} % of periods (median draw)"
+    _win_plot(plt, W, win_labels(S, labels), "P(A beats B), mean over conditions",
+              f"{cfg.name}: win probability on {PAIR_METRIC}", os.path.join(out, "plots", f"win_matrix.{fmt}"),
+              share + ", on k of N conditions")
     for c in S["conditions"]:
-        _win_plot(plt, win_matrix(S, labels, c), labels, "P(A beats B) on this condition's draws",
+        _win_plot(plt, win_matrix(S, labels, c), win_labels(S, labels, c), "P(A beats B) on this condition's draws",
                   f"{cfg.name}: {c}, win probability on {PAIR_METRIC}",
-                  os.path.join(out, "plots", f"win_matrix_{c}.{fmt}"))
+                  os.path.join(out, "plots", f"win_matrix_{c}.{fmt}"), share)
 
     # Performance profile over every (condition, draw).
     E = np.stack([np.concatenate([scores(g[(c, law, gs)]) for c in S["conditions"]]) for law, gs in entries])
@@ -431,7 +434,18 @@ def win_matrix(S: dict, labels: list, condition: str | None = None) -> np.ndarra
     return W
 
 
-def _win_plot(plt, W, labels, bar: str, title: str, path: str) -> None:
+def win_labels(S: dict, labels: list, condition: str | None = None) -> list:
+    """The win matrix's axis labels: an entry saturated on ``condition`` marked "sat.", or,
+    over every condition (``None``), "sat. k/N" where it is saturated on k of the N."""
+    conds = S["conditions"] if condition is None else [condition]
+    out = []
+    for e in labels:
+        k = sum(bool(S["per_condition"][c][e].get("saturated")) for c in conds)
+        out.append(e if not k else f"{e} (sat.)" if condition is not None else f"{e} (sat. {k}/{len(conds)})")
+    return out
+
+
+def _win_plot(plt, W, labels, bar: str, title: str, path: str, note: str = "") -> None:
     n = len(labels)
     fig, ax = plt.subplots(figsize=(0.8 * n + 3, 0.7 * n + 2))
     im = ax.imshow(W, cmap="RdBu", vmin=0, vmax=1)
@@ -442,7 +456,8 @@ def _win_plot(plt, W, labels, bar: str, title: str, path: str) -> None:
                         color="w" if abs(W[i, j] - 0.5) > 0.3 else "k")
     ax.set_xticks(range(n), labels, rotation=45, ha="right", fontsize=8)
     ax.set_yticks(range(n), labels, fontsize=8)
-    ax.set_xlabel("B")
+    # The note goes under the axis's name, below the tick labels, never over them.
+    ax.set_xlabel("B" + (f"\n{note}" if note and any("(sat." in lab for lab in labels) else ""), fontsize=8)
     ax.set_ylabel("A")
     fig.colorbar(im, ax=ax, label=bar)
     ax.set_title(title)
