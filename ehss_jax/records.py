@@ -14,6 +14,12 @@ def _real(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def real(v) -> bool:
+    """Any float a run may record, NaN and the infinities included (NaN where nothing was
+    measured), or an integer a float holds."""
+    return _real(v) and not (isinstance(v, int) and abs(v) > 2**63)
+
+
 def num(low: float = -math.inf, high: float = math.inf, inf: bool = False, null: bool = False):
     """A finite number in ``[low, high]``; ``inf``: ``+inf`` too (JSON's ``Infinity``, or
     ``null`` where the outputs' writer spells an infinity so, with ``null``)."""

@@ -35,9 +35,7 @@ def prepare_dir(cfg: BenchConfig, out: str, resume: bool, devices: list, ps: lis
     """Create (or, resuming, check) the bench folder and lock it. Resuming, every sweep folder
     already there (``ps``: the :func:`plans`) is checked too, before anything runs; ``tuned``:
     a bench under ``--tune``, a kind of its own (``runspec.KINDS``)."""
-    kind = "bench-tune" if tuned else "bench"
-    if resume:
-        R.check_kind(out, kind)
+    kind = "bench-tune" if tuned else "bench"  # the CLI checks a resumed folder's kind first
     R.claim(out, resume, "bench-plan.json", "bench")
     if resume:
         meta = R.read_meta(out, "bench-plan.json", "--resume", "bench", {"fingerprint": str})

@@ -262,8 +262,9 @@ def compare(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | No
         prepare_dir(cfg, out, resume, tuner.devices, compare=True)
     os.makedirs(os.path.join(out, RUNS), exist_ok=True)
     ratio_file = os.path.join(out, RUNS, "fpe_per_grad.json")
-    if resume and read_ratio(out) is not None:
-        tuner.fpe_per_grad = read_ratio(out)
+    ratio = read_ratio(out) if resume else None
+    if ratio is not None:
+        tuner.fpe_per_grad = ratio
     tuner.measure_cost()
     atomic_write_text(ratio_file, json.dumps({"fpe_per_grad": tuner.fpe_per_grad}))
     budget = cfg.budget if cfg.budget is not None else default_budget(tuner)

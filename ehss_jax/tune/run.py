@@ -90,19 +90,13 @@ def _save_checkpoint(out: str, cfg: TuneConfig, state: GradientState, fpe_per_gr
     atomic_write_bytes(os.path.join(out, CHECKPOINT), buf.getvalue())
 
 
-_NUMBER = (int, float)
 PROBE_KEYS = ("forward_s", "gradient_s", "ratio", "rollouts", "grad_rollouts")  # the cost measurement's record
-
-
-def _real(v) -> bool:
-    """Any float a step may record (NaN where nothing was measured)."""
-    return isinstance(v, _NUMBER) and not isinstance(v, bool) and not (isinstance(v, int) and abs(v) > 2**63)
 
 
 def _info_ok(P: int):
     """A step's gradient-estimate record (methods.Gradient._info and what each method adds)."""
-    fields = {"objective": _real, "grad_norm": _real, "grad_snr": _real, "n_masked": V.count(),
-              "n_grad_dropped": V.count(), "g1": V.list_of(_real, P), "trusted": lambda v: isinstance(v, bool),
+    fields = {"objective": V.real, "grad_norm": V.real, "grad_snr": V.real, "n_masked": V.count(),
+              "n_grad_dropped": V.count(), "g1": V.list_of(V.real, P), "trusted": lambda v: isinstance(v, bool),
               "var1": V.num(0, inf=True), "lazy": V.count(), "lazy_run": V.count(), "alpha": V.num(0, 1),
               "bias_guard": lambda v: isinstance(v, bool), "fallback": V.text({"zeroth-order", "previous"})}
 
@@ -110,7 +104,7 @@ def _info_ok(P: int):
 
     def ok(info) -> bool:
         return isinstance(info, dict) and all(k in info for k in always) and all(
-            fields[k](v) if k in fields else (k.startswith("term_") and k[5:].isdigit() and _real(v))
+            fields[k](v) if k in fields else (k.startswith("term_") and k[5:].isdigit() and V.real(v))
             for k, v in info.items())
     return ok
 
@@ -118,7 +112,7 @@ def _info_ok(P: int):
 def _row_ok(row, i: int) -> bool:
     """A history row: its step's index, and only numbers, flags and lists of numbers."""
     def field(v) -> bool:
-        return v is None or isinstance(v, bool) or _real(v) or (isinstance(v, list) and all(map(_real, v)))
+        return v is None or isinstance(v, bool) or V.real(v) or (isinstance(v, list) and all(map(V.real, v)))
     return (isinstance(row, dict) and row.get("step") == i and V.num(0)(row.get("fpe"))
             and V.count()(row.get("rollouts")) and isinstance(row.get("skipped"), bool)
             and all(isinstance(k, str) and field(v) for k, v in row.items()))
@@ -130,14 +124,14 @@ def _meta_schema(cfg: TuneConfig):
     box = V.list_of(V.num(0, 1), P)
     objective = V.num(inf=True)  # +inf where every rollout diverged; never NaN or -inf
     return V.record({
-        "step": V.count(1), "steps": V.count(1), "seed": V.count(), "budget": lambda v: v is None or _real(v),
-        "g": V.list_of(_real, P), "info": _info_ok(P), "J": objective, "scale": lambda v: V.num(0, 1e3)(v) and v > 0,
+        "step": V.count(1), "steps": V.count(1), "seed": V.count(), "budget": lambda v: v is None or V.real(v),
+        "g": V.list_of(V.real, P), "info": _info_ok(P), "J": objective, "scale": lambda v: V.num(0, 1e3)(v) and v > 0,
         "history": lambda v: isinstance(v, list) and all(_row_ok(r, i) for i, r in enumerate(v)),
         "curve": V.list_of(V.record({"fpe": V.num(0), "best_train": objective, "best_u": box}, exact_keys=True,
                                     optional={"rollouts": V.count()})),
         "wall_s": V.num(0), "train_initial": objective, "rollouts": V.count(), "grad_rollouts": V.count(),
         "fd_rollouts": V.count(), "best_J": objective, "best_u": box, "best_step": V.count(),
-        "fd_first": _real, "fd_last": _real, "stall": V.count(), "restarts": V.count(),
+        "fd_first": V.real, "fd_last": V.real, "stall": V.count(), "restarts": V.count(),
         "queue": V.list_of(lambda q: isinstance(q, list) and len(q) == 2 and box(q[0])
                            and (q[1] is None or objective(q[1]))),
         "fingerprint": V.text(), "code": V.text(), "fpe_per_grad": V.num(1, 1e3),
