@@ -406,7 +406,8 @@ def test_best_law_per_budget_recomputed_from_the_results(front_bench):
             continue
         err = stat_all[cells[1]][(r["best"]["law"], r["best"]["gains"])]
         holds = bool(np.mean(np.isfinite(err) & (err <= j["tolerance"])) > 0.5)
-        assert cells[2].startswith("**") is holds and ("**failing**" in cells[2]) is (not holds), cells
+        sat = bool(r["best"].get("saturated"))
+        assert cells[2].startswith("**") is (holds and not sat) and ("**failing**" in cells[2]) is (not holds), cells
 
 
 def test_a_failing_pick_is_never_bold():
@@ -414,7 +415,7 @@ def test_a_failing_pick_is_never_bold():
 
     p = {"law": "smc", "gains": "tuned", "success": 0.9, "saturated": False}
     assert _best_cell(p) == "**smc** (tuned)" and _best_cell(p, bold=False) == "smc (tuned)"
-    assert _best_cell({**p, "saturated": True}) == "**smc** (tuned) sat."
+    assert _best_cell({**p, "saturated": True}) == "smc (tuned) sat."  # saturated: marked, never bold
     for share in (0.5, 0.1):
         cell = _best_cell({**p, "success": share})
         assert not cell.startswith("**") and "**failing**" in cell

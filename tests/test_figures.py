@@ -60,3 +60,14 @@ def test_win_matrix_marks_the_entries_that_saturate():
     assert win_labels(S, ["p", "q"], "x") == ["p (sat.)", "q"]
     assert win_labels(S, ["p", "q"], "y") == ["p", "q"]
     assert win_labels(S, ["p", "q"]) == ["p (sat. 1/2)", "q"]
+
+
+def test_front_points_at_one_place_share_one_label():
+    """Points of a front that landed on the same result are labelled once, their limits in order."""
+    from ehss_jax.bench.report import point_labels
+
+    inf = float("inf")
+    fr = [{"limit": 0.3, "value": 1.0, "p95_error": 2e-3}, {"limit": 0.1, "value": 1.0, "p95_error": 2e-3},
+          {"limit": 30.0, "value": 5.0, "p95_error": 1e-4}, {"limit": inf, "value": 5.0, "p95_error": 1e-4},
+          {"limit": 3.0, "value": 2.0, "p95_error": 1e-3}]
+    assert point_labels(fr) == {(1.0, 2.0): "<= 0.1, 0.3", (2.0, 1.0): "<= 3", (5.0, 0.1): "<= 30, unconstrained"}

@@ -226,10 +226,12 @@ def failing(p: dict) -> bool:
 
 
 def _best_cell(p: dict, bold: bool = True) -> str:
+    """A best-per-budget pick: bold where it holds the tolerance on most draws without
+    saturating the valve (a saturated pick is a bang-bang result, marked, never bold)."""
     name = f"{p['law']} ({p['gains']})" + (" sat." if p.get("saturated") else "")
     if failing(p):
         return f"{name}, **failing** ({100 * p.get('success', 0.0):.0f} % hold the tolerance)"
-    return f"**{p['law']}** ({p['gains']})" + (" sat." if p.get("saturated") else "") if bold else name
+    return f"**{p['law']}** ({p['gains']})" if bold and not p.get("saturated") else name
 
 
 def front_lines(cfg, S: dict) -> list:
@@ -243,8 +245,9 @@ def front_lines(cfg, S: dict) -> list:
          "the limit on that condition's draws with the lowest p95 of max_abs_error_ss (a diverged draw infinite), "
          "the runner-up law (its best set meeting the limit), and P(best beats runner-up) on the paired draws with "
          "its 95 % bootstrap interval. The sets are chosen on these same draws, which favours a law with more sets "
-         "a little. A law in bold holds the tolerance on most draws; one that does not is marked **failing** "
-         "(the least bad of what meets the limit, not a design to use), and `sat.` marks a saturated set.", "",
+         "a little. A law in bold holds the tolerance on most draws without saturating the valve; one that does not "
+         "hold it is marked **failing** (the least bad of what meets the limit, not a design to use), and `sat.` "
+         "marks a saturated set (never bold: a bang-bang result).", "",
          "| limit | condition | best law (gains) | p95 error [mm] | its value | runner-up (gains) | p95 [mm] | "
          "P(beats runner-up) [95 %] |", "|---|---|---|---|---|---|---|---|"]
     for r in S["best_per_budget"]:
@@ -492,9 +495,12 @@ def front_plots(cfg, S: dict, out: str, fmt: str) -> None:
             if fr:
                 ax.plot([p["value"] for p in fr], [1e3 * p["p95_error"] for p in fr], "o-", color=colors[law],
                         label=f"{law} front, each point labelled with its limit")
-                for p in fr:
-                    ax.annotate("<= " + _lim(p["limit"]) if np.isfinite(p["limit"]) else "unconstrained", (p["value"], 1e3 * p["p95_error"]), textcoords="offset points",
-                                xytext=(4, 3), fontsize=6, color=colors[law])
+                for xy, names in point_labels(fr).items():
+                    # Points that landed on the same gains share one label; the laws' labels
+                    # sit above and below their points by turns, so that coinciding fronts stay legible.
+                    k = cfg.controllers.index(law)
+                    ax.annotate(names, xy, textcoords="offset points", xytext=(4, 3 if k % 2 == 0 else -9),
+                                fontsize=6, color=colors[law])
                 ys += [1e3 * p["p95_error"] for p in fr]
             other = [p for p in mine if not p["front"] and np.isfinite(p["value"]) and np.isfinite(p["p95_error"])
                      and p["value"] > 0]
@@ -514,6 +520,18 @@ def front_plots(cfg, S: dict, out: str, fmt: str) -> None:
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         save_figure(fig, os.path.join(out, "plots", f"fronts_{c}.{fmt}"))
         plt.close(fig)
+
+
+def point_labels(fr: list) -> dict:
+    """``{(value, p95 error [mm]): label}`` of a front's points on one condition: the points at
+    one place (the same gains, or results equal to 1e-9) share one label, "<= 0.1, 0.3" or
+    "<= 30, unconstrained", in the order of their limits."""
+    out: dict = {}
+    for p in sorted(fr, key=lambda p: p["limit"]):
+        xy = (p["value"], 1e3 * p["p95_error"])
+        key = next((k for k in out if np.allclose(k, xy, rtol=1e-9, atol=0)), xy)
+        out.setdefault(key, []).append(_lim(p["limit"]) if np.isfinite(p["limit"]) else "unconstrained")
+    return {k: ("<= " + ", ".join(v)) if v[0] != "unconstrained" else "unconstrained" for k, v in out.items()}
 
 
 def _unit(metric: str) -> str:
