@@ -382,16 +382,23 @@ def test_a_front_folders_tables_are_checked_when_a_bench_reads_them(folders, cap
     key, value = edit
     f = sorted(fr.iterdir())[0]
     text = f.read_text()
-    if key in ("level", "reduce") and key == "level":
+    if key == "level":  # a level belongs to a cvar (alpha) or a quantile (q)
         text = re.sub(r'^reduce = .*$', 'reduce = "cvar"', text, flags=re.M)
     f.write_text(re.sub(rf"^{key} = .*$", f"{key} = {value}", text, flags=re.M))
+    err = _bench_refused(capsys, tmp_path, fr)
+    assert needle in err, err
+
+
+def _bench_refused(capsys, tmp_path, fr) -> str:
+    """The refusal of a bench whose one gain set is the front folder ``fr``: one line, nothing written."""
     cfg = tmp_path / "b.toml"
     cfg.write_text(BENCH[:BENCH.index("[tune]")].replace('controllers = ["smc"]', 'controllers = ["bs_tv"]')
                    + f'[gains]\nbs_tv = {{ fr = "{fr}" }}\n' + BENCH[BENCH.index("[[condition]]"):])
     capsys.readouterr()
     assert main(["bench", str(cfg), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert needle in err and err.count("\n") == 1 and not (tmp_path / "o").exists(), err
+    assert err.count("\n") == 1 and not (tmp_path / "o").exists(), err
+    return err
 
 
 def test_a_front_folder_with_a_point_twice_is_refused(folders, capsys, tmp_path):
@@ -404,13 +411,7 @@ def test_a_front_folder_with_a_point_twice_is_refused(folders, capsys, tmp_path)
     for f in files:
         shutil.copy(src / f, fr / f)
     shutil.copy(src / files[0], fr / "gains-copy.toml")
-    cfg = tmp_path / "b.toml"
-    cfg.write_text(BENCH[:BENCH.index("[tune]")].replace('controllers = ["smc"]', 'controllers = ["bs_tv"]')
-                   + f'[gains]\nbs_tv = {{ fr = "{fr}" }}\n' + BENCH[BENCH.index("[[condition]]"):])
-    capsys.readouterr()
-    assert main(["bench", str(cfg), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
-    err = capsys.readouterr().err
-    assert "as another file of the folder does" in err and err.count("\n") == 1, err
+    assert "as another file of the folder does" in _bench_refused(capsys, tmp_path, fr)
 
 
 @pytest.mark.parametrize("kind,phase", [("compare", "compare_run"), ("front", "front_point"),

@@ -398,8 +398,9 @@ def test_shipped_tuning_configs_load(name):
     for p in cfg.params:
         assert p.low <= p.init <= p.high
     if name.startswith("front-"):
-        # The shipped fronts: chattering_valve's p95, and their gains shipped beside them.
-        assert cfg.front.metric == "chattering_valve" and cfg.method == "cmaes"
+        # The shipped fronts: the p95 of chattering_valve in the steady-state window (issue 37:
+        # a limit judges a law on its steady state), and their gains shipped beside them.
+        assert cfg.front.metric == "chattering_valve_ss" and cfg.method == "cmaes"
         folder = os.path.join(SWEEPS, "gains", name[:-5])
         assert {f"gains-{x:g}.toml" for x in cfg.front.limits} | {"gains-unconstrained.toml"} <= set(os.listdir(folder))
 
