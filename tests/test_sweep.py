@@ -314,3 +314,32 @@ def test_shipped_sweep_configs_load_and_plan(name):
     if name == "observer-noise-bandwidth.toml":
         assert cfg.metric == "est_rms_position" and plan.uses_sensor()
         assert plan.rollouts == 7 * 4 * cfg.n_samples
+
+
+def test_the_dry_run_calibrates_each_structure(tmp_path, capsys, monkeypatch):
+    """A random disturbance steps far slower than a constant one: the estimate calibrates the
+    first chunk of each structure and adds, per chunk, its steps at that structure's rate and,
+    per compiled program, that structure's compile time (here from known stand-ins)."""
+    import ehss_jax.sweep.run as run
+
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('scenario = "fig4.16-tv"\ncontrollers = ["bs_tv", "smc"]\nn_samples = 3\n[set]\n"sim.ts" = 1e-3\n'
+                   '"sim.t_final" = 0.05\n[grid]\n"disturbance.kind" = ["constant", "random"]\n')
+    rates = {"constant": (1e6, 2.0), "random": (1e5, 5.0)}
+    seen = []
+
+    def fake(runner, chunk=None):
+        kind = dict(chunk.structural)["disturbance.kind"]
+        seen.append(kind)
+        return rates[kind]
+
+    monkeypatch.setattr(run, "calibrate", fake)
+    capsys.readouterr()
+    assert main(["sweep", str(cfg), "--dry-run"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert sorted(seen) == ["constant", "random"] and info["calibrated_structures"] == 2
+    # 2 laws x 2 kinds = 4 chunks of 3 rows padded to the chunk width, 50 periods each; 4 programs.
+    w = info["chunk_width"]
+    want = sum(2 * w * 50 / rates[k][0] + 2 * rates[k][1] for k in rates)
+    assert info["estimated_s"] == pytest.approx(want)
+    assert info["calibration_rollout_steps_per_s"] == 1e5

@@ -154,15 +154,22 @@ def _finish(plan, out, fmt: str = "png", warnings: list | None = None) -> int:
 
 
 def _dry_run(plan, runner) -> int:
-    """Plan, plus an estimate from a short calibration run of the first chunk's structure."""
-    from .run import calibrate, padded_steps, structures
+    """Plan, plus an estimate from a short calibration run of each structure's first chunk (a
+    random disturbance, for one, compiles slower and steps 17x slower than a constant one on
+    the default sweep: one calibration for all would miss it)."""
+    from .run import calibrate, structures
 
-    rate, t_compile = calibrate(runner)
+    first = {}
+    for c in plan.chunks:
+        first.setdefault(c.structural, c)
+    cal = {s: calibrate(runner, c) for s, c in first.items()}  # structural -> (rate, compile s)
     structs = structures(plan)
-    est = padded_steps(plan, runner.width) / rate + len(structs) * t_compile
+    est = (sum(runner.width * plan.n_steps[c.structural] / cal[c.structural][0] for c in plan.chunks)
+           + sum(cal[s[3]][1] for s in structs))
     info = {"rollouts": plan.rollouts, "chunks": len(plan.chunks), "chunk_width": runner.width,
             "structures": len(structs), "sample_periods": sorted(set(plan.n_steps.values())),
             "rollout_steps": plan.rollout_steps, "devices": len(runner.devices),
-            "calibration_rollout_steps_per_s": rate, "estimated_s": est}
+            "calibrated_structures": len(cal),
+            "calibration_rollout_steps_per_s": min(r for r, _ in cal.values()), "estimated_s": est}
     print(json.dumps(info, indent=1))
     return 0

@@ -26,15 +26,16 @@ from ..scenarios import split_overrides
 from .plan import Chunk, Plan
 
 
-def calibrate(runner: "Runner") -> tuple[float, float]:
-    """``(rollout-steps/s, compile s)`` of a short run of the runner's first chunk structure."""
+def calibrate(runner: "Runner", chunk: Chunk | None = None) -> tuple[float, float]:
+    """``(rollout-steps/s, compile s)`` of a short run of ``chunk``'s structure (default the
+    runner's first chunk)."""
     import dataclasses
 
     import jax
 
     from ..closed_loop import simulate_batch
 
-    chunk = runner.plan.chunks[0]
+    chunk = runner.plan.chunks[0] if chunk is None else chunk
     n_cal = min(2000, runner.plan.n_steps[chunk.structural])
     # The calibration program has its own (short) length; its compile time stands in for each structure's.
     scn = dataclasses.replace(runner.batch_for(chunk), n_steps=n_cal)
