@@ -141,12 +141,10 @@ def run_folder(args, command: str) -> tuple:
             raise ConfigError("--resume DIR and --out DIR name different folders; give one")
         out = args.resume
         cfg_path = cfg_path or os.path.join(out, "config.toml")
-        from .runspec import check_kind, folder_kind
+        from .runspec import check_kind
 
-        have = folder_kind(out)
-        family = {"tune": ("tune", "compare", "front"), "bench": ("bench", "bench-tune")}[command]
-        if have is not None and have not in family:
-            check_kind(out, command)  # refuses, naming the command that resumes it
+        # The command's family here; the exact kind where the config says it (tune, bench).
+        check_kind(out, command, *{"tune": ("compare", "front"), "bench": ("bench-tune",)}[command])
     if cfg_path is None:
         raise ConfigError(f"{command}: give CONFIG.toml (or --resume DIR)")
     return out, cfg_path

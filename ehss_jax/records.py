@@ -69,6 +69,11 @@ def mapping(keys, value):
     return lambda v: isinstance(v, dict) and set(v) == set(keys) and all(value(x) for x in v.values())
 
 
+def inf_if_null(v):
+    """A value the outputs' writer spelled ``null`` for an infinity, read back as one."""
+    return math.inf if v is None else v
+
+
 def read_record(path: str, schema, corrupt: str):
     """The JSON file at ``path`` if it passes ``schema`` (a predicate); else ``ConfigError(corrupt)``."""
     import json

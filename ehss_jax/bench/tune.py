@@ -209,7 +209,7 @@ def read_result(cfg, bt: BenchTune, out: str, law: str) -> dict | None:
     r = V.read_record(path, result_schema(cfg, bt, law),
                       f"--resume {out}: {DIR}/{law}.json is corrupt; allowed: a folder an earlier 'ehss bench "
                       "--tune' of this config wrote (or start afresh with a new --out)")
-    inf = (lambda p: {k: float("inf") if v is None else v for k, v in p.items()})  # the outputs' null
+    inf = (lambda p: {k: V.inf_if_null(v) for k, v in p.items()})
     return {**r, "train_objective": inf(r["train_objective"]),
             "train_per_condition": {c: inf(p) for c, p in r["train_per_condition"].items()}}
 

@@ -95,11 +95,11 @@ def folder_kind(out_dir: str) -> str | None:
     return "tune"
 
 
-def check_kind(out_dir: str, want: str) -> None:
-    """Refuse to resume ``out_dir`` as a ``want`` run when it holds another kind, naming the
-    command that resumes it."""
+def check_kind(out_dir: str, want: str, *also: str) -> None:
+    """Refuse to resume ``out_dir`` as a ``want`` run (or one of ``also``) when it holds another
+    kind, naming the command that resumes it."""
     have = folder_kind(out_dir)
-    if have is not None and have != want:
+    if have is not None and have not in (want, *also):
         how = KINDS.get(have)
         allowed = f"'{how.format(out=out_dir)}'" if how else "a new --out"
         raise ConfigError(f"--resume {out_dir}: it holds a {have} run, not a {want} run; allowed: {allowed}")

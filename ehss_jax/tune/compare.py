@@ -96,7 +96,7 @@ def read_run(out: str, cfg: TuneConfig, name: str, seed: int) -> dict | None:
     if not os.path.exists(path):
         return None
     run = V.read_record(path, run_schema(cfg, name, seed), _corrupt(out, file))
-    inf = (lambda v: math.inf if v is None else v)
+    inf = V.inf_if_null
     return {**run, "train_final": inf(run["train_final"]), "test_final": inf(run["test_final"]),
             "curve": [{"fpe": c["fpe"], "test": inf(c["test"])} for c in run["curve"]]}
 

@@ -115,7 +115,7 @@ def _load_point(out: str, cfg: TuneConfig, limit: float) -> dict | None:
     row = V.read_record(path, point_schema(cfg, name, limit),
                         f"--resume {out}: {POINTS}/{name}.json is corrupt; allowed: a folder an earlier front of this "
                         "config wrote (or start afresh with a new --out)")
-    return {**row, "train_penalised": math.inf if row["train_penalised"] is None else row["train_penalised"]}
+    return {**row, "train_penalised": V.inf_if_null(row["train_penalised"])}
 
 
 def check_resume(out: str, cfg: TuneConfig) -> None:
