@@ -206,6 +206,7 @@ def test_bench_equals_sweep_row_for_row(bench_run, tmp_path):
                 assert [b[m][i] for i in rows_b] == [s[m][i] for i in rows_s], (gains, ctrl, m)
 
 
+@pytest.mark.slow
 def test_bench_resume_after_kill(tmp_path):
     p = _write(tmp_path, MORE)
     ref = tmp_path / "ref"
@@ -503,6 +504,7 @@ high = 0.2
 """
 
 
+@pytest.mark.slow
 def test_bench_tune_gives_every_law_the_same_budget_on_other_draws(tmp_path):
     from ehss_jax import runspec as R
     from ehss_jax.tune import run as tune_run

@@ -102,11 +102,11 @@ def test_help_and_list_import_no_jax(argv):
     assert "usage: ehss" in r.stdout or "fig4.2" in r.stdout
 
 
-def test_the_readme_layout_names_every_module():
-    """The README's layout table names each package and each top-level module of ehss_jax,
+def test_the_layout_names_every_module():
+    """CONTRIBUTING.md's layout table names each package and each top-level module of ehss_jax,
     and each private module of a package (scenarios/_keys.py ...) in its row."""
-    readme = open(os.path.join(ROOT, "..", "README.md")).read()
-    layout = readme[readme.index("## Layout"):readme.index("Batch API:")]
+    text = open(os.path.join(ROOT, "..", "CONTRIBUTING.md")).read()
+    layout = text[text.index("## Layout"):]
     for name, path in modules().items():
         parts = name.split(".")
         if len(parts) == 1:

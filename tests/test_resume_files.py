@@ -20,6 +20,9 @@ from hypothesis import strategies as st
 
 from ehss_jax.cli import main
 
+# Real runs killed and resumed, and 300-example property tests over their files: the slow tier.
+pytestmark = pytest.mark.slow
+
 TUNE = """
 name = "rf"
 scenario = "fig4.10"

@@ -338,6 +338,7 @@ def kill_refs(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("phase", ["checkpoint", "baseline", "held_out", "outputs"])
 @pytest.mark.parametrize("label", ["finite", "non-finite"])
 def test_kill_at_any_phase_resumes_to_the_uninterrupted_result(tmp_path, kill_refs, phase, label):
@@ -416,6 +417,7 @@ def test_show_says_infeasible_with_the_largest_amplitude_that_fits(capsys):
     assert "  feasible:" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_a_second_resume_of_a_running_tune_is_refused(tmp_path, kill_refs):
     """One writer per tuning folder: while a run holds its lock (held after its first checkpoint
     by a test hook), a second 'ehss tune --resume' of the folder is refused in one line."""

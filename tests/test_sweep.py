@@ -200,6 +200,7 @@ def test_bad_config_refused_before_compute(tmp_path, text, needle):
 RESUME = SMALL.replace("n_samples = 3", "n_samples = 12").replace("chunk_size = 4", "chunk_size = 2")
 
 
+@pytest.mark.slow
 def test_kill_and_resume_equals_uninterrupted(tmp_path):
     ref = run_sweep(tmp_path, RESUME, out="ref")
     cfg = write(tmp_path, RESUME, "r.toml")
@@ -236,6 +237,7 @@ def _free_port():
     return port
 
 
+@pytest.mark.slow
 def test_two_processes_equal_single_process(tmp_path, small_run):
     cfg = write(tmp_path, SMALL)
     out = tmp_path / "dist"

@@ -200,6 +200,7 @@ def small_run(tmp_path_factory):
     return cfg, out, result
 
 
+@pytest.mark.slow
 def test_a_trust_region_run_keeps_every_evaluation_in_its_checkpoint(tmp_path):
     """``optimizer = "trust_region"`` end to end: the run writes its outputs, and its checkpoint
     (the model's state as the optimiser state's arrays) holds every deployed evaluation the
@@ -295,6 +296,7 @@ def test_held_out_numbers_equal_simulate_with_the_gains_file(small_run, capsys):
     assert np.isclose(r["objective"]["test_final"], x.mean() + 0.5 * cv, rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_one_and_two_devices_give_the_same_gains(small_run, tmp_path):
     assert len(jax.local_devices()) >= 2  # conftest forces two host devices
     cfg, out, r = small_run
@@ -306,6 +308,7 @@ def test_one_and_two_devices_give_the_same_gains(small_run, tmp_path):
         assert np.isclose(r1["params"][k]["final"], r["params"][k]["final"], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_known_optimum_observer_bandwidth():
     """The best high-gain observer bandwidth against 10 um of sensor noise is interior;
     a brute-force grid, computed independently, locates it, and the tuner must land there."""
@@ -355,6 +358,7 @@ metric = "est_rms_position"
     assert r["objective"]["train_final"] <= 1.02 * J[i]
 
 
+@pytest.mark.slow
 def test_resume_after_kill_gives_the_same_gains(tmp_path):
     text = SMALL.format(mode="forward", baseline="cmaes", scale="log").replace("steps = 6", "steps = 40")
     text = text.replace('"sim.t_final" = 0.2', '"sim.t_final" = 0.5')
@@ -475,6 +479,7 @@ def test_set_file_in_a_sweep_config_and_explicit_keys_win(tmp_path):
     assert load(str(tmp_path / "s.toml"), str(other)).fixed["controller.lam_max"] == 70.0
 
 
+@pytest.mark.slow
 def test_two_processes_tune_to_the_gains_of_one(small_run, tmp_path):
     """``jax.distributed`` on localhost: one optimisation over both processes' devices
     (one each), process 0 writing, the same gains as a single process."""
@@ -501,6 +506,7 @@ def test_two_processes_tune_to_the_gains_of_one(small_run, tmp_path):
         assert np.isclose(j["params"][k]["final"], r_ref["params"][k]["final"], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_compare_runs_every_method_on_one_budget(tmp_path, capsys):
     """``--compare`` on a tiny problem: every method within the same budget, three seeds for
     the stochastic ones, the outputs written; ``fpe_to_cmaes`` recomputed from the runs' own

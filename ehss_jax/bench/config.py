@@ -26,9 +26,31 @@ from ..hardware import check as check_hardware
 from ..scenarios import CONTROLLERS, get_spec, known_keys, parse_value
 from ..sweep import config as sweep_config
 
-TOP_KEYS = ("name", "controllers", "gains", "n_samples", "seed", "tolerance", "chunk_size", "condition", "tune",
-            "limits", "rank_by", "hardware", "saturated_share", "margin", "provenance")
-CONDITION_KEYS = ("name", "scenario", "set", "sample", "hardware")
+# The bench config's fields, (meaning, default): the parser's allowed keys and the reference's rows.
+TOP_KEYS = R.fields(
+    "name",
+    controllers=("the laws benchmarked, each on every condition and the same draws", "required"),
+    gains=("per law, its gain sets: `bs_tv = { tuned = \"gains/bs-tv.toml\" }` (a gains.toml, or `{ front = "
+           "\"DIR/\" }` for a front folder), relative to the config; `thesis` is every law's", "thesis only"),
+    n_samples=("draws per condition, >= 2 (paired statistics need pairs)", "64"),
+    seed=R.COMMON_FIELDS["seed"],
+    tolerance=("success threshold [m] on max_abs_error_ss, > 0", "0.005"),
+    chunk_size=("rollouts per compiled call", "256"),
+    condition=("`[[condition]]` blocks, one or more (fields below)", "required"),
+    tune=("`[tune]` for `ehss bench CONFIG --tune` (fields below); its objective is also rank_by's", "none"),
+    limits=("extra limits at which the best-law-per-budget table reads the fronts", "[]"),
+    rank_by=("the headline's ranking: error (median max_abs_error_ss) or objective (the [tune] terms)", "error"),
+    hardware=("hardware profile of every condition that names none: ideal or typical", "ideal"),
+    saturated_share=("flag an entry whose median saturation_fraction exceeds it", "0.05"),
+    margin=("`[margin]`: a key's critical value per entry and condition (fields below)", "none"),
+    provenance=R.COMMON_FIELDS["provenance"])
+# A [[condition]] block's fields.
+CONDITION_KEYS = R.fields(
+    name=("the condition's name in every table: letters, digits and - _ . +", "required"),
+    scenario=R.COMMON_FIELDS["scenario"],
+    set=("`[condition.set]`: fixed overrides; not a key a gain set sets", "{}"),
+    sample=('`[condition.sample."KEY"]`: the sweep\'s distributions', "{}"),
+    hardware=("the condition's hardware profile", "the bench's"))
 THESIS = "thesis"
 
 

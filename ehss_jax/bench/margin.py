@@ -26,7 +26,16 @@ import numpy as np
 from ..errors import ConfigError
 from .stats import p95_all
 
-MARGIN_KEYS = ("key", "low", "high", "share", "direction", "points", "bisections")
+# The [margin] table's fields, (meaning, default): the parser's allowed keys and the reference's rows.
+MARGIN_KEYS = {
+    "key": ("the numeric plant, sensor or sim key searched (e.g. plant.valve_bandwidth, sim.delay)", "required"),
+    "low": ("the interval's lower end, > 0 (an integer >= 0 for an integer key)", "required"),
+    "high": ("the interval's upper end, > low", "required"),
+    "share": ("share of a condition's draws that must hold the tolerance, in (0, 1]", "0.95"),
+    "direction": ("min: the smallest value that holds (a bandwidth); max: the largest (a delay)", "min"),
+    "points": ("grid points over [low, high] (log-spaced; integers for an integer key), 3 to 64", "9"),
+    "bisections": ("rounds of bisection inside the bracket, 0 to 20", "4"),
+}
 DIR = "margins"
 
 

@@ -32,7 +32,18 @@ from .._io import atomic_write_text, dumps
 from ..errors import ConfigError
 from ..runspec import number, test_hook
 
-TUNE_KEYS = ("method", "budget", "n_train", "across", "alpha", "params", "objective", "max_saturation")
+# The bench's [tune] table's fields, (meaning, default): the parser's allowed keys and the reference's rows.
+TUNE_KEYS = {
+    "method": ("cmaes or random (each condition is its own compiled program: gradient-free only)", "cmaes"),
+    "budget": ("forward-pass equivalents per law (a candidate costs n_train rollouts per condition)", "required"),
+    "n_train": ("training draws per condition (the train/ stream: never an evaluation draw)", "16"),
+    "across": ("how the conditions' objectives combine: mean, or cvar of the worst alpha of them", "mean"),
+    "alpha": ("the worst fraction of conditions under across = cvar, 0 < alpha <= 1", "0.25"),
+    "params": ('`[tune.params.<law>."KEY"]`: each law\'s box, as in `ehss tune`', "required"),
+    "objective": ("`[[tune.objective]]`: one objective for every law, on every condition, as in `ehss tune`",
+                  "required"),
+    "max_saturation": ("a constraint mean(saturation_fraction) <= s on every law, s in (0, 1]", "none"),
+}
 METHODS = ("cmaes", "random")
 TUNED = "tuned"
 DIR = "tuning"

@@ -22,6 +22,13 @@ from .._validate import table
 from ..errors import ConfigError
 
 DISTRIBUTIONS = ("uniform", "normal", "loguniform", "choice")
+# What each distribution's fields mean (the configuration reference is generated from these).
+DIST_DOCS = {
+    "uniform": "uniform on [low, high]",
+    "normal": "Gaussian of mean and std; with low and/or high, truncated to that window",
+    "loguniform": "log-uniform on [low, high], low > 0",
+    "choice": "one of values, equally likely (a structural key may be drawn so)",
+}
 DIST_FIELDS = {
     "uniform": ({"low", "high"}, set()),
     "normal": ({"mean", "std"}, {"low", "high"}),
@@ -175,7 +182,29 @@ class Header:
     seed: int
 
 
-def check_top_keys(raw: dict, allowed: tuple) -> None:
+# The fields every run config (sweep, tune, bench) may hold, as (meaning, default): the parsers
+# take their keys as the allowed ones, and the configuration reference is generated from them.
+COMMON_FIELDS = {
+    "name": ("the run folder's prefix: letters, digits and - _ . +", "the config's file name"),
+    "scenario": ("a registered scenario (`ehss list`): its plant, reference, disturbance, horizon", "required"),
+    "seed": ("the draws' seed, an integer 0 to 2^32 - 1", "0"),
+    "set": ("table of fixed overrides: any `--set` key, one value each", "{}"),
+    "set_file": ("path (relative to the config) of a TOML file whose `[set]` table goes under this one's `[set]`",
+                 "none"),
+    "sample": ('table of `[sample."KEY"]` distributions, one per drawn key (see the distributions below)', "{}"),
+    "hardware": ("hardware profile: `ideal` (the thesis's loop) or `typical`; explicit keys override it", "ideal"),
+    "provenance": ("written by ehss into a run folder's config.toml (version, fingerprint, kind); ignored on input",
+                   "none"),
+}
+
+
+def fields(*names: str, **own: tuple) -> dict:
+    """A config's field table: the named :data:`COMMON_FIELDS`, then its own ``name=(meaning,
+    default)``, in the order given (the order of the refusals' "allowed:" lists)."""
+    return {**{n: COMMON_FIELDS[n] for n in names}, **own}
+
+
+def check_top_keys(raw: dict, allowed) -> None:
     unknown = set(raw) - set(allowed)
     if unknown:
         raise ConfigError(f"unknown top-level key {sorted(unknown)[0]!r}; allowed: {', '.join(allowed)}")

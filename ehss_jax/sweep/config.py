@@ -30,9 +30,25 @@ AGGREGATES = ("mean", "median", "max", "cvar")
 # Metrics a summary table, plot or comparison may name (not the divergence flags).
 TABLE_METRICS = tuple(m for m in ALL_METRIC_NAMES
                       if m not in ("diverged", "diverged_time", "diverged_cause", "theta_final"))
-TOP_KEYS = ("name", "scenario", "controllers", "n_samples", "seed", "tolerance", "quantiles", "metric", "metrics",
-            "aggregate", "saturated_share",
-            "chunk_size", "set", "set_file", "sample", "grid", "hardware", "provenance")
+# The sweep config's fields, (meaning, default): the parser's allowed keys and the reference's rows.
+TOP_KEYS = R.fields(
+    "name", "scenario",
+    controllers=("laws compared on the same draws (paired): bs_const, bs_tv, smc, smcd, adaptive, adaptive_contact",
+                 "the scenario's law"),
+    n_samples=("Monte Carlo draws per grid point (the same draws at every point), at most 1e7", "1"),
+    seed=R.COMMON_FIELDS["seed"],
+    tolerance=("success threshold [m] on max_abs_error_ss (and not diverged), > 0", "0.005"),
+    quantiles=("quantiles the summary reports, 1 to 20 numbers in [0, 1]", "[0.05, 0.5, 0.95]"),
+    metric=("metric of the plots, the worst case and the paired comparison", "max_abs_error_ss"),
+    metrics=("metrics that get a summary table each", "[metric]"),
+    aggregate=("a heatmap cell: mean, median, max or cvar (worst 10 %); max and cvar count a divergence as the worst",
+               "mean"),
+    saturated_share=("flag a group whose median saturation_fraction exceeds it, in [0, 1]", "0.05"),
+    chunk_size=("rollouts per compiled call, at most 65536", "256"),
+    set=R.COMMON_FIELDS["set"], set_file=R.COMMON_FIELDS["set_file"], sample=R.COMMON_FIELDS["sample"],
+    grid=("table of KEY = [values]: the cartesian product, any `--set` key (structural ones too), at most 1e5 points",
+          "{}"),
+    hardware=R.COMMON_FIELDS["hardware"], provenance=R.COMMON_FIELDS["provenance"])
 
 
 @dataclasses.dataclass(frozen=True)

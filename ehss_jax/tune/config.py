@@ -32,12 +32,69 @@ from ..scenarios import (
 
 # The draw streams of the training and the held-out batches (``ehss_jax.runspec.draw``).
 TRAIN, TEST = "train/", "test/"
-TOP_KEYS = ("name", "scenario", "controller", "seed", "set", "set_file", "sample", "n_train", "n_test", "tune",
-            "hardware", "provenance")
-TUNE_KEYS = ("steps", "optimizer", "learning_rate", "schedule", "clip", "gradient", "phi_train", "curriculum",
-             "checkpoint_every", "baseline", "fd_step", "grad_outlier", "params", "objective", "method", "budget",
-             "fpe_per_grad_rollout", "zo_pairs", "sigma", "chaos", "starts", "screen", "constraint", "front", "penalty",
-             "max_saturation")
+# The tuning config's fields, (meaning, default): the parser's allowed keys and the reference's rows.
+TOP_KEYS = R.fields(
+    "name", "scenario",
+    controller=("the one law tuned: bs_const, bs_tv, smc, smcd, adaptive, adaptive_contact", "the scenario's law"),
+    seed=R.COMMON_FIELDS["seed"], set=R.COMMON_FIELDS["set"], set_file=R.COMMON_FIELDS["set_file"],
+    sample=("the uncertainty the gains must hold against: `[sample.\"KEY\"]` distributions of numeric keys, "
+            "drawn for the training and (another stream of the seed) the held-out draws", "{}"),
+    n_train=("training draws, fixed for the whole run", "32"),
+    n_test=("held-out draws, judged after the run only", "64"),
+    tune=("the `[tune]` table (below)", "required"),
+    hardware=R.COMMON_FIELDS["hardware"], provenance=R.COMMON_FIELDS["provenance"])
+# The [tune] table's fields.
+TUNE_KEYS = {
+    "steps": ("the descent's steps when no budget is named", "50"),
+    "optimizer": ("optax optimiser (adam adamw adabelief amsgrad lion nadam radam rmsprop sgd yogi lamb), bfgs or "
+                  "trust_region", "adam"),
+    "learning_rate": ("step size, a fraction of the normalised box (the trust region: its initial radius), > 0", "0.05"),
+    "schedule": ("learning-rate schedule: cosine or constant", "cosine"),
+    "clip": ("global gradient-norm clip, > 0", "1.0"),
+    "gradient": ("forward, reverse or auto (forward up to 4 gains)", "auto"),
+    "phi_train": ("the surrogate's boundary layers [start, end], shrunk geometrically; or a table per phi key",
+                  "none (the deployed law)"),
+    "curriculum": ("increasing training horizons [s], equal shares of the steps, ending at sim.t_final", "[]"),
+    "checkpoint_every": ("steps between checkpoints", "5"),
+    "baseline": ("the gradient-free baseline run on the same budget: cmaes, random or none", "cmaes (random for cmaes)"),
+    "fd_step": ("central-difference step of the gradient checks, a fraction of the box in (0, 0.5)", "1e-3"),
+    "grad_outlier": ("drop a rollout's gradient above this multiple of the median nonzero one, >= 1", "100"),
+    "params": ('`[tune.params."KEY"]`: the gains tuned, any numeric controller.* or observer.* key (fields below)',
+               "required"),
+    "objective": ("`[[tune.objective]]` terms: J = sum of weight x reduce(metric) over the draws (fields below)",
+                  "required"),
+    "method": ("gradient, guided_es, alpha (gradient-informed), cmaes or random (gradient-free)", "gradient"),
+    "budget": ("cost of the run in forward-pass equivalents (fpe) for every method, at most 1e8", "none (steps)"),
+    "fpe_per_grad_rollout": ("pin a gradient rollout's cost in fpe, 1 to 1000", "measured in the run"),
+    "zo_pairs": ("antithetic pairs of the zeroth-order estimates, 1 to 256", "4"),
+    "sigma": ("their perturbation, a fraction of the box in (0, 0.5] (the trust region: its radius's floor)", "0.05"),
+    "chaos": ("measure the gradient's growth with the horizon at the initial gains: true or false", "true"),
+    "starts": ("Sobol points of the box the gradient-informed methods start from the best of, 0 to 4096", "0"),
+    "screen": ("rank the starts on this many training draws first (successive halving), 0 for none", "0"),
+    "constraint": ("`[[tune.constraint]]` blocks: reduce(metric) <= max on the law as deployed (fields below)",
+                   "none"),
+    "front": ("`[tune.front]`: one constrained problem per limit, and the unconstrained one (fields below)", "none"),
+    "penalty": ("the exact penalty's weight on a constraint's excess, in (0, 1e6]", "100"),
+    "max_saturation": ("shorthand for a constraint mean(saturation_fraction) <= s, s in (0, 1]", "none"),
+}
+# A [tune.params."KEY"] table's fields.
+PARAM_KEYS = {
+    "low": ("lower bound, > 0 on a log scale", "required"),
+    "high": ("upper bound, > low; bounds within +-1e30", "required"),
+    "scale": ("log or linear: how the bounds map onto the normalised box", "log"),
+    "init": ("starting value, inside [low, high]", "the scenario's value"),
+}
+# The fields of an objective term, a constraint and a front: a reduction of a metric.
+REDUCTION_KEYS = {
+    "metric": ("a metric with a gradient, measured on this scenario", "required"),
+    "reduce": ("mean, max, quantile (q) or cvar (alpha) over the draws", "mean"),
+    "alpha": ("cvar's worst fraction, 0 < alpha <= 1", "0.1"),
+    "q": ("quantile's level, 0 <= q <= 1", "0.95"),
+}
+OBJECTIVE_KEYS = {**REDUCTION_KEYS, "weight": ("the term's weight, 0 < weight <= 1e12", "1.0")}
+CONSTRAINT_KEYS = {**REDUCTION_KEYS, "max": ("the reduction's largest value, in the metric's unit, 1e-100 to 1e30", "required")}
+FRONT_TUNE_KEYS = {**REDUCTION_KEYS, "limits": ("1 to 64 increasing limits, each 1e-100 to 1e30, in the metric's unit",
+                                                "required")}
 # optax optimisers that take a learning rate as their first argument; BFGS (quasi_newton.py); and
 # the model-based trust region (trust_region.py), whose initial radius the learning rate is.
 OPTIMIZERS = ("adam", "adamw", "adabelief", "amsgrad", "lion", "nadam", "radam", "rmsprop", "sgd", "yogi", "lamb", "bfgs",
@@ -399,9 +456,9 @@ def _params(params_raw, known, fixed, sample, explicit, scn, controller, scenari
             raise ConfigError(f"tune.params.{key}: also under [set] or [sample]; a key is tuned, fixed or sampled")
         if not isinstance(p, dict):
             raise ConfigError(f"tune.params.{key}: expected a table {{low = ..., high = ...}}")
-        extra = set(p) - {"low", "high", "scale", "init"}
+        extra = set(p) - set(PARAM_KEYS)
         if extra:
-            raise ConfigError(f"tune.params.{key}.{sorted(extra)[0]}: unknown; allowed: low, high, scale, init")
+            raise ConfigError(f"tune.params.{key}.{sorted(extra)[0]}: unknown; allowed: {', '.join(PARAM_KEYS)}")
         if "low" not in p or "high" not in p:
             raise ConfigError(f"tune.params.{key}: needs low and high")
         low, high = number(f"tune.params.{key}.low", p["low"]), number(f"tune.params.{key}.high", p["high"])
@@ -465,10 +522,9 @@ def _reduction(label: str, t: dict, allowed: list, extra_keys: tuple, what: str)
     """``(metric, reduce, level)`` of an objective term, constraint or front table."""
     if not isinstance(t, dict):
         raise ConfigError(f"{label}: expected a table with {what}")
-    extra = set(t) - {"metric", "reduce", "alpha", "q", *extra_keys}
+    extra = set(t) - {*REDUCTION_KEYS, *extra_keys}
     if extra:
-        raise ConfigError(f"{label}.{sorted(extra)[0]}: unknown; allowed: metric, reduce, alpha, q, "
-                          f"{', '.join(extra_keys)}")
+        raise ConfigError(f"{label}.{sorted(extra)[0]}: unknown; allowed: {', '.join([*REDUCTION_KEYS, *extra_keys])}")
     metric = t.get("metric")
     if metric not in allowed:
         why = " has no gradient" if metric in NO_GRADIENT else " is unknown or not measured here"
