@@ -299,6 +299,7 @@ def test_sensors_in_the_loop_are_what_the_law_reads():
 # ------------------------------------------------------------------ gradients, batches
 
 
+@pytest.mark.slow
 def test_gradients_are_finite_through_the_valve_delay_and_sensors():
     from ehss_jax.gradients import value_and_grad
 

@@ -314,6 +314,7 @@ def ill_conditioned():
     return (lambda x: float(0.5 * (x - c) @ A @ (x - c))), (lambda x: A @ (x - c)), c
 
 
+@pytest.mark.slow
 def test_bfgs_converges_on_an_ill_conditioned_quadratic_where_adam_does_not():
     """A non-separable quadratic of condition 1e3 in the box: 25 BFGS steps with a halving
     line search reach its minimum to 1e-8; Adam's 25 steps at the same learning rate do not

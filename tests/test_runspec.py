@@ -268,6 +268,7 @@ def test_a_weight_that_would_overflow_is_refused(tmp_path, capsys):
     assert "weight" in capsys.readouterr().err and not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 def test_a_sweep_drawing_a_category_plots(tmp_path):
     """A choice over disturbance.kind is drawn per sample; its map plot places the categories
     (before, the plot tried to turn 'random' into a float after the results were written)."""
@@ -459,6 +460,7 @@ def test_a_sweep_folder_of_other_code_is_not_resumed(tmp_path, capsys):
     assert "another version of ehss" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_bench_resume_checks_its_sweep_folders_first(tmp_path, capsys):
     import os as _os
 

@@ -272,6 +272,7 @@ chunk_size = 4
 """
 
 
+@pytest.mark.slow
 def test_observer_metrics_through_a_sweep(tmp_path):
     """Structures with and without an observer, with and without adaptation, in one
     sweep: their metric columns merge (null where a structure lacks one), the summary

@@ -136,6 +136,7 @@ def test_gradient_matches_central_differences(mode):
     assert np.isclose(J, J0[0], rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_a_screen_evaluates_the_first_training_draws_alone():
     """``deployed(us, m)``: the objective of the first ``m`` training draws, computed here from
     the full batch's per-rollout metrics (mean rms error + 0.5 CVaR(50 %) of the steady-state
@@ -550,6 +551,7 @@ def test_compare_runs_every_method_on_one_budget(tmp_path, capsys):
     assert f"{vs['a']}, ends {word} CMA-ES" in md and f"P({vs['a']} beats CMA-ES) = {vs['p_a_beats_b']:.2f}" in md
 
 
+@pytest.mark.slow
 def test_tune_states_units_totals_and_its_whole_wall_time(tmp_path):
     """The objective's unit, the total fpe of every method together, and the wall time from
     start to end (compiles included) with a split that adds up, measured around the call."""
