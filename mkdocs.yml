@@ -4,6 +4,7 @@ docs_dir: docs
 site_dir: build/site
 exclude_docs: |
   scripts/
+  results/tables/
 strict: true
 theme:
   name: material

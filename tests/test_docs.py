@@ -85,7 +85,8 @@ def test_the_committed_reference_is_current(reference):
 def _pages() -> list[str]:
     out = []
     for d, _, files in os.walk(DOCS):
-        if os.path.relpath(d, DOCS).split(os.sep)[0] == "scripts":
+        rel = os.path.relpath(d, DOCS)
+        if rel.split(os.sep)[0] == "scripts" or rel == os.path.join("results", "tables"):  # scripts; included tables
             continue
         out += [os.path.relpath(os.path.join(d, f), DOCS) for f in files if f.endswith(".md")]
     return sorted(out)
@@ -106,6 +107,8 @@ def test_every_figure_shown_is_committed_and_has_its_command():
             path = os.path.normpath(os.path.join(DOCS, os.path.dirname(page), img))
             assert os.path.isfile(path), (page, img)
             shown.add(os.path.relpath(path, DOCS))
+            if page != "../README.md":  # each docs figure names the command that makes it
+                assert f"figures.py {os.path.basename(path)}" in text, (page, img)
     assert shown <= set(figures), shown - set(figures)
     for name, (command, _) in figures.items():
         assert command.split()[0] == "ehss", name
