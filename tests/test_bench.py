@@ -291,6 +291,43 @@ def test_dry_run_plans_and_estimates_and_writes_nothing(tmp_path, capsys):
     assert 0 < info["estimated_s"] < 600
 
 
+def test_the_dry_run_calibrates_each_structure_and_counts_each_sweeps_files(tmp_path, capsys, monkeypatch):
+    """The estimate calibrates the first chunk of each compiled structure (here from known
+    stand-ins: a sine disturbance ten times slower) and adds, per chunk, its steps at its
+    structure's rate, per structure its compile time, and per sweep the measured cost of its
+    files."""
+    import ehss_jax.bench.cli as bench_cli
+    import ehss_jax.sweep.run as run
+
+    p = _write(tmp_path, MORE)
+    seen = []
+
+    def fake(runner, chunk=None):
+        s = run.structure_of(runner.plan, chunk)
+        seen.append(s)
+        return (1e5, 3.0) if ("disturbance.kind", "sine") in s[1] else (1e6, 1.0)
+
+    monkeypatch.setattr(run, "calibrate", fake)
+    monkeypatch.setattr(bench_cli, "_sweep_overhead_s", lambda plan, n, rates: 0.25)
+    capsys.readouterr()
+    assert main(["bench", str(p), "--dry-run"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert len(seen) == len(set(seen)) == info["structures"] == info["calibrated_structures"] == 6
+    from ehss_jax.bench.config import load
+    from ehss_jax.bench.run import plans
+
+    ps = plans(load(str(p)))
+    width = run.Runner(ps[0][3]).width
+    want = 0.0
+    for *_, plan in ps:
+        for c in plan.chunks:
+            slow = ("disturbance.kind", "sine") in run.structure_of(plan, c)[1]
+            want += width * plan.n_steps[c.structural] / (1e5 if slow else 1e6)
+    want += 2 * 3.0 + 4 * 1.0 + len(ps) * 0.25  # two laws on the sine condition; four other programs
+    assert info["estimated_s"] == pytest.approx(want)
+    assert info["sweep_overhead_s"] == 0.25 and info["calibration_rollout_steps_per_s"] == 1e5
+
+
 # ------------------------------------------------------------------ fronts
 
 FRONT_FILE = """[set]

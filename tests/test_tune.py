@@ -576,3 +576,23 @@ def test_tune_states_units_totals_and_its_whole_wall_time(tmp_path):
     assert C.objective_unit(mixed) == "m + 10 x A^2 s"
     total = sum(c["fpe"] for c in r["cost"].values() if isinstance(c, dict) and "fpe" in c)
     assert f"spent in total, every method together: {total:.0f} fpe" in md
+
+
+def test_the_dry_run_counts_every_run_the_command_makes(tmp_path, capsys):
+    """A plain run is the method and its baseline; ``--compare`` every method and seed; a
+    front one run per limit and the unconstrained point. Each costs its budget at the
+    calibrated forward rollout, so the estimate is at least that, and writes nothing."""
+    from ehss_jax.tune.compare import planned
+
+    text = SMALL.format(mode="forward", baseline="cmaes", scale="log").replace("steps = 6", "steps = 6\nbudget = 600")
+    front = text + '\n[tune.front]\nmetric = "chattering_valve"\nreduce = "mean"\nlimits = [1.0, 10.0, 100.0]\n'
+    want = {"plain": ([], text, 2), "compare": (["--compare"], text, len(planned())), "front": ([], front, 4)}
+    for name, (flags, body, runs) in want.items():
+        p = tmp_path / f"{name}.toml"
+        p.write_text(body)
+        capsys.readouterr()
+        assert main(["tune", str(p), "--out", str(tmp_path / name), "--dry-run", *flags]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert info["runs"] == runs, name
+        assert info["estimated_s"] >= runs * 600 * info["calibration_s_per_forward"] / 6, name
+        assert not (tmp_path / name).exists()

@@ -4,7 +4,8 @@ table is copied by hand.
     python docs/scripts/results.py [--bench DIR] [--hardware DIR]
 
 - ``--bench DIR``: a folder of ``ehss bench sweeps/bench-smc-vs-backstepping.toml --out DIR``;
-  its ``bench.md`` gives the headline ranks, the at-a-glance table and the best law at 100 A/s;
+  its ``bench.md`` gives the headline ranks, the at-a-glance table and the best law at 100 A/s,
+  its ``results.parquet`` each law's effort-weighted sets against its front;
 - ``--hardware DIR``: a folder of ``ehss bench sweeps/bench-hardware.toml --out DIR``; its
   ``bench.json`` gives the gain sets' errors on each loop;
 - always: ``results/claims.md`` and ``results/claims-typical.md`` (``ehss claims --out ...``),
@@ -72,6 +73,46 @@ def bench_tables(folder: str) -> dict:
     }
 
 
+def fronts_table(folder: str, within: float = 30.0) -> dict:
+    """Per law and condition: the best p95 ``max_abs_error_ss`` among the law's effort-weighted
+    gain sets (every set but its front's points) against its best front point whose p95
+    ``chattering_valve_ss`` on the condition is at most ``within`` [A/s]; read from
+    ``results.parquet`` (p95: numpy's linear quantile over the non-diverged draws)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    cols = ["condition", "controller", "gains", "max_abs_error_ss", "chattering_valve_ss", "diverged"]
+    t = pq.read_table(os.path.join(folder, "results.parquet"), columns=cols).to_pydict()
+    groups: dict = {}
+    for c, law, g, e, ch, dv in zip(*(t[k] for k in cols)):
+        groups.setdefault((c, law, g), []).append((e, ch, dv))
+    conds = list(dict.fromkeys(t["condition"]))
+    laws = list(dict.fromkeys(t["controller"]))
+
+    def p95(vals):
+        v = [x for x in vals if x is not None and math.isfinite(x)]
+        return float(np.quantile(v, 0.95)) if v else math.inf
+
+    rows = [f"| law | condition | best effort-weighted set | p95 [mm] | best front point within {within:g} A/s | "
+            "p95 [mm] | ratio |", "|---|---|---|---|---|---|---|"]
+    for law in laws:
+        for c in conds:
+            sets = {g: r for (cc, ll, g), r in groups.items() if cc == c and ll == law}
+            err = {g: p95([e for e, _, dv in r if not dv]) for g, r in sets.items()}
+            weighted = {g: v for g, v in err.items() if not g.startswith("front-")}
+            front = {g: v for g, v in err.items() if g.startswith("front-")
+                     and p95([ch for _, ch, dv in sets[g] if not dv]) <= within}
+            gw = min(weighted, key=weighted.get)
+            if front:
+                gf = min(front, key=front.get)
+                ratio = f"{weighted[gw] / front[gf]:.2g}" if front[gf] > 0 else "-"
+                fcell = f"{gf} | {_mm(front[gf])}"
+            else:
+                fcell, ratio = "none | -", "-"
+            rows.append(f"| {law} | {c} | {gw} | {_mm(weighted[gw])} | {fcell} | {ratio} |")
+    return {"fronts-vs-weighted.md": note(f"{folder}/results.parquet") + "\n".join(rows) + "\n"}
+
+
 def _mm(v) -> str:
     if v is None or not math.isfinite(v):
         return "div."
@@ -115,6 +156,7 @@ def main(argv: list[str]) -> int:
     tables = claims_tables()
     if args.bench:
         tables.update(bench_tables(args.bench))
+        tables.update(fronts_table(args.bench))
     if args.hardware:
         tables.update(hardware_table(args.hardware))
     os.makedirs(OUT, exist_ok=True)

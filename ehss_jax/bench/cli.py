@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 
@@ -23,23 +24,60 @@ def add_parser(sub):
     p.set_defaults(func=cmd_bench)
 
 
+def _sweep_overhead_s(plan, n_devices, rates: dict) -> float:
+    """What one sweep of the bench costs beyond its compute and compiles (its folder, plan,
+    config, chunk files with their digests, the merge), measured: the bench's first sweep run
+    twice into a temporary folder, the second time on compiled programs, minus its compute at
+    the calibrated rates."""
+    import tempfile
+
+    from ..sweep import run as sweep_run
+
+    runner = sweep_run.Runner(plan, n_devices)
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(2):
+            d = os.path.join(tmp, str(i))
+            t0 = time.perf_counter()
+            sweep_run.prepare_dir(plan, d, False, [])
+            sweep_run.execute(plan, d, runner, progress=False)
+            sweep_run.merge(plan, d)
+            wall = time.perf_counter() - t0
+    compute = sum(runner.width * plan.n_steps[c.structural] / rates[sweep_run.structure_of(plan, c)]
+                  for c in plan.chunks)
+    return max(0.0, wall - compute)
+
+
 def _dry_run(cfg, ps, n_devices, bt=None) -> int:
-    """The plan, plus an estimate: one calibration run of the first sweep's first structure
-    stands in for every structure's speed and compile time. Every sweep of a bench has the
-    config's chunk size, so one runner's width holds for all."""
+    """The plan, plus an estimate: each compiled structure calibrated on its first chunk (its
+    rate and its compile time, as the sweep's dry run does: an observer or a random
+    disturbance steps far slower than a constant one), plus each sweep's files, measured on
+    the bench's first sweep. Every sweep of a bench has the config's chunk size, so one
+    runner's width holds for all."""
     import numpy as np
 
-    from ..sweep.run import Runner, calibrate, padded_steps, structures
+    from ..sweep.run import Runner, calibrate, structure_of
 
+    first = {}
+    for *_, p in ps:
+        for c in p.chunks:
+            first.setdefault(structure_of(p, c), (p, c))
+    cal = {s: calibrate(Runner(p, n_devices), c) for s, (p, c) in first.items()}  # structure -> (rate, compile s)
+    rates = {s: r for s, (r, _) in cal.items()}
     runner = Runner(ps[0][3], n_devices)
-    rate, t_compile = calibrate(runner)
-    structs = set().union(*(structures(p) for *_, p in ps))
-    est = sum(padded_steps(p, runner.width) for *_, p in ps) / rate + len(structs) * t_compile
+    width = runner.width
+    compute = sum(width * p.n_steps[c.structural] / rates[structure_of(p, c)] for *_, p in ps for c in p.chunks)
+    compiles = sum(t for _, t in cal.values())
+    per_sweep = _sweep_overhead_s(ps[0][3], n_devices, rates)
+    est = compute + compiles + len(ps) * per_sweep
+    # What the tuning and margin estimates take as the bench's speed: its steps over its compute.
+    steps = sum(width * p.n_steps[c.structural] for *_, p in ps for c in p.chunks)
+    rate, t_compile = steps / compute, compiles / len(cal)
     info = {"conditions": len(cfg.conditions), "entries": [f"{a}/{b}" for a, b in cfg.entries],
             "sweeps": len(ps), "rollouts": sum(p.rollouts for *_, p in ps),
-            "rollout_steps": sum(p.rollout_steps for *_, p in ps), "structures": len(structs),
-            "devices": len(runner.devices), "calibration_rollout_steps_per_s": rate,
-            "calibration_compile_s": t_compile, "estimated_s": est}
+            "rollout_steps": sum(p.rollout_steps for *_, p in ps), "structures": len(cal),
+            "devices": len(runner.devices), "calibrated_structures": len(cal),
+            "calibration_rollout_steps_per_s": min(rates.values()), "calibration_compile_s": t_compile,
+            "sweep_overhead_s": per_sweep, "estimated_s": est}
     if bt is not None:
         from .tune import estimate_s
 
@@ -54,7 +92,7 @@ def _dry_run(cfg, ps, n_devices, bt=None) -> int:
         # calibrated rate (one compile more per structure, the key's values a structure each
         # where the key is structural, as sim.delay is).
         steps = float(np.mean([p.rollout_steps / p.rollouts for *_, p in ps]))
-        n_struct = len(structs) * (len(cfg.margin.grid()) if cfg.margin.key == "sim.delay" else 1)
+        n_struct = len(cal) * (len(cfg.margin.grid()) if cfg.margin.key == "sim.delay" else 1)
         t_margin = rollouts(cfg) * steps / rate + n_struct * t_compile
         info.update(margin_rollouts_at_most=rollouts(cfg), margin_estimated_s=t_margin,
                     estimated_s=info["estimated_s"] + t_margin)

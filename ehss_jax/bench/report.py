@@ -409,14 +409,17 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     ratio = np.where(np.isfinite(E) & (best[None] == 0), np.where(E == 0, 1.0, np.inf), ratio)
     taus = np.logspace(0, 3, 200)
     fig, ax = plt.subplots(figsize=(8.5, 4.5))
-    for k, ((law, gs), lab) in enumerate(zip(entries, labels)):
+    # A saturating entry's curve is a bang-bang result's: its legend says so, as the win matrix's axes do.
+    for k, ((law, gs), lab) in enumerate(zip(entries, win_labels(S, labels))):
         ax.plot(taus, [(ratio[k] <= t).mean() for t in taus], color=colors[law], ls=line[gs], label=lab)
     ax.set_xscale("log")
     ax.set_xlabel("tau: factor of the best entry's max |e| on the same draw")
     ax.set_ylabel("share of (condition, draw) within tau of the best")
     ax.set_ylim(0, 1.02)
     ax.set_title(f"{cfg.name}: performance profile ({len(S['conditions'])} conditions x {cfg.n_samples} draws)")
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+              title=share.replace(", on", ",\non").replace("periods (", "periods\n(") + ",\non k of N conditions"
+              if any("(sat." in lab for lab in win_labels(S, labels)) else None, title_fontsize=7)
     save_figure(fig, os.path.join(out, "plots", f"profile.{fmt}"))
     plt.close(fig)
 

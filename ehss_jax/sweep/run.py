@@ -48,10 +48,15 @@ def calibrate(runner: "Runner", chunk: Chunk | None = None) -> tuple[float, floa
     return runner.width * n_cal / (time.perf_counter() - t0), t_compile
 
 
+def structure_of(plan: Plan, chunk: Chunk) -> tuple:
+    """The compiled program a chunk runs: its scenario, the structural keys fixed and its own, its law."""
+    fixed = tuple(sorted(split_overrides(plan.cfg.fixed)[0].items()))
+    return (plan.cfg.scenario, fixed, chunk.controller, chunk.structural)
+
+
 def structures(plan: Plan) -> set:
     """The compiled programs a plan needs: one per scenario structure and law."""
-    fixed = tuple(sorted(split_overrides(plan.cfg.fixed)[0].items()))
-    return {(plan.cfg.scenario, fixed, c.controller, c.structural) for c in plan.chunks}
+    return {structure_of(plan, c) for c in plan.chunks}
 
 
 def padded_steps(plan: Plan, width: int) -> int:

@@ -69,7 +69,7 @@ def cmd_tune(args) -> int:
     from .run import tune
 
     if args.dry_run:
-        return _dry_run(cfg, args.devices)
+        return _dry_run(cfg, args.devices, args.compare)
     if jax.process_index() != 0:
         # One optimisation over every process's devices; process 0 reports and writes.
         try:
@@ -132,39 +132,70 @@ def cmd_tune(args) -> int:
     return 0
 
 
-def _dry_run(cfg, n_devices) -> int:
-    """The plan, and an estimate from one timed gradient step on a short horizon."""
+def _dry_run(cfg, n_devices, compare: bool = False) -> int:
+    """The plan, and an estimate. Calibrated: the deployed law's forward call and the
+    surrogate's gradient call on the training draws, each timed after its compile on a short
+    horizon and scaled to the full one. Counted: every run the command makes (the method and
+    its baseline; under ``--compare`` every method and seed; under ``[tune.front]`` one run
+    per point), each at its budget in forward-pass equivalents (one fpe: one deployed
+    rollout), their held-out evaluations, the cost probe, the chaos measurement, the gradient
+    checks, and a compile per program (forward, gradient, held-out, a population's batch,
+    each chaos horizon)."""
     import dataclasses
 
     import jax
 
+    from .compare import CURVE_POINTS, planned
+    from .methods import METHODS
     from .problem import TRAIN
     from .run import Tuner
 
     spec_tf = cfg.t_final()
     ts = float(cfg.fixed.get("sim.ts", __import__("ehss_jax.scenarios", fromlist=["get_spec"]).get_spec(cfg.scenario).ts))
     h_cal = min(spec_tf, 2000 * ts)
+    scale = spec_tf / h_cal
     tuner = Tuner(dataclasses.replace(cfg, curriculum=()), n_devices)
     b, real, _ = tuner.problem.batch(TRAIN, h_cal)
     u = tuner.place(jax.numpy.asarray(tuner.u0))
     phis = tuner.phis(0)
-    t0 = time.perf_counter()
-    jax.block_until_ready(tuner.grad_fn(u, b, real, phis).g)
-    t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(tuner.grad_fn(u, b, real, phis).g)
-    t_grad = (time.perf_counter() - t0) * spec_tf / h_cal
-    # A line-searched step is one gradient and one deployed evaluation; the deployed one
-    # costs about a quarter of the gradient's (the run measures it).
-    t_step = 1.25 * t_grad
+
+    def timed(f):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f())
+        t_compile = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        jax.block_until_ready(f())
+        return t_compile, (time.perf_counter() - t0) * scale
+
+    c_grad, t_grad = timed(lambda: tuner.grad_fn(u, b, real, phis).g)
+    c_fwd, t_fwd = timed(lambda: tuner.evaluate([tuner.u0], b, real)[0])
+    t_roll = t_fwd / cfg.n_train  # one fpe [s]
+    fpe_per_grad = cfg.fpe_per_grad_rollout or t_grad / t_fwd
+    budget = cfg.budget if cfg.budget is not None else cfg.steps * cfg.n_train * (fpe_per_grad + 1.5)
+    if cfg.front is not None:
+        runs = [cfg.method] * (len(cfg.front.limits) + 1)
+        held_out = 2 * len(runs)
+    elif compare:
+        runs = [name for name, _ in planned()]
+        held_out = CURVE_POINTS * len(runs) + 1
+    else:
+        runs = [cfg.method] + ([cfg.baseline] if cfg.baseline != "none" else [])
+        held_out = 4
+    horizons = [h for h in (0.1, 0.25, 0.5, 1.0, 2.0) if h < spec_tf] + [spec_tf] if cfg.chaos else []
+    populations = {r for r in runs if hasattr(METHODS[r], "population")}
+    fixed = (3 * (t_fwd + t_grad)  # the cost probe: the best of three of each
+             + sum(h / spec_tf for h in horizons) * t_grad  # the chaos measurement
+             + 2 * 2 * len(cfg.params) * t_fwd)  # central differences at the first and last step
+    compiles = c_fwd * (2 + len(populations)) + c_grad * (1 + len(horizons))
+    est = len(runs) * budget * t_roll + held_out * cfg.n_test * t_roll + fixed + compiles
     steps = cfg.steps if cfg.budget is None else None
     info = {"controller": cfg.controller, "scenario": cfg.scenario, "method": cfg.method, "optimizer": cfg.optimizer,
             "params": cfg.keys,
             "gradient_mode": tuner.problem.mode, "steps": steps, "budget_fpe": cfg.budget, "n_train": cfg.n_train,
-            "n_test": cfg.n_test, "starts": cfg.starts, "screen": cfg.screen, "sample_periods": int(round(spec_tf / ts)), "baseline": cfg.baseline,
-            "devices": len(tuner.devices), "calibration_s_per_gradient": t_grad,
-            "calibration_compile_s": t_compile,
-            "estimated_s": (cfg.steps * t_step if steps else cfg.budget * t_grad / 4 / cfg.n_train) * 2.3
-            + 6 * t_compile}
+            "n_test": cfg.n_test, "starts": cfg.starts, "screen": cfg.screen, "sample_periods": int(round(spec_tf / ts)),
+            "baseline": cfg.baseline, "devices": len(tuner.devices), "runs": len(runs),
+            "calibration_s_per_forward": t_fwd, "calibration_s_per_gradient": t_grad,
+            "calibration_compile_s": {"forward": c_fwd, "gradient": c_grad},
+            "estimated_s": est}
     print(json.dumps(info, indent=1))
     return 0
