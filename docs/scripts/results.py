@@ -8,6 +8,8 @@ table is copied by hand.
   its ``results.parquet`` each law's effort-weighted sets against its front;
 - ``--hardware DIR``: a folder of ``ehss bench sweeps/bench-hardware.toml --out DIR``; its
   ``bench.json`` gives the gain sets' errors on each loop;
+- ``--bench-tune DIR``: a folder of ``ehss bench sweeps/bench-tune.toml --tune --out DIR``: its
+  headline and its tuning table;
 - always: ``results/claims.md`` and ``results/claims-typical.md`` (``ehss claims --out ...``),
   split into their chapters.
 
@@ -113,6 +115,14 @@ def fronts_table(folder: str, within: float = 30.0) -> dict:
     return {"fronts-vs-weighted.md": note(f"{folder}/results.parquet") + "\n".join(rows) + "\n"}
 
 
+def bench_tune_tables(folder: str) -> dict:
+    """``ehss bench sweeps/bench-tune.toml --tune``'s headline and tuning tables."""
+    md = open(os.path.join(folder, "bench.md")).read()
+    src = note(f"{folder}/bench.md")
+    return {"bench-tune-headline.md": src + "\n".join(table(section(md, "Headline"))) + "\n",
+            "bench-tune-tuning.md": src + "\n".join(table(section(md, "Tuning inside the bench"))) + "\n"}
+
+
 def _mm(v) -> str:
     if v is None or not math.isfinite(v):
         return "div."
@@ -152,6 +162,7 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bench", help="an 'ehss bench sweeps/bench-smc-vs-backstepping.toml' folder")
     ap.add_argument("--hardware", help="an 'ehss bench sweeps/bench-hardware.toml' folder")
+    ap.add_argument("--bench-tune", help="an 'ehss bench sweeps/bench-tune.toml --tune' folder")
     args = ap.parse_args(argv)
     tables = claims_tables()
     if args.bench:
@@ -159,6 +170,8 @@ def main(argv: list[str]) -> int:
         tables.update(fronts_table(args.bench))
     if args.hardware:
         tables.update(hardware_table(args.hardware))
+    if args.bench_tune:
+        tables.update(bench_tune_tables(args.bench_tune))
     os.makedirs(OUT, exist_ok=True)
     for name, text in tables.items():
         path = os.path.join(OUT, name)
