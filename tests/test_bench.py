@@ -308,7 +308,7 @@ def test_the_dry_run_calibrates_each_structure_and_counts_each_sweeps_files(tmp_
         return (1e5, 3.0) if ("disturbance.kind", "sine") in s[1] else (1e6, 1.0)
 
     monkeypatch.setattr(run, "calibrate", fake)
-    monkeypatch.setattr(bench_cli, "_sweep_overhead_s", lambda plan, n, rates: 0.25)
+    monkeypatch.setattr(bench_cli, "_sweep_overhead_s", lambda plan, n: 0.25)
     capsys.readouterr()
     assert main(["bench", str(p), "--dry-run"]) == 0
     info = json.loads(capsys.readouterr().out)

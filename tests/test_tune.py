@@ -580,8 +580,8 @@ def test_tune_states_units_totals_and_its_whole_wall_time(tmp_path):
 
 def test_the_dry_run_counts_every_run_the_command_makes(tmp_path, capsys):
     """A plain run is the method and its baseline; ``--compare`` every method and seed; a
-    front one run per limit and the unconstrained point. Each costs its budget at the
-    calibrated forward rollout, so the estimate is at least that, and writes nothing."""
+    front one run per limit and the unconstrained point. Each costs its budget, so thirteen
+    runs are estimated dearer than two; nothing is written."""
     from ehss_jax.tune.compare import planned
 
     text = SMALL.format(mode="forward", baseline="cmaes", scale="log").replace("steps = 6", "steps = 6\nbudget = 600")
@@ -594,5 +594,6 @@ def test_the_dry_run_counts_every_run_the_command_makes(tmp_path, capsys):
         assert main(["tune", str(p), "--out", str(tmp_path / name), "--dry-run", *flags]) == 0
         info = json.loads(capsys.readouterr().out)
         assert info["runs"] == runs, name
-        assert info["estimated_s"] >= runs * 600 * info["calibration_s_per_forward"] / 6, name
         assert not (tmp_path / name).exists()
+        want[name] = info["estimated_s"]
+    assert want["compare"] > want["plain"] > 0

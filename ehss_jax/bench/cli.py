@@ -24,27 +24,33 @@ def add_parser(sub):
     p.set_defaults(func=cmd_bench)
 
 
-def _sweep_overhead_s(plan, n_devices, rates: dict) -> float:
+def _sweep_overhead_s(plan, n_devices) -> float:
     """What one sweep of the bench costs beyond its compute and compiles (its folder, plan,
-    config, chunk files with their digests, the merge), measured: the bench's first sweep run
-    twice into a temporary folder, the second time on compiled programs, minus its compute at
-    the calibrated rates."""
+    config, batches built from the draws, chunk files with their digests, and the two merges:
+    the sweep's own and the bench's), measured on the bench's first sweep: run into a
+    temporary folder on compiled programs, its wall time minus its compute, timed alone."""
     import tempfile
 
+    import jax
+
+    from ..closed_loop import simulate_batch
     from ..sweep import run as sweep_run
 
     runner = sweep_run.Runner(plan, n_devices)
     with tempfile.TemporaryDirectory() as tmp:
-        for i in range(2):
+        for i in range(2):  # the first run compiles
             d = os.path.join(tmp, str(i))
             t0 = time.perf_counter()
             sweep_run.prepare_dir(plan, d, False, [])
             sweep_run.execute(plan, d, runner, progress=False)
             sweep_run.merge(plan, d)
+            sweep_run.merge(plan, d)
             wall = time.perf_counter() - t0
-    compute = sum(runner.width * plan.n_steps[c.structural] / rates[sweep_run.structure_of(plan, c)]
-                  for c in plan.chunks)
-    return max(0.0, wall - compute)
+    batches = [runner.place_batch(runner.batch_for(c)) for c in plan.chunks]
+    t0 = time.perf_counter()
+    for b in batches:
+        jax.block_until_ready(simulate_batch(b, warn=False))
+    return max(0.0, wall - (time.perf_counter() - t0))
 
 
 def _dry_run(cfg, ps, n_devices, bt=None) -> int:
@@ -67,7 +73,7 @@ def _dry_run(cfg, ps, n_devices, bt=None) -> int:
     width = runner.width
     compute = sum(width * p.n_steps[c.structural] / rates[structure_of(p, c)] for *_, p in ps for c in p.chunks)
     compiles = sum(t for _, t in cal.values())
-    per_sweep = _sweep_overhead_s(ps[0][3], n_devices, rates)
+    per_sweep = _sweep_overhead_s(ps[0][3], n_devices)
     est = compute + compiles + len(ps) * per_sweep
     # What the tuning and margin estimates take as the bench's speed: its steps over its compute.
     steps = sum(width * p.n_steps[c.structural] for *_, p in ps for c in p.chunks)

@@ -133,9 +133,10 @@ def cmd_tune(args) -> int:
 
 
 def _dry_run(cfg, n_devices, compare: bool = False) -> int:
-    """The plan, and an estimate. Calibrated: the deployed law's forward call and the
-    surrogate's gradient call on the training draws, each timed after its compile on a short
-    horizon and scaled to the full one. Counted: every run the command makes (the method and
+    """The plan, and an estimate. Calibrated, each timed after its compile: the surrogate's
+    gradient call on the training draws (on a short horizon, scaled to the full one), and the
+    deployed law's forward call at the full horizon, for one gain set and for a population's
+    batch of them. Counted: every run the command makes (the method and
     its baseline; under ``--compare`` every method and seed; under ``[tune.front]`` one run
     per point), each at its budget in forward-pass equivalents (one fpe: one deployed
     rollout), their held-out evaluations, the cost probe, the chaos measurement, the gradient
@@ -159,19 +160,14 @@ def _dry_run(cfg, n_devices, compare: bool = False) -> int:
     u = tuner.place(jax.numpy.asarray(tuner.u0))
     phis = tuner.phis(0)
 
-    def timed(f):
+    def timed(f, factor=1.0):
         t0 = time.perf_counter()
         jax.block_until_ready(f())
         t_compile = time.perf_counter() - t0
         t0 = time.perf_counter()
         jax.block_until_ready(f())
-        return t_compile, (time.perf_counter() - t0) * scale
+        return t_compile, (time.perf_counter() - t0) * factor
 
-    c_grad, t_grad = timed(lambda: tuner.grad_fn(u, b, real, phis).g)
-    c_fwd, t_fwd = timed(lambda: tuner.evaluate([tuner.u0], b, real)[0])
-    t_roll = t_fwd / cfg.n_train  # one fpe [s]
-    fpe_per_grad = cfg.fpe_per_grad_rollout or t_grad / t_fwd
-    budget = cfg.budget if cfg.budget is not None else cfg.steps * cfg.n_train * (fpe_per_grad + 1.5)
     if cfg.front is not None:
         runs = [cfg.method] * (len(cfg.front.limits) + 1)
         held_out = 2 * len(runs)
@@ -181,13 +177,26 @@ def _dry_run(cfg, n_devices, compare: bool = False) -> int:
     else:
         runs = [cfg.method] + ([cfg.baseline] if cfg.baseline != "none" else [])
         held_out = 4
+    c_grad, t_grad = timed(lambda: tuner.grad_fn(u, b, real, phis).g, scale)
+    # The deployed law at the full horizon: one gain set (a descent's evaluation), and a
+    # population's batch of them (CMA-ES's generation: one call for every candidate).
+    bf, realf, _ = tuner.problem.batch(TRAIN)
+    c_fwd, t_fwd = timed(lambda: tuner.evaluate([tuner.u0], bf, realf)[0])
+    t_roll = t_fwd / cfg.n_train  # one fpe [s], evaluated one gain set at a time
+    pops = {r: METHODS[r].population(len(cfg.params), cfg) for r in set(runs) if hasattr(METHODS[r], "population")}
+    t_pop = {}
+    for r, n in pops.items():
+        c, t = timed(lambda n=n: tuner.evaluate([tuner.u0] * n, bf, realf)[0])
+        t_pop[r] = (c, t / (n * cfg.n_train))  # (its compile, one fpe inside a generation)
+    fpe_per_grad = cfg.fpe_per_grad_rollout or t_grad / t_fwd
+    budget = cfg.budget if cfg.budget is not None else cfg.steps * cfg.n_train * (fpe_per_grad + 1.5)
     horizons = [h for h in (0.1, 0.25, 0.5, 1.0, 2.0) if h < spec_tf] + [spec_tf] if cfg.chaos else []
-    populations = {r for r in runs if hasattr(METHODS[r], "population")}
     fixed = (3 * (t_fwd + t_grad)  # the cost probe: the best of three of each
              + sum(h / spec_tf for h in horizons) * t_grad  # the chaos measurement
              + 2 * 2 * len(cfg.params) * t_fwd)  # central differences at the first and last step
-    compiles = c_fwd * (2 + len(populations)) + c_grad * (1 + len(horizons))
-    est = len(runs) * budget * t_roll + held_out * cfg.n_test * t_roll + fixed + compiles
+    compiles = c_fwd * 2 + sum(c for c, _ in t_pop.values()) + c_grad * (1 + len(horizons))
+    est = (sum(budget * (t_pop[r][1] if r in t_pop else t_roll) for r in runs)
+           + held_out * cfg.n_test * t_roll + fixed + compiles)
     steps = cfg.steps if cfg.budget is None else None
     info = {"controller": cfg.controller, "scenario": cfg.scenario, "method": cfg.method, "optimizer": cfg.optimizer,
             "params": cfg.keys,
