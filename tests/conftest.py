@@ -38,12 +38,31 @@ class TraceCounter:
 
 @pytest.fixture(autouse=True, scope="module")
 def _free_compiled_programs():
-    """Drop every compiled program after each test module. Each one holds about 165 memory
-    mappings on the CPU backend (measured: 8 structures took 435 -> 1759 mappings of the
-    process, ``jax.clear_caches()`` gave them back), and the whole suite in one process passed
-    Linux's default limit of 65530 (``vm.max_map_count``): XLA's compiler segfaulted at 93 %."""
+    """Drop every compiled program after a test module once the process holds a third of
+    Linux's limit on memory mappings. Each program holds about 165 mappings on the CPU backend
+    (measured: 8 structures took 435 -> 1759 mappings of the process, ``jax.clear_caches()``
+    gave them back), and the whole suite in one process passed the default limit of 65530
+    (``vm.max_map_count``): XLA's compiler segfaulted at 93 %. Below the threshold the
+    programs stay, so a later module that runs the same structure does not compile it again."""
     yield
-    jax.clear_caches()
+    if _mappings() > _map_limit() // 3:
+        jax.clear_caches()
+
+
+def _mappings() -> int:
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:  # not Linux: free every module, as before
+        return 1 << 30
+
+
+def _map_limit() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 65530
 
 
 @pytest.fixture
