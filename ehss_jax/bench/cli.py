@@ -63,26 +63,25 @@ def _dry_run(cfg, ps, n_devices, bt=None) -> int:
 
     from ..sweep.run import Runner, calibrate, structure_of
 
+    chunks = [(p, c, structure_of(p, c)) for *_, p in ps for c in p.chunks]
     first = {}
-    for *_, p in ps:
-        for c in p.chunks:
-            first.setdefault(structure_of(p, c), (p, c))
+    for p, c, s in chunks:
+        first.setdefault(s, (p, c))
     cal = {s: calibrate(Runner(p, n_devices), c) for s, (p, c) in first.items()}  # structure -> (rate, compile s)
-    rates = {s: r for s, (r, _) in cal.items()}
     runner = Runner(ps[0][3], n_devices)
     width = runner.width
-    compute = sum(width * p.n_steps[c.structural] / rates[structure_of(p, c)] for *_, p in ps for c in p.chunks)
+    steps = [width * p.n_steps[c.structural] for p, c, _ in chunks]
+    compute = sum(n / cal[s][0] for n, (_, _, s) in zip(steps, chunks))
     compiles = sum(t for _, t in cal.values())
     per_sweep = _sweep_overhead_s(ps[0][3], n_devices)
     est = compute + compiles + len(ps) * per_sweep
     # What the tuning and margin estimates take as the bench's speed: its steps over its compute.
-    steps = sum(width * p.n_steps[c.structural] for *_, p in ps for c in p.chunks)
-    rate, t_compile = steps / compute, compiles / len(cal)
+    rate, t_compile = sum(steps) / compute, compiles / len(cal)
     info = {"conditions": len(cfg.conditions), "entries": [f"{a}/{b}" for a, b in cfg.entries],
             "sweeps": len(ps), "rollouts": sum(p.rollouts for *_, p in ps),
             "rollout_steps": sum(p.rollout_steps for *_, p in ps), "structures": len(cal),
             "devices": len(runner.devices), "calibrated_structures": len(cal),
-            "calibration_rollout_steps_per_s": min(rates.values()), "calibration_compile_s": t_compile,
+            "calibration_rollout_steps_per_s": min(r for r, _ in cal.values()), "calibration_compile_s": t_compile,
             "sweep_overhead_s": per_sweep, "estimated_s": est}
     if bt is not None:
         from .tune import estimate_s

@@ -33,7 +33,7 @@ TOP_KEYS = R.fields(
     gains=("per law, its gain sets: `bs_tv = { tuned = \"gains/bs-tv.toml\" }` (a gains.toml, or `{ front = "
            "\"DIR/\" }` for a front folder), relative to the config; `thesis` is every law's", "thesis only"),
     n_samples=("draws per condition, >= 2 (paired statistics need pairs)", "64"),
-    seed=R.COMMON_FIELDS["seed"],
+    seed=R.SHARED,
     tolerance=("success threshold [m] on max_abs_error_ss, > 0", "0.005"),
     chunk_size=("rollouts per compiled call", "256"),
     condition=("`[[condition]]` blocks, one or more (fields below)", "required"),
@@ -43,11 +43,11 @@ TOP_KEYS = R.fields(
     hardware=("hardware profile of every condition that names none: ideal or typical", "ideal"),
     saturated_share=("flag an entry whose median saturation_fraction exceeds it", "0.05"),
     margin=("`[margin]`: a key's critical value per entry and condition (fields below)", "none"),
-    provenance=R.COMMON_FIELDS["provenance"])
+    provenance=R.SHARED)
 # A [[condition]] block's fields.
 CONDITION_KEYS = R.fields(
     name=("the condition's name in every table: letters, digits and - _ . +", "required"),
-    scenario=R.COMMON_FIELDS["scenario"],
+    scenario=R.SHARED,
     set=("`[condition.set]`: fixed overrides; not a key a gain set sets", "{}"),
     sample=('`[condition.sample."KEY"]`: the sweep\'s distributions', "{}"),
     hardware=("the condition's hardware profile", "the bench's"))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import textwrap
 
 import numpy as np
 
@@ -410,16 +411,17 @@ def plots(cfg, S: dict, table, out: str, fmt: str = "png") -> None:
     taus = np.logspace(0, 3, 200)
     fig, ax = plt.subplots(figsize=(8.5, 4.5))
     # A saturating entry's curve is a bang-bang result's: its legend says so, as the win matrix's axes do.
-    for k, ((law, gs), lab) in enumerate(zip(entries, win_labels(S, labels))):
+    marked = win_labels(S, labels)
+    for k, ((law, gs), lab) in enumerate(zip(entries, marked)):
         ax.plot(taus, [(ratio[k] <= t).mean() for t in taus], color=colors[law], ls=line[gs], label=lab)
     ax.set_xscale("log")
     ax.set_xlabel("tau: factor of the best entry's max |e| on the same draw")
     ax.set_ylabel("share of (condition, draw) within tau of the best")
     ax.set_ylim(0, 1.02)
     ax.set_title(f"{cfg.name}: performance profile ({len(S['conditions'])} conditions x {cfg.n_samples} draws)")
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0),
-              title=share.replace(", on", ",\non").replace("periods (", "periods\n(") + ",\non k of N conditions"
-              if any("(sat." in lab for lab in win_labels(S, labels)) else None, title_fontsize=7)
+    saturating = any("(sat." in lab for lab in marked)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), title_fontsize=7,
+              title=textwrap.fill(share + ", on k of N conditions", 48) if saturating else None)
     save_figure(fig, os.path.join(out, "plots", f"profile.{fmt}"))
     plt.close(fig)
 

@@ -17,6 +17,7 @@ from ._schema import (
     DIST_FIELDS,
     DISTRIBUTIONS,
     SEED_KEYS,
+    SHARED,
     Header,
     check_top_keys,
     fields,
@@ -34,6 +35,6 @@ from ._schema import (
 )
 
 __all__ = ["Devices", "make_batch", "pad_rows", "split", "N_BOOT", "paired", "scores", "wins", "check_draws", "draw", "stream_key", "KINDS", "check_code", "check_kind", "folder_kind", "claim", "code_version", "lock", "test_hook", "read_config",
-           "read_meta", "set_file_tables", "table_bytes", "write_config", "write_table", "COMMON_FIELDS", "DIST_DOCS", "DIST_FIELDS", "DISTRIBUTIONS", "fields",
+           "read_meta", "set_file_tables", "table_bytes", "write_config", "write_table", "COMMON_FIELDS", "DIST_DOCS", "DIST_FIELDS", "DISTRIBUTIONS", "SHARED", "fields",
            "SEED_KEYS", "Header", "check_top_keys", "fingerprint", "header", "merged_set", "number",
            "sample_spec", "samples", "scenario_name", "tables", "value", "with_hardware", "hardware_profile"]

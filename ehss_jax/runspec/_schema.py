@@ -198,10 +198,15 @@ COMMON_FIELDS = {
 }
 
 
-def fields(*names: str, **own: tuple) -> dict:
+SHARED = None  # a field table's entry that is the common field of that name
+
+
+def fields(*names: str, **own) -> dict:
     """A config's field table: the named :data:`COMMON_FIELDS`, then its own ``name=(meaning,
-    default)``, in the order given (the order of the refusals' "allowed:" lists)."""
-    return {**{n: COMMON_FIELDS[n] for n in names}, **own}
+    default)`` (``name=SHARED``: the common one), in the order given (the order of the
+    refusals' "allowed:" lists)."""
+    return {**{n: COMMON_FIELDS[n] for n in names},
+            **{n: COMMON_FIELDS[n] if v is SHARED else v for n, v in own.items()}}
 
 
 def check_top_keys(raw: dict, allowed) -> None:

@@ -36,7 +36,7 @@ TOP_KEYS = R.fields(
     controllers=("laws compared on the same draws (paired): bs_const, bs_tv, smc, smcd, adaptive, adaptive_contact",
                  "the scenario's law"),
     n_samples=("Monte Carlo draws per grid point (the same draws at every point), at most 1e7", "1"),
-    seed=R.COMMON_FIELDS["seed"],
+    seed=R.SHARED,
     tolerance=("success threshold [m] on max_abs_error_ss (and not diverged), > 0", "0.005"),
     quantiles=("quantiles the summary reports, 1 to 20 numbers in [0, 1]", "[0.05, 0.5, 0.95]"),
     metric=("metric of the plots, the worst case and the paired comparison", "max_abs_error_ss"),
@@ -45,10 +45,10 @@ TOP_KEYS = R.fields(
                "mean"),
     saturated_share=("flag a group whose median saturation_fraction exceeds it, in [0, 1]", "0.05"),
     chunk_size=("rollouts per compiled call, at most 65536", "256"),
-    set=R.COMMON_FIELDS["set"], set_file=R.COMMON_FIELDS["set_file"], sample=R.COMMON_FIELDS["sample"],
+    set=R.SHARED, set_file=R.SHARED, sample=R.SHARED,
     grid=("table of KEY = [values]: the cartesian product, any `--set` key (structural ones too), at most 1e5 points",
           "{}"),
-    hardware=R.COMMON_FIELDS["hardware"], provenance=R.COMMON_FIELDS["provenance"])
+    hardware=R.SHARED, provenance=R.SHARED)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,13 +36,13 @@ TRAIN, TEST = "train/", "test/"
 TOP_KEYS = R.fields(
     "name", "scenario",
     controller=("the one law tuned: bs_const, bs_tv, smc, smcd, adaptive, adaptive_contact", "the scenario's law"),
-    seed=R.COMMON_FIELDS["seed"], set=R.COMMON_FIELDS["set"], set_file=R.COMMON_FIELDS["set_file"],
+    seed=R.SHARED, set=R.SHARED, set_file=R.SHARED,
     sample=("the uncertainty the gains must hold against: `[sample.\"KEY\"]` distributions of numeric keys, "
             "drawn for the training and (another stream of the seed) the held-out draws", "{}"),
     n_train=("training draws, fixed for the whole run", "32"),
     n_test=("held-out draws, judged after the run only", "64"),
     tune=("the `[tune]` table (below)", "required"),
-    hardware=R.COMMON_FIELDS["hardware"], provenance=R.COMMON_FIELDS["provenance"])
+    hardware=R.SHARED, provenance=R.SHARED)
 # The [tune] table's fields.
 TUNE_KEYS = {
     "steps": ("the descent's steps when no budget is named", "50"),
