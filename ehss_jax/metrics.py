@@ -67,6 +67,24 @@ DISPLAY = {"rms_error": (1e3, "mm"), "max_abs_error_ss": (1e3, "mm"), "iae": (1e
 LABELS = {"chattering": "chattering (raw)", "chattering_ss": "chattering_ss (raw)"}
 
 
+def failure_values(scn) -> dict:
+    """What a diverged rollout of ``scn`` scores in a tuning objective, per metric: a bound no
+    rollout that stayed inside the stroke can pass, so that a gain set which diverges on a draw
+    ranks below every set that holds it (a mask would rank it on its surviving draws alone).
+    Errors: twice the stroke (``|r - x3| <= |r| + stroke``); their integrals over the horizon
+    ``T``; the effort and the current at the valve's limit (``inf`` without one); the chattering
+    of a current swinging over ``2 u_max`` every period; shares and ratios 1; an adaptive
+    estimate ``inf`` (no bound: such a term makes a diverged draw's objective infinite)."""
+    T = scn.n_steps * scn.sim.ts
+    e, u = 2.0 * scn.plant.stroke, scn.plant.u_max
+    chat = 2.0 * u / scn.sim.ts
+    return {"rms_error": e, "max_abs_error_ss": e, "iae": e * T, "ise": e * e * T, "control_effort": u * u * T,
+            "max_abs_u": u, "chattering": chat, "chattering_valve": chat, "chattering_ss": chat,
+            "chattering_valve_ss": chat, "saturation_fraction": 1.0, "max_pressure_ratio": 1.0, "settling_time": T,
+            "est_rms_position": e, "est_rms_velocity": e / scn.sim.ts, "est_rms_pressure": scn.plant.Ps - scn.plant.Pr,
+            "theta_final": jnp.inf, "theta_max_abs": jnp.inf}
+
+
 def label(name: str) -> str:
     """The name a table shows for metric ``name`` (:data:`LABELS`)."""
     return LABELS.get(name, name)

@@ -94,3 +94,52 @@ def test_dry_run_counts_the_margin(tmp_path, capsys):
 def test_bad_margins_are_refused(tmp_path, refused, edit, needle):
     (tmp_path / "b.toml").write_text(edit(BENCH))
     refused(["bench", str(tmp_path / "b.toml"), "--out", str(tmp_path / "out")], tmp_path / "out", needle)
+
+
+TWO = BENCH.replace("[margin]", "[[margin]]").replace("bisections = 5\ndirection = \"min\"\n", """bisections = 5
+direction = "min"
+
+[[margin]]
+key = "sim.delay"
+low = 0
+high = 6
+points = 7
+bisections = 0
+direction = "max"
+""")
+
+
+def test_a_margin_array_searches_each_key(tmp_path):
+    """``[[margin]]``: a bandwidth and a delay in one bench, each record under its key; the
+    delay's critical value is the largest delay that holds, found here by simulating each."""
+    (tmp_path / "b.toml").write_text(TWO)
+    out = tmp_path / "out"
+    assert main(["bench", str(tmp_path / "b.toml"), "--out", str(out), "--no-progress"]) == 0
+    r = json.load(open(out / "bench.json"))["margins"]["bs_tv/thesis"]["fixed"]
+    assert set(r) == {"plant.valve_bandwidth", "sim.delay"}
+    assert r["plant.valve_bandwidth"]["key"] == "plant.valve_bandwidth"
+    d = r["sim.delay"]
+    assert d["key"] == "sim.delay" and d["direction"] == "max"
+
+    def holds(n):
+        m = simulate(build("fig4.16-tv", {**SET, "sim.delay": n}), warn=False)
+        return not bool(m.diverged) and float(m.max_abs_error_ss) <= TOL
+
+    ok = [n for n in range(7) if holds(n)]
+    assert [p["value"] for p in d["curve"] if p["holds"]] == [float(n) for n in ok]
+    if ok and max(ok) < 6:
+        assert d["value"] == max(ok) and d["high"] == max(ok) + 1
+    md = (out / "bench.md").read_text()
+    assert "## Margin on `plant.valve_bandwidth`" in md and "## Margin on `sim.delay`" in md
+    assert (out / "plots" / "margin_fixed_sim.delay.png").exists()
+    assert (out / "plots" / "margin_fixed_plant.valve_bandwidth.png").exists()
+
+
+@pytest.mark.parametrize("text,needle", [
+    (TWO.replace('key = "sim.delay"', 'key = "plant.valve_bandwidth"').replace("low = 0\n", "low = 1\n"),
+     "searched twice"),
+    (BENCH.split("[margin]")[0] + "margin = []\n\n[[condition]]" + BENCH.split("[[condition]]")[1], "empty array"),
+])
+def test_bad_margin_arrays_are_refused(tmp_path, refused, text, needle):
+    (tmp_path / "b.toml").write_text(text)
+    refused(["bench", str(tmp_path / "b.toml"), "--out", str(tmp_path / "out")], tmp_path / "out", needle)

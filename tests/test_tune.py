@@ -114,6 +114,47 @@ def test_masked_entries_do_not_reach_the_gradient():
         assert np.all(np.isfinite(g)) and g[2] == 0.0
 
 
+def test_a_diverged_rollout_scores_its_failure_values_not_a_mask():
+    """A gain set that diverges on most draws must not be ranked on its survivors: each
+    diverged draw scores the failure values (twice the stroke for an error), computed here by
+    hand from the terms of the objective."""
+    from ehss_jax.tune.config import Term
+
+    terms = (Term("rms_error", "mean", None, 1.0), Term("max_abs_error_ss", "cvar", 0.5, 0.5))
+    X = jnp.array([[1e-4, 2e-4, jnp.nan, 3e-4], [5e-4, 6e-4, jnp.nan, 7e-4]])
+    diverged = jnp.array([False, False, True, False])
+    real = jnp.ones(4, bool)
+    fail = jnp.full((2, 4), 2.0)  # 2 x a 1 m stroke
+    J, vals, valid = O.from_values(terms, X, diverged, real, X_fail=fail)
+    mean = (1e-4 + 2e-4 + 2.0 + 3e-4) / 4
+    cvar = (2.0 + 7e-4) / 2  # the worst half of four draws
+    assert np.isclose(vals[0], mean) and np.isclose(vals[1], cvar) and np.isclose(J, mean + 0.5 * cvar)
+    assert valid.tolist() == [True, True, False, True]  # the gradient's mask is unchanged
+    # Without failure values the same set would score as if the draw had not been there:
+    J_masked = O.from_values(terms, X, diverged, real)[0]
+    assert J_masked < 1e-3 < J
+    # The failure values carry no derivative: the diverged entry's NaN reaches no gradient.
+    g = jax.grad(lambda x: O.from_values(terms, x, diverged, real, X_fail=fail)[0])(X)
+    assert np.all(np.isfinite(g)) and np.all(g[:, 2] == 0.0)
+
+
+def test_failure_values_bound_every_rollout_that_holds():
+    """No rollout that stays inside the stroke scores more than the failure values (the
+    thesis's gains on a step of 0.3 m, an ideal loop)."""
+    from ehss_jax.closed_loop import simulate
+    from ehss_jax.metrics import failure_values
+    from ehss_jax.scenarios import build
+
+    scn = build("fig4.16-smc", {"sim.ts": 1e-4, "sim.t_final": 0.5})
+    m = simulate(scn, warn=False).as_dict()
+    f = failure_values(scn)
+    assert not bool(m["diverged"])
+    for k, bound in f.items():
+        if k in m:
+            assert float(m[k]) <= float(bound), (k, float(m[k]), float(bound))
+    assert float(f["rms_error"]) == 2.0 and np.isclose(float(f["iae"]), 2.0 * 0.5)
+
+
 # ------------------------------------------------------------------ gradients
 
 

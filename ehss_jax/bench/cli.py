@@ -90,16 +90,19 @@ def _dry_run(cfg, ps, n_devices, bt=None) -> int:
         # The tuned gain set adds one sweep per law and condition, like the thesis one.
         info.update(tuning_estimated_s=t_tune, tuning_budget_fpe_per_law=bt.budget, tuning_method=bt.method,
                     estimated_s=2 * est + t_tune)
-    if cfg.margin is not None:
+    if cfg.margins:
+        from ..scenarios import STRUCTURAL_NUMERIC
         from .margin import rollouts
 
-        # The margin's sweeps: at most the grid and every bisection round, each at the
+        # Each margin's sweeps: at most the grid and every bisection round, each at the
         # calibrated rate (one compile more per structure, the key's values a structure each
         # where the key is structural, as sim.delay is).
         steps = float(np.mean([p.rollout_steps / p.rollouts for *_, p in ps]))
-        n_struct = len(cal) * (len(cfg.margin.grid()) if cfg.margin.key == "sim.delay" else 1)
-        t_margin = rollouts(cfg) * steps / rate + n_struct * t_compile
-        info.update(margin_rollouts_at_most=rollouts(cfg), margin_estimated_s=t_margin,
+        n_roll = sum(rollouts(cfg, m) for m in cfg.margins)
+        n_struct = sum(len({structure_of(p, c) for cond, *_, p in ps if cond in m.on(cfg.conditions) for c in p.chunks})
+                       * (len(m.grid()) + m.bisections if m.key in STRUCTURAL_NUMERIC else 1) for m in cfg.margins)
+        t_margin = n_roll * steps / rate + n_struct * t_compile
+        info.update(margin_rollouts_at_most=n_roll, margin_estimated_s=t_margin,
                     estimated_s=info["estimated_s"] + t_margin)
     print(json.dumps(info, indent=1))
     return 0
@@ -184,7 +187,7 @@ def cmd_bench(args) -> int:
                                      for t in bt.configs[cfg.controllers[0]][0].objective],
                        "laws": {law: {k: v for k, v in r.items() if k not in ("fingerprint", "u")}
                                 for law, r in tuning.items()}}
-    if cfg.margin is not None:
+    if cfg.margins:
         from .margin import run as run_margin
 
         S["margins"] = run_margin(cfg, out, args.devices, progress=not args.no_progress)

@@ -42,7 +42,8 @@ TOP_KEYS = R.fields(
     rank_by=("the headline's ranking: error (median max_abs_error_ss) or objective (the [tune] terms)", "error"),
     hardware=("hardware profile of every condition that names none: ideal or typical", "ideal"),
     saturated_share=("flag an entry whose median saturation_fraction exceeds it", "0.05"),
-    margin=("`[margin]`: a key's critical value per entry and condition (fields below)", "none"),
+    margin=("`[margin]`: a key's critical value per entry and condition (fields below); `[[margin]]`: several "
+            "keys, one table each", "none"),
     provenance=R.SHARED)
 # A [[condition]] block's fields.
 CONDITION_KEYS = R.fields(
@@ -82,7 +83,8 @@ class BenchConfig:
     rank_by: str = "error"  # the headline's criterion: "error" or "objective" ([[tune.objective]]'s terms)
     rank_terms: tuple = ()  # the objective's terms (ehss_jax.tune.config.Term) when rank_by = "objective"
     saturated_share: float = SATURATED_SHARE  # an entry above this median saturation is flagged
-    margin: object = None  # the [margin] search (ehss_jax.bench.margin.Margin), or None
+    margins: tuple = ()  # the margin searches (ehss_jax.bench.margin.Margin), one per key
+    margin_array: bool = False  # written as [[margin]] (bench.json's margins keyed by key too)
 
     @property
     def entries(self) -> list[tuple[str, str]]:
@@ -257,14 +259,14 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
     cfg = BenchConfig(name, tuple(laws), gains, files, n, seed, tol, chunk,
                       tuple(conditions), text, fronts, raw.get("tune"), tuple(float(v) for v in extra), rank_by,
                       rank_terms, saturation_share(raw.get("saturated_share", SATURATED_SHARE)),
-                      margin_parse(raw.get("margin"), conditions))
+                      margin_parse(raw.get("margin"), conditions), isinstance(raw.get("margin"), list))
     for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute
         cfg.sweeps(cond)
-        if cfg.margin is not None:
+        for m in cfg.margins:
             from .margin import margin_sweep
 
-            for g, _, sc in cfg.sweeps(cond):
-                margin_sweep(cfg, cond, list(sc.controllers), g, cfg.margin.grid())
+            for g, _, sc in (cfg.sweeps(cond) if cond in m.on(conditions) else ()):
+                margin_sweep(cfg, m, cond, list(sc.controllers), g, m.grid())
     return cfg
 
 

@@ -154,29 +154,37 @@ def margin_cell(r: dict) -> str:
 
 
 def margin_lines(cfg, S: dict) -> list:
-    """The margins table: per entry and condition, the critical value with its bracket."""
-    M = S.get("margins")
-    if not M:
+    """A margins table per key: per entry and condition, the critical value with its bracket."""
+    if not S.get("margins"):
         return []
-    m = cfg.margin
-    what = ("the smallest value of" if m.direction == "min" else "the largest value of")
-    L = ["", f"## Margin on `{m.key}`", "",
-         f"Per entry and condition: {what} `{m.key}` at which at least {100 * m.share:g} % of the condition's "
-         f"{cfg.n_samples} draws hold the {1e3 * cfg.tolerance:g} mm tolerance (not diverged), searched over "
-         f"[{m.low:g}, {m.high:g}] on a {'linear integer' if m.integer else 'log'} grid of {len(m.grid())} values, "
-         f"then {m.bisections} bisections; the bracket is the search's last interval. The key overrides the "
-         "condition's own value (its hardware profile's too). `plots/margin_<condition>.png` draws each law's best "
-         "set's p95 error against the key.", "",
-         "| entry | " + " | ".join(S["conditions"]) + " |", "|---|" + "---|" * len(S["conditions"])]
-    for e in S["entries"]:
-        if e in M:
-            L.append(f"| {e} | " + " | ".join(margin_cell(M[e][c]) if c in M[e] else "-" for c in S["conditions"])
-                     + " |")
+    from .margin import records
+
+    L = []
+    for m, M in records(cfg, S["margins"]):
+        what = ("the smallest value of" if m.direction == "min" else "the largest value of")
+        L += ["", f"## Margin on `{m.key}`", "",
+              f"Per entry and condition: {what} `{m.key}` at which at least {100 * m.share:g} % of the condition's "
+              f"{cfg.n_samples} draws hold the {1e3 * cfg.tolerance:g} mm tolerance (not diverged), searched over "
+              f"[{m.low:g}, {m.high:g}] on a {'linear integer' if m.integer else 'log'} grid of {len(m.grid())} "
+              f"values, then {m.bisections} bisections; the bracket is the search's last interval. The key overrides "
+              "the condition's own value (its hardware profile's too). "
+              f"`plots/{margin_plot_name(cfg, m, '<condition>')}` draws each law's best set's p95 error against "
+              "the key.", "",
+              "| entry | " + " | ".join(S["conditions"]) + " |", "|---|" + "---|" * len(S["conditions"])]
+        for e in S["entries"]:
+            if e in M:
+                L.append(f"| {e} | " + " | ".join(margin_cell(M[e][c]) if c in M[e] else "-"
+                                                  for c in S["conditions"]) + " |")
     return L
 
 
+def margin_plot_name(cfg, m, condition: str, fmt: str = "png") -> str:
+    """``margin_<condition>.png``; with several margins, ``margin_<condition>_<key>.png``."""
+    return f"margin_{condition}" + (f"_{m.key}" if cfg.margin_array else "") + f".{fmt}"
+
+
 def margin_plots(cfg, S: dict, out: str, fmt: str) -> None:
-    """``plots/margin_<condition>.png``: the p95 error of each law's best set (the lowest median
+    """Per margin and condition: the p95 error of each law's best set (the lowest median
     error on the condition) against the margin's key, the tolerance and each critical value."""
     import matplotlib
 
@@ -184,37 +192,39 @@ def margin_plots(cfg, S: dict, out: str, fmt: str) -> None:
     import matplotlib.pyplot as plt
     import matplotlib.ticker
 
-    M, m = S["margins"], cfg.margin
+    from .margin import records
+
     colors = {law: f"C{i}" for i, law in enumerate(cfg.controllers)}
-    u = key_unit(m.key)
-    for c in S["conditions"]:
-        fig, ax = plt.subplots(figsize=(8.5, 4.6), constrained_layout=True)
-        for law in cfg.controllers:
-            mine = [e for e in S["entries"] if e.split("/")[0] == law and e in M and c in M[e]]
-            if not mine:
-                continue
-            e = min(mine, key=lambda x: S["per_condition"][c][x]["median_all"])
-            r = M[e][c]
-            xs = [p["value"] for p in r["curve"]]
-            ys = [1e3 * p["p95_error"] if np.isfinite(p["p95_error"]) else np.nan for p in r["curve"]]
-            ax.plot(xs, ys, "o-", color=colors[law], label=f"{e}: {margin_cell(r)}")
-            if r["value"] is not None:
-                ax.axvline(r["value"], color=colors[law], ls=":", lw=1)
-        ax.axhline(1e3 * cfg.tolerance, color="k", ls="--", lw=0.8, label=f"tolerance {1e3 * cfg.tolerance:g} mm")
-        if not m.integer:
-            ax.set_xscale("log")
-        ax.set_yscale("log")
-        for axis in ([ax.xaxis] if not m.integer else []) + [ax.yaxis]:
-            # 1-2-5 labels, none overlapping (matplotlib's minor labels collide on a short log axis).
-            axis.set_major_locator(matplotlib.ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
-            axis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-            axis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.set_xlabel(f"{m.key}" + (f" [{u}]" if u and u != "-" else "") + " (dotted: each critical value)")
-        ax.set_ylabel("p95 of max |e| in the steady-state window [mm]")
-        ax.set_title(f"{cfg.name}: {c}, margin on {m.key} ({cfg.n_samples} draws, {100 * m.share:g} % must hold)")
-        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-        save_figure(fig, os.path.join(out, "plots", f"margin_{c}.{fmt}"))
-        plt.close(fig)
+    for m, M in records(cfg, S["margins"]):
+        u = key_unit(m.key)
+        for c in S["conditions"]:
+            fig, ax = plt.subplots(figsize=(8.5, 4.6), constrained_layout=True)
+            for law in cfg.controllers:
+                mine = [e for e in S["entries"] if e.split("/")[0] == law and e in M and c in M[e]]
+                if not mine:
+                    continue
+                e = min(mine, key=lambda x: S["per_condition"][c][x]["median_all"])
+                r = M[e][c]
+                xs = [p["value"] for p in r["curve"]]
+                ys = [1e3 * p["p95_error"] if np.isfinite(p["p95_error"]) else np.nan for p in r["curve"]]
+                ax.plot(xs, ys, "o-", color=colors[law], label=f"{e}: {margin_cell(r)}")
+                if r["value"] is not None:
+                    ax.axvline(r["value"], color=colors[law], ls=":", lw=1)
+            ax.axhline(1e3 * cfg.tolerance, color="k", ls="--", lw=0.8, label=f"tolerance {1e3 * cfg.tolerance:g} mm")
+            if not m.integer:
+                ax.set_xscale("log")
+            ax.set_yscale("log")
+            for axis in ([ax.xaxis] if not m.integer else []) + [ax.yaxis]:
+                # 1-2-5 labels, none overlapping (matplotlib's minor labels collide on a short log axis).
+                axis.set_major_locator(matplotlib.ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+                axis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+                axis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            ax.set_xlabel(f"{m.key}" + (f" [{u}]" if u and u != "-" else "") + " (dotted: each critical value)")
+            ax.set_ylabel("p95 of max |e| in the steady-state window [mm]")
+            ax.set_title(f"{cfg.name}: {c}, margin on {m.key} ({cfg.n_samples} draws, {100 * m.share:g} % must hold)")
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+            save_figure(fig, os.path.join(out, "plots", margin_plot_name(cfg, m, c, fmt)))
+            plt.close(fig)
 
 
 def _lim(x) -> str:

@@ -113,6 +113,8 @@ NO_GRADIENT = ("settling_time", "diverged", "diverged_time", "diverged_cause", "
 # Keys a run may tune: the law's and the observer's numbers (gains, bounds, adaptation
 # rates, bandwidths). The plant, reference and disturbance are what the gains must hold
 # against, not design choices.
+# The methods that evaluate the surrogate's gradient (and so need its cost measured).
+GRADIENT_METHODS = ("gradient", "alpha", "guided_es")
 TUNABLE_SECTIONS = ("controller", "observer")
 # User numbers that reach the objective, its tables and figures: bounded, so that no run ends
 # in an overflow after its compute (a weight of 1e308 made the objective infinite).
@@ -231,6 +233,11 @@ class TuneConfig:
     @property
     def keys(self) -> list[str]:
         return [p.key for p in self.params]
+
+    @property
+    def uses_gradient(self) -> bool:
+        """Whether the method or its baseline evaluates the surrogate's gradient."""
+        return bool({self.method, self.baseline} & set(GRADIENT_METHODS))
 
     @property
     def limits(self) -> list[float]:

@@ -33,7 +33,7 @@ from ..plotting import save_figure
 from ..runspec import test_hook, write_table
 from ..metrics import UNITS
 from ..scenarios import get_spec
-from .config import TRAIN, UNCONSTRAINED, TuneConfig, limit_name, objective_unit
+from .config import TEST, TRAIN, UNCONSTRAINED, TuneConfig, limit_name, objective_unit
 from .methods import METHODS, fpe
 from .report import gains_text
 from .run import Tuner, heldout_values, run_method
@@ -54,7 +54,7 @@ def sample_period(cfg: TuneConfig) -> float:
 def _row(cfg: TuneConfig, tuner: Tuner, name: str, limit: float, u, J_test_pen: float, m, i: int) -> dict:
     """A point's held-out numbers: the unpenalised objective and its terms, every constraint."""
     T = len(cfg.objective)
-    vals = heldout_values(cfg, m, i)
+    vals = heldout_values(cfg, m, i, tuner.failures(TEST))
     terms = vals[:T]
     objective = float(sum(t.weight * v for t, v in zip(cfg.objective, terms)))
     front_value = vals[-1]
@@ -87,7 +87,7 @@ def train_values(tuner: Tuner, u) -> tuple[float, list]:
     b, real, _ = tuner.problem.batch(TRAIN)
     J, m = tuner.evaluate([u], b, real)
     m_host = jax.tree.map(lambda a: np.asarray(a)[:, : tuner.n], m)  # the padding left out
-    return float(np.asarray(J)[0]), heldout_values(tuner.cfg, m_host, 0)
+    return float(np.asarray(J)[0]), heldout_values(tuner.cfg, m_host, 0, tuner.failures(TRAIN))
 
 
 def point_schema(cfg: TuneConfig, name: str, limit: float):

@@ -1,9 +1,12 @@
 """Robust objectives over a batch of rollouts: ``sum_i weight_i * reduce_i(metric_i)``.
 
-Each reduction reads the metric of every rollout and a ``valid`` mask (alive, finite
-and not padding) and ignores the rest. Masked entries enter through ``where``
-only, never a product, so that a diverged rollout's inf or NaN reaches neither the
-value nor its derivative (``0 * inf`` is NaN).
+Each reduction reads the metric of every rollout and a mask of the rollouts it scores
+(real, not padding) and ignores the rest. A diverged rollout scores the failure values of
+:func:`ehss_jax.metrics.failure_values` (a bound no rollout that held can pass), so that a
+gain set is never ranked on its surviving draws alone; its gradient is masked (left out
+of the sum, counted and reported). Masked entries enter through ``where`` only, never a
+product, so that a diverged rollout's inf or NaN reaches neither the value nor its
+derivative (``0 * inf`` is NaN).
 
 - ``mean``: the mean over valid rollouts;
 - ``max``: the largest (a subgradient: the worst rollout's);
@@ -94,15 +97,22 @@ def violation(cvals, limits):
     return jnp.sum(jnp.maximum(rel, 0.0))
 
 
-def from_values(terms, X, diverged, real, cons=(), limits=(), rho=0.0):
+def from_values(terms, X, diverged, real, cons=(), limits=(), rho=0.0, X_fail=None):
     """``(J, values, valid mask)`` from the metrics ``X`` (``(T + K, n)``) of the terms and
     then the constraints: ``J`` penalised by the constraints at ``limits`` (``(K,)``,
     traced), ``values`` the terms' and then the constraints' reductions.
 
-    Valid rollouts are real (not padding), not diverged, and finite in every row."""
+    Valid rollouts are real (not padding), not diverged, and finite in every row. With
+    ``X_fail`` (``(T + K, n)``: :func:`ehss_jax.metrics.failure_values`), an invalid real
+    rollout scores those values, constants of the gains (no derivative, through ``where``);
+    without, it is left out of every reduction."""
     valid = real & ~diverged & jnp.all(jnp.isfinite(X), axis=0)
+    scored = valid
+    if X_fail is not None:
+        X = jnp.where(valid[None, :], X, X_fail)
+        scored = real
     rows = list(terms) + list(cons)
-    values = jnp.stack([reduce(t, X[i], valid) for i, t in enumerate(rows)])
+    values = jnp.stack([reduce(t, X[i], scored) for i, t in enumerate(rows)])
     w = jnp.asarray([t.weight for t in terms], jnp.float64)
     J = jnp.sum(w * values[: len(terms)])
     if cons:
@@ -110,10 +120,10 @@ def from_values(terms, X, diverged, real, cons=(), limits=(), rho=0.0):
     return J, values, valid
 
 
-def evaluate(terms, metrics, real, cons=(), limits=(), rho=0.0):
+def evaluate(terms, metrics, real, cons=(), limits=(), rho=0.0, X_fail=None):
     """``(J, values, valid mask)`` of :func:`from_values` for a batch of ``Metrics``."""
     rows = list(terms) + list(cons)
-    return from_values(terms, term_values(metrics, rows), metrics.diverged, real, cons, limits, rho)
+    return from_values(terms, term_values(metrics, rows), metrics.diverged, real, cons, limits, rho, X_fail)
 
 
 def per_sample_score(terms, metrics):

@@ -22,6 +22,7 @@ import numpy as np
 from .. import gradients
 from .. import runspec as R
 from ..closed_loop import Scenario, rollout
+from ..metrics import failure_values
 from ..scenarios import getter
 from . import objective as O
 from .config import TRAIN, TuneConfig
@@ -140,9 +141,19 @@ class Problem:
         """The config's own limits ``(K,)``."""
         return jnp.asarray(self.cfg.limits, jnp.float64).reshape(len(self.cons))
 
-    def _J(self, X, diverged, real, limits):
+    def _J(self, X, diverged, real, limits, X_fail):
         limits = self.default_limits() if limits is None else limits
-        return O.from_values(self.terms, X, diverged, real, self.cons, limits, self.cfg.penalty)
+        return O.from_values(self.terms, X, diverged, real, self.cons, limits, self.cfg.penalty, X_fail)
+
+    @staticmethod
+    def failure_rows(batch, rows):
+        """What each rollout of ``batch`` scores in ``rows``' metrics if it diverges
+        (:func:`ehss_jax.metrics.failure_values`), ``(T + K, n)``; the gains do not enter."""
+        def one(s):
+            f = failure_values(s)
+            return jnp.stack([jnp.asarray(f[t.metric], jnp.float64) for t in rows])
+
+        return batch.map(one).T
 
     def value_and_grad(self, u, batch, real, phis, limits=None) -> "GradEval":
         """The surrogate's objective and gradient at ``u`` (:class:`GradEval`).
@@ -155,6 +166,7 @@ class Problem:
         reverse mode differentiates with respect to a per-rollout copy of the gains,
         whose gradient rows are the ``c_i``."""
         rows = list(self.terms) + list(self.cons)
+        X_fail = self.failure_rows(batch, rows)
         if self.mode == "forward":
             def X_of(u_):
                 m = self.metrics(self.box.decode(u_), batch, phis)
@@ -165,7 +177,7 @@ class Problem:
                                        out_axes=(None, 0, None))(basis)
 
             def J_of_X(X_):
-                J, vals, valid = self._J(X_, diverged, real, limits)
+                J, vals, valid = self._J(X_, diverged, real, limits, X_fail)
                 return J, (vals, valid)
 
             (J, (vals, valid)), dJdX = jax.value_and_grad(J_of_X, has_aux=True)(X)
@@ -175,7 +187,7 @@ class Problem:
 
             def J_of_rows(V):
                 m = self.metrics(V, batch, phis)
-                J, vals, valid = self._J(O.term_values(m, rows), m.diverged, real, limits)
+                J, vals, valid = self._J(O.term_values(m, rows), m.diverged, real, limits, X_fail)
                 return J, (vals, valid)
 
             (J, (vals, valid)), gV = jax.value_and_grad(J_of_rows, has_aux=True)(
@@ -204,10 +216,11 @@ class Problem:
         """``J`` of each candidate row of values ``V`` (``(C, P)``), penalised at its row of
         ``limits`` (``(C, K)``), with its per-rollout ``Metrics``."""
         rows = list(self.terms) + list(self.cons)
+        X_fail = self.failure_rows(batch, rows)
 
         def one(v, lim):
             m = self.metrics(v, batch, phis)
-            return self._J(O.term_values(m, rows), m.diverged, real, lim)[0], m
+            return self._J(O.term_values(m, rows), m.diverged, real, lim, X_fail)[0], m
 
         lims = jnp.broadcast_to(self.default_limits(), (V.shape[0], len(self.cons))) if limits is None else limits
         J, m = jax.vmap(one)(V, lims)

@@ -224,6 +224,7 @@ def _cost_lines(cfg: TuneConfig, result: dict) -> list:
     cost = result["cost"]
     meas = cost["measured"]
     how = ("pinned by the config" if meas.get("pinned") else
+           "no gradient in this run, nothing to measure" if "ratio" not in meas and not cfg.uses_gradient else
            "measured by the interrupted run this one resumed" if "ratio" not in meas else
            f"measured in this run: gradient call {meas['gradient_s']:.3g} s against forward call "
            f"{meas['forward_s']:.3g} s, ratio {meas['ratio']:.3g}, rounded up to a quarter")

@@ -44,8 +44,6 @@ from .methods import METHODS, STEP_CAP, GradientState, fpe, norm
 from .problem import Problem, make_grad_fn, make_objective_many
 
 CHECKPOINT = "checkpoint.npz"
-# The methods that evaluate the surrogate's gradient (and so need its cost measured).
-GRADIENT_METHODS = ("gradient", "alpha", "guided_es")
 
 
 def build_optimizer(cfg: TuneConfig, steps: int | None = None):
@@ -344,6 +342,21 @@ class Tuner:
         b, real, _ = self.problem.batch(TRAIN, None, n)
         return np.asarray(self.evaluate(list(us), b, real)[0], float)
 
+    def failures(self, stream: str) -> np.ndarray:
+        """What each draw of ``stream`` scores in the objective's terms and then the
+        constraints' metrics if it diverges (:func:`ehss_jax.metrics.failure_values`),
+        ``(T + K, n)``, padding left out."""
+        from ..metrics import failure_values
+
+        n = self.cfg.n_test if stream == TEST else self.n
+        f = failure_values(self.problem.host_batch(stream))
+
+        def col(v):
+            v = np.asarray(v, float)
+            return np.broadcast_to(v, (n,)) if v.ndim == 0 else v[:n]
+
+        return np.stack([col(f[t.metric]) for t in list(self.problem.terms) + list(self.problem.cons)])
+
     def deployed_train(self, u) -> float:
         return float(self.deployed([u])[0])
 
@@ -384,7 +397,7 @@ class Tuner:
         noise. A config's ``fpe_per_grad_rollout`` pins it instead."""
         if self.fpe_per_grad is not None:
             return
-        if not ({self.cfg.method, self.cfg.baseline} & set(GRADIENT_METHODS)):
+        if not self.cfg.uses_gradient:
             # Nothing in this run evaluates a gradient: no gradient program to compile and time.
             self.fpe_per_grad = 1.0
             return
@@ -533,20 +546,22 @@ def difference_word(pw: dict) -> str:
     return "better" if pw["low"] > 0.5 else "worse" if pw["high"] < 0.5 else "no difference"
 
 
-def heldout_values(cfg: TuneConfig, m, i: int) -> list[float]:
+def heldout_values(cfg: TuneConfig, m, i: int, X_fail) -> list[float]:
     """The reductions of the objective's terms and then of the constraints for gain set ``i``
-    of the per-rollout metrics ``m`` (rows: gain sets; columns: draws, no padding)."""
+    of the per-rollout metrics ``m`` (rows: gain sets; columns: draws, no padding), a diverged
+    draw scoring its column of ``X_fail`` (:meth:`Tuner.failures`)."""
     mi = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[i]), m)
     real = jnp.ones(np.shape(mi.diverged)[0], bool)
     lim = jnp.asarray(cfg.limits, jnp.float64).reshape(len(cfg.constraints))
-    return [float(v) for v in O.evaluate(cfg.objective, mi, real, cfg.constraints, lim, cfg.penalty)[1]]
+    return [float(v) for v in O.evaluate(cfg.objective, mi, real, cfg.constraints, lim, cfg.penalty,
+                                         jnp.asarray(X_fail))[1]]
 
 
-def constraint_rows(cfg: TuneConfig, m, labels: dict) -> list[dict]:
+def constraint_rows(cfg: TuneConfig, m, labels: dict, X_fail) -> list[dict]:
     """Per constraint: its limit, its held-out value at each gain set (``labels``: name -> row of
     ``m``) and whether each meets it."""
     T = len(cfg.objective)
-    vals = {name: heldout_values(cfg, m, i)[T:] for name, i in labels.items()}
+    vals = {name: heldout_values(cfg, m, i, X_fail)[T:] for name, i in labels.items()}
     out = []
     for k, c in enumerate(cfg.constraints):
         row = {"constraint": c.label, "max": c.max}
@@ -566,9 +581,10 @@ def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, resu
     out)."""
     n, T = cfg.n_test, len(cfg.objective)
     labels = [t.label for t in cfg.objective]
-    rows = {"initial": heldout_values(cfg, m, 0)[:T], "tuned": heldout_values(cfg, m, 1)[:T]}
+    fails = tuner.failures(TEST)
+    rows = {"initial": heldout_values(cfg, m, 0, fails)[:T], "tuned": heldout_values(cfg, m, 1, fails)[:T]}
     if base["u"] is not None:
-        rows["baseline"] = heldout_values(cfg, m, 3)[:T]
+        rows["baseline"] = heldout_values(cfg, m, 3, fails)[:T]
     pw = paired(scores(score[1]), scores(score[0]), seed=cfg.seed)
     vb = paired(scores(score[3]), scores(score[1]), seed=cfg.seed) if base["u"] is not None else None
     overfit = baseline_overfit(result["objective"], result["baseline"], vb)
@@ -593,6 +609,10 @@ def _verdict(cfg: TuneConfig, tuner: Tuner, us: list, base: dict, m, score, resu
                                                           "verdict": difference_word(vb)},
             "terms": [{"term": lab, **{k: v[i] for k, v in rows.items()}} for i, lab in enumerate(labels)],
             "trained_on_pure_sign": pure, "baseline_overfit": bool(overfit)}
+
+
+# A held-out objective above this multiple of the training one is flagged as overfit.
+OVERFIT = 2.0
 
 
 def warnings(cfg: TuneConfig, r: dict) -> list[str]:
@@ -648,6 +668,16 @@ def warnings(cfg: TuneConfig, r: dict) -> list[str]:
     o = r["objective"]
     if not o["test_final"] < o["test_initial"]:
         w.append("tuning did not improve the held-out objective")
+    tm = r.get("test_metrics", {})
+    n_div = (tm.get("final") or {}).get("diverged", 0)
+    if n_div:
+        w.append(f"the tuned gains diverge on {n_div} of {r['n_test']} held-out draws (initial gains: "
+                 f"{(tm.get('initial') or {}).get('diverged', 0)}); each scores the failure values in the objective "
+                 "and is left out of the medians")
+    if o["train_final"] > 0 and o["test_final"] > OVERFIT * o["train_final"]:
+        w.append(f"the held-out objective ({o['test_final']:.4g}) is {o['test_final'] / o['train_final']:.3g}x the "
+                 f"training one ({o['train_final']:.4g}): the gains fit the {r['n_train']} training draws, not the "
+                 "distribution; raise n_train")
     b = r["baseline"]
     if b["test_final"] is not None and b["test_final"] < o["test_final"] and (not vb or vb["low"] > 0.5):
         w.append(f"the gradient-free baseline ({b['method']}) beat the tuner ({r['method']}) on the held-out draws "
@@ -768,7 +798,7 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "devices": len(tuner.devices),
     }
     result["constraints"] = constraint_rows(cfg, m, {"initial": 0, "tuned": 1, **({"baseline": 3} if base["u"] is not None
-                                                                                else {})})
+                                                                                else {})}, tuner.failures(TEST))
     result["verdict"] = _verdict(cfg, tuner, us, base, m, score, result)
     result["warnings"] = warnings(cfg, result)
     # This invocation's wall time from start to end, compiles included (a resumed run's
