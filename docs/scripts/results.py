@@ -158,13 +158,38 @@ def claims_tables() -> dict:
     return out
 
 
+def _claim_rows(md: str) -> dict:
+    """``{(scenario, metric, thesis says, criterion): (measured, holds)}`` of a claims file."""
+    out = {}
+    for line in md.splitlines():
+        cells = [c.strip() for c in re.split(r"(?<!\\)\|", line)[1:-1]]
+        if len(cells) == 6 and cells[0] != "scenario" and not set(cells[0]) <= set("-"):
+            out[(cells[0], cells[1], cells[3], cells[4])] = (cells[2], cells[5] == "yes")
+    return out
+
+
+def claims_changed() -> dict:
+    """The claims whose verdict differs between the ideal loop and the typical profile."""
+    ideal = _claim_rows(open(os.path.join(ROOT, "results", "claims.md")).read())
+    typ = _claim_rows(open(os.path.join(ROOT, "results", "claims-typical.md")).read())
+    rows = ["| scenario | thesis says | criterion | ideal loop | typical hardware |", "|---|---|---|---|---|"]
+    word = lambda h: "holds" if h else "**fails**"  # noqa: E731
+    for k, (m0, h0) in ideal.items():
+        if k in typ and typ[k][1] != h0:
+            rows.append(f"| {k[0]} | {k[2]} | {k[3]} | {m0}: {word(h0)} | {typ[k][0]}: {word(typ[k][1])} |")
+    held = (sum(h for _, h in ideal.values()), sum(h for _, h in typ.values()), len(ideal))
+    return {"claims-changed.md": note("results/claims.md and results/claims-typical.md")
+            + f"{held[0]} of {held[2]} criteria hold on the ideal loop, {held[1]} on the typical profile; "
+            f"{len(rows) - 2} change their verdict:\n\n" + "\n".join(rows) + "\n"}
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bench", help="an 'ehss bench sweeps/bench-smc-vs-backstepping.toml' folder")
     ap.add_argument("--hardware", help="an 'ehss bench sweeps/bench-hardware.toml' folder")
     ap.add_argument("--bench-tune", help="an 'ehss bench sweeps/bench-tune.toml --tune' folder")
     args = ap.parse_args(argv)
-    tables = claims_tables()
+    tables = {**claims_tables(), **claims_changed()}
     if args.bench:
         tables.update(bench_tables(args.bench))
         tables.update(fronts_table(args.bench))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import time
 
 from .._runcli import add_run_flags, check_out_path, default_out, fail, resolve_devices, run_folder
 from ..errors import ConfigError
@@ -133,78 +132,8 @@ def cmd_tune(args) -> int:
 
 
 def _dry_run(cfg, n_devices, compare: bool = False) -> int:
-    """The plan, and an estimate. Calibrated, each timed after its compile: the surrogate's
-    gradient call on the training draws (on a short horizon, scaled to the full one), and the
-    deployed law's forward call at the full horizon, for one gain set and for a population's
-    batch of them. Counted: every run the command makes (the method and
-    its baseline; under ``--compare`` every method and seed; under ``[tune.front]`` one run
-    per point), each at its budget in forward-pass equivalents (one fpe: one deployed
-    rollout), their held-out evaluations, the cost probe, the chaos measurement, the gradient
-    checks, and a compile per program (forward, gradient, held-out, a population's batch,
-    each chaos horizon)."""
-    import dataclasses
+    """The plan and its estimate (:mod:`ehss_jax.tune.estimate`), one JSON object."""
+    from .estimate import estimate
 
-    import jax
-
-    from .compare import CURVE_POINTS, planned
-    from .methods import METHODS
-    from .problem import TRAIN
-    from .run import Tuner
-
-    spec_tf = cfg.t_final()
-    ts = float(cfg.fixed.get("sim.ts", __import__("ehss_jax.scenarios", fromlist=["get_spec"]).get_spec(cfg.scenario).ts))
-    h_cal = min(spec_tf, 2000 * ts)
-    scale = spec_tf / h_cal
-    tuner = Tuner(dataclasses.replace(cfg, curriculum=()), n_devices)
-    b, real, _ = tuner.problem.batch(TRAIN, h_cal)
-    u = tuner.place(jax.numpy.asarray(tuner.u0))
-    phis = tuner.phis(0)
-
-    def timed(f, factor=1.0):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f())
-        t_compile = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        jax.block_until_ready(f())
-        return t_compile, (time.perf_counter() - t0) * factor
-
-    if cfg.front is not None:
-        runs = [cfg.method] * (len(cfg.front.limits) + 1)
-        held_out = 2 * len(runs)
-    elif compare:
-        runs = [name for name, _ in planned()]
-        held_out = CURVE_POINTS * len(runs) + 1
-    else:
-        runs = [cfg.method] + ([cfg.baseline] if cfg.baseline != "none" else [])
-        held_out = 4
-    c_grad, t_grad = timed(lambda: tuner.grad_fn(u, b, real, phis).g, scale)
-    # The deployed law at the full horizon: one gain set (a descent's evaluation), and a
-    # population's batch of them (CMA-ES's generation: one call for every candidate).
-    bf, realf, _ = tuner.problem.batch(TRAIN)
-    c_fwd, t_fwd = timed(lambda: tuner.evaluate([tuner.u0], bf, realf)[0])
-    t_roll = t_fwd / cfg.n_train  # one fpe [s], evaluated one gain set at a time
-    pops = {r: METHODS[r].population(len(cfg.params), cfg) for r in set(runs) if hasattr(METHODS[r], "population")}
-    t_pop = {}
-    for r, n in pops.items():
-        c, t = timed(lambda n=n: tuner.evaluate([tuner.u0] * n, bf, realf)[0])
-        t_pop[r] = (c, t / (n * cfg.n_train))  # (its compile, one fpe inside a generation)
-    fpe_per_grad = cfg.fpe_per_grad_rollout or t_grad / t_fwd
-    budget = cfg.budget if cfg.budget is not None else cfg.steps * cfg.n_train * (fpe_per_grad + 1.5)
-    horizons = [h for h in (0.1, 0.25, 0.5, 1.0, 2.0) if h < spec_tf] + [spec_tf] if cfg.chaos else []
-    fixed = (3 * (t_fwd + t_grad)  # the cost probe: the best of three of each
-             + sum(h / spec_tf for h in horizons) * t_grad  # the chaos measurement
-             + 2 * 2 * len(cfg.params) * t_fwd)  # central differences at the first and last step
-    compiles = c_fwd * 2 + sum(c for c, _ in t_pop.values()) + c_grad * (1 + len(horizons))
-    est = (sum(budget * (t_pop[r][1] if r in t_pop else t_roll) for r in runs)
-           + held_out * cfg.n_test * t_roll + fixed + compiles)
-    steps = cfg.steps if cfg.budget is None else None
-    info = {"controller": cfg.controller, "scenario": cfg.scenario, "method": cfg.method, "optimizer": cfg.optimizer,
-            "params": cfg.keys,
-            "gradient_mode": tuner.problem.mode, "steps": steps, "budget_fpe": cfg.budget, "n_train": cfg.n_train,
-            "n_test": cfg.n_test, "starts": cfg.starts, "screen": cfg.screen, "sample_periods": int(round(spec_tf / ts)),
-            "baseline": cfg.baseline, "devices": len(tuner.devices), "runs": len(runs),
-            "calibration_s_per_forward": t_fwd, "calibration_s_per_gradient": t_grad,
-            "calibration_compile_s": {"forward": c_fwd, "gradient": c_grad},
-            "estimated_s": est}
-    print(json.dumps(info, indent=1))
+    print(json.dumps(estimate(cfg, n_devices, compare), indent=1))
     return 0

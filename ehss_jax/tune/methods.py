@@ -30,6 +30,7 @@ the fpe spent and the best deployed training objective so far with its gains.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 
@@ -863,16 +864,34 @@ class _Population:
                                                              "best_u": np.asarray(best_u).tolist()},))
 
 
+# One strategy object per shape and setting: evosax compiles ask and tell per object, so a new
+# object per run recompiled them (about 1.2 s each) for every point of a front and every seed of
+# a comparison.
+@functools.lru_cache(maxsize=32)
+def cmaes_strategy(pop: int, P: int):
+    from evosax.algorithms import CMA_ES
+
+    es = CMA_ES(population_size=pop, solution=jnp.zeros(P))
+    return es, es.default_params.replace(std_init=0.25)  # a quarter of the box
+
+
+@functools.lru_cache(maxsize=32)
+def guided_es_strategy(pop: int, P: int, learning_rate: float, sigma: float):
+    import optax
+    from evosax.algorithms import GuidedES as _GES
+
+    es = _GES(population_size=pop, solution=jnp.zeros(P), subspace_dims=1, optimizer=optax.adam(learning_rate),
+              std_schedule=optax.constant_schedule(sigma))
+    return es, es.default_params
+
+
 class CMAES(_Population):
     """CMA-ES from evosax, started at the initial gains with a quarter of the box as its step."""
 
     name = "cmaes"
 
     def _init(self, oracle, key, pop, P, u):
-        from evosax.algorithms import CMA_ES
-
-        self._es = CMA_ES(population_size=pop, solution=jnp.zeros(P))
-        self._params = self._es.default_params.replace(std_init=0.25)  # a quarter of the box
+        self._es, self._params = cmaes_strategy(pop, P)
         key, k0 = jax.random.split(key)
         return key, self._es.init(k0, jnp.asarray(u), self._params)
 
@@ -907,13 +926,7 @@ class GuidedES(_Population):
         return u, J, r
 
     def _init(self, oracle, key, pop, P, u):
-        import optax
-        from evosax.algorithms import GuidedES as _GES
-
-        cfg = oracle.cfg
-        self._es = _GES(population_size=pop, solution=jnp.zeros(P), subspace_dims=1,
-                        optimizer=optax.adam(cfg.learning_rate), std_schedule=optax.constant_schedule(cfg.sigma))
-        self._params = self._es.default_params
+        self._es, self._params = guided_es_strategy(pop, P, float(oracle.cfg.learning_rate), float(oracle.cfg.sigma))
         key, k0 = jax.random.split(key)
         return key, self._es.init(k0, jnp.asarray(u), self._params)
 

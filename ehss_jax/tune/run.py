@@ -269,6 +269,8 @@ class Tuner:
     (:mod:`ehss_jax.tune.methods`): the deployed law's training objective, the surrogate's
     gradient, finite-difference checks, and what a gradient rollout costs."""
 
+    CHAOS_HORIZONS = (0.1, 0.25, 0.5, 1.0, 2.0)  # [s], those within sim.t_final, then the full one
+
     def __init__(self, cfg: TuneConfig, n_devices: int | None = None):
         self.cfg = cfg
         # One optimisation: under jax.distributed every process runs it on one mesh of
@@ -452,13 +454,13 @@ class Tuner:
         of :meth:`held_out`, so that a curve's last point is the run's final number to the bit."""
         return np.array([self.held_out([u])[0][0] for u in us], float)
 
-    def chaos(self, horizons=(0.1, 0.25, 0.5, 1.0, 2.0)) -> dict:
+    def chaos(self, horizons=None) -> dict:
         """How the surrogate's per-draw gradient grows with the horizon at the initial gains:
         per horizon [s] (those within ``sim.t_final``), the median and largest norm of the
         per-draw contributions ``|c_i|`` and how many were not finite; and the growth rate
         [1/s] of the median norm, a least-squares fit of its log against the horizon."""
         T = self.cfg.t_final()
-        hs = [h for h in horizons if h < T - 1e-12] + [T]
+        hs = [h for h in (horizons or self.CHAOS_HORIZONS) if h < T - 1e-12] + [T]
         rows = []
         for h in hs:
             b, real, _ = self.problem.batch(TRAIN, h)
