@@ -47,15 +47,22 @@ def main() -> int:
     for name in a.cases.split(","):
         cmd = CASES[name]
         _, out = ehss([*cmd, "--dry-run"])
-        est = json.loads(out)["estimated_s"]
+        plan = json.loads(out)
+        est = plan["estimated_s"]
         d = tempfile.mkdtemp(prefix=f"dry-run-{name}-")
         try:
             wall, _ = ehss([*cmd, "--out", os.path.join(d, "run"), "--no-progress"])
+            tj = os.path.join(d, "run", "tune.json")
+            split = json.load(open(tj)).get("wall_split_s") if os.path.exists(tj) else None
         finally:
             shutil.rmtree(d, ignore_errors=True)
-        rows[name] = {"estimated_s": est, "wall_s": wall, "ratio": est / wall, "met": abs(est / wall - 1) <= TARGET}
+        rows[name] = {"estimated_s": est, "wall_s": wall, "ratio": est / wall, "met": abs(est / wall - 1) <= TARGET,
+                      "estimated_parts_s": plan.get("estimated_parts_s"), "run_split_s": split}
         if not a.json:
             print(f"{name:8s} estimated {est:7.1f} s  ran {wall:7.1f} s  ratio {est / wall:.2f}", flush=True)
+            for k, v in (("estimate", plan.get("estimated_parts_s")), ("run", split)):
+                if v:
+                    print(f"         {k}: " + ", ".join(f"{p} {t:.1f}" for p, t in v.items()), flush=True)
     out = {"cases": rows, "target": f"within {TARGET:.0%}", "met": all(r["met"] for r in rows.values())}
     if a.json:
         print(json.dumps(out, indent=1))

@@ -59,6 +59,7 @@ def test_the_critical_bandwidth_equals_an_independent_bisection(bench):
     # 5 mm at 640 Hz: the search reports the smallest value that holds, scanning up from the low
     # end); bisect its crossing of the tolerance.
     assert not r["holds_at_high"] and not _holds(640.0)
+    assert r["fails_past"] == [640.0]  # named, not hidden behind "at least"
     lo, hi = 20.0, 320.0
     assert not _holds(lo) and _holds(hi)
     for _ in range(30):
@@ -70,6 +71,7 @@ def test_the_critical_bandwidth_equals_an_independent_bisection(bench):
     assert r["high"] / r["low"] <= 2.0 ** (1 / 32) * (1 + 1e-9)
     md = (bench / "bench.md").read_text()
     assert "## Margin on `plant.valve_bandwidth`" in md and f"at least {r['value']:.4g} Hz" in md
+    assert "fails again at 640 Hz" in md
     assert (bench / "plots" / "margin_fixed.png").exists()
 
 

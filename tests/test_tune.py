@@ -675,3 +675,20 @@ def test_the_dry_run_counts_the_programs_the_run_compiles(tmp_path, capsys, extr
     count = lambda name: sum(f"compilation of jit({name})" in m for m in seen)  # noqa: E731
     assert count("objective_many") == planned["forward_programs"], (seen, planned)
     assert count("value_and_grad") == planned["gradient_programs"], planned
+
+
+def test_divergence_and_overfitting_are_warned(small_run):
+    """The tuned gains' held-out divergences and a held-out objective over twice the training
+    one each get a warning; the run as it came gets neither (nothing diverged, no gap)."""
+    import copy
+
+    from ehss_jax.tune.run import OVERFIT, warnings
+
+    cfg, _, r = small_run
+    assert not any("diverge on" in w or "training one" in w for w in warnings(cfg, r))
+    bad = copy.deepcopy(r)
+    bad["test_metrics"]["final"]["diverged"] = 3
+    bad["objective"]["test_final"] = 1.01 * OVERFIT * bad["objective"]["train_final"]
+    w = warnings(cfg, bad)
+    assert any(f"diverge on 3 of {cfg.n_test} held-out draws" in x for x in w), w
+    assert any("fit the" in x and "raise n_train" in x for x in w), w

@@ -13,8 +13,9 @@ table is copied by hand.
 - always: ``results/claims.md`` and ``results/claims-typical.md`` (``ehss claims --out ...``),
   split into their chapters.
 
-Each table goes to ``docs/results/tables/<name>.md``, which the pages include; a table whose
-source is not given is left as it is.
+Each table goes to ``docs/results/tables/<name>.md``, which the pages include, and into each
+``<!-- results:<name>.md -->`` block of README.md; a table whose source is not given is left as
+it is.
 """
 
 from __future__ import annotations
@@ -148,6 +149,100 @@ def hardware_table(folder: str) -> dict:
     return {"hardware.md": note(f"{folder}/bench.json") + "\n".join(rows) + "\n"}
 
 
+def _law_best(j: dict, c: str) -> dict:
+    """Per law, its best gain set on condition ``c`` (the lowest median error; a diverged draw
+    infinite): ``{law: entry}``."""
+    pc = j["per_condition"][c]
+    best = {}
+    for e in j["entries"]:
+        law = e.split("/")[0]
+        if law not in best or pc[e]["median_all"] < pc[best[law]]["median_all"]:
+            best[law] = e
+    return best
+
+
+def _pair(j: dict, c: str, a: str, b: str):
+    """``(P(a beats b), low, high)`` on condition ``c`` from bench.json's pairs."""
+    for p in j["pairs"] + j.get("best_pairs", []):
+        if p["condition"] == c and {p["a"], p["b"]} == {a, b}:
+            if p["a"] == a:
+                return p["p_a_beats_b"], p["low"], p["high"]
+            return 1 - p["p_a_beats_b"], 1 - p["high"], 1 - p["low"]
+    return None
+
+
+def _cell(pc: dict, e: str) -> str:
+    s = pc[e]
+    sat = s["saturation_fraction"]
+    return (f"{_mm(s['max_abs_error_ss']['median'])} / {_mm(s['worst'])}"
+            + (f" ({s['diverged']} div.)" if s["diverged"] else "") + f", sat. {100 * sat:.0f} %")
+
+
+def _margin_cell(r) -> str:
+    if r is None:
+        return "-"
+    u = " Hz" if r["key"] == "plant.valve_bandwidth" else ""
+    if r["value"] is not None:
+        v = r["value"]
+        past = r.get("fails_past") or []
+        return (f">= {v:.3g}{u}" if r["direction"] == "min" else f"<= {v:.0f}") + (
+            f" [{r['low']:.3g}, {r['high']:.3g}]" if u else "") + (
+            f", fails at {', '.join(f'{x:.3g}' for x in past)}{u}" if past else "")
+    lo, hi = r["search"]
+    if any(p["holds"] for p in r["curve"]):
+        past = r.get("fails_past") or []
+        again = f", fails at {', '.join(f'{v:.3g}' for v in past)}{u}" if past else ""
+        return (f"holds at {lo:g}{u}" if r["direction"] == "min" else f"holds at {hi:g}") + again
+    return "holds nowhere"
+
+
+def hardware_verdict(folder: str) -> dict:
+    """The verdict per loop: each condition's best law with its paired probability against the
+    runner-up law; what ideal-loop tuning loses on the typical profile against hw tuning; each
+    law's valve and delay margins; the laws' ranks on the ideal loop and on typical."""
+    j = json.load(open(os.path.join(folder, "bench.json")))
+    src = note(f"{folder}/bench.json")
+    conds, pc = j["conditions"], j["per_condition"]
+    rows = ["| loop | best law (gain set) | median / worst [mm], saturated | P(beats the runner-up law's best) "
+            "[95 % interval] | runner-up |", "|---|---|---|---|---|"]
+    ranks = {}
+    for c in conds:
+        best = _law_best(j, c)
+        order = sorted(best.values(), key=lambda e: pc[c][e]["median_all"])
+        ranks[c] = [e.split("/")[0] for e in order]
+        a, b = order[0], order[1]
+        p = _pair(j, c, a, b)
+        pr = "-" if p is None else f"{p[0]:.2f} [{p[1]:.2f}, {p[2]:.2f}]"
+        rows.append(f"| {c} | {a} | {_cell(pc[c], a)} | {pr} | {b} ({_mm(pc[c][b]['max_abs_error_ss']['median'])} mm) |")
+    verdict = src + "\n".join(rows) + "\n"
+    laws = sorted({e.split("/")[0] for e in j["entries"]})
+    last = "typical"
+    rows = ["| law | ideal-tuned (`smooth`) on typical | hw-tuned (`hw`) on typical | P(hw beats smooth) [95 %] "
+            "| `smooth` on the ideal loop |", "|---|---|---|---|---|"]
+    for law in laws:
+        a, b = f"{law}/hw", f"{law}/smooth"
+        if a in pc[last] and b in pc[last]:
+            p = _pair(j, last, a, b)
+            pr = "-" if p is None else f"{p[0]:.2f} [{p[1]:.2f}, {p[2]:.2f}]"
+            rows.append(f"| {law} | {_cell(pc[last], b)} | {_cell(pc[last], a)} | {pr} | {_cell(pc['ideal'], b)} |")
+    loss = src + "\n".join(rows) + "\n"
+    M = j.get("margins") or {}
+    keys = ("plant.valve_bandwidth", "sim.delay")
+    cols = [(k, c) for k in keys for c in conds if any(k in M.get(e, {}).get(c, {}) for e in M)]
+    head = {"plant.valve_bandwidth": "slowest valve", "sim.delay": "longest delay [periods]"}
+    rows = ["| gain set | " + " | ".join(f"{head[k]}, {c}" for k, c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for e in j["entries"]:
+        if e in M:
+            rows.append(f"| {e} | " + " | ".join(_margin_cell(M[e].get(c, {}).get(k)) for k, c in cols) + " |")
+    margins = src + "\n".join(rows) + "\n"
+    rows = ["| loop | " + " | ".join(f"rank {i + 1}" for i in range(len(laws))) + " |", "|---" * (len(laws) + 1) + "|"]
+    for c in conds:
+        rows.append(f"| {c} | " + " | ".join(ranks[c]) + " |")
+    flips = src + "\n".join(rows) + "\n"
+    return {"hardware-verdict.md": verdict, "hardware-tuning-loss.md": loss, "hardware-margins.md": margins,
+            "hardware-ranks.md": flips}
+
+
 def claims_tables() -> dict:
     out = {}
     for name in ("claims", "claims-typical"):
@@ -183,6 +278,24 @@ def claims_changed() -> dict:
             f"{len(rows) - 2} change their verdict:\n\n" + "\n".join(rows) + "\n"}
 
 
+def readme(tables: dict) -> None:
+    """Each ``<!-- results:NAME -->`` ... ``<!-- /results -->`` block of README.md replaced by
+    the table NAME (a block whose table was not generated is left as it is)."""
+    path = os.path.join(ROOT, "README.md")
+    text = open(path).read()
+
+    def sub(m):
+        name = m.group(1)
+        return m.group(0) if name not in tables else f"<!-- results:{name} -->\n{tables[name]}<!-- /results -->"
+
+    new = re.sub(r"<!-- results:([\w.-]+) -->\n.*?<!-- /results -->", sub, text, flags=re.S)
+    if new != text:
+        with open(path + ".tmp", "w") as f:
+            f.write(new)
+        os.replace(path + ".tmp", path)
+        print("README.md")
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bench", help="an 'ehss bench sweeps/bench-smc-vs-backstepping.toml' folder")
@@ -195,8 +308,10 @@ def main(argv: list[str]) -> int:
         tables.update(fronts_table(args.bench))
     if args.hardware:
         tables.update(hardware_table(args.hardware))
+        tables.update(hardware_verdict(args.hardware))
     if args.bench_tune:
         tables.update(bench_tune_tables(args.bench_tune))
+    readme(tables)
     os.makedirs(OUT, exist_ok=True)
     for name, text in tables.items():
         path = os.path.join(OUT, name)

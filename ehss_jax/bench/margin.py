@@ -287,7 +287,10 @@ def summary(m: Margin, curve: dict) -> dict:
     if fail is not None and hold is not None:
         value = hold
         lo, hi = sorted((fail, hold))
+    # Values past the first that holds (scanning from the end that should fail) that fail again:
+    # the error need not be monotone in the key, and "at least X" must not hide them.
+    past = [] if hold is None else [v for v in vals if not holds[v] and (v > hold if m.direction == "min" else v < hold)]
     return {"key": m.key, "value": value, "low": lo, "high": hi, "holds_at_low": holds[vals[0]],
-            "holds_at_high": holds[vals[-1]], "share": m.share, "direction": m.direction,
+            "holds_at_high": holds[vals[-1]], "fails_past": past, "share": m.share, "direction": m.direction,
             "search": [m.low, m.high], "curve": [{"value": v, "holds": holds[v], "p95_error": curve[v][1]}
                                                for v in vals]}

@@ -144,12 +144,14 @@ def margin_cell(r: dict) -> str:
     u = key_unit(r["key"])
     u = "" if u in ("", "-") else f" {u}"
     lo, hi = r["search"]
+    past = r.get("fails_past") or []
+    again = f", fails again at {', '.join(f'{v:.4g}' for v in past)}{u}" if past else ""
     if r["value"] is not None:
         bound = "at least" if r["direction"] == "min" else "at most"
-        return f"{bound} {r['value']:.4g}{u} [{r['low']:.4g}, {r['high']:.4g}]"
+        return f"{bound} {r['value']:.4g}{u} [{r['low']:.4g}, {r['high']:.4g}]{again}"
     bad = lo if r["direction"] == "min" else hi
     if any(p["holds"] for p in r["curve"]):
-        return f"holds already at {bad:g}{u}"
+        return f"holds already at {bad:g}{u}{again}"
     return f"holds nowhere in [{lo:g}, {hi:g}]{u}"
 
 
@@ -161,6 +163,7 @@ def margin_lines(cfg, S: dict) -> list:
 
     L = []
     for m, M in records(cfg, S["margins"]):
+        conds = [c.name for c in m.on(cfg.conditions)]
         what = ("the smallest value of" if m.direction == "min" else "the largest value of")
         L += ["", f"## Margin on `{m.key}`", "",
               f"Per entry and condition: {what} `{m.key}` at which at least {100 * m.share:g} % of the condition's "
@@ -170,11 +173,10 @@ def margin_lines(cfg, S: dict) -> list:
               "the condition's own value (its hardware profile's too). "
               f"`plots/{margin_plot_name(cfg, m, '<condition>')}` draws each law's best set's p95 error against "
               "the key.", "",
-              "| entry | " + " | ".join(S["conditions"]) + " |", "|---|" + "---|" * len(S["conditions"])]
+              "| entry | " + " | ".join(conds) + " |", "|---|" + "---|" * len(conds)]
         for e in S["entries"]:
             if e in M:
-                L.append(f"| {e} | " + " | ".join(margin_cell(M[e][c]) if c in M[e] else "-"
-                                                  for c in S["conditions"]) + " |")
+                L.append(f"| {e} | " + " | ".join(margin_cell(M[e][c]) if c in M[e] else "-" for c in conds) + " |")
     return L
 
 
@@ -197,7 +199,7 @@ def margin_plots(cfg, S: dict, out: str, fmt: str) -> None:
     colors = {law: f"C{i}" for i, law in enumerate(cfg.controllers)}
     for m, M in records(cfg, S["margins"]):
         u = key_unit(m.key)
-        for c in S["conditions"]:
+        for c in [c.name for c in m.on(cfg.conditions)]:
             fig, ax = plt.subplots(figsize=(8.5, 4.6), constrained_layout=True)
             for law in cfg.controllers:
                 mine = [e for e in S["entries"] if e.split("/")[0] == law and e in M and c in M[e]]
