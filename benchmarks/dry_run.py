@@ -3,7 +3,8 @@
 For each command it runs ``--dry-run`` and then the run itself, each in a fresh process, and
 reports the estimate, the run's wall time (process start to end, compiles included) and their
 ratio. The default cases are shipped configs: the default sweep, the shipped bench, a tuning
-run, a front and a ``--compare``.
+run, a front and a ``--compare`` (the tuning estimate's constants were measured on these), and
+two tuning configs that were not (``tune-hw``, ``observer``).
 
     python benchmarks/dry_run.py [--cases sweep,bench,tune,front,compare] [--json]
 
@@ -27,6 +28,9 @@ CASES = {
     "tune": ["tune", "sweeps/tune-bs-tv-smooth.toml"],
     "front": ["tune", "sweeps/front-smc.toml"],
     "compare": ["tune", "sweeps/tune-bs-tv.toml", "--compare"],
+    # Not used while the tuning estimate's constants were measured: its check on unseen configs.
+    "tune-hw": ["tune", "sweeps/tune-smcd-hw.toml"],
+    "observer": ["tune", "sweeps/tune-observer-omega.toml"],
 }
 TARGET = 0.3
 

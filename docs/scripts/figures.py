@@ -36,6 +36,8 @@ FIGURES = {
                                        "plots/fronts_dist-constant.png"),
     "bench-fronts-track-17hz.png": (f"ehss bench sweeps/bench-smc-vs-backstepping.toml --out {RUNS}-bench",
                                     "plots/fronts_track-17hz.png"),
+    "hardware-margin-bandwidth.png": (f"ehss bench sweeps/bench-hardware.toml --out {RUNS}-bench-hardware",
+                                      "plots/margin_typical_plant.valve_bandwidth.png"),
     "observer-noise-bandwidth-heatmap.png": (f"ehss sweep sweeps/observer-noise-bandwidth.toml --out {RUNS}-observer",
                                              "plots/heatmap.png"),
 }

@@ -243,6 +243,40 @@ def hardware_verdict(folder: str) -> dict:
             "hardware-ranks.md": flips}
 
 
+def hw_fronts_table() -> dict:
+    """The hardware fronts (``sweeps/gains/front-<law>-hw/front.json``, shipped): per limit and
+    law, the held-out objective [mm] and whether the held-out p95 met the limit."""
+    laws = ("bs_const", "bs_tv", "smc", "smcd")
+    fronts = {}
+    for law in laws:
+        path = os.path.join(ROOT, "sweeps", "gains", f"front-{law.replace('_', '-')}-hw", "front.json")
+        if os.path.exists(path):
+            fronts[law] = {p["point"]: p for p in json.load(open(path))["points"]}
+    if not fronts:
+        return {}
+    names = [p for p in next(iter(fronts.values())) if p != "initial"]
+    rows = ["| limit [A/s] | " + " | ".join(fronts) + " |", "|---" * (len(fronts) + 1) + "|"]
+
+    def cell(p):
+        if p is None:
+            return "-"
+        v, fv = f"{1e3 * p['test_objective']:.3g}", p["front_value"]
+        div = f", {p['diverged']} div." if p["diverged"] else ""
+        if p["limit"] is None:
+            return f"{v} at {fv:.2g} A/s{div}"
+        return f"{v} ({'met' if p['met'] else f'not met: {fv:.2g}'}{div})"
+
+    for name in names + ["initial"]:
+        label = {"unconstrained": "none", "initial": "thesis gains"}.get(name, name)
+        rows.append(f"| {label} | " + " | ".join(cell(fronts[law].get(name)) if name != "initial" else
+                                               _initial(fronts[law].get(name)) for law in fronts) + " |")
+    return {"fronts-hw.md": note("sweeps/gains/front-<law>-hw/front.json") + "\n".join(rows) + "\n"}
+
+
+def _initial(p) -> str:
+    return "-" if p is None else f"{1e3 * p['test_objective']:.3g} at {p['front_value']:.2g} A/s"
+
+
 def claims_tables() -> dict:
     out = {}
     for name in ("claims", "claims-typical"):
@@ -302,7 +336,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--hardware", help="an 'ehss bench sweeps/bench-hardware.toml' folder")
     ap.add_argument("--bench-tune", help="an 'ehss bench sweeps/bench-tune.toml --tune' folder")
     args = ap.parse_args(argv)
-    tables = {**claims_tables(), **claims_changed()}
+    tables = {**claims_tables(), **claims_changed(), **hw_fronts_table()}
     if args.bench:
         tables.update(bench_tables(args.bench))
         tables.update(fronts_table(args.bench))

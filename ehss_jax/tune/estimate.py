@@ -34,8 +34,8 @@ import time
 # counted with jax_log_compiles on the shipped configs: 140-170 per run, 150 taken.
 SMALL_PROGRAMS = 150
 # The figures and files of a run's report [s], measured on the shipped configs (tune.md,
-# plots/*.png, history.parquet): about 2 s, and 0.6 s per front point or compared run.
-REPORT_S, REPORT_PER_RUN_S = 2.0, 0.6
+# plots/*.png, history.parquet): about 2 s, and 0.2 s per front point or compared run.
+REPORT_S, REPORT_PER_RUN_S = 2.0, 0.2
 # Distinct best points along a compared run's curve, each evaluated held out: 5.6 on average
 # over the 13 runs of `ehss tune sweeps/tune-bs-tv.toml --compare` (at most CURVE_POINTS).
 CURVE_HELD_OUT = 6
@@ -111,16 +111,22 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
     h_cal = min(spec_tf, 2000 * ts)
     tuner = Tuner(dataclasses.replace(cfg, curriculum=()), n_devices)
     n = tuner.n
+    bf, realf, _ = tuner.problem.batch(TRAIN)
+    bt, realt, _ = tuner.problem.batch(TEST)
     setup = time.perf_counter() - t_setup0  # the tuner and its draws, as the run builds them
 
-    def timed(f, factor=1.0):
+    def timed(f, factor=1.0, repeats=3):
+        """``(compile [s], run [s] x factor)``: the first call less a run, then the best of
+        ``repeats`` calls (a single call after the compile still pays one-time costs)."""
         t0 = time.perf_counter()
         jax.block_until_ready(f())
-        t_compile = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        jax.block_until_ready(f())
-        t_run = time.perf_counter() - t0
-        return max(0.0, t_compile - t_run), t_run * factor
+        t_first = time.perf_counter() - t0
+        runs = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f())
+            runs.append(time.perf_counter() - t0)
+        return max(0.0, t_first - min(runs)), min(runs) * factor
 
     if cfg.front is not None:
         runs = [cfg.method] * (len(cfg.front.limits) + 1)
@@ -136,7 +142,6 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
     methods = sorted(set(runs))
     # Only a plain run measures the chaos (a front's points and a comparison's runs do not).
     grads = gradient_horizons(cfg, methods, cfg.chaos and not compare and cfg.front is None)
-    bf, realf, _ = tuner.problem.batch(TRAIN)
     c_fwd, t_fwd = timed(lambda: tuner.evaluate([tuner.u0], bf, realf)[0])
     t_roll = t_fwd / n  # one fpe [s], one gain set per call
     c_grad, t_grad = 0.0, 0.0
@@ -156,7 +161,7 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
     budget = cfg.budget if cfg.budget is not None else cfg.steps * n * (fpe_per_grad + 1.5)
     pad = functools.lru_cache(lambda k: tuner.problem.batch(TRAIN, None, k)[0].size)
     shapes = (set().union(*(forward_shapes(cfg, r, n, pad) for r in methods))
-              | {(1, tuner.problem.batch(TEST)[0].size)})
+              | {(1, bt.size)})
     compiles = {"forward_programs": len(shapes), "gradient_programs": len(grads), "strategies": len(es),
                 "small_programs": SMALL_PROGRAMS}
     t_compile = len(shapes) * c_fwd + len(grads) * c_grad + len(es) * c_es + SMALL_PROGRAMS * c_small
@@ -164,7 +169,8 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
     probe = 3 * (t_fwd + t_grad) if grads else 0.0
     checks = 2 * 2 * len(cfg.params) * t_fwd * sum(r in ("gradient", "alpha") for r in runs)
     t_runs = sum(budget * (t_pop[r] if r in t_pop else t_roll) for r in runs)
-    t_held = held_out * cfg.n_test * t_roll
+    _, t_test = timed(lambda: tuner.evaluate([tuner.u0], bt, realt)[0])  # one held-out evaluation
+    t_held = held_out * t_test
     report = REPORT_S + REPORT_PER_RUN_S * (len(runs) if (compare or cfg.front is not None) else 0)
     parts = {"startup": startup, "setup": setup, "compiles": t_compile, "runs": t_runs,
              "held_out": t_held, "probe_chaos_checks": probe + chaos + checks, "report": report}
@@ -195,11 +201,15 @@ def _strategy_compile_s(P: int, pops: dict) -> float:
 
 
 def _small_compile_s() -> float:
-    """One small host-side program's trace and compile [s] (a fresh elementwise function)."""
+    """One small host-side program's trace and compile [s]: the least of five fresh
+    elementwise functions (the first pays for warming JAX's tracing machinery)."""
     import jax
     import jax.numpy as jnp
 
-    f = jax.jit(lambda a, b: jnp.where(a > b, a * b, a - b))
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(jnp.ones(7), jnp.zeros(7)))
-    return time.perf_counter() - t0
+    best = math.inf
+    for k in range(5):
+        f = jax.jit(lambda a, b, k=k: jnp.where(a > b, a * b + k, a - b))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(jnp.ones(7 + k), jnp.zeros(7 + k)))
+        best = min(best, time.perf_counter() - t0)
+    return best
