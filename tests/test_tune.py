@@ -640,40 +640,26 @@ def test_the_dry_run_counts_every_run_the_command_makes(tmp_path, capsys):
     assert want["compare"] > want["plain"] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extra", ["", "\nstarts = 4\nscreen = 3\n", "\noptimizer = \"trust_region\"\nmethod = \"alpha\"\n"])
 def test_the_dry_run_counts_the_programs_the_run_compiles(tmp_path, capsys, extra):
-    """The dry run prices one compile per program; the run's compiles, logged by JAX, are
-    those: one forward program per batch shape, one gradient program per horizon."""
-    import logging
-
+    """The dry run prices one compile per program; the run's compiles, logged by JAX in a
+    fresh process, are those: one forward program per batch shape, one gradient program per
+    horizon."""
+    # The gradient's cost pinned: measured, it moves with the machine's noise, and with it the
+    # budget's split into steps, and so which batch shapes a run reaches.
     text = SMALL.format(mode="forward", baseline="cmaes", scale="log").replace(
-        "steps = 6", "steps = 6\nbudget = 400" + extra)
+        "steps = 6", "steps = 6\nbudget = 400\nfpe_per_grad_rollout = 2.0" + extra)
     p = tmp_path / "c.toml"
     p.write_text(text)
     capsys.readouterr()
     assert main(["tune", str(p), "--dry-run"]) == 0
     planned = json.loads(capsys.readouterr().out)["compiles"]
-    seen = []
-
-    class Log(logging.Handler):
-        def emit(self, record):
-            msg = record.getMessage()
-            if "Finished XLA compilation of" in msg:
-                seen.append(msg)
-
-    log = logging.getLogger("jax")
-    h, level = Log(), log.level
-    log.addHandler(h)
-    log.setLevel(logging.DEBUG)
-    jax.clear_caches()
-    try:
-        with jax.log_compiles(True):
-            assert main(["tune", str(p), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
-    finally:
-        log.removeHandler(h)
-        log.setLevel(level)
-    count = lambda name: sum(f"compilation of jit({name})" in m for m in seen)  # noqa: E731
-    assert count("objective_many") == planned["forward_programs"], (seen, planned)
+    env = {**os.environ, "JAX_LOG_COMPILES": "1"}
+    r = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "tune", str(p), "--out", str(tmp_path / "out"),
+                        "--no-progress"], capture_output=True, text=True, env=env, check=True)
+    count = lambda name: r.stderr.count(f"Finished XLA compilation of jit({name})")  # noqa: E731
+    assert count("objective_many") == planned["forward_programs"], planned
     assert count("value_and_grad") == planned["gradient_programs"], planned
 
 
