@@ -378,7 +378,10 @@ class Tuner:
         E = np.eye(P)
         up = np.minimum(np.asarray(u)[None] + h * E, 1.0)
         dn = np.maximum(np.asarray(u)[None] - h * E, 0.0)
-        J = np.asarray(self.evaluate(np.concatenate([up, dn]), b, real, phis)[0])
+        J, m = self.evaluate(np.concatenate([up, dn]), b, real, phis)
+        # A point whose every rollout diverged has only failure values: no slope to check.
+        alive = np.any(~np.asarray(m.diverged, bool) & np.asarray(real, bool)[None, :], axis=1)
+        J = np.where(alive, np.asarray(J, float), np.nan)
         return (J[:P] - J[P:]) / (up - dn).diagonal()
 
     def fd_check(self, u, g, step: int, steps: int | None = None) -> tuple[float, int]:
