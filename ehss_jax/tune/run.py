@@ -380,7 +380,9 @@ class Tuner:
         dn = np.maximum(np.asarray(u)[None] - h * E, 0.0)
         J, m = self.evaluate(np.concatenate([up, dn]), b, real, phis)
         # A point whose every rollout diverged has only failure values: no slope to check.
-        alive = np.any(~np.asarray(m.diverged, bool) & np.asarray(real, bool)[None, :], axis=1)
+        # The metrics are gathered onto every process (``real`` may span other processes'
+        # devices); the padding comes after the n real draws.
+        alive = np.any(~np.asarray(m.diverged, bool)[:, : self.n], axis=1)
         J = np.where(alive, np.asarray(J, float), np.nan)
         return (J[:P] - J[P:]) / (up - dn).diagonal()
 
