@@ -20,6 +20,7 @@ from .._validate import name as valid_name
 from .._validate import read_set_file, sizes
 from .._validate import seed as valid_seed
 from ..checks import SATURATED_SHARE, saturation_share
+from .margin import margin_sweep
 from .margin import parse as margin_parse
 from ..errors import ConfigError
 from ..hardware import check as check_hardware
@@ -263,8 +264,6 @@ def parse(raw: dict, text: str = "", default_name: str = "bench", base_dir: str 
     for cond in conditions:  # every sweep validates (keys, ranges, structure), before any compute
         cfg.sweeps(cond)
         for m in cfg.margins:
-            from .margin import margin_sweep
-
             for g, _, sc in (cfg.sweeps(cond) if cond in m.on(conditions) else ()):
                 margin_sweep(cfg, m, cond, list(sc.controllers), g, m.grid())
     return cfg

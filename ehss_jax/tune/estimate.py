@@ -101,13 +101,14 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
 
     from .compare import planned
     from .config import TEST, TRAIN
+    from .front import sample_period
     from .methods import METHODS
     from .run import Tuner
 
     startup = process_age_s()
     t_setup0 = time.perf_counter()
     spec_tf = cfg.t_final()
-    ts = float(cfg.fixed.get("sim.ts", __import__("ehss_jax.scenarios", fromlist=["get_spec"]).get_spec(cfg.scenario).ts))
+    ts = sample_period(cfg)
     h_cal = min(spec_tf, 2000 * ts)
     tuner = Tuner(dataclasses.replace(cfg, curriculum=()), n_devices)
     n = tuner.n
