@@ -168,7 +168,7 @@ class Conditions:
 
 def tune_law(bt: BenchTune, law: str, n_devices=None, progress=False) -> dict:
     """Tune one law; its gains, training objective (initial and tuned, per condition) and cost."""
-    from ..tune.methods import METHODS as M
+    from ..tune.portfolio import METHODS as M
     from ..tune.methods import fpe
     from ..tune.run import run_method
 

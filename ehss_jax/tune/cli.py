@@ -40,7 +40,7 @@ def cmd_tune(args) -> int:
                               "the front alone (it writes gains-<limit>.toml per point)")
         if args.compare:
             from .config import check_budget
-            from .methods import METHODS
+            from .portfolio import METHODS
 
             check_budget(cfg, METHODS)  # every method runs within the same budget
         if out is None:

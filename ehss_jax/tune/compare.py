@@ -25,7 +25,8 @@ from .. import records as V
 from .._io import atomic_write_text, dumps
 from ..runspec import test_hook
 from .config import TuneConfig, objective_unit
-from .methods import METHODS, STOCHASTIC, default_budget, fpe
+from .methods import default_budget, fpe
+from .portfolio import METHODS, STOCHASTIC
 from .report import gains_text
 
 SEEDS = 3

@@ -13,6 +13,7 @@ import dataclasses
 import math
 
 from .. import runspec as R
+from . import defaults as D
 from .._validate import sizes
 from ..closed_loop import metric_names
 from ..errors import ConfigError
@@ -47,8 +48,9 @@ TOP_KEYS = R.fields(
 TUNE_KEYS = {
     "steps": ("the descent's steps when no budget is named", "50"),
     "optimizer": ("optax optimiser (adam adamw adabelief amsgrad lion nadam radam rmsprop sgd yogi lamb), bfgs or "
-                  "trust_region", "adam"),
-    "learning_rate": ("step size, a fraction of the normalised box (the trust region: its initial radius), > 0", "0.05"),
+                  "trust_region", "derived: trust_region with a budget, else adam"),
+    "learning_rate": ("step size, a fraction of the normalised box (the trust region: its initial radius), > 0",
+                      "derived: the trust region's half spacing of the starts (0.05 to 0.5), else 0.05"),
     "schedule": ("learning-rate schedule: cosine or constant", "cosine"),
     "clip": ("global gradient-norm clip, > 0", "1.0"),
     "gradient": ("forward, reverse or auto (forward up to 4 gains)", "auto"),
@@ -63,14 +65,18 @@ TUNE_KEYS = {
                "required"),
     "objective": ("`[[tune.objective]]` terms: J = sum of weight x reduce(metric) over the draws (fields below)",
                   "required"),
-    "method": ("gradient, guided_es, alpha (gradient-informed), cmaes or random (gradient-free)", "gradient"),
+    "method": ("auto (a race of CMA-ES, the trust region and random search), gradient, guided_es, alpha "
+               "(gradient-informed), cmaes or random (gradient-free)", "auto"),
     "budget": ("cost of the run in forward-pass equivalents (fpe) for every method, at most 1e8", "none (steps)"),
     "fpe_per_grad_rollout": ("pin a gradient rollout's cost in fpe, 1 to 1000", "measured in the run"),
-    "zo_pairs": ("antithetic pairs of the zeroth-order estimates, 1 to 256", "4"),
-    "sigma": ("their perturbation, a fraction of the box in (0, 0.5] (the trust region: its radius's floor)", "0.05"),
+    "zo_pairs": ("antithetic pairs of the zeroth-order estimates, 1 to 256", "derived: max(4, gains)"),
+    "sigma": ("their perturbation, a fraction of the box in (0, 0.5] (the trust region: its radius's floor)",
+              "derived: 0.01 for the trust region, else 0.05"),
     "chaos": ("measure the gradient's growth with the horizon at the initial gains: true or false", "true"),
-    "starts": ("Sobol points of the box the gradient-informed methods start from the best of, 0 to 4096", "0"),
-    "screen": ("rank the starts on this many training draws first (successive halving), 0 for none", "0"),
+    "starts": ("Sobol points of the box the gradient-informed methods start from the best of, 0 to 4096",
+               "derived: what 20 % of the budget pays for (4 to 256), none without a budget"),
+    "screen": ("rank the starts on this many training draws first (successive halving), 0 for none",
+               "derived: a quarter of the training draws from 8 on"),
     "constraint": ("`[[tune.constraint]]` blocks: reduce(metric) <= max on the law as deployed (fields below)",
                    "none"),
     "front": ("`[tune.front]`: one constrained problem per limit, and the unconstrained one (fields below)", "none"),
@@ -104,7 +110,7 @@ BASELINES = ("cmaes", "random", "none")
 # The tuner's methods (``ehss_jax.tune.methods``): gradient-informed on the law as deployed, and the
 # gradient-free searches a run may also use as its method (the best at equal cost on several shipped
 # configs: README, "Tuning methods at equal cost").
-TUNERS = ("gradient", "guided_es", "alpha", "cmaes", "random")
+TUNERS = ("auto", "gradient", "guided_es", "alpha", "cmaes", "random")
 GRADIENTS = ("forward", "reverse", "auto")
 SCHEDULES = ("constant", "cosine")
 # Metrics with no useful gradient: settling_time is a last-crossing time (piecewise
@@ -114,7 +120,7 @@ NO_GRADIENT = ("settling_time", "diverged", "diverged_time", "diverged_cause", "
 # rates, bandwidths). The plant, reference and disturbance are what the gains must hold
 # against, not design choices.
 # The methods that evaluate the surrogate's gradient (and so need its cost measured).
-GRADIENT_METHODS = ("gradient", "alpha", "guided_es")
+GRADIENT_METHODS = ("gradient", "alpha", "guided_es", "auto")
 TUNABLE_SECTIONS = ("controller", "observer")
 # User numbers that reach the objective, its tables and figures: bounded, so that no run ends
 # in an overflow after its compute (a weight of 1e308 made the objective infinite).
@@ -218,7 +224,7 @@ class TuneConfig:
     objective: tuple  # Term, ...
     text: str
     set_file: dict = dataclasses.field(default_factory=dict)  # the values a set file contributed
-    method: str = "gradient"  # one of TUNERS
+    method: str = "auto"  # one of TUNERS
     budget: int | None = None  # forward-pass equivalents for every method; None: the gradient's steps set it
     fpe_per_grad_rollout: float | None = None  # None: measured in the run
     zo_pairs: int = 4  # antithetic pairs of the zeroth-order estimates (alpha; guided_es's population / 2)
@@ -229,6 +235,7 @@ class TuneConfig:
     constraints: tuple = ()  # Constraint, ...
     front: Front | None = None
     penalty: float = 100.0  # rho of the exact penalty (ehss_jax.tune.objective)
+    derived: tuple = ()  # the settings ehss_jax.tune.defaults derived (the table left them out)
 
     @property
     def keys(self) -> list[str]:
@@ -313,6 +320,12 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
     scn = structure(spec.name, struct)
 
     params = _params(tune.get("params"), known, fixed, sample, explicit, scn, controller, spec.name)
+    # The settings the table leaves out, derived from the problem (ehss_jax.tune.defaults), then
+    # checked as if written.
+    derived = D.derive({k: tune[k] for k in D.DERIVED if k in tune}, len(params), n_train, opts["budget"],
+                       opts["method"])
+    if derived:
+        opts = _options({**tune, **derived}, n_train)
     phi_train = _phi_train(tune.get("phi_train"), known, params, controller)
     curriculum = _curriculum(tune.get("curriculum", []), fixed, spec)
     measured = set(metric_names(scn))
@@ -327,7 +340,8 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
         R.check_draws(fixed, R.draw(sample, head.seed, n, stream))
     cfg = TuneConfig(head.name, spec.name, controller, head.seed, fixed, sample, n_train, n_test,
                      phi_train=phi_train, curriculum=curriculum, params=tuple(params), objective=tuple(terms),
-                     text=text, set_file=dict(from_file), constraints=tuple(constraints), front=front, **opts)
+                     text=text, set_file=dict(from_file), constraints=tuple(constraints), front=front,
+                     derived=tuple(sorted(derived)), **opts)
     check_budget(cfg, (cfg.method,))
     return cfg
 
@@ -391,7 +405,7 @@ def _options(tune: dict, n_train: int) -> dict:
     if outlier < 1:
         raise ConfigError(f"tune.grad_outlier: {outlier:g}; allowed: >= 1 (a multiple of the median rollout's "
                           "gradient norm)")
-    method = _choice("tune.method", tune.get("method", "gradient"), TUNERS)
+    method = _choice("tune.method", tune.get("method", "auto"), TUNERS)
     # CMA-ES is the baseline of every other method; a CMA-ES run is compared with random search.
     baseline = _choice("tune.baseline", tune.get("baseline", "random" if method == "cmaes" else "cmaes"), BASELINES)
     budget = tune.get("budget")

@@ -58,12 +58,18 @@ def forward_shapes(cfg, method: str, n: int, pad=lambda k: k) -> set:
     """``(gain sets, draws)`` of every forward batch ``method`` evaluates on ``n`` training
     draws, each draw count as ``pad`` rounds it up to the devices' multiple: each is a
     program of its own (``ehss_jax.tune.methods``)."""
-    from .methods import METHODS
+    from .portfolio import METHODS
 
     return {(k, pad(m)) for k, m in _shapes(cfg, method, n, METHODS)}
 
 
 def _shapes(cfg, method: str, n: int, METHODS) -> set:
+    if method == "auto":
+        from .portfolio import MEMBERS, RUNGS, member_config
+
+        race = (cfg.budget or 0) * RUNGS[-1]
+        return set().union(*(_shapes(member_config(cfg, m, race), "gradient" if m == "trust_region" else m, n, METHODS)
+                             for m in MEMBERS))
     P = len(cfg.params)
     out = {(1, n)}
     cls = METHODS[method]
@@ -102,7 +108,7 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
     from .compare import planned
     from .config import TEST, TRAIN
     from .front import sample_period
-    from .methods import METHODS
+    from .portfolio import METHODS
     from .run import Tuner
 
     startup = process_age_s()
@@ -150,12 +156,14 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
         b, real, _ = tuner.problem.batch(TRAIN, h_cal)
         u = tuner.place(jnp.asarray(tuner.u0))
         c_grad, t_grad = timed(lambda: tuner.grad_fn(u, b, real, tuner.phis(0)).g, spec_tf / h_cal)
-    pops = {r: METHODS[r].population(len(cfg.params), cfg) for r in methods if hasattr(METHODS[r], "population")}
+    # The race (auto) evaluates mostly CMA-ES's and random search's populations.
+    pop_of = {r: METHODS["cmaes" if r == "auto" else r] for r in methods}
+    pops = {r: c.population(len(cfg.params), cfg) for r, c in pop_of.items() if hasattr(c, "population")}
     t_pop = {}
     for r, k in pops.items():
         _, t = timed(lambda k=k: tuner.evaluate([tuner.u0] * k, bf, realf)[0])
         t_pop[r] = t / (k * n)  # one fpe inside a generation
-    es = [r for r in methods if r in ("cmaes", "guided_es")]
+    es = [r for r in methods if r in ("cmaes", "guided_es", "auto")]
     c_es = _strategy_compile_s(len(cfg.params), pops) if es else 0.0
     c_small = _small_compile_s()
     fpe_per_grad = cfg.fpe_per_grad_rollout or (max(1.0, math.ceil(4 * t_grad / t_fwd) / 4) if grads else 1.0)
@@ -168,7 +176,7 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
     t_compile = len(shapes) * c_fwd + len(grads) * c_grad + len(es) * c_es + SMALL_PROGRAMS * c_small
     chaos = sum(h / spec_tf for h in grads if h < spec_tf) * t_grad
     probe = 3 * (t_fwd + t_grad) if grads else 0.0
-    checks = 2 * 2 * len(cfg.params) * t_fwd * sum(r in ("gradient", "alpha") for r in runs)
+    checks = 2 * 2 * len(cfg.params) * t_fwd * sum(r in ("gradient", "alpha", "auto") for r in runs)
     t_runs = sum(budget * (t_pop[r] if r in t_pop else t_roll) for r in runs)
     _, t_test = timed(lambda: tuner.evaluate([tuner.u0], bt, realt)[0])  # one held-out evaluation
     t_held = held_out * t_test

@@ -34,7 +34,8 @@ from ..runspec import test_hook, write_table
 from ..metrics import UNITS
 from ..scenarios import get_spec
 from .config import TEST, TRAIN, UNCONSTRAINED, TuneConfig, limit_name, objective_unit
-from .methods import METHODS, fpe
+from .methods import fpe
+from .portfolio import METHODS
 from .report import gains_text
 from .run import Tuner, heldout_values, run_method
 

@@ -84,6 +84,8 @@ def minimum_budget(name: str, cfg, n: int) -> float:
     population's one generation. A gradient
     rollout costs the config's ``fpe_per_grad_rollout``, else its floor of 1 (the run
     measures it)."""
+    if name == "auto":
+        name = "cmaes"  # the race runs CMA-ES at the least (ehss_jax.tune.portfolio)
     r = cfg.fpe_per_grad_rollout or 1.0
     s, m = cfg.starts, (cfg.screen if cfg.starts else 0)
     explore_cost = s * m + (math.ceil(s * m / n) + 1) * n if m else (s + 1) * n
@@ -959,6 +961,7 @@ class RandomSearch(_Population):
         return None
 
 
+# The single methods; ``ehss_jax.tune.portfolio.METHODS`` adds the race of them, ``auto``.
 METHODS = {"gradient": Gradient, "guided_es": GuidedES, "alpha": Alpha, "cmaes": CMAES, "random": RandomSearch}
 # Methods whose runs differ by seed (compare runs three seeds of each).
 STOCHASTIC = ("guided_es", "alpha", "cmaes", "random")

@@ -78,6 +78,18 @@ def gains_text(cfg: TuneConfig, method: str, values: dict, what: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def auto_line(a: dict) -> str:
+    """What the race (``method = "auto"``) did: each member's spend, where it stopped, and who
+    found the final gains."""
+    rows = []
+    for r in a["members"]:
+        where = ("ran to the end" if r["stopped_at_rung"] is None else f"stopped after rung {r['stopped_at_rung'] + 1}")
+        rows.append(f"{r['member']} {r['fpe']:.0f} fpe ({where}, best training objective {_fmt(r['best_train'])})")
+    rungs = ", ".join(f"{x:g}" for x in a["rungs"])
+    return (f"A race of {len(a['members'])} methods by successive halving (each member's share of the budget at the "
+            f"end of the rungs: {rungs}): " + "; ".join(rows) + f". The final gains are {a['final_from']}'s")
+
+
 def _fmt(v, digits=4):
     if v is None:
         return "-"
@@ -91,7 +103,8 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
     terms = " + ".join(result["objective"]["terms"])
     cost = result["cost"]
     mc = cost[result["method"]]
-    how = (f"{result['steps']} generations of guided ES ({2 * cfg.zo_pairs} candidates each, sigma {cfg.sigma:g})"
+    how = (auto_line(result["auto"]) if result["method"] == "auto" else
+           f"{result['steps']} generations of guided ES ({2 * cfg.zo_pairs} candidates each, sigma {cfg.sigma:g})"
            if result["method"] == "guided_es" else
            f"{result['steps']} generations of {result['method']} on the law as deployed"
            if result["method"] in ("cmaes", "random") else

@@ -40,7 +40,8 @@ from ..runspec import paired, scores, test_hook, wins
 from ..scenarios import getter
 from . import objective as O
 from .config import TEST, TRAIN, TuneConfig
-from .methods import METHODS, STEP_CAP, GradientState, fpe, norm
+from .methods import STEP_CAP, GradientState, fpe, norm
+from .portfolio import METHODS
 from .problem import Problem, make_grad_fn, make_objective_many
 
 CHECKPOINT = "checkpoint.npz"
@@ -300,6 +301,15 @@ class Tuner:
         t.cfg, t.limits = cfg, np.array(cfg.limits, float)
         if start is not None:
             t.u0 = np.clip(np.asarray(start, float), 0.0, 1.0)
+        return t
+
+    def with_options(self, cfg: TuneConfig) -> "Tuner":
+        """This tuner for a config that differs only in its method's settings (a member of the
+        race, ``ehss_jax.tune.portfolio``): the same problem, draws and compiled programs; its
+        own optimiser."""
+        t = object.__new__(Tuner)
+        t.__dict__.update(self.__dict__)
+        t.cfg, t._opts = cfg, {}
         return t
 
     def _limits(self, rows: int | None = None):
@@ -804,6 +814,8 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         "wall_s": method_wall + (time.perf_counter() - t0),
         "devices": len(tuner.devices),
     }
+    if hasattr(method, "report"):
+        result["auto"] = method.report(tuner, state)
     result["constraints"] = constraint_rows(cfg, m, {"initial": 0, "tuned": 1, **({"baseline": 3} if base["u"] is not None
                                                                                 else {})}, tuner.failures(TEST))
     result["verdict"] = _verdict(cfg, tuner, us, base, m, score, result)
