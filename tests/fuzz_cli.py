@@ -43,6 +43,7 @@ std = 1000.0
 low = -2000.0
 high = 2000.0
 [tune]
+method = "gradient"
 steps = 2
 [tune.params."controller.lam_max"]
 low = 5.0

@@ -95,7 +95,7 @@ SWEEP = 'name = "sw"\nscenario = "fig4.10"\nn_samples = 2\n[set]\n"sim.t_final" 
 def folders(tmp_path_factory):
     """``kind -> (folder, resume argv)`` of finished runs: what a resume reads is all there."""
     d = tmp_path_factory.mktemp("resumable")
-    specs = {"tune": (TUNE.format(tune='steps = 3\noptimizer = "trust_region"'), []),
+    specs = {"tune": (TUNE.format(tune='method = "gradient"\nsteps = 3\noptimizer = "trust_region"'), []),
              "compare": (TUNE.format(tune="budget = 60"), ["--compare"]),
              "front": (TUNE.format(tune='method = "cmaes"\nbudget = 36') + FRONT, [])}
     out = {}

@@ -20,6 +20,7 @@ n_test = 4
 "sim.t_final" = 0.02
 {sample}
 [tune]
+method = "gradient"
 steps = 1
 [tune.params."controller.lam_max"]
 low = 5.0
@@ -306,6 +307,7 @@ n_test = 2
 "sim.t_final" = 0.02
 {extra}
 [tune]
+method = "gradient"
 steps = 4
 checkpoint_every = 2
 # Pinned: the measured cost of a gradient rollout is timing, which sets the baseline's share

@@ -45,6 +45,7 @@ low = 0.0
 high = 0.2
 
 [tune]
+method = "gradient"
 steps = 6
 learning_rate = 0.05
 gradient = "{mode}"
@@ -370,6 +371,7 @@ dist = "uniform"
 low = -2500.0
 high = 2500.0
 [tune]
+method = "gradient"
 steps = 40
 learning_rate = 0.04
 checkpoint_every = 2

@@ -26,6 +26,7 @@ dist = "uniform"
 low = -2500.0
 high = 2500.0
 [tune]
+method = "gradient"
 steps = 2
 phi_train = [1e6, 2e5]
 gradient = "forward"

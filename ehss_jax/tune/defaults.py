@@ -10,6 +10,8 @@ The rules are principles, not fits: they were fixed before the generated suite
 
 from __future__ import annotations
 
+import math
+
 # The keys this module may derive (``TuneConfig.derived`` names those it did).
 DERIVED = ("optimizer", "learning_rate", "sigma", "zo_pairs", "starts", "screen")
 # The share of a descent's budget its Sobol starts may spend (explore_ranked): a local method
@@ -27,16 +29,28 @@ TR_FLOOR = 0.01
 SIGMA = 0.05
 
 
+def explore_cost(starts: int, screen: int, n: int) -> int:
+    """Rollouts ``explore_ranked`` spends on ``starts`` Sobol points screened on ``screen`` of
+    ``n`` training draws, the initial gains included."""
+    if not starts:
+        return n
+    if screen:
+        return starts * screen + (math.ceil(starts * screen / n) + 1) * n
+    return (starts + 1) * n
+
+
 def starts_and_screen(budget: float | None, n: int) -> tuple[int, int]:
-    """``(starts, screen)``: with a budget, the Sobol starts its :data:`EXPLORE_SHARE` pays for,
-    screened on a quarter of the training draws (from 8 draws on; ``explore_ranked`` then costs
-    about ``starts * n / 2 + n``, else ``(starts + 1) n``); none without a budget or where
-    fewer than :data:`MIN_STARTS` fit."""
+    """``(starts, screen)``: with a budget, the most Sobol starts (up to :data:`MAX_STARTS`) whose
+    exploration, the initial gains included, costs at most :data:`EXPLORE_SHARE` of it, screened
+    on a quarter of the training draws (from 8 draws on); none without a budget or where fewer
+    than :data:`MIN_STARTS` fit."""
     if budget is None:
         return 0, 0
     m = n // 4 if n >= 8 else 0
-    per_start = n / 2 if m else n
-    s = min(MAX_STARTS, int(EXPLORE_SHARE * budget // per_start))
+    share = EXPLORE_SHARE * budget
+    s = MAX_STARTS
+    while s >= MIN_STARTS and explore_cost(s, m, n) > share:
+        s -= 1
     return (s, m) if s >= MIN_STARTS else (0, 0)
 
 

@@ -1,0 +1,156 @@
+"""The race of methods (``method = "auto"``, ``ehss_jax.tune.portfolio``) and the settings derived
+from the problem (``ehss_jax.tune.defaults``), on synthetic oracles whose evaluations are counted
+by the oracle itself, independently of the race's state."""
+
+import math
+import tomllib
+
+import numpy as np
+import pytest
+from test_methods import Oracle, config, quad
+
+from ehss_jax.tune import defaults as D
+from ehss_jax.tune.methods import explore_ranked, fpe
+from ehss_jax.tune.portfolio import METHODS, RUNGS, Auto
+from ehss_jax.tune.run import run_method
+
+DERIVED = ("starts", "screen", "optimizer", "learning_rate", "sigma", "zo_pairs")
+
+
+def race(f, g, budget, n=4, P=2, seed=0, u0=None):
+    o = Oracle(config(P=P, steps=10_000, n_train=n, screen=0, derived=DERIVED), f, g,
+               [0.2, 0.8] if u0 is None else u0)
+    m = Auto()
+    st = run_method(o, m, None, False, budget=budget, seed=seed)
+    return o, m, st
+
+
+@pytest.mark.parametrize("budget", [300, 1000, 4000, 20000])
+def test_the_race_spends_what_the_oracle_counted_and_never_more_than_the_budget(budget):
+    o, m, st = race(*quad([0.6, 0.4]), budget)
+    counted = o.count["deployed"] + o.fpe_per_grad * o.count["grad"] + o.count["fd"]
+    assert fpe(o, st) == pytest.approx(counted, rel=1e-12)
+    assert counted <= budget
+    # Short of the budget by less than the costliest iteration a member could not pay for.
+    assert counted > budget - 6 * o.n * (1 + o.fpe_per_grad) - 24 * o.n
+    # The split it reports adds up to what it spent.
+    rep = m.report(o, st)
+    assert sum(r["fpe"] for r in rep["members"]) == pytest.approx(counted, rel=1e-12)
+
+
+def test_the_final_gains_are_the_best_point_any_member_evaluated():
+    # A tilted quadratic with its optimum off centre: the members evaluate different points.
+    f = lambda u: float((u[0] - 0.83) ** 2 + 3 * (u[1] - 0.12) ** 2 + 0.5 * u[0] * u[1])  # noqa: E731
+    g = lambda u: np.array([2 * (u[0] - 0.83) + 0.5 * u[1], 6 * (u[1] - 0.12) + 0.5 * u[0]])  # noqa: E731
+    o, m, st = race(f, g, 3000)
+    full = [pt for us, n in o.calls if n is None for pt in us]
+    best = min(f(np.clip(u, 0, 1)) for u in full)
+    u, J = m.best(st)
+    assert J == pytest.approx(best, rel=1e-12)
+    assert f(u) == pytest.approx(J, rel=1e-12)
+    assert m.report(o, st)["final_from"] in ("cmaes", "trust_region", "random")
+
+
+def test_successive_halving_stops_the_member_that_is_worst_at_equal_spend():
+    o, m, st = race(*quad([0.6, 0.4]), 6000)
+    rep = m.report(o, st)
+    stopped = {r["member"]: r for r in rep["members"] if r["stopped_at_rung"] is not None}
+    alive = [r for r in rep["members"] if r["stopped_at_rung"] is None]
+    assert len(alive) == 1 and rep["winner"] == alive[0]["member"]
+    assert sorted(r["stopped_at_rung"] for r in stopped.values()) == [0, 1]
+    for r in stopped.values():
+        # It spent no more than its rung's cap, and ended no better than the winner.
+        assert r["fpe"] <= RUNGS[r["stopped_at_rung"]] * 6000 + 1e-9
+        assert r["best_train"] >= alive[0]["best_train"]
+    # The winner spent the rest: more than any member could by the last rung's cap.
+    assert alive[0]["fpe"] > RUNGS[-1] * 6000
+
+
+def test_a_member_the_first_rung_cannot_pay_for_is_left_out():
+    # 150 fpe: the first rung's 15 cannot pay for the trust region's start (its model and
+    # gradient check on 4 draws); CMA-ES runs whatever the budget.
+    o, m, st = race(*quad([0.6, 0.4]), 150)
+    names = [r["member"] for r in m.report(o, st)["members"]]
+    assert "trust_region" not in names and "cmaes" in names
+    assert o.count["grad"] == 0
+
+
+def test_the_race_is_a_method_of_every_command():
+    assert METHODS["auto"] is Auto
+    from ehss_jax.tune.config import TUNERS
+
+    assert "auto" in TUNERS
+
+
+# ------------------------------------------------------------------ derived settings
+
+@pytest.mark.parametrize("n", [4, 8, 16, 64])
+@pytest.mark.parametrize("budget", [500, 3000, 12000, 10**6])
+def test_derived_starts_cost_at_most_their_share_of_the_budget(n, budget):
+    starts, screen = D.starts_and_screen(budget, n)
+    assert 0 <= screen < n and (starts == 0 or starts >= D.MIN_STARTS) and starts <= D.MAX_STARTS
+
+    class Count:
+        cfg = type("C", (), {"screen": screen})()
+        u0 = np.zeros(2)
+
+        def __init__(self):
+            self.n, self.spent = n, 0
+
+        def deployed(self, us, m=None):
+            self.spent += len(us) * (self.n if m is None else m)
+            return np.array([float(np.sum(u)) for u in us])
+
+    c = Count()
+    if starts:
+        explore_ranked(c, starts, 0)
+        assert c.spent == D.explore_cost(starts, screen, n) <= D.EXPLORE_SHARE * budget
+    else:
+        assert D.explore_cost(D.MIN_STARTS, n // 4 if n >= 8 else 0, n) > D.EXPLORE_SHARE * budget
+
+
+def test_derived_settings_yield_to_explicit_ones_and_check_as_written():
+    from ehss_jax.tune.config import parse
+
+    base = """
+name = "d"
+scenario = "fig4.16-smc"
+n_train = 16
+n_test = 4
+[set]
+"sim.t_final" = 0.05
+[tune]
+budget = 4000
+{extra}
+[tune.params."controller.lam_s"]
+low = 1.0
+high = 3000.0
+[tune.params."controller.W"]
+low = 1e5
+high = 1e9
+[[tune.objective]]
+metric = "rms_error"
+"""
+    cfg = parse(tomllib.loads(base.format(extra="")))
+    assert cfg.method == "auto" and cfg.baseline == "cmaes"
+    assert set(cfg.derived) == set(DERIVED)
+    assert (cfg.starts, cfg.screen) == D.starts_and_screen(4000, 16)
+    assert D.explore_cost(cfg.starts, 4, 16) <= 800 < D.explore_cost(cfg.starts + 1, 4, 16)
+    assert cfg.optimizer == "trust_region" and cfg.sigma == D.TR_FLOOR
+    assert cfg.learning_rate == pytest.approx(max(D.MIN_RADIUS, 0.5 * (cfg.starts + 1) ** -0.5))
+    cfg = parse(tomllib.loads(base.format(extra='starts = 3\noptimizer = "adam"\nmethod = "gradient"')))
+    assert (cfg.starts, cfg.optimizer, cfg.method) == (3, "adam", "gradient")
+    assert "starts" not in cfg.derived and "optimizer" not in cfg.derived
+    assert cfg.screen == 4 and cfg.learning_rate == 0.05 and cfg.sigma == 0.05
+    # Without a budget the steps set the cost: no starts, Adam, as before any derivation.
+    cfg = parse(tomllib.loads(base.format(extra="").replace("budget = 4000", "steps = 5")))
+    assert (cfg.starts, cfg.screen, cfg.optimizer, cfg.learning_rate) == (0, 0, "adam", 0.05)
+
+
+@pytest.mark.parametrize("starts,P", [(0, 2), (40, 2), (160, 3), (4096, 1), (3, 8)])
+def test_the_trust_radius_is_half_the_spacing_of_the_starts_within_its_clamp(starts, P):
+    r = D.trust_radius(starts, P, 0.01)
+    spacing = (starts + 1) ** (-1 / P)
+    assert D.MIN_RADIUS <= r <= 0.5
+    assert r == pytest.approx(min(0.5, max(D.MIN_RADIUS, spacing / 2)))
+    assert math.isclose(D.trust_radius(starts, P, 0.3), max(0.3, r))
