@@ -11,7 +11,7 @@ from test_methods import Oracle, config, quad
 
 from ehss_jax.tune import defaults as D
 from ehss_jax.tune.methods import explore_ranked, fpe
-from ehss_jax.tune.portfolio import METHODS, RUNGS, Auto
+from ehss_jax.tune.portfolio import METHODS, Auto
 from ehss_jax.tune.run import run_method
 
 DERIVED = ("starts", "screen", "optimizer", "learning_rate", "sigma", "zo_pairs")
@@ -60,10 +60,10 @@ def test_successive_halving_stops_the_member_that_is_worst_at_equal_spend():
     assert sorted(r["stopped_at_rung"] for r in stopped.values()) == [0, 1]
     for r in stopped.values():
         # It spent no more than its rung's cap, and ended no better than the winner.
-        assert r["fpe"] <= RUNGS[r["stopped_at_rung"]] * 6000 + 1e-9
+        assert r["fpe"] <= rep["rungs"][r["stopped_at_rung"]] * 6000 + 1e-9
         assert r["best_train"] >= alive[0]["best_train"]
     # The winner spent the rest: more than any member could by the last rung's cap.
-    assert alive[0]["fpe"] > RUNGS[-1] * 6000
+    assert alive[0]["fpe"] > rep["rungs"][-1] * 6000
 
 
 def test_a_member_the_first_rung_cannot_pay_for_is_left_out():

@@ -65,11 +65,13 @@ def forward_shapes(cfg, method: str, n: int, pad=lambda k: k) -> set:
 
 def _shapes(cfg, method: str, n: int, METHODS) -> set:
     if method == "auto":
-        from .portfolio import MEMBERS, RUNGS, member_config
+        from .portfolio import member_config, plan
 
-        race = (cfg.budget or 0) * RUNGS[-1]
+        budget = cfg.budget or 0
+        members, caps = plan(budget, METHODS["cmaes"].population(len(cfg.params), cfg) * n)
+        race = caps[-1] if caps else budget
         return set().union(*(_shapes(member_config(cfg, m, race), "gradient" if m == "trust_region" else m, n, METHODS)
-                             for m in MEMBERS))
+                             for m in members))
     P = len(cfg.params)
     out = {(1, n)}
     cls = METHODS[method]

@@ -5,14 +5,19 @@ gradient descent on one unseen config, the descent better on others). ``auto`` r
 portfolio by successive halving (Jamieson and Talwalkar, AISTATS 2016) on the best-so-far
 training objective of the law as deployed:
 
-1. every member runs until it has spent :data:`RUNGS` [0] of the budget;
-2. the worse half (the worst one of three) stops; the others run on to :data:`RUNGS` [1];
+1. every member runs until it has spent the first rung's cap (:func:`plan`: :data:`RUNGS` [0] of
+   the budget, or :data:`MIN_GENERATIONS` of CMA-ES's generations where that is more);
+2. the worse half (the worst one of three) stops; the others run on to twice that;
 3. the best of them spends what is left of the budget.
 
-The members (:data:`MEMBERS`) are CMA-ES, the trust region (the descent with
-``optimizer = "trust_region"`` and its settings derived for the budget it may reach,
-:func:`ehss_jax.tune.defaults.member_settings`) and random search. Members compare at equal
-spend; each continues from its own state, none restarts. The final gains are the best
+Where the race would take more than :data:`RACE_SHARE` of the budget, it races two members
+(the trust region and CMA-ES) for one rung, or, on the smallest budgets, runs CMA-ES alone.
+
+The members (:data:`MEMBERS`) are the trust region (the descent with ``optimizer =
+"trust_region"`` and its settings derived for what it may spend while racing,
+:func:`ehss_jax.tune.defaults.member_settings`), CMA-ES, started from the best point the trust
+region's Sobol starts found, and random search. Members compare at equal spend; each
+continues from its own state, none restarts. The final gains are the best
 deployed training objective any member evaluated. Every evaluation of every member counts in
 the budget, the trust region's finite-difference check included; a member whose first step
 the first rung cannot pay for is left out. The state (:class:`AutoState`) says how the budget
@@ -31,10 +36,29 @@ from . import methods as M
 from .defaults import member_settings
 
 # Each member's cumulative share of the budget at the end of each racing rung; the winner of
-# the last rung spends the rest (with three members it ends on 0.7 of the budget).
-RUNGS = (0.1, 0.2)
-# The portfolio, in the order a tie is broken.
-MEMBERS = ("cmaes", "trust_region", "random")
+# the last rung spends the rest (with three members it ends on 0.82 of the budget).
+RUNGS = (0.06, 0.12)
+# The portfolio, in the order its members start: the trust region's Sobol starts come first,
+# so that CMA-ES starts from the best point they found (its initial gains if none is better).
+MEMBERS = ("trust_region", "cmaes", "random")
+# The order a tie at a rung's end is broken in.
+TIES = ("cmaes", "trust_region", "random")
+# The fewest CMA-ES generations a rung gives each member, and the most of the budget the race
+# may spend before its winner runs on.
+MIN_GENERATIONS = 3
+RACE_SHARE = 0.5
+
+
+def plan(budget: float, generation_cost: float) -> tuple[tuple, tuple]:
+    """``(members, caps)``: who races and each rung's cap [fpe] on a member's total spend, for
+    a ``budget`` and a CMA-ES generation's cost [fpe]."""
+    c0 = max(RUNGS[0] * budget, MIN_GENERATIONS * generation_cost)
+    c1 = c0 * RUNGS[1] / RUNGS[0]
+    if 3 * c0 + 2 * (c1 - c0) <= RACE_SHARE * budget:
+        return MEMBERS, (c0, c1)
+    if 2 * c0 <= RACE_SHARE * budget:
+        return ("trust_region", "cmaes"), (c0,)
+    return ("cmaes",), ()
 
 
 def member_config(cfg, name: str, budget: float):
@@ -92,6 +116,7 @@ class AutoState:
 
     budget: float
     seed: int
+    caps: tuple  # each racing rung's cap [fpe] on a member's total spend (plan)
     names: tuple  # the members that entered
     states: tuple  # their states, in the order of names
     alive: tuple  # names still running
@@ -118,15 +143,19 @@ class Auto:
     name = "auto"
     checkpointed = False
 
-    def _setup(self, oracle, budget: float) -> None:
-        # The trust region's starts are sized for what it may spend while racing.
-        race = budget * RUNGS[-1]
+    def _setup(self, oracle, budget: float) -> tuple:
+        """The members and the caps of :func:`plan`; the trust region's starts sized for what it
+        may spend while racing."""
+        pop = M.METHODS["cmaes"].population(len(oracle.cfg.params), oracle.cfg)
+        names, caps = plan(budget, pop * oracle.n)
+        race = caps[-1] if caps else budget
         self._members = {name: (member_method(name), member_oracle(oracle, member_config(oracle.cfg, name, race)))
-                         for name in MEMBERS}
+                         for name in names}
+        return caps
 
-    def _entrants(self, oracle, budget: float) -> tuple:
+    def _entrants(self, oracle, caps: tuple) -> tuple:
         """The members whose start and first step the first rung can pay for; CMA-ES always."""
-        first = budget * RUNGS[0]
+        first = caps[0] if caps else math.inf
         names = []
         for name, (_, mo) in self._members.items():
             cfg = _replace(mo.cfg, fpe_per_grad_rollout=oracle.fpe_per_grad)  # measured by now
@@ -140,11 +169,11 @@ class Auto:
     def init(self, oracle, budget=None, seed=None) -> AutoState:
         budget = M.default_budget(oracle) if budget is None else float(budget)
         seed = oracle.cfg.seed if seed is None else seed
-        self._setup(oracle, budget)
-        names = self._entrants(oracle, budget)
+        caps = self._setup(oracle, budget)
+        names = self._entrants(oracle, caps)
         per = oracle.n * M.METHODS["cmaes"].population(len(oracle.cfg.params), oracle.cfg)
-        return AutoState(budget=budget, seed=seed, names=names, states=(None,) * len(names), alive=names,
-                         rung=0 if len(names) > 1 else len(RUNGS), best_u=np.asarray(oracle.u0, float),
+        return AutoState(budget=budget, seed=seed, caps=caps, names=names, states=(None,) * len(names), alive=names,
+                         rung=0 if len(names) > 1 else len(caps), best_u=np.asarray(oracle.u0, float),
                          best_J=math.inf, best_member=None, rollouts=0, grad_rollouts=0, fd_rollouts=0, curve=(),
                          log=tuple({"member": n, "fpe": 0.0, "best_train": math.inf, "stopped_at_rung": None}
                                    for n in names),
@@ -152,8 +181,8 @@ class Auto:
 
     def _cap(self, state: AutoState, name: str, oracle) -> float:
         """What member ``name`` may have spent by the end of the current rung."""
-        if state.rung < len(RUNGS):
-            return state.budget * RUNGS[state.rung]
+        if state.rung < len(state.caps):
+            return state.caps[state.rung]
         others = sum(spent(self._members[n][1], s) for n, s in zip(state.names, state.states)
                      if n != name and s is not None)
         return state.budget - others
@@ -175,6 +204,8 @@ class Auto:
             st = state.member(name)
             cap = self._cap(state, name, oracle)
             if st is None:
+                if name == "cmaes" and math.isfinite(state.best_J):
+                    mo.u0 = np.asarray(state.best_u, float)
                 st = method.init(mo, cap, state.seed)
             else:
                 st = allow(mo, method, st, cap)
@@ -202,18 +233,18 @@ class Auto:
 
     def _close_rung(self, oracle, state: AutoState) -> AutoState:
         """No member can step within this rung's cap: stop the worse half, or end the race."""
-        if state.rung >= len(RUNGS) or len(state.alive) <= 1:
-            if state.rung < len(RUNGS):
-                return dataclasses.replace(state, rung=len(RUNGS))
+        if state.rung >= len(state.caps) or len(state.alive) <= 1:
+            if state.rung < len(state.caps):
+                return dataclasses.replace(state, rung=len(state.caps))
             return dataclasses.replace(state, finished=True)
-        ranked = sorted(state.alive, key=lambda n: (self._score(state, n), MEMBERS.index(n)))
+        ranked = sorted(state.alive, key=lambda n: (self._score(state, n), TIES.index(n)))
         keep = ranked[: math.ceil(len(ranked) / 2)]
         log = list(state.log)
         for n in ranked:
             if n not in keep:
                 log[state.names.index(n)] = {**log[state.names.index(n)], "stopped_at_rung": state.rung}
         alive = tuple(n for n in state.alive if n in keep)
-        rung = state.rung + 1 if len(alive) > 1 else len(RUNGS)
+        rung = state.rung + 1 if len(alive) > 1 else len(state.caps)
         return dataclasses.replace(state, alive=alive, rung=rung, log=tuple(log))
 
     def _score(self, state: AutoState, name: str) -> float:
@@ -235,7 +266,7 @@ class Auto:
     def report(self, oracle, state: AutoState) -> dict:
         """tune.json's ``auto`` record: the split of the budget and who found the final gains."""
         return {"members": [dict(r) for r in state.log], "winner": state.alive[0] if len(state.alive) == 1 else None,
-                "final_from": state.best_member, "rungs": list(RUNGS), "budget_fpe": state.budget,
+                "final_from": state.best_member, "rungs": [c / state.budget for c in state.caps], "budget_fpe": state.budget,
                 "fpe": self._fpe(oracle, state)}
 
 

@@ -49,7 +49,8 @@ class Box:
         written to ``gains.toml`` and evaluated: under the pure sign a last-bit change of a
         gain changes a rollout's metrics in the third digit."""
         z = self.z_lo + u * (self.z_hi - self.z_lo)
-        v = xp.where(self.log, xp.exp(z), z)
+        # exp of a linear entry is never used: 0 there, so a linear gain of 1e7 does not overflow it.
+        v = xp.where(self.log, xp.exp(xp.where(self.log, z, 0.0)), z)
         # exp(log(x)) need not be x to the last bit: keep the bounds exact.
         return xp.clip(v, self.lo, self.hi)
 
