@@ -194,14 +194,16 @@ def _med(rs) -> float:
 
 
 def ratios(res: dict) -> dict:
-    """Per method on one problem: its median held-out objective over CMA-ES's, and whether it
-    is worse beyond CMA-ES's seed range (above its worst seed) or better beyond it."""
+    """Per method on one problem: its median held-out objective over CMA-ES's; ``worse``:
+    every seed above CMA-ES's worst one (worse beyond the seed range), ``better``: every seed
+    below CMA-ES's best one; ``median_worse``: the median alone above CMA-ES's worst seed."""
     cm = [r["test_final"] for r in res["runs"]["cmaes"]]
     out = {}
     for name, rs in res["runs"].items():
-        m = _med(rs)
+        t = [r["test_final"] for r in rs]
+        m = float(np.median(t))
         out[name] = {"ratio": m / float(np.median(cm)) if np.median(cm) > 0 else math.inf,
-                     "worse": m > max(cm), "better": m < min(cm)}
+                     "worse": min(t) > max(cm), "better": max(t) < min(cm), "median_worse": m > max(cm)}
     return out
 
 
@@ -217,6 +219,7 @@ def summarise(results: list) -> dict:
     for name in names:
         rs = [p[name]["ratio"] for p in per]
         methods[name] = {"no_worse": float(np.mean([not p[name]["worse"] for p in per])),
+                         "median_no_worse": float(np.mean([not p[name]["median_worse"] for p in per])),
                          "better": float(np.mean([p[name]["better"] for p in per])),
                          "geomean_ratio": gmean(rs), "worst_ratio": float(max(rs)), "best_ratio": float(min(rs)),
                          "over_1.5x": int(sum(r > 1.5 for r in rs))}
@@ -295,19 +298,37 @@ def to_markdown(s: dict, seed: int) -> str:
     ms = s["methods"]
     L = [f"# Tuning methods on {s['problems']} generated problems (suite seed {seed})", "",
          f"Every method with its derived settings, at each problem's budget, {s['seeds']} seeds, judged on "
-         f"{N_TEST} held-out draws. Against CMA-ES: a method is *worse* on a problem where its median held-out "
-         "objective lies above CMA-ES's worst seed, *better* where it lies below CMA-ES's best seed.", "",
-         "| method | no worse than CMA-ES | better | geometric mean of the ratio | best ratio | worst ratio | "
-         "problems over 1.5x |", "|---|---|---|---|---|---|---|"]
+         f"{N_TEST} held-out draws. Against CMA-ES: a method is *worse* on a problem where each of its seeds' "
+         "held-out objectives lies above CMA-ES's worst seed (worse beyond the seed range), *better* where each lies "
+         "below CMA-ES's best seed; the ratio is its median seed's over CMA-ES's.", "",
+         "| method | no worse than CMA-ES | median no worse | better | geometric mean of the ratio | best ratio | "
+         "worst ratio | problems over 1.5x |", "|---|---|---|---|---|---|---|---|"]
     for name, m in ms.items():
-        L.append(f"| {name} | {m['no_worse']:.0%} | {m['better']:.0%} | {m['geomean_ratio']:.3g} | "
-                 f"{m['best_ratio']:.3g} | {m['worst_ratio']:.3g} | {m['over_1.5x']} |")
+        L.append(f"| {name} | {m['no_worse']:.0%} | {m['median_no_worse']:.0%} | {m['better']:.0%} | "
+                 f"{m['geomean_ratio']:.3g} | {m['best_ratio']:.3g} | {m['worst_ratio']:.3g} | {m['over_1.5x']} |")
+    a = ms.get("auto")
+    if a:
+        ok = a["no_worse"] >= 0.9 and a["worst_ratio"] <= 1.5
+        L += ["", f"Issue 36's criterion (auto no worse than CMA-ES on at least 90 % of the problems and never more "
+                  f"than 1.5x worse): **{'holds' if ok else 'does not hold'}** ({a['no_worse']:.0%}, worst ratio "
+                  f"{a['worst_ratio']:.3g})."]
+    L += ["", "Where each method beats CMA-ES beyond the seed range (problem: ratio):", ""]
+    for name, w in s["wins"].items():
+        if name != "cmaes":
+            L.append(f"- {name}: " + (", ".join(f"{p} {r:.3g}" for p, r in w) if w else "nowhere"))
     names = list(ms)
     L += ["", "Geometric mean of the ratio to CMA-ES per problem class (better / worse beyond the seed range):", "",
           "| class | problems | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for c, v in s["classes"].items():
         L.append(f"| {c} | {v['problems']} | " + " | ".join(
             f"{v[n]['geomean_ratio']:.3g} ({v[n]['better']}/{v[n]['worse']})" for n in names) + " |")
+    L += ["", "Every problem: its classes and each method's ratio to CMA-ES (median seeds):", "",
+          "| problem | law | boundary layer | reference | objective | constraint | gains | budget [fpe] | "
+          + " | ".join(names) + " |", "|---|---|---|---|---|---|---|---|" + "---|" * len(names)]
+    for p in s["per_problem"]:
+        L.append(f"| {p['name']} | {p['law']} | {p['boundary_layer']} | {p['reference']} | {p['objective']} | "
+                 f"{p['constraint']} | {p['gains']} | {p['budget']} | "
+                 + " | ".join(f"{p['ratio_' + n]:.3g}" for n in names) + " |")
     L += ["", "auto's final gains came from: " + ", ".join(f"{k} {v}" for k, v in s["auto_final_from"].items())
           + f" (of {s['problems'] * s['seeds']} runs).", ""]
     return "\n".join(L) + "\n"
