@@ -20,8 +20,9 @@ its derived settings (no per-problem choice: the configs name none), within the 
 budget in forward-pass equivalents, three seeds each, and is judged on 48 held-out draws. Per
 method, against CMA-ES:
 
-- ``no_worse``: the share of problems where its median held-out objective is not above
-  CMA-ES's worst seed (worse only beyond the seed range counts as worse);
+- ``no_worse``: the share of problems where not every seed's held-out objective lies above
+  CMA-ES's worst seed (worse only beyond the seed range counts as worse), and the same with a
+  1 % tolerance (``no_worse_1pc``) and for the median seed alone (``median_no_worse``);
 - ``geomean_ratio``: the geometric mean over problems of its median held-out objective over
   CMA-ES's;
 - ``worst_ratio``: the largest of those ratios;
@@ -55,6 +56,7 @@ from ehss_jax._io import atomic_write_text, dumps  # noqa: E402
 
 SEEDS = 3
 N_TEST = 48
+TOL = 0.01  # the tolerance of the second "worse" count (ratios)
 DELTAS = (10.0, 3.0, 1.0, 0.3, 0.1, 0.03, 0.01)  # ECDF targets: best held-out x (1 + delta)
 # The laws, their step figures and the gains a problem may tune (the boundary layers apart).
 LAWS = {
@@ -196,14 +198,18 @@ def _med(rs) -> float:
 def ratios(res: dict) -> dict:
     """Per method on one problem: its median held-out objective over CMA-ES's; ``worse``:
     every seed above CMA-ES's worst one (worse beyond the seed range), ``better``: every seed
-    below CMA-ES's best one; ``median_worse``: the median alone above CMA-ES's worst seed."""
+    below CMA-ES's best one; ``worse_1pc``: every seed above CMA-ES's worst one by more than
+    :data:`TOL` (CMA-ES's three seeds often agree to 1e-4, so a 0.1 % held-out difference
+    counts as worse beyond the range); ``median_worse``: the median alone above CMA-ES's worst
+    seed."""
     cm = [r["test_final"] for r in res["runs"]["cmaes"]]
     out = {}
     for name, rs in res["runs"].items():
         t = [r["test_final"] for r in rs]
         m = float(np.median(t))
         out[name] = {"ratio": m / float(np.median(cm)) if np.median(cm) > 0 else math.inf,
-                     "worse": min(t) > max(cm), "better": max(t) < min(cm), "median_worse": m > max(cm)}
+                     "worse": min(t) > max(cm), "worse_1pc": min(t) > max(cm) * (1 + TOL),
+                     "better": max(t) < min(cm), "median_worse": m > max(cm)}
     return out
 
 
@@ -219,6 +225,7 @@ def summarise(results: list) -> dict:
     for name in names:
         rs = [p[name]["ratio"] for p in per]
         methods[name] = {"no_worse": float(np.mean([not p[name]["worse"] for p in per])),
+                         "no_worse_1pc": float(np.mean([not p[name]["worse_1pc"] for p in per])),
                          "median_no_worse": float(np.mean([not p[name]["median_worse"] for p in per])),
                          "better": float(np.mean([p[name]["better"] for p in per])),
                          "geomean_ratio": gmean(rs), "worst_ratio": float(max(rs)), "best_ratio": float(min(rs)),
@@ -294,44 +301,66 @@ def plot(results: list, out: str) -> str:
     return path
 
 
-def to_markdown(s: dict, seed: int) -> str:
+def tables(s: dict) -> dict:
+    """The suite's tables, each a markdown file of its own (``tables/<name>.md``; the docs'
+    results page and the README include them, ``docs/scripts/results.py --tune-suite``)."""
     ms = s["methods"]
-    L = [f"# Tuning methods on {s['problems']} generated problems (suite seed {seed})", "",
-         f"Every method with its derived settings, at each problem's budget, {s['seeds']} seeds, judged on "
-         f"{N_TEST} held-out draws. Against CMA-ES: a method is *worse* on a problem where each of its seeds' "
-         "held-out objectives lies above CMA-ES's worst seed (worse beyond the seed range), *better* where each lies "
-         "below CMA-ES's best seed; the ratio is its median seed's over CMA-ES's.", "",
-         "| method | no worse than CMA-ES | median no worse | better | geometric mean of the ratio | best ratio | "
-         "worst ratio | problems over 1.5x |", "|---|---|---|---|---|---|---|---|"]
-    for name, m in ms.items():
-        L.append(f"| {name} | {m['no_worse']:.0%} | {m['median_no_worse']:.0%} | {m['better']:.0%} | "
-                 f"{m['geomean_ratio']:.3g} | {m['best_ratio']:.3g} | {m['worst_ratio']:.3g} | {m['over_1.5x']} |")
-    a = ms.get("auto")
-    if a:
-        ok = a["no_worse"] >= 0.9 and a["worst_ratio"] <= 1.5
-        L += ["", f"Issue 36's criterion (auto no worse than CMA-ES on at least 90 % of the problems and never more "
-                  f"than 1.5x worse): **{'holds' if ok else 'does not hold'}** ({a['no_worse']:.0%}, worst ratio "
-                  f"{a['worst_ratio']:.3g})."]
-    L += ["", "Where each method beats CMA-ES beyond the seed range (problem: ratio):", ""]
-    for name, w in s["wins"].items():
-        if name != "cmaes":
-            L.append(f"- {name}: " + (", ".join(f"{p} {r:.3g}" for p, r in w) if w else "nowhere"))
     names = list(ms)
-    L += ["", "Geometric mean of the ratio to CMA-ES per problem class (better / worse beyond the seed range):", "",
-          "| class | problems | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    L = ["| method | no worse than CMA-ES | no worse, 1 % tolerance | median no worse | better | geometric mean of "
+         "the ratio | best ratio | worst ratio | problems over 1.5x |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, m in ms.items():
+        L.append(f"| {name} | {m['no_worse']:.0%} | {m['no_worse_1pc']:.0%} | {m['median_no_worse']:.0%} | "
+                 f"{m['better']:.0%} | {m['geomean_ratio']:.3g} | {m['best_ratio']:.3g} | {m['worst_ratio']:.3g} | "
+                 f"{m['over_1.5x']} |")
+    methods = "\n".join(L) + "\n"
+    R = [f"| method (suite seed {s['seed']}, {s['problems']} problems) | no worse than CMA-ES | better | "
+         "held-out objective / CMA-ES's: geometric mean | worst |", "|---|---|---|---|---|"]
+    for name, m in ms.items():
+        if name != "cmaes":
+            R.append(f"| {name} | {m['no_worse']:.0%} | {m['better']:.0%} | {m['geomean_ratio']:.3g} | "
+                     f"{m['worst_ratio']:.3g} |")
+    readme = "\n".join(R) + "\n"
+    C = ["| class | problems | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for c, v in s["classes"].items():
-        L.append(f"| {c} | {v['problems']} | " + " | ".join(
+        C.append(f"| {c} | {v['problems']} | " + " | ".join(
             f"{v[n]['geomean_ratio']:.3g} ({v[n]['better']}/{v[n]['worse']})" for n in names) + " |")
-    L += ["", "Every problem: its classes and each method's ratio to CMA-ES (median seeds):", "",
-          "| problem | law | boundary layer | reference | objective | constraint | gains | budget [fpe] | "
-          + " | ".join(names) + " |", "|---|---|---|---|---|---|---|---|" + "---|" * len(names)]
+    classes = "\n".join(C) + "\n"
+    P = ["| problem | law | boundary layer | reference | objective | constraint | gains | budget [fpe] | "
+         + " | ".join(names) + " |", "|---|---|---|---|---|---|---|---|" + "---|" * len(names)]
     for p in s["per_problem"]:
-        L.append(f"| {p['name']} | {p['law']} | {p['boundary_layer']} | {p['reference']} | {p['objective']} | "
+        P.append(f"| {p['name']} | {p['law']} | {p['boundary_layer']} | {p['reference']} | {p['objective']} | "
                  f"{p['constraint']} | {p['gains']} | {p['budget']} | "
                  + " | ".join(f"{p['ratio_' + n]:.3g}" for n in names) + " |")
-    L += ["", "auto's final gains came from: " + ", ".join(f"{k} {v}" for k, v in s["auto_final_from"].items())
-          + f" (of {s['problems'] * s['seeds']} runs).", ""]
-    return "\n".join(L) + "\n"
+    problems = "\n".join(P) + "\n"
+    W = [f"- {name}: " + (", ".join(f"{p} {r:.3g}" for p, r in w) if w else "nowhere")
+         for name, w in s["wins"].items() if name != "cmaes"]
+    a = ms.get("auto")
+    verdict = ""
+    if a:
+        ok = a["no_worse"] >= 0.9 and a["worst_ratio"] <= 1.5
+        ok1 = a["no_worse_1pc"] >= 0.9 and a["worst_ratio"] <= 1.5
+        verdict = (f"The criterion (auto no worse than CMA-ES beyond the seed range on at least 90 % of the problems "
+                   f"and never more than 1.5x worse) **{'holds' if ok else 'does not hold'}** on suite seed "
+                   f"{s['seed']}: {a['no_worse']:.0%} of the problems, worst ratio {a['worst_ratio']:.3g}; with a 1 % "
+                   f"tolerance on \"beyond\" it {'holds' if ok1 else 'does not hold'} ({a['no_worse_1pc']:.0%}). "
+                   "auto's final gains came from: " + ", ".join(f"{k} {v}" for k, v in s["auto_final_from"].items())
+                   + f" of {s['problems'] * s['seeds']} runs.\n")
+    return {"methods": methods, "readme": readme, "classes": classes, "problems": problems,
+            "wins": "\n".join(W) + "\n", "verdict": verdict}
+
+
+def to_markdown(s: dict) -> str:
+    t = tables(s)
+    return "\n".join([
+        f"# Tuning methods on {s['problems']} generated problems (suite seed {s['seed']})", "",
+        f"Every method with its derived settings, at each problem's budget, {s['seeds']} seeds, judged on {N_TEST} "
+        "held-out draws. Against CMA-ES: a method is *worse* on a problem where each of its seeds' held-out "
+        "objectives lies above CMA-ES's worst seed (worse beyond the seed range), *better* where each lies below "
+        "CMA-ES's best seed; the ratio is its median seed's over CMA-ES's.", "", t["methods"], t["verdict"],
+        "Where each method beats CMA-ES beyond the seed range (problem: ratio):", "", t["wins"],
+        "Geometric mean of the ratio to CMA-ES per problem class (better / worse beyond the seed range):", "",
+        t["classes"], "Every problem: its classes and each method's ratio to CMA-ES (median seeds):", "",
+        t["problems"]])
 
 
 def main() -> int:
@@ -374,12 +403,14 @@ def main() -> int:
         print("tune_suite: a worker failed; rerun with --resume", file=sys.stderr)
         return 1
     results = [json.load(open(_path(a.out, i))) for i in range(a.n)]
-    s = summarise(results)
-    s["seed"] = a.seed
+    s = {**summarise(results), "seed": a.seed}
     plot(results, a.out)
+    for name, text in tables(s).items():
+        os.makedirs(os.path.join(a.out, "tables"), exist_ok=True)
+        atomic_write_text(os.path.join(a.out, "tables", f"{name}.md"), text)
     atomic_write_text(os.path.join(a.out, "suite.json"), dumps(s, indent=1))
-    atomic_write_text(os.path.join(a.out, "suite.md"), to_markdown(s, a.seed))
-    print(json.dumps(s["methods"], indent=1) if a.json else to_markdown(s, a.seed))
+    atomic_write_text(os.path.join(a.out, "suite.md"), to_markdown(s))
+    print(json.dumps(s["methods"], indent=1) if a.json else to_markdown(s))
     return 0
 
 

@@ -111,7 +111,7 @@ def test_every_figure_shown_is_committed_and_has_its_command():
                 assert f"figures.py {os.path.basename(path)}" in text, (page, img)
     assert shown <= set(figures), shown - set(figures)
     for name, (command, _) in figures.items():
-        assert command.split()[0] == "ehss", name
+        assert command.split()[0] == "ehss" or command.startswith("python benchmarks/"), name
         assert os.path.isfile(os.path.join(DOCS, name)), name
 
 

@@ -48,22 +48,35 @@ def test_the_final_gains_are_the_best_point_any_member_evaluated():
     u, J = m.best(st)
     assert J == pytest.approx(best, rel=1e-12)
     assert f(u) == pytest.approx(J, rel=1e-12)
-    assert m.report(o, st)["final_from"] in ("cmaes", "trust_region", "random")
+    assert m.report(o, st)["final_from"] in ("cmaes", "trust_region")
 
 
 def test_successive_halving_stops_the_member_that_is_worst_at_equal_spend():
     o, m, st = race(*quad([0.6, 0.4]), 6000)
     rep = m.report(o, st)
-    stopped = {r["member"]: r for r in rep["members"] if r["stopped_at_rung"] is not None}
+    stopped = [r for r in rep["members"] if r["stopped_at_rung"] is not None]
     alive = [r for r in rep["members"] if r["stopped_at_rung"] is None]
-    assert len(alive) == 1 and rep["winner"] == alive[0]["member"]
-    assert sorted(r["stopped_at_rung"] for r in stopped.values()) == [0, 1]
-    for r in stopped.values():
+    assert len(alive) == 1 and rep["winner"] == alive[0]["member"] and len(stopped) == len(rep["members"]) - 1
+    cap = rep["rungs"][0] * 6000
+    for r in stopped:
         # It spent no more than its rung's cap, and ended no better than the winner.
         assert r["fpe"] <= rep["rungs"][r["stopped_at_rung"]] * 6000 + 1e-9
         assert r["best_train"] >= alive[0]["best_train"]
     # The winner spent the rest: more than any member could by the last rung's cap.
-    assert alive[0]["fpe"] > rep["rungs"][-1] * 6000
+    assert alive[0]["fpe"] > rep["rungs"][-1] * 6000 >= cap
+
+
+def test_three_members_race_for_two_rungs_and_the_worst_stops_first(monkeypatch):
+    from ehss_jax.tune import portfolio as PF
+
+    monkeypatch.setattr(PF, "MEMBERS", ("trust_region", "cmaes", "random"))
+    monkeypatch.setattr(PF, "TIES", ("cmaes", "trust_region", "random"))
+    o, m, st = race(*quad([0.6, 0.4]), 6000)
+    rep = m.report(o, st)
+    assert len(rep["rungs"]) == 2 and rep["rungs"][1] == 2 * rep["rungs"][0]
+    assert sorted(r["stopped_at_rung"] for r in rep["members"] if r["stopped_at_rung"] is not None) == [0, 1]
+    counted = o.count["deployed"] + o.fpe_per_grad * o.count["grad"] + o.count["fd"]
+    assert counted <= 6000 and fpe(o, st) == pytest.approx(counted, rel=1e-12)
 
 
 def test_a_member_the_first_rung_cannot_pay_for_is_left_out():
@@ -154,3 +167,47 @@ def test_the_trust_radius_is_half_the_spacing_of_the_starts_within_its_clamp(sta
     assert D.MIN_RADIUS <= r <= 0.5
     assert r == pytest.approx(min(0.5, max(D.MIN_RADIUS, spacing / 2)))
     assert math.isclose(D.trust_radius(starts, P, 0.3), max(0.3, r))
+
+
+@pytest.mark.parametrize("budget", [50, 400, 1000, 3200, 12000, 10**6])
+@pytest.mark.parametrize("gen", [16, 64, 160])
+def test_the_race_plan_keeps_cmaes_doubles_its_caps_and_spends_at_most_its_share(budget, gen):
+    from ehss_jax.tune.portfolio import MIN_GENERATIONS, RACE_SHARE, plan
+
+    members, caps = plan(budget, gen)
+    assert "cmaes" in members and len(set(members)) == len(members)
+    if len(members) == 1:
+        assert caps == ()
+        return
+    assert caps[0] >= MIN_GENERATIONS * gen
+    assert all(b == 2 * a for a, b in zip(caps, caps[1:]))
+    # What the race costs before its winner runs on: every member to the first cap, the
+    # survivors of each rung (half, rounded up) on to the next.
+    alive, cost, prev = len(members), 0.0, 0.0
+    for cap in caps:
+        cost, prev, alive = cost + alive * (cap - prev), cap, math.ceil(alive / 2)
+    assert alive == 1 and cost <= RACE_SHARE * budget
+
+
+def test_ehss_tune_races_by_default_and_says_who_found_the_gains(tmp_path):
+    """A run of the real tuner: ``auto`` is what a config without a method runs; tune.json's
+    split adds up to the fpe it reports, within the budget, and the final gains are the
+    member's that tune.json names (its training objective is that member's best)."""
+    from test_tune import SMALL
+
+    from ehss_jax.tune.config import parse
+    from ehss_jax.tune.run import tune
+
+    text = (SMALL.format(mode="forward", baseline="none", scale="log")
+            .replace('method = "gradient"\n', "").replace("steps = 6\n", "budget = 700\n"))
+    cfg = parse(tomllib.loads(text), text, "small")
+    assert cfg.method == "auto"
+    r = tune(cfg, str(tmp_path / "run"), progress=False)
+    a = r["auto"]
+    assert sum(m["fpe"] for m in a["members"]) == pytest.approx(a["fpe"]) == pytest.approx(r["cost"]["auto"]["fpe"])
+    assert a["fpe"] <= 700
+    best = {m["member"]: m["best_train"] for m in a["members"]}
+    assert r["objective"]["train_final"] == pytest.approx(min(best.values()), rel=1e-12)
+    assert best[a["final_from"]] == pytest.approx(r["objective"]["train_final"], rel=1e-12)
+    md = (tmp_path / "run" / "tune.md").read_text()
+    assert f"The final gains are {a['final_from']}'s" in md

@@ -3,8 +3,8 @@
     python docs/scripts/figures.py                 # every figure (about 40 minutes on 2 cores)
     python docs/scripts/figures.py default-tradeoff.png hardware-typical-fig4.10.png
 
-Each figure is a plot that an ``ehss`` command writes into its run folder (or, for
-``simulate --plot``, straight to a file); this script runs the command into ``runs/docs-*``
+Each figure is a plot that an ``ehss`` command (or a ``benchmarks/`` script) writes into its
+run folder (or, for ``simulate --plot``, straight to a file); this script runs the command into ``runs/docs-*``
 and copies the plot to ``docs/``. ``tests/test_docs.py`` checks that every image a page shows
 is listed here and committed.
 """
@@ -38,6 +38,8 @@ FIGURES = {
                                     "plots/fronts_track-17hz.png"),
     "hardware-margin-bandwidth.png": (f"ehss bench sweeps/bench-hardware.toml --out {RUNS}-bench-hardware",
                                       "plots/margin_typical_plant.valve_bandwidth.png"),
+    "tune-suite-ecdf.png": (f"python benchmarks/tune_suite.py --seed 2027 --n 24 --jobs 2 --out {RUNS}-tune-suite",
+                            "plots/ecdf.png"),
     "observer-noise-bandwidth-heatmap.png": (f"ehss sweep sweeps/observer-noise-bandwidth.toml --out {RUNS}-observer",
                                              "plots/heatmap.png"),
 }

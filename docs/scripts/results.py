@@ -1,7 +1,7 @@
 """Write the results pages' tables from the run folders and files that hold them, so that no
 table is copied by hand.
 
-    python docs/scripts/results.py [--bench DIR] [--hardware DIR]
+    python docs/scripts/results.py [--bench DIR] [--hardware DIR] [--bench-tune DIR] [--tune-suite DIR]
 
 - ``--bench DIR``: a folder of ``ehss bench sweeps/bench-smc-vs-backstepping.toml --out DIR``;
   its ``bench.md`` gives the headline ranks, the at-a-glance table and the best law at 100 A/s,
@@ -10,6 +10,7 @@ table is copied by hand.
   ``bench.json`` gives the gain sets' errors on each loop;
 - ``--bench-tune DIR``: a folder of ``ehss bench sweeps/bench-tune.toml --tune --out DIR``: its
   headline and its tuning table;
+- ``--tune-suite DIR``: a folder of ``python benchmarks/tune_suite.py --out DIR``: its tables;
 - always: ``results/claims.md`` and ``results/claims-typical.md`` (``ehss claims --out ...``),
   split into their chapters.
 
@@ -312,6 +313,16 @@ def claims_changed() -> dict:
             f"{len(rows) - 2} change their verdict:\n\n" + "\n".join(rows) + "\n"}
 
 
+def tune_suite_tables(folder: str) -> dict:
+    """The tables ``benchmarks/tune_suite.py --out DIR`` wrote under ``DIR/tables/``, each as
+    ``tune-suite-<name>.md``."""
+    out = {}
+    for name in ("methods", "readme", "classes", "problems", "wins", "verdict"):
+        with open(os.path.join(folder, "tables", f"{name}.md")) as f:
+            out[f"tune-suite-{name}.md"] = f.read()
+    return out
+
+
 def readme(tables: dict) -> None:
     """Each ``<!-- results:NAME -->`` ... ``<!-- /results -->`` block of README.md replaced by
     the table NAME (a block whose table was not generated is left as it is)."""
@@ -335,6 +346,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--bench", help="an 'ehss bench sweeps/bench-smc-vs-backstepping.toml' folder")
     ap.add_argument("--hardware", help="an 'ehss bench sweeps/bench-hardware.toml' folder")
     ap.add_argument("--bench-tune", help="an 'ehss bench sweeps/bench-tune.toml --tune' folder")
+    ap.add_argument("--tune-suite", help="a 'python benchmarks/tune_suite.py --out DIR' folder")
     args = ap.parse_args(argv)
     tables = {**claims_tables(), **claims_changed(), **hw_fronts_table()}
     if args.bench:
@@ -345,6 +357,8 @@ def main(argv: list[str]) -> int:
         tables.update(hardware_verdict(args.hardware))
     if args.bench_tune:
         tables.update(bench_tune_tables(args.bench_tune))
+    if args.tune_suite:
+        tables.update(tune_suite_tables(args.tune_suite))
     readme(tables)
     os.makedirs(OUT, exist_ok=True)
     for name, text in tables.items():

@@ -65,7 +65,7 @@ TUNE_KEYS = {
                "required"),
     "objective": ("`[[tune.objective]]` terms: J = sum of weight x reduce(metric) over the draws (fields below)",
                   "required"),
-    "method": ("auto (a race of CMA-ES, the trust region and random search), gradient, guided_es, alpha "
+    "method": ("auto (a race of the trust region and CMA-ES), gradient, guided_es, alpha "
                "(gradient-informed), cmaes or random (gradient-free)", "auto"),
     "budget": ("cost of the run in forward-pass equivalents (fpe) for every method, at most 1e8", "none (steps)"),
     "fpe_per_grad_rollout": ("pin a gradient rollout's cost in fpe, 1 to 1000", "measured in the run"),

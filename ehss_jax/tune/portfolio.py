@@ -3,21 +3,20 @@
 A new problem gives no hint of which method suits it (issue 36: CMA-ES 20x better than the
 gradient descent on one unseen config, the descent better on others). ``auto`` races a
 portfolio by successive halving (Jamieson and Talwalkar, AISTATS 2016) on the best-so-far
-training objective of the law as deployed:
-
-1. every member runs until it has spent the first rung's cap (:func:`plan`: :data:`RUNGS` [0] of
-   the budget, or :data:`MIN_GENERATIONS` of CMA-ES's generations where that is more);
-2. the worse half (the worst one of three) stops; the others run on to twice that;
-3. the best of them spends what is left of the budget.
-
-Where the race would take more than :data:`RACE_SHARE` of the budget, it races two members
-(the trust region and CMA-ES) for one rung, or, on the smallest budgets, runs CMA-ES alone.
+training objective of the law as deployed: every member runs until it has spent the first
+rung's cap (:func:`plan`: :data:`FIRST_RUNG` of the budget, or :data:`MIN_GENERATIONS` of
+CMA-ES's generations where that is more); the worse half stops (another member beats CMA-ES
+only by :data:`CHALLENGER_MARGIN`), the others run on to twice that, and so on; the last one
+left spends what is left of the budget. Where the race would take
+more than :data:`RACE_SHARE` of the budget, CMA-ES runs alone.
 
 The members (:data:`MEMBERS`) are the trust region (the descent with ``optimizer =
 "trust_region"`` and its settings derived for what it may spend while racing,
-:func:`ehss_jax.tune.defaults.member_settings`), CMA-ES, started from the best point the trust
-region's Sobol starts found, and random search. Members compare at equal spend; each
-continues from its own state, none restarts. The final gains are the best
+:func:`ehss_jax.tune.defaults.member_settings`) and CMA-ES, started from the best point the
+trust region's Sobol starts found. Random search was a member while the race was developed (on
+the suite's seed 1): at the first rung's few generations it ranked above CMA-ES by chance, took
+its place in 4 of 18 runs and never gave better final gains, so it left. Members compare at
+equal spend; each continues from its own state, none restarts. The final gains are the best
 deployed training objective any member evaluated. Every evaluation of every member counts in
 the budget, the trust region's finite-difference check included; a member whose first step
 the first rung cannot pay for is left out. The state (:class:`AutoState`) says how the budget
@@ -35,31 +34,45 @@ import numpy as np
 from . import methods as M
 from .defaults import member_settings
 
-# Each member's cumulative share of the budget at the end of each racing rung; the winner of
-# the last rung spends the rest (with three members it ends on 0.82 of the budget).
-RUNGS = (0.06, 0.12)
+# The first rung's cap on a member's spend, a share of the budget (the winner of a two-member
+# race ends on 0.9 of it).
+FIRST_RUNG = 0.1
 # The portfolio, in the order its members start: the trust region's Sobol starts come first,
 # so that CMA-ES starts from the best point they found (its initial gains if none is better).
-MEMBERS = ("trust_region", "cmaes", "random")
+MEMBERS = ("trust_region", "cmaes")
 # The order a tie at a rung's end is broken in.
-TIES = ("cmaes", "trust_region", "random")
+TIES = ("cmaes", "trust_region")
 # The fewest CMA-ES generations a rung gives each member, and the most of the budget the race
 # may spend before its winner runs on.
 MIN_GENERATIONS = 3
 RACE_SHARE = 0.5
+# How much better than CMA-ES, relatively, another member must be at a rung's end to stop it:
+# CMA-ES keeps improving after the first rung where a descent has found its basin (on the
+# suite's seed 1, a 20 % margin kept CMA-ES on two problems where the trust region led the rung
+# and ended 8 % and 7 % worse, and lost 8 % on one where it led and stayed ahead).
+CHALLENGER_MARGIN = 0.2
 
 
-def plan(budget: float, generation_cost: float) -> tuple[tuple, tuple]:
+def plan(budget: float, generation_cost: float, members: tuple = None) -> tuple[tuple, tuple]:
     """``(members, caps)``: who races and each rung's cap [fpe] on a member's total spend, for
-    a ``budget`` and a CMA-ES generation's cost [fpe]."""
-    c0 = max(RUNGS[0] * budget, MIN_GENERATIONS * generation_cost)
-    c1 = c0 * RUNGS[1] / RUNGS[0]
-    if 3 * c0 + 2 * (c1 - c0) <= RACE_SHARE * budget:
-        return MEMBERS, (c0, c1)
-    if 2 * c0 <= RACE_SHARE * budget:
-        return ("trust_region", "cmaes"), (c0,)
+    a ``budget`` and a CMA-ES generation's cost [fpe]: caps doubling from the first
+    (:data:`FIRST_RUNG` of the budget, at least :data:`MIN_GENERATIONS` generations) while more
+    than one member is left; the last members of :data:`MEMBERS` but CMA-ES leave first where
+    the race would cost more than :data:`RACE_SHARE` of the budget, CMA-ES alone last."""
+    members = MEMBERS if members is None else members
+    c0 = max(FIRST_RUNG * budget, MIN_GENERATIONS * generation_cost)
+    while len(members) > 1:
+        caps, alive, cost, prev = [], len(members), 0.0, 0.0
+        while alive > 1:
+            cap = c0 * 2 ** len(caps)
+            cost += alive * (cap - prev)
+            caps.append(cap)
+            prev, alive = cap, math.ceil(alive / 2)
+        if cost <= RACE_SHARE * budget:
+            return tuple(members), tuple(caps)
+        drop = [m for m in members if m != "cmaes"][-1]
+        members = tuple(m for m in members if m != drop)
     return ("cmaes",), ()
-
 
 def member_config(cfg, name: str, budget: float):
     """The config member ``name`` runs with; ``budget``: the most it may spend."""
@@ -237,9 +250,13 @@ class Auto:
             if state.rung < len(state.caps):
                 return dataclasses.replace(state, rung=len(state.caps))
             return dataclasses.replace(state, finished=True)
-        ranked = sorted(state.alive, key=lambda n: (self._score(state, n), TIES.index(n)))
+        ranked = sorted(state.alive, key=lambda n: (self._score(state, n) * (1 if n == "cmaes" else 1 + CHALLENGER_MARGIN),
+                                                     TIES.index(n)))
         keep = ranked[: math.ceil(len(ranked) / 2)]
         log = list(state.log)
+        for n in state.alive:
+            i = state.names.index(n)
+            log[i] = {**log[i], "rung_best": [*log[i].get("rung_best", []), self._score(state, n)]}
         for n in ranked:
             if n not in keep:
                 log[state.names.index(n)] = {**log[state.names.index(n)], "stopped_at_rung": state.rung}
