@@ -139,26 +139,14 @@ def config(p: dict):
 
 
 def run_one(tuner, name: str, seed: int, budget: float) -> dict:
-    """One method's run on a problem: its held-out objective, its curve held out and, for
-    ``auto``, how the race split the budget."""
-    from ehss_jax.tune.compare import _curve_points
-    from ehss_jax.tune.methods import fpe
-    from ehss_jax.tune.portfolio import METHODS
-    from ehss_jax.tune.run import run_method
+    """One method's run on a problem (``ehss_jax.tune.compare.run_one``): its held-out
+    objective, its curve held out and, for ``auto``, how the race split the budget."""
+    from ehss_jax.tune.compare import run_one as compare_run
 
-    t0 = time.perf_counter()
-    method = METHODS[name]()
-    st = run_method(tuner, method, None, False, budget=budget, seed=seed)
-    wall = time.perf_counter() - t0
-    u, J = method.best(st)
-    pts = _curve_points(list(st.curve))
-    test = tuner.held_out_many([np.asarray(c["best_u"]) for c in pts]) if pts else np.zeros(0)
-    out = {"seed": seed, "fpe": fpe(tuner, st), "wall_s": wall, "train_final": float(J),
-           "test_final": float(tuner.held_out([np.asarray(u)])[0][0]),
-           "curve": [[c["fpe"], float(t)] for c, t in zip(pts, test)]}
-    if hasattr(method, "report"):
-        out["auto"] = method.report(tuner, st)
-    return out
+    r, race = compare_run(tuner, name, seed, budget, False)
+    out = {"seed": seed, "fpe": r["fpe"], "wall_s": r["wall_s"], "train_final": float(r["train_final"]),
+           "test_final": r["test_final"], "curve": [[c["fpe"], c["test"]] for c in r["curve"]]}
+    return {**out, "auto": race} if race is not None else out
 
 
 def solve(p: dict) -> dict:

@@ -49,7 +49,10 @@ def _curve_points(curve: list) -> list:
     return pts
 
 
-def _one(tuner, name: str, seed: int, budget: float, progress: bool) -> dict:
+def run_one(tuner, name: str, seed: int, budget: float, progress: bool) -> tuple[dict, dict | None]:
+    """One method's run within ``budget``: its record (:func:`run_schema`: what it spent,
+    reached and its curve judged held out) and, for the race (``auto``), how it split the
+    budget (``None`` for a single method)."""
     from .run import run_method
 
     t0 = time.perf_counter()
@@ -60,17 +63,18 @@ def _one(tuner, name: str, seed: int, budget: float, progress: bool) -> dict:
     pts = _curve_points(list(st.curve))
     test = tuner.held_out_many([np.asarray(c["best_u"]) for c in pts]) if pts else np.zeros(0)
     final = float(tuner.held_out([np.asarray(u)])[0][0])
-    return {"method": name, "seed": seed, "fpe": fpe(tuner, st), "rollouts": int(st.rollouts),
-            "grad_rollouts": int(st.grad_rollouts), "wall_s": wall, "train_final": J,
-            "test_final": final, "u": np.asarray(u).tolist(),
-            "params": dict(zip(tuner.cfg.keys, tuner.values(u).tolist())),
-            "curve": [{"fpe": c["fpe"], "test": float(t)} for c, t in zip(pts, test)],
-            "skipped": int(sum(r["skipped"] for r in getattr(st, "history", ()))),
-            "steps": int(getattr(st, "step", getattr(st, "generation", 0)))}  # taken, not planned
+    record = {"method": name, "seed": seed, "fpe": fpe(tuner, st), "rollouts": int(st.rollouts),
+              "grad_rollouts": int(st.grad_rollouts), "wall_s": wall, "train_final": J,
+              "test_final": final, "u": np.asarray(u).tolist(),
+              "params": dict(zip(tuner.cfg.keys, tuner.values(u).tolist())),
+              "curve": [{"fpe": c["fpe"], "test": float(t)} for c, t in zip(pts, test)],
+              "skipped": int(sum(r["skipped"] for r in getattr(st, "history", ()))),
+              "steps": int(getattr(st, "step", getattr(st, "generation", 0)))}  # taken, not planned
+    return record, (method.report(tuner, st) if hasattr(method, "report") else None)
 
 
 def run_schema(cfg: TuneConfig, name: str, seed: int):
-    """What ``compare-runs/<name>-<i>.json`` (:func:`_one`'s record) holds; an infinite
+    """What ``compare-runs/<name>-<i>.json`` (:func:`run_one`'s record) holds; an infinite
     objective is written as null."""
     objective = V.num(inf=True, null=True)
     return V.record({"method": V.text({name}), "seed": V.count(seed, seed), "fpe": V.num(0), "rollouts": V.count(),
@@ -273,7 +277,7 @@ def compare(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | No
     for name, s in planned(methods, seeds):
         run = read_run(out, cfg, name, cfg.seed + s) if resume else None
         if run is None:
-            run = _one(tuner, name, cfg.seed + s, budget, progress)
+            run = run_one(tuner, name, cfg.seed + s, budget, progress)[0]
             atomic_write_text(os.path.join(out, RUNS, f"{name}-{s}.json"), dumps(run, indent=1))
             test_hook("compare_run", out)
         runs.setdefault(name, []).append(run)
