@@ -56,6 +56,7 @@ from ehss_jax._io import atomic_write_text, dumps  # noqa: E402
 
 SEEDS = 3
 N_TEST = 48
+MEMBER_METHODS = ("cmaes", "gradient")  # auto's members as single methods
 TOL = 0.01  # the tolerance of the second "worse" count (ratios)
 DELTAS = (10.0, 3.0, 1.0, 0.3, 0.1, 0.03, 0.01)  # ECDF targets: best held-out x (1 + delta)
 # The laws, their step figures and the gains a problem may tune (the boundary layers apart).
@@ -231,9 +232,18 @@ def summarise(results: list) -> dict:
     for name in names:
         w = [(results[j]["raw"]["name"], per[j][name]["ratio"]) for j in range(len(results)) if per[j][name]["better"]]
         wins[name] = sorted(w, key=lambda t: t[1])
+    # auto against the better of its members on each problem (the suite's gradient method is the
+    # trust region: a budget derives it), worse only beyond that member's seed range.
+    vs_member = []
+    for r in results:
+        if "auto" in r["runs"]:
+            best = min(MEMBER_METHODS, key=lambda n: _med(r["runs"][n]))
+            t = [x["test_final"] for x in r["runs"]["auto"]]
+            vs_member.append(min(t) > max(x["test_final"] for x in r["runs"][best]))
     auto = [r["runs"]["auto"] for r in results if "auto" in r["runs"]]
     finals = [a["auto"]["final_from"] for rs in auto for a in rs]
     return {"problems": len(results), "seeds": SEEDS, "methods": methods, "classes": classes, "wins": wins,
+            "auto_no_worse_than_best_member": float(np.mean([not w for w in vs_member])) if vs_member else None,
             "auto_final_from": {m: finals.count(m) for m in sorted(set(finals))},
             "per_problem": [{"name": r["raw"]["name"], **r["classes"], "budget": r["budget"],
                              **{f"ratio_{n}": per[j][n]["ratio"] for n in names}} for j, r in enumerate(results)]}
@@ -331,6 +341,9 @@ def tables(s: dict) -> dict:
                    f"and never more than 1.5x worse) **{'holds' if ok else 'does not hold'}** on suite seed "
                    f"{s['seed']}: {a['no_worse']:.0%} of the problems, worst ratio {a['worst_ratio']:.3g}; with a 1 % "
                    f"tolerance on \"beyond\" it {'holds' if ok1 else 'does not hold'} ({a['no_worse_1pc']:.0%}). "
+                   f"Against the better of its members on each problem (CMA-ES or the trust region, the suite's "
+                   f"gradient method), auto is no worse beyond the seed range on "
+                   f"{s['auto_no_worse_than_best_member']:.0%} of the problems. "
                    "auto's final gains came from: " + ", ".join(f"{k} {v}" for k, v in s["auto_final_from"].items())
                    + f" of {s['problems'] * s['seeds']} runs.\n")
     return {"methods": methods, "readme": readme, "classes": classes, "problems": problems,

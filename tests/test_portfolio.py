@@ -211,3 +211,34 @@ def test_ehss_tune_races_by_default_and_says_who_found_the_gains(tmp_path):
     assert best[a["final_from"]] == pytest.approx(r["objective"]["train_final"], rel=1e-12)
     md = (tmp_path / "run" / "tune.md").read_text()
     assert f"The final gains are {a['final_from']}'s" in md
+
+
+def _suite():
+    import importlib.util
+    import os
+
+    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "tune_suite.py")
+    spec = importlib.util.spec_from_file_location("tune_suite", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_suite_counts_worse_only_beyond_the_seed_range_and_draws_valid_problems():
+    T = _suite()
+    run = lambda *t: [{"test_final": x, "curve": [[100.0, x]]} for x in t]  # noqa: E731
+    res = {"runs": {"cmaes": run(1.0, 1.1, 1.2), "gradient": run(1.3, 1.25, 1.22), "alpha": run(1.19, 1.5, 1.6),
+                    "auto": run(0.9, 0.95, 0.99)}}
+    r = T.ratios(res)
+    assert r["gradient"]["worse"] and not r["gradient"]["better"]        # every seed above 1.2
+    assert not r["alpha"]["worse"] and r["alpha"]["median_worse"]         # one seed inside the range
+    assert r["auto"]["better"] and r["auto"]["ratio"] == pytest.approx(0.95 / 1.1)
+    assert r["gradient"]["worse_1pc"] and not T.ratios(
+        {"runs": {"cmaes": run(1.0, 1.0, 1.0), "x": run(1.005, 1.006, 1.009)}})["x"]["worse_1pc"]
+    # The generated problems parse as configs (so a suite never starts on a bad one), and a
+    # suite's problem i does not depend on how many it draws.
+    for i in range(4):
+        p = T.problem(7, i)
+        cfg = T.config(p)
+        assert cfg.method == "auto" and cfg.budget % cfg.n_train == 0 and len(cfg.params) >= 2
+        assert T.problem(7, i)["raw"] == p["raw"]
