@@ -44,6 +44,7 @@ nav:
       - On real hardware: results/hardware.md
       - Fronts under a chattering limit: results/fronts.md
       - Tuning methods at equal cost: results/tuning-methods.md
+      - Tuning a new problem: results/tune-suite.md
       - The thesis's claims: results/claims.md
       - Performance: results/performance.md
   - Known limitations: limitations.md
