@@ -79,9 +79,9 @@ def test_three_members_race_for_two_rungs_and_the_worst_stops_first(monkeypatch)
     assert counted <= 6000 and fpe(o, st) == pytest.approx(counted, rel=1e-12)
 
 
-def test_a_member_the_first_rung_cannot_pay_for_is_left_out():
-    # 150 fpe: the first rung's 15 cannot pay for the trust region's start (its model and
-    # gradient check on 4 draws); CMA-ES runs whatever the budget.
+def test_on_a_budget_too_small_to_race_cmaes_runs_alone():
+    # 150 fpe: a first rung of three CMA-ES generations (72 fpe) for each of two members would
+    # spend over half of it; CMA-ES runs whatever the budget, and no gradient is evaluated.
     o, m, st = race(*quad([0.6, 0.4]), 150)
     names = [r["member"] for r in m.report(o, st)["members"]]
     assert "trust_region" not in names and "cmaes" in names

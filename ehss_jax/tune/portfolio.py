@@ -7,8 +7,8 @@ training objective of the law as deployed: every member runs until it has spent 
 rung's cap (:func:`plan`: :data:`FIRST_RUNG` of the budget, or :data:`MIN_GENERATIONS` of
 CMA-ES's generations where that is more); the worse half stops (another member beats CMA-ES
 only by :data:`CHALLENGER_MARGIN`), the others run on to twice that, and so on; the last one
-left spends what is left of the budget. Where the race would take
-more than :data:`RACE_SHARE` of the budget, CMA-ES runs alone.
+left spends what is left of the budget. Where the race would take more than
+:data:`RACE_SHARE` of the budget, CMA-ES runs alone.
 
 The members (:data:`MEMBERS`) are the trust region (the descent with ``optimizer =
 "trust_region"`` and its settings derived for what it may spend while racing,
@@ -73,6 +73,7 @@ def plan(budget: float, generation_cost: float, members: tuple = None) -> tuple[
         drop = [m for m in members if m != "cmaes"][-1]
         members = tuple(m for m in members if m != drop)
     return ("cmaes",), ()
+
 
 def member_config(cfg, name: str, budget: float):
     """The config member ``name`` runs with; ``budget``: the most it may spend."""
