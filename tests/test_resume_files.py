@@ -341,7 +341,8 @@ def test_compare_closes_the_files_it_reads(folders, tmp_path):
 @pytest.mark.parametrize("tune,flags,needle", [
     ('method = "cmaes"\nbudget = 5', [], "cmaes spends before it can stop"),
     ("budget = 13", ["--compare"], "allowed: at least"),
-    ('budget = 10\noptimizer = "trust_region"', [], "gradient spends before it can stop"),
+    ('method = "gradient"\nbudget = 10\noptimizer = "trust_region"', [], "gradient spends before it can stop"),
+    ("budget = 5", [], "auto spends before it can stop"),
 ])
 def test_a_budget_below_a_methods_minimum_is_refused(capsys, tmp_path, tune, flags, needle):
     p = tmp_path / "b.toml"
