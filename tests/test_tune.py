@@ -561,12 +561,12 @@ def test_compare_runs_every_method_on_one_budget(tmp_path, capsys):
     out = tmp_path / "cmp"
     assert main(["tune", str(p), "--compare", "--out", str(out), "--no-progress"]) == 0
     j = json.load(open(out / "compare.json"))
-    assert j["budget_fpe"] == 300 and set(j["methods"]) == {"gradient", "guided_es", "alpha", "cmaes", "random"}
+    assert j["budget_fpe"] == 300 and set(j["methods"]) == {"gradient", "guided_es", "alpha", "cmaes", "random", "auto"}
     for name, m in j["methods"].items():
         assert m["seeds"] == (1 if name == "gradient" else 3)
         assert m["fpe"] <= 300
         assert m["test_final_min"] <= m["test_final_median"] <= m["test_final_max"]
-    for f in ("compare.md", "plots/compare.png", "gains-gradient.toml", "gains-cmaes.toml"):
+    for f in ("compare.md", "plots/compare.png", "gains-gradient.toml", "gains-cmaes.toml", "gains-auto.toml"):
         assert (out / f).exists(), f
     runs = {f: json.load(open(out / "compare-runs" / f)) for f in os.listdir(out / "compare-runs") if "-" in f}
     target = float(np.median([r["test_final"] for f, r in runs.items() if f.startswith("cmaes-")]))
