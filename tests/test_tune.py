@@ -652,6 +652,8 @@ def test_the_dry_run_counts_the_programs_the_run_compiles(tmp_path, capsys, extr
     # budget's split into steps, and so which batch shapes a run reaches.
     text = SMALL.format(mode="forward", baseline="cmaes", scale="log").replace(
         "steps = 6", "steps = 6\nbudget = 400\nfpe_per_grad_rollout = 2.0" + extra)
+    if "method" in extra:
+        text = text.replace('method = "gradient"\n', "", 1)
     p = tmp_path / "c.toml"
     p.write_text(text)
     capsys.readouterr()
