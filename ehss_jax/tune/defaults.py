@@ -39,6 +39,12 @@ def explore_cost(starts: int, screen: int, n: int) -> int:
     return (starts + 1) * n
 
 
+def screen_for(n: int) -> int:
+    """The screen a derived start set is ranked on: a quarter of the ``n`` training draws, from
+    8 draws on (fewer rank nothing)."""
+    return n // 4 if n >= 8 else 0
+
+
 def starts_and_screen(budget: float | None, n: int) -> tuple[int, int]:
     """``(starts, screen)``: with a budget, the most Sobol starts (up to :data:`MAX_STARTS`) whose
     exploration, the initial gains included, costs at most :data:`EXPLORE_SHARE` of it, screened
@@ -46,7 +52,7 @@ def starts_and_screen(budget: float | None, n: int) -> tuple[int, int]:
     than :data:`MIN_STARTS` fit."""
     if budget is None:
         return 0, 0
-    m = n // 4 if n >= 8 else 0
+    m = screen_for(n)
     share = EXPLORE_SHARE * budget
     s = MAX_STARTS
     while s >= MIN_STARTS and explore_cost(s, m, n) > share:
@@ -84,7 +90,7 @@ def derive(given: dict, P: int, n: int, budget: float | None, method: str = "gra
         if "screen" not in given:
             out["screen"] = m
     elif "screen" not in given:
-        out["screen"] = n // 4 if given["starts"] and n >= 8 else 0
+        out["screen"] = screen_for(n) if given["starts"] else 0
     if "zo_pairs" not in given:
         out["zo_pairs"] = min(256, max(4, P))
     tr = optimizer == "trust_region" and method != "guided_es"
