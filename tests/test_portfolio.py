@@ -79,6 +79,22 @@ def test_three_members_race_for_two_rungs_and_the_worst_stops_first(monkeypatch)
     assert counted <= 6000 and fpe(o, st) == pytest.approx(counted, rel=1e-12)
 
 
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_race_leaves_cmaes_own_run_unchanged(seed):
+    # CMA-ES in the race is, generation for generation, CMA-ES alone with the same seed, cut
+    # short where the race ends: the race can shorten its run, never send it elsewhere.
+    f = lambda u: float((u[0] - 0.83) ** 2 + 3 * (u[1] - 0.12) ** 2 + 0.5 * u[0] * u[1])  # noqa: E731
+    g = lambda u: np.array([2 * (u[0] - 0.83) + 0.5 * u[1], 6 * (u[1] - 0.12) + 0.5 * u[0]])  # noqa: E731
+    o, m, st = race(f, g, 3000, seed=seed)
+    member = st.member("cmaes").curve
+    alone = run_method(Oracle(config(P=2, steps=10_000, n_train=4, screen=0, derived=DERIVED), f, g, [0.2, 0.8]),
+                       METHODS["cmaes"](), None, False, budget=3000, seed=seed).curve
+    assert 3 <= len(member) <= len(alone)
+    for a, b in zip(member, alone):
+        assert a["fpe"] == b["fpe"] and a["best_train"] == b["best_train"]
+        np.testing.assert_array_equal(a["best_u"], b["best_u"])
+
+
 def test_on_a_budget_too_small_to_race_cmaes_runs_alone():
     # 150 fpe: a first rung of three CMA-ES generations (72 fpe) for each of two members would
     # spend over half of it; CMA-ES runs whatever the budget, and no gradient is evaluated.

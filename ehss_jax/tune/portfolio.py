@@ -12,15 +12,18 @@ left spends what is left of the budget. Where the race would take more than
 
 The members (:data:`MEMBERS`) are the trust region (the descent with ``optimizer =
 "trust_region"`` and its settings derived for what it may spend while racing,
-:func:`ehss_jax.tune.defaults.member_settings`) and CMA-ES, started from the best point the
-trust region's Sobol starts found. Random search was a member while the race was developed (on
-the suite's seed 1): at the first rung's few generations it ranked above CMA-ES by chance, took
-its place in 4 of 18 runs and never gave better final gains, so it left. Members compare at
-equal spend; each continues from its own state, none restarts. The final gains are the best
-deployed training objective any member evaluated. Every evaluation of every member counts in
-the budget, the trust region's finite-difference check included; a member whose first step
-the first rung cannot pay for is left out. The state (:class:`AutoState`) says how the budget
-was split, which member stopped at which rung, and which member found the final gains.
+:func:`ehss_jax.tune.defaults.member_settings`) and CMA-ES from the initial gains: with the
+same seed CMA-ES makes, generation for generation, the run it makes alone, so the race can only
+cut its budget short, never lead it astray (CMA-ES started from the best of the trust region's
+Sobol starts, as first built, stalled there: 2.7x above CMA-ES alone on one problem of the
+suite's seed 2027). Random search was a member while the race was developed (on the suite's
+seed 1): at the first rung's few generations it ranked above CMA-ES by chance, took its place
+in 4 of 18 runs and never gave better final gains, so it left. Members compare at equal spend;
+each continues from its own state, none restarts. The final gains are the best deployed
+training objective any member evaluated. Every evaluation of every member counts in the
+budget, the trust region's finite-difference check included; a member whose first step the
+first rung cannot pay for is left out. The state (:class:`AutoState`) says how the budget was
+split, which member stopped at which rung, and which member found the final gains.
 """
 
 from __future__ import annotations
@@ -37,8 +40,7 @@ from .defaults import member_settings
 # The first rung's cap on a member's spend, a share of the budget (the winner of a two-member
 # race ends on 0.9 of it).
 FIRST_RUNG = 0.1
-# The portfolio, in the order its members start: the trust region's Sobol starts come first,
-# so that CMA-ES starts from the best point they found (its initial gains if none is better).
+# The portfolio, in the order its members start.
 MEMBERS = ("trust_region", "cmaes")
 # The order a tie at a rung's end is broken in.
 TIES = ("cmaes", "trust_region")
@@ -46,11 +48,12 @@ TIES = ("cmaes", "trust_region")
 # may spend before its winner runs on.
 MIN_GENERATIONS = 3
 RACE_SHARE = 0.5
-# How much better than CMA-ES, relatively, another member must be at a rung's end to stop it:
-# CMA-ES keeps improving after the first rung where a descent has found its basin (on the
-# suite's seed 1, a 20 % margin kept CMA-ES on two problems where the trust region led the rung
-# and ended 8 % and 7 % worse, and lost 8 % on one where it led and stayed ahead).
-CHALLENGER_MARGIN = 0.2
+# How much better than CMA-ES, relatively, another member must be at a rung's end to stop it
+# (1.0: half of CMA-ES's objective). A first rung's lead says little of the end: on the
+# suite's development seeds 1 and 2027, of 11 runs where the trust region led CMA-ES at the
+# first rung, 5 ended better held out than CMA-ES given the rest, 6 worse, one by 2.3x after a
+# 6 % lead; leads of 2x or more ended twice better and twice worse, by at most 1.26x.
+CHALLENGER_MARGIN = 1.0
 
 
 def plan(budget: float, generation_cost: float, members: tuple = None) -> tuple[tuple, tuple]:
@@ -218,8 +221,6 @@ class Auto:
             st = state.member(name)
             cap = self._cap(state, name, oracle)
             if st is None:
-                if name == "cmaes" and math.isfinite(state.best_J):
-                    mo.u0 = np.asarray(state.best_u, float)
                 st = method.init(mo, cap, state.seed)
             else:
                 st = allow(mo, method, st, cap)
