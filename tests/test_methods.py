@@ -204,6 +204,15 @@ def test_alpha_weight_is_the_inverse_variance_share():
     assert alpha_weight(np.array([np.nan, 0.0]), C, G0) == (0.0, True)
 
 
+def test_a_blown_up_per_draw_gradient_weighs_zero_without_warnings():
+    # Contributions whose squares overflow (a chaotic tangent): an infinite first-order variance,
+    # so the zeroth-order estimate takes all the weight, silently.
+    C = np.array([[1e200, 0.0], [-1e200, 1.0], [3e199, 2.0]])
+    G0 = np.array([[0.5, 0.5], [0.7, 0.3], [0.6, 0.4]])
+    with np.errstate(over="raise", invalid="raise"):
+        assert alpha_weight(C.sum(0), C, G0) == (0.0, False)
+
+
 def two_basins():
     """A shallow basin at (0.2, 0.2), f = 0.5 there, and the global one at (0.8, 0.7), f = 0:
     from u0 = (0.25, 0.3) the local slope leads to the shallow one."""

@@ -208,7 +208,8 @@ def alpha_weight(g1, C, G0) -> tuple[float, bool]:
         return 0.0, True
     G0 = np.asarray(G0, float)
     M = G0.shape[0]
-    S0 = np.cov(G0, rowvar=False).reshape(g1.size, g1.size) if M > 1 else np.zeros((g1.size, g1.size))
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflowing spread is an infinite variance: weight 0
+        S0 = np.cov(G0, rowvar=False).reshape(g1.size, g1.size) if M > 1 else np.zeros((g1.size, g1.size))
     return mix_weight(g1, first_order_variance(C), G0.mean(axis=0), float(np.trace(S0)) / M)
 
 
@@ -218,7 +219,12 @@ def first_order_variance(C) -> float:
     rows = np.asarray(C, float)
     rows = rows[np.any(rows != 0, axis=1)]
     n = rows.shape[0]
-    return float(np.trace(np.cov(rows, rowvar=False).reshape(rows.shape[1], rows.shape[1]) * n)) if n > 1 else 0.0
+    if n <= 1:
+        return 0.0
+    # Tangents that chaos blew up overflow the spread: an infinite variance, which mix_weight reads as such.
+    with np.errstate(over="ignore", invalid="ignore"):
+        v = float(np.trace(np.cov(rows, rowvar=False).reshape(rows.shape[1], rows.shape[1]) * n))
+    return v if math.isfinite(v) else math.inf
 
 
 def mix_weight(g1, var1: float, g0, var0: float) -> tuple[float, bool]:
