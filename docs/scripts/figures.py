@@ -38,7 +38,7 @@ FIGURES = {
                                     "plots/fronts_track-17hz.png"),
     "hardware-margin-bandwidth.png": (f"ehss bench sweeps/bench-hardware.toml --out {RUNS}-bench-hardware",
                                       "plots/margin_typical_plant.valve_bandwidth.png"),
-    "tune-suite-ecdf.png": (f"python benchmarks/tune_suite.py --seed 2027 --n 24 --jobs 2 --out {RUNS}-tune-suite",
+    "tune-suite-ecdf.png": (f"python benchmarks/tune_suite.py --seed 4099 --n 24 --jobs 2 --out {RUNS}-tune-suite",
                             "plots/ecdf.png"),
     "observer-noise-bandwidth-heatmap.png": (f"ehss sweep sweeps/observer-noise-bandwidth.toml --out {RUNS}-observer",
                                              "plots/heatmap.png"),

@@ -91,14 +91,15 @@ def cmd_tune(args) -> int:
         from .front import run_front as run
 
         banner = (f"a front of {len(cfg.front.limits)} limits on {cfg.front.label} and the unconstrained point, "
-                  f"by {cfg.method}, {cfg.budget or 'the default'} fpe each x {cfg.n_train} draws")
+                  f"by {cfg.method}, {cfg.budget or 'the default'} fpe each (single rollouts) on {cfg.n_train} training draws")
     elif args.compare:
         from .compare import compare as run
 
         banner = "every method on the same draws and budget"
     else:
-        plan = f"{cfg.steps} steps" if cfg.budget is None else f"a budget of {cfg.budget} forward-pass equivalents"
-        banner = f"by {cfg.method}, {len(cfg.params)} gains, {plan} x {cfg.n_train} draws"
+        plan = (f"{cfg.steps} steps x {cfg.n_train} draws" if cfg.budget is None else
+                f"a budget of {cfg.budget} forward-pass equivalents (single rollouts) on {cfg.n_train} training draws")
+        banner = f"by {cfg.method}, {len(cfg.params)} gains, {plan}"
     print(f"tune {cfg.name}{' --compare' if args.compare else ''}: {cfg.controller} on {cfg.scenario}, {banner} "
           f"-> {out}", file=sys.stderr)
     try:
