@@ -114,7 +114,7 @@ def test_the_static_valve_and_no_delay_are_the_default_loop():
 def test_a_very_fast_valve_reproduces_the_static_one(name, model):
     """At Ts = 1e-5, over 2 s. A 1e5 Hz first-order valve lags by 1.6 us, a second-order one
     by 2 zeta / w = 2.2 us: a fifth of the sample period. On the pure-sign SMC, whose command
-    switches every few periods, that moves the errors by 1.0e-3 (first order) and 1.8e-3
+    switches every few periods, that moves the errors by 1.0e-3 (first order) and 1.9e-3
     (second order) at 1e5 Hz, and by under 1e-3 at 1e6 Hz: the lag is physics, not the
     integrator's error. On fig4.10 1e5 Hz is within 1e-3."""
     ref = simulate(build(name, TWO_S), warn=False)
