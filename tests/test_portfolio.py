@@ -227,6 +227,12 @@ def test_ehss_tune_races_by_default_and_says_who_found_the_gains(tmp_path):
     assert best[a["final_from"]] == pytest.approx(r["objective"]["train_final"], rel=1e-12)
     md = (tmp_path / "run" / "tune.md").read_text()
     assert f"The final gains are {a['final_from']}'s" in md
+    # The plan --dry-run prints is the one the race ran.
+    from ehss_jax.tune.estimate import race_plan
+
+    members, caps, _ = race_plan(cfg, cfg.n_train, METHODS)
+    assert [c / 700 for c in caps] == pytest.approx(a["rungs"], rel=1e-12)
+    assert [m["member"] for m in a["members"]] == list(members)
 
 
 def _suite():

@@ -63,14 +63,21 @@ def forward_shapes(cfg, method: str, n: int, pad=lambda k: k) -> set:
     return {(k, pad(m)) for k, m in _shapes(cfg, method, n, METHODS)}
 
 
+def race_plan(cfg, n: int, METHODS) -> tuple[tuple, tuple, dict]:
+    """``(members, rung caps [fpe], {member: its config})`` of ``method = "auto"`` on ``n``
+    training draws (``ehss_jax.tune.portfolio.plan``)."""
+    from .portfolio import member_config, plan
+
+    budget = cfg.budget or 0
+    members, caps = plan(budget, METHODS["cmaes"].population(len(cfg.params), cfg) * n)
+    race = caps[-1] if caps else budget
+    return members, caps, {m: member_config(cfg, m, race) for m in members}
+
+
 def _shapes(cfg, method: str, n: int, METHODS) -> set:
     if method == "auto":
-        from .portfolio import member_config, plan
-
-        budget = cfg.budget or 0
-        members, caps = plan(budget, METHODS["cmaes"].population(len(cfg.params), cfg) * n)
-        race = caps[-1] if caps else budget
-        return set().union(*(_shapes(member_config(cfg, m, race), "gradient" if m == "trust_region" else m, n, METHODS)
+        members, _, cfgs = race_plan(cfg, n, METHODS)
+        return set().union(*(_shapes(cfgs[m], "gradient" if m == "trust_region" else m, n, METHODS)
                              for m in members))
     P = len(cfg.params)
     out = {(1, n)}
@@ -186,6 +193,15 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
     parts = {"startup": startup, "setup": setup, "compiles": t_compile, "runs": t_runs,
              "held_out": t_held, "probe_chaos_checks": probe + chaos + checks, "report": report}
     steps = cfg.steps if cfg.budget is None else None
+    race = {}
+    if cfg.method == "auto":
+        # What each member runs with: the trust region's settings are derived for what it may
+        # spend while racing, not the whole budget the top-level starts and screen are for.
+        members, caps, cfgs = race_plan(cfg, n, METHODS)
+        race = {"race": {"members": list(members), "rung_caps_fpe": list(caps),
+                         "trust_region": ({k: getattr(cfgs["trust_region"], k) for k in
+                                           ("starts", "screen", "learning_rate", "sigma", "zo_pairs")}
+                                          if "trust_region" in cfgs else None)}}
     return {"controller": cfg.controller, "scenario": cfg.scenario, "method": cfg.method, "optimizer": cfg.optimizer,
             "params": cfg.keys, "gradient_mode": tuner.problem.mode, "steps": steps, "budget_fpe": cfg.budget,
             "n_train": cfg.n_train, "n_test": cfg.n_test, "starts": cfg.starts, "screen": cfg.screen,
@@ -193,7 +209,7 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
             "runs": len(runs), "compiles": compiles,
             "calibration_s_per_forward": t_fwd, "calibration_s_per_gradient": t_grad,
             "calibration_compile_s": {"forward": c_fwd, "gradient": c_grad, "strategy": c_es, "small": c_small},
-            "estimated_parts_s": parts, "estimated_s": sum(parts.values())}
+            "estimated_parts_s": parts, "estimated_s": sum(parts.values()), **race}
 
 
 def _strategy_compile_s(P: int, pops: dict) -> float:
