@@ -211,6 +211,10 @@ def test_a_blown_up_per_draw_gradient_weighs_zero_without_warnings():
     G0 = np.array([[0.5, 0.5], [0.7, 0.3], [0.6, 0.4]])
     with np.errstate(over="raise", invalid="raise"):
         assert alpha_weight(C.sum(0), C, G0) == (0.0, False)
+        # The zeroth-order spread overflowing instead: the first-order estimate takes it all.
+        C1 = np.array([[0.5, 0.5], [0.7, 0.3], [0.6, 0.4]])
+        G1 = np.array([[1e200, 0.0], [-1e200, 1.0], [3e199, 2.0]])
+        assert alpha_weight(C1.sum(0), C1, G1) == (1.0, False)
 
 
 def two_basins():

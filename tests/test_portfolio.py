@@ -17,9 +17,21 @@ from ehss_jax.tune.run import run_method
 DERIVED = ("starts", "screen", "optimizer", "learning_rate", "sigma", "zo_pairs")
 
 
+def oracle(f, g, n=4, P=2, u0=None):
+    return Oracle(config(P=P, steps=10_000, n_train=n, screen=0, derived=DERIVED), f, g,
+                  [0.2, 0.8] if u0 is None else u0)
+
+
+def tilted():
+    """A tilted quadratic with its optimum off centre, and its gradient: the members evaluate
+    different points."""
+    f = lambda u: float((u[0] - 0.83) ** 2 + 3 * (u[1] - 0.12) ** 2 + 0.5 * u[0] * u[1])  # noqa: E731
+    g = lambda u: np.array([2 * (u[0] - 0.83) + 0.5 * u[1], 6 * (u[1] - 0.12) + 0.5 * u[0]])  # noqa: E731
+    return f, g
+
+
 def race(f, g, budget, n=4, P=2, seed=0, u0=None):
-    o = Oracle(config(P=P, steps=10_000, n_train=n, screen=0, derived=DERIVED), f, g,
-               [0.2, 0.8] if u0 is None else u0)
+    o = oracle(f, g, n, P, u0)
     m = Auto()
     st = run_method(o, m, None, False, budget=budget, seed=seed)
     return o, m, st
@@ -39,9 +51,7 @@ def test_the_race_spends_what_the_oracle_counted_and_never_more_than_the_budget(
 
 
 def test_the_final_gains_are_the_best_point_any_member_evaluated():
-    # A tilted quadratic with its optimum off centre: the members evaluate different points.
-    f = lambda u: float((u[0] - 0.83) ** 2 + 3 * (u[1] - 0.12) ** 2 + 0.5 * u[0] * u[1])  # noqa: E731
-    g = lambda u: np.array([2 * (u[0] - 0.83) + 0.5 * u[1], 6 * (u[1] - 0.12) + 0.5 * u[0]])  # noqa: E731
+    f, g = tilted()
     o, m, st = race(f, g, 3000)
     full = [pt for us, n in o.calls if n is None for pt in us]
     best = min(f(np.clip(u, 0, 1)) for u in full)
@@ -83,12 +93,10 @@ def test_three_members_race_for_two_rungs_and_the_worst_stops_first(monkeypatch)
 def test_the_race_leaves_cmaes_own_run_unchanged(seed):
     # CMA-ES in the race is, generation for generation, CMA-ES alone with the same seed, cut
     # short where the race ends: the race can shorten its run, never send it elsewhere.
-    f = lambda u: float((u[0] - 0.83) ** 2 + 3 * (u[1] - 0.12) ** 2 + 0.5 * u[0] * u[1])  # noqa: E731
-    g = lambda u: np.array([2 * (u[0] - 0.83) + 0.5 * u[1], 6 * (u[1] - 0.12) + 0.5 * u[0]])  # noqa: E731
+    f, g = tilted()
     o, m, st = race(f, g, 3000, seed=seed)
     member = st.member("cmaes").curve
-    alone = run_method(Oracle(config(P=2, steps=10_000, n_train=4, screen=0, derived=DERIVED), f, g, [0.2, 0.8]),
-                       METHODS["cmaes"](), None, False, budget=3000, seed=seed).curve
+    alone = run_method(oracle(f, g), METHODS["cmaes"](), None, False, budget=3000, seed=seed).curve
     assert 3 <= len(member) <= len(alone)
     for a, b in zip(member, alone):
         assert a["fpe"] == b["fpe"] and a["best_train"] == b["best_train"]
@@ -228,9 +236,9 @@ def test_ehss_tune_races_by_default_and_says_who_found_the_gains(tmp_path):
     md = (tmp_path / "run" / "tune.md").read_text()
     assert f"The final gains are {a['final_from']}'s" in md
     # The plan --dry-run prints is the one the race ran.
-    from ehss_jax.tune.estimate import race_plan
+    from ehss_jax.tune.portfolio import race_plan
 
-    members, caps, _ = race_plan(cfg, cfg.n_train, METHODS)
+    members, caps, _ = race_plan(cfg, 700, cfg.n_train)
     assert [c / 700 for c in caps] == pytest.approx(a["rungs"], rel=1e-12)
     assert [m["member"] for m in a["members"]] == list(members)
 

@@ -63,20 +63,11 @@ def forward_shapes(cfg, method: str, n: int, pad=lambda k: k) -> set:
     return {(k, pad(m)) for k, m in _shapes(cfg, method, n, METHODS)}
 
 
-def race_plan(cfg, n: int, METHODS) -> tuple[tuple, tuple, dict]:
-    """``(members, rung caps [fpe], {member: its config})`` of ``method = "auto"`` on ``n``
-    training draws (``ehss_jax.tune.portfolio.plan``)."""
-    from .portfolio import member_config, plan
-
-    budget = cfg.budget or 0
-    members, caps = plan(budget, METHODS["cmaes"].population(len(cfg.params), cfg) * n)
-    race = caps[-1] if caps else budget
-    return members, caps, {m: member_config(cfg, m, race) for m in members}
-
-
 def _shapes(cfg, method: str, n: int, METHODS) -> set:
     if method == "auto":
-        members, _, cfgs = race_plan(cfg, n, METHODS)
+        from .portfolio import race_plan
+
+        members, _, cfgs = race_plan(cfg, cfg.budget or 0, n)
         return set().union(*(_shapes(cfgs[m], "gradient" if m == "trust_region" else m, n, METHODS)
                              for m in members))
     P = len(cfg.params)
@@ -193,23 +184,25 @@ def estimate(cfg, n_devices, compare: bool = False) -> dict:
     parts = {"startup": startup, "setup": setup, "compiles": t_compile, "runs": t_runs,
              "held_out": t_held, "probe_chaos_checks": probe + chaos + checks, "report": report}
     steps = cfg.steps if cfg.budget is None else None
-    race = {}
-    if cfg.method == "auto":
-        # What each member runs with: the trust region's settings are derived for what it may
-        # spend while racing, not the whole budget the top-level starts and screen are for.
-        members, caps, cfgs = race_plan(cfg, n, METHODS)
-        race = {"race": {"members": list(members), "rung_caps_fpe": list(caps),
-                         "trust_region": ({k: getattr(cfgs["trust_region"], k) for k in
-                                           ("starts", "screen", "learning_rate", "sigma", "zo_pairs")}
-                                          if "trust_region" in cfgs else None)}}
-    return {"controller": cfg.controller, "scenario": cfg.scenario, "method": cfg.method, "optimizer": cfg.optimizer,
+    out = {"controller": cfg.controller, "scenario": cfg.scenario, "method": cfg.method, "optimizer": cfg.optimizer,
             "params": cfg.keys, "gradient_mode": tuner.problem.mode, "steps": steps, "budget_fpe": cfg.budget,
             "n_train": cfg.n_train, "n_test": cfg.n_test, "starts": cfg.starts, "screen": cfg.screen,
             "sample_periods": int(round(spec_tf / ts)), "baseline": cfg.baseline, "devices": len(tuner.devices),
             "runs": len(runs), "compiles": compiles,
             "calibration_s_per_forward": t_fwd, "calibration_s_per_gradient": t_grad,
             "calibration_compile_s": {"forward": c_fwd, "gradient": c_grad, "strategy": c_es, "small": c_small},
-            "estimated_parts_s": parts, "estimated_s": sum(parts.values()), **race}
+            "estimated_parts_s": parts, "estimated_s": sum(parts.values())}
+    if cfg.method == "auto":
+        # What each member runs with: the trust region's settings are derived for what it may
+        # spend while racing, not the whole budget the top-level starts and screen are for.
+        from .portfolio import race_plan
+
+        members, caps, cfgs = race_plan(cfg, cfg.budget or 0, n)
+        tr = cfgs.get("trust_region")
+        out["race"] = {"members": list(members), "rung_caps_fpe": list(caps),
+                       "trust_region": None if tr is None else {k: getattr(tr, k) for k in
+                                                                ("starts", "screen", "learning_rate", "sigma", "zo_pairs")}}
+    return out
 
 
 def _strategy_compile_s(P: int, pops: dict) -> float:

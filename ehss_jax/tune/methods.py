@@ -208,7 +208,7 @@ def alpha_weight(g1, C, G0) -> tuple[float, bool]:
         return 0.0, True
     G0 = np.asarray(G0, float)
     M = G0.shape[0]
-    with np.errstate(over="ignore", invalid="ignore"):  # an overflowing spread is an infinite variance: weight 0
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflowing spread: mix_weight reads it as infinite
         S0 = np.cov(G0, rowvar=False).reshape(g1.size, g1.size) if M > 1 else np.zeros((g1.size, g1.size))
     return mix_weight(g1, first_order_variance(C), G0.mean(axis=0), float(np.trace(S0)) / M)
 
@@ -221,14 +221,20 @@ def first_order_variance(C) -> float:
     n = rows.shape[0]
     if n <= 1:
         return 0.0
-    # Tangents that chaos blew up overflow the spread: an infinite variance, which mix_weight reads as such.
+    # Tangents that chaos blew up overflow the spread (inf or nan): mix_weight reads it as infinite.
     with np.errstate(over="ignore", invalid="ignore"):
-        v = float(np.trace(np.cov(rows, rowvar=False).reshape(rows.shape[1], rows.shape[1]) * n))
-    return v if math.isfinite(v) else math.inf
+        return float(np.trace(np.cov(rows, rowvar=False).reshape(rows.shape[1], rows.shape[1]) * n))
 
 
 def mix_weight(g1, var1: float, g0, var0: float) -> tuple[float, bool]:
-    """``(alpha, biased)`` of :func:`alpha_weight` from the two estimates and their variances."""
+    """``(alpha, biased)`` of :func:`alpha_weight` from the two estimates and their variances;
+    a variance that is not finite (a spread that overflowed) is infinite: that estimate weighs
+    nothing, the first-order one where both are."""
+    var0, var1 = (math.inf if not math.isfinite(v) else v for v in (var0, var1))
+    if math.isinf(var1):
+        return 0.0, False
+    if math.isinf(var0):
+        return 1.0, False
     if norm(np.asarray(g1, float) - np.asarray(g0, float)) > BIAS_GUARD * math.sqrt(var0 + var1):
         return 0.0, True
     return (1.0 if var0 + var1 == 0 else float(var0 / (var0 + var1))), False

@@ -78,6 +78,16 @@ def plan(budget: float, generation_cost: float, members: tuple = None) -> tuple[
     return ("cmaes",), ()
 
 
+def race_plan(cfg, budget: float, n: int) -> tuple[tuple, tuple, dict]:
+    """``(members, caps, {member: its config})`` of the race on ``n`` training draws within
+    ``budget`` [fpe]: :func:`plan`'s members and rung caps, each member's config for what it
+    may spend while racing (the last rung's cap, or the whole budget where CMA-ES runs alone)."""
+    pop = M.METHODS["cmaes"].population(len(cfg.params), cfg)
+    members, caps = plan(budget, pop * n)
+    race = caps[-1] if caps else budget
+    return members, caps, {m: member_config(cfg, m, race) for m in members}
+
+
 def member_config(cfg, name: str, budget: float):
     """The config member ``name`` runs with; ``budget``: the most it may spend."""
     if name == "trust_region":
@@ -163,11 +173,8 @@ class Auto:
     def _setup(self, oracle, budget: float) -> tuple:
         """The members and the caps of :func:`plan`; the trust region's starts sized for what it
         may spend while racing."""
-        pop = M.METHODS["cmaes"].population(len(oracle.cfg.params), oracle.cfg)
-        names, caps = plan(budget, pop * oracle.n)
-        race = caps[-1] if caps else budget
-        self._members = {name: (member_method(name), member_oracle(oracle, member_config(oracle.cfg, name, race)))
-                         for name in names}
+        names, caps, cfgs = race_plan(oracle.cfg, budget, oracle.n)
+        self._members = {name: (member_method(name), member_oracle(oracle, cfgs[name])) for name in names}
         return caps
 
     def _entrants(self, oracle, caps: tuple) -> tuple:
