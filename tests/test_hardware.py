@@ -109,21 +109,56 @@ def test_the_static_valve_and_no_delay_are_the_default_loop():
         assert np.array_equal(np.asarray(v), np.asarray(getattr(same, k)), equal_nan=True), k
 
 
-@pytest.mark.parametrize("name", ["fig4.10", "fig4.16-smc"])
 @pytest.mark.parametrize("model", ["first_order", "second_order"])
-def test_a_very_fast_valve_reproduces_the_static_one(name, model):
-    """At Ts = 1e-5, over 2 s. A 1e5 Hz first-order valve lags by 1.6 us, a second-order one
-    by 2 zeta / w = 2.2 us: a fifth of the sample period. On the pure-sign SMC, whose command
-    switches every few periods, that moves the errors by 1.0e-3 (first order) and 1.9e-3
-    (second order) at 1e5 Hz, and by under 1e-3 at 1e6 Hz: the lag is physics, not the
-    integrator's error. On fig4.10 1e5 Hz is within 1e-3."""
-    ref = simulate(build(name, TWO_S), warn=False)
-    bands = [("1e5", 1e-3)] if name == "fig4.10" else [("1e5", 2e-3), ("1e6", 1e-3)]
-    for f, tol in bands:
-        m = simulate(build(name, {**TWO_S, "plant.valve_model": model, "plant.valve_bandwidth": f}), warn=False)
-        for k in ("rms_error", "iae", "control_effort"):
-            assert _rel(getattr(m, k), getattr(ref, k)) < tol, (f, k, _rel(getattr(m, k), getattr(ref, k)))
+def test_a_very_fast_valve_reproduces_the_static_one_on_fig4_10(model):
+    """fig4.10 at Ts = 1e-5 over 2 s: a 1e5 Hz valve moves the errors and the effort by
+    under 1e-3. (This loop is chaotic at 2 s: a 1e-12 relative change of the flow gain moves
+    its control effort by 8e-4, so 1e-3 is about the floor of any comparison here.)"""
+    ref = simulate(build("fig4.10", TWO_S), warn=False)
+    m = simulate(build("fig4.10", {**TWO_S, "plant.valve_model": model, "plant.valve_bandwidth": "1e5"}), warn=False)
+    for k in ("rms_error", "iae", "control_effort"):
+        assert _rel(getattr(m, k), getattr(ref, k)) < 1e-3, (k, _rel(getattr(m, k), getattr(ref, k)))
+    assert not bool(m.diverged)
+
+
+@pytest.mark.parametrize("model", ["first_order", "second_order"])
+def test_a_fast_valve_converges_to_the_static_one_on_the_pure_sign_smc(model):
+    """fig4.16-smc (pure sign, Ts = 1e-5) over 2 s, at 1e5, 1e6 and 1e7 Hz.
+
+    - The control effort feels the spool's lag (1.6 us first order, ``2 zeta / w`` = 2.2 us
+      second order at 1e5 Hz, a fifth of a sample) and converges as about 1 / f_v: under
+      2e-3, 5e-4 and 1e-4 (measured 1.4e-3 / 1.8e-3, 2.2e-4 / 2.9e-4, 3.4e-5 / 3.9e-5). A
+      1e-3 agreement at 1e5 Hz does not hold.
+    - The position follows the static loop's to 1e-3 of its range at 1e5 Hz.
+    - The steady error is not a quantity to compare to 1e-3: it is fixed only to a band.
+      On the surface ``sigma`` [N] nothing but the switch acts (``sigma' = -W sgn(sigma)``
+      in the nominal model), so ``sigma`` steps by ``W Ts`` each sample and every mean of
+      ``sigma`` within ``W Ts / 2`` is a period-2 orbit. With ``x3' = 0``, ``x2 = -d`` and
+      the true stiffness, ``sigma = sbar`` gives the steady error
+      ``e = (sbar + 2 lam_s mt d - dkl r) / (lam_s^2 mt + dkl)``: -15.4 mm within
+      +-1.64 mm. Where in that band a loop settles depends on its switching history, and a
+      shift persists (measured: 0.66 mm at 5.6e5 Hz, unchanged from 0.5 s to 10 s), so
+      rms_error and iae move by up to 4e-2 at some bandwidths. Every loop's final error must
+      lie in the band."""
+    scn = build("fig4.16-smc", TWO_S)
+    p, c = scn.plant, scn.controller
+    lam_mt = float(c.lam_s) ** 2 * float(p.mt) + float(p.dkl)
+    e_star = (2 * float(c.lam_s * p.mt * scn.disturbance.amplitude) - float(p.dkl * scn.reference.amplitude)) / lam_mt
+    half_band = float(c.W * scn.sim.ts) / 2 / lam_mt
+    ref, tr0 = simulate(scn, save_every=100, warn=False)
+    x3_range = float(jnp.max(jnp.abs(tr0.x[:, 2])))
+    runs = [("static", ref, tr0)]
+    for f, tol in (("1e5", 2e-3), ("1e6", 5e-4), ("1e7", 1e-4)):
+        m, tr = simulate(build("fig4.16-smc", {**TWO_S, "plant.valve_model": model, "plant.valve_bandwidth": f}),
+                         save_every=100, warn=False)
         assert not bool(m.diverged)
+        assert _rel(m.control_effort, ref.control_effort) < tol, (f, _rel(m.control_effort, ref.control_effort))
+        if f == "1e5":
+            assert float(jnp.max(jnp.abs(tr.x[:, 2] - tr0.x[:, 2]))) < 1e-3 * x3_range
+        runs.append((f, m, tr))
+    for f, _, tr in runs:
+        e_end = float(tr.x[-1, 2] - tr.r[-1])
+        assert abs(e_end - e_star) < half_band, (f, e_end, e_star, half_band)
 
 
 def _plant_rhs(x, i, p: dict, d):
