@@ -1,12 +1,31 @@
-import pytest
 import os
+import shutil
+import tempfile
+
+import pytest
 
 # Two host devices so the sharded paths run in CI as they do on a multi-core box.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
+# One persistent compilation cache for the session and every process its tests start: a CLI
+# run in a subprocess (killed and resumed, two processes, a dry run then the run) otherwise
+# compiles again what the test process or the run before it compiled (measured on the 2-core
+# CPU: the tune resume test 136 -> 86 s). A fresh folder each session, so a session still
+# compiles each program once, and removed at its end. The tool itself never sets a cache.
+_OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
+if _OWN_CACHE:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="ehss-jax-test-cache-")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE:
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
 class TraceCounter:

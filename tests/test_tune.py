@@ -659,7 +659,8 @@ def test_the_dry_run_counts_the_programs_the_run_compiles(tmp_path, capsys, extr
     capsys.readouterr()
     assert main(["tune", str(p), "--dry-run"]) == 0
     planned = json.loads(capsys.readouterr().out)["compiles"]
-    env = {**os.environ, "JAX_LOG_COMPILES": "1"}
+    # Without the session's persistent cache: a program read from it is not compiled, nor logged.
+    env = {**{k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}, "JAX_LOG_COMPILES": "1"}
     r = subprocess.run([sys.executable, "-m", "ehss_jax.cli", "tune", str(p), "--out", str(tmp_path / "out"),
                         "--no-progress"], capture_output=True, text=True, env=env, check=True)
     count = lambda name: r.stderr.count(f"Finished XLA compilation of jit({name})")  # noqa: E731

@@ -371,12 +371,16 @@ def plots(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, f
 
 
 def write_outputs(cfg: TuneConfig, out: str, result: dict, history: list, curve: list, tuner, m, us,
-                  fmt: str = "png") -> None:
+                  fmt: str = "png", stamp=None) -> None:
+    """Every output of a tuning run; ``stamp(result)``, called before ``tune.md`` and
+    ``tune.json`` are written, sets the wall time they report (the other files included)."""
     write_table(os.path.join(out, "history.parquet"), history_table(cfg, history))
     write_table(os.path.join(out, "heldout.parquet"), heldout_table(cfg, tuner, m, len(us)))
     atomic_write_text(os.path.join(out, "gains.toml"), gains_toml(cfg, result))
     if result["baseline"]["params"] is not None:
         atomic_write_text(os.path.join(out, "gains-baseline.toml"), gains_toml(cfg, result, baseline=True))
-    atomic_write_text(os.path.join(out, "tune.md"), to_markdown(cfg, result))
     plots(cfg, out, result, history, curve, fmt)
+    if stamp is not None:
+        stamp(result)
+    atomic_write_text(os.path.join(out, "tune.md"), to_markdown(cfg, result))
     atomic_write_text(os.path.join(out, "tune.json"), dumps(result, indent=1))

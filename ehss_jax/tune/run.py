@@ -820,15 +820,22 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
                                                                                 else {})}, tuner.failures(TEST))
     result["verdict"] = _verdict(cfg, tuner, us, base, m, score, result)
     result["warnings"] = warnings(cfg, result)
-    # This invocation's wall time from start to end, compiles included (a resumed run's
-    # earlier invocations are not in it), and where it went.
-    end = time.perf_counter()
-    result["wall_total_s"] = end - t_start
-    result["wall_split_s"] = {"setup_cost_probe_and_chaos": t_method - t_start, "method": t0 - t_method,
-                              "baseline": base_wall, "held_out_and_checks": end - t0 - base_wall}
+    t_out = time.perf_counter()
+    split = {"setup_cost_probe_and_chaos": t_method - t_start, "method": t0 - t_method, "baseline": base_wall,
+             "held_out_and_checks": t_out - t0 - base_wall}
+
+    def stamp(result):
+        """This invocation's wall time from start to now, compiles and the outputs written so
+        far included (a resumed run's earlier invocations are not in it), and where it went."""
+        end = time.perf_counter()
+        result["wall_total_s"] = end - t_start
+        result["wall_split_s"] = {**split, "outputs": end - t_out}
+
     from .report import write_outputs
 
     if tuner.writer:
         test_hook("outputs", out)
-        write_outputs(cfg, out, result, history, base["curve"], tuner, m, us, fmt)
+        write_outputs(cfg, out, result, history, base["curve"], tuner, m, us, fmt, stamp=stamp)
+    else:
+        stamp(result)
     return result
