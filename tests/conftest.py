@@ -6,12 +6,17 @@ import pytest
 
 # Two host devices so the sharded paths run in CI as they do on a multi-core box.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+# Two test workers (pytest-xdist's -n 2) on one GPU: each takes memory as it needs it, instead
+# of both asking for 75 % of it at start.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 # One persistent compilation cache for the session and every process its tests start: a CLI
 # run in a subprocess (killed and resumed, two processes, a dry run then the run) otherwise
 # compiles again what the test process or the run before it compiled (measured on the 2-core
 # CPU: the tune resume test 136 -> 86 s). A fresh folder each session, so a session still
-# compiles each program once, and removed at its end. The tool itself never sets a cache.
+# compiles each program once, and removed at its end. pytest-xdist's workers inherit the
+# variable, so two workers share one cache and the controller removes it. The tool itself
+# never sets a cache.
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 if _OWN_CACHE:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="ehss-jax-test-cache-")

@@ -121,5 +121,5 @@ def test_the_readme_is_a_page_without_a_lab_notebook():
     assert not re.search(r"\b20\d\d-\d\d-\d\d\b", text), "a dated measurement"
     assert not re.search(r"\b[0-9a-f]{7,40}\b", text), "a commit hash"
     assert not re.search(r"\b(issue|session) \d+", text, re.I), "how it was built"
-    for cmd in ("pip install -e . && ehss sweep sweeps/default.toml", "pip install -e '.[test]' && python -m pytest -q"):
+    for cmd in ("pip install -e . && ehss sweep sweeps/default.toml", "pip install -e '.[test]' && python -m pytest -q -n 2"):
         assert cmd in text, cmd
