@@ -24,6 +24,7 @@ if _OWN_CACHE:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 
 import jax  # noqa: E402
+from mapping_budget import free_if_crowded  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -63,30 +64,10 @@ class TraceCounter:
 @pytest.fixture(autouse=True, scope="module")
 def _free_compiled_programs():
     """Drop every compiled program after a test module once the process holds a third of
-    Linux's limit on memory mappings. Each program holds about 165 mappings on the CPU backend
-    (measured: 8 structures took 435 -> 1759 mappings of the process, ``jax.clear_caches()``
-    gave them back), and the whole suite in one process passed the default limit of 65530
-    (``vm.max_map_count``): XLA's compiler segfaulted at 93 %. Below the threshold the
-    programs stay, so a later module that runs the same structure does not compile it again."""
+    Linux's limit on memory mappings (``mapping_budget``): the whole suite in one process
+    otherwise passes it and XLA's compiler segfaults."""
     yield
-    if _mappings() > _map_limit() // 3:
-        jax.clear_caches()
-
-
-def _mappings() -> int:
-    try:
-        with open("/proc/self/maps") as f:
-            return sum(1 for _ in f)
-    except OSError:  # not Linux: free every module, as before
-        return 1 << 30
-
-
-def _map_limit() -> int:
-    try:
-        with open("/proc/sys/vm/max_map_count") as f:
-            return int(f.read())
-    except (OSError, ValueError):
-        return 65530
+    free_if_crowded()
 
 
 @pytest.fixture
