@@ -624,7 +624,9 @@ def test_tune_states_units_totals_and_its_whole_wall_time(tmp_path):
 def test_the_dry_run_counts_every_run_the_command_makes(tmp_path, capsys):
     """A plain run is the method and its baseline; ``--compare`` every method and seed; a
     front one run per limit and the unconstrained point. Each costs its budget, so thirteen
-    runs are estimated dearer than two; nothing is written."""
+    runs and their held-out evaluations are estimated dearer than two; nothing is written.
+    (Not the totals: the compiles are measured, and in this one process a later dry run finds
+    the programs an earlier one compiled. The totals once came out 109.4 s against 110.0 s.)"""
     from ehss_jax.tune.compare import planned
 
     text = SMALL.format(mode="forward", baseline="cmaes", scale="log").replace("steps = 6", "steps = 6\nbudget = 600")
@@ -638,8 +640,10 @@ def test_the_dry_run_counts_every_run_the_command_makes(tmp_path, capsys):
         info = json.loads(capsys.readouterr().out)
         assert info["runs"] == runs, name
         assert not (tmp_path / name).exists()
-        want[name] = info["estimated_s"]
-    assert want["compare"] > want["plain"] > 0
+        assert info["estimated_s"] > 0
+        want[name] = info["estimated_parts_s"]
+    for part in ("runs", "held_out"):
+        assert want["compare"][part] > want["plain"][part] > 0, part
 
 
 @pytest.mark.slow
