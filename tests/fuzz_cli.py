@@ -82,7 +82,7 @@ def corrupt_one(folder: str, where: int, which: int):
 
     from test_resume_files import CORRUPT, fields, replaced
 
-    if "\x00" in folder or not os.path.isdir(folder):  # the CLI's refusal of it is what runs
+    if not os.path.isdir(folder):  # a NUL in it too: the CLI's refusal is what runs
         return None
     files = sorted(os.path.join(r, f) for r, _, fs in os.walk(folder) for f in fs
                    if f.endswith(".json") and os.path.basename(r) in ("compare-runs", "points", "tuning"))

@@ -28,10 +28,8 @@ def map_limit() -> int:
         return 65530
 
 
-def free_if_crowded() -> bool:
+def free_if_crowded() -> None:
     """Drop every compiled program once the process holds a third of the limit; below it
     the programs stay, so a later caller of the same structure does not compile it again."""
     if mappings() > map_limit() // 3:
         jax.clear_caches()
-        return True
-    return False
