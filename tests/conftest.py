@@ -24,7 +24,7 @@ if _OWN_CACHE:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 
 import jax  # noqa: E402
-from mapping_budget import free_if_crowded  # noqa: E402
+from ehss_jax._memory import free_if_crowded  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -64,10 +64,10 @@ class TraceCounter:
 @pytest.fixture(autouse=True, scope="module")
 def _free_compiled_programs():
     """Drop every compiled program after a test module once the process holds a third of
-    Linux's limit on memory mappings (``mapping_budget``): the whole suite in one process
+    Linux's limit on memory mappings (``ehss_jax._memory``): the whole suite in one process
     otherwise passes it and XLA's compiler segfaults."""
     yield
-    free_if_crowded()
+    free_if_crowded(1 / 3)
 
 
 @pytest.fixture

@@ -16,8 +16,8 @@ import tempfile
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from ehss_jax._memory import free_if_crowded
 from ehss_jax.cli import main
-from mapping_budget import free_if_crowded
 
 FLAGS = ["--set", "--set-file", "--json", "--plot", "--save-trajectory", "--out", "--resume", "--devices",
          "--chunk-size", "--format", "--dry-run", "--merge", "--gains", "--coordinator", "--num-processes",
@@ -134,7 +134,7 @@ def run(n: int) -> list:
             if restore is not None:
                 with open(restore[0], "w") as f:
                     f.write(restore[1])
-            free_if_crowded()
+            free_if_crowded(1 / 3)
         text = err.getvalue().strip()
         if rc == 2 and (len(text.splitlines()) != 1 or "Traceback" in text):
             bad.append((args, f"not one line: {text[:300]}"))

@@ -346,3 +346,27 @@ def test_the_dry_run_calibrates_each_structure(tmp_path, capsys, monkeypatch):
     want = sum(2 * w * 50 / rates[k][0] + 2 * rates[k][1] for k in rates)
     assert info["estimated_s"] == pytest.approx(want)
     assert info["calibration_rollout_steps_per_s"] == 1e5
+
+
+@pytest.mark.parametrize("crowded", [False, True])
+def test_a_crowded_process_frees_its_programs_between_structures(tmp_path, monkeypatch, crowded):
+    """Each compiled program holds ~170 memory mappings, and a grid over a structural key
+    compiles one per value and law: a process that passes Linux's limit segfaults in XLA's
+    compiler (``ehss_jax/_memory.py``). Crowded, the sweep frees the compiled programs after each
+    structure's last chunk (2 laws x 2 delays = 4 here, two chunks each), not within one; not
+    crowded, never. Freeing changes no result."""
+    import jax
+
+    import ehss_jax._memory as memory
+
+    text = ('name = "delays"\nscenario = "fig4.16-tv"\ncontrollers = ["bs_tv", "smc"]\nn_samples = 3\nseed = 1\n'
+            'chunk_size = 2\n[set]\n"sim.ts" = 1e-4\n"sim.t_final" = 0.02\n[grid]\n"sim.delay" = [0, 2]\n'
+            '[sample."plant.dkl"]\ndist = "uniform"\nlow = -2500.0\nhigh = 2500.0\n')
+    real, calls = jax.clear_caches, []
+    monkeypatch.setattr(jax, "clear_caches", lambda: (calls.append(1), real())[1])
+    monkeypatch.setattr(memory, "map_limit", lambda: 0 if crowded else 1 << 40)
+    out = run_sweep(tmp_path, text, out="freed")
+    assert len(calls) == (4 if crowded else 0)
+    monkeypatch.setattr(memory, "map_limit", lambda: 1 << 40)
+    ref = run_sweep(tmp_path, text, out="kept")
+    assert table(out).equals(table(ref))

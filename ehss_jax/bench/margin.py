@@ -247,12 +247,6 @@ def search(cfg, m: Margin, root: str, n_devices=None, progress=True) -> dict:
                 t = _run(margin_sweep(cfg, m, cond, [law], g, [mid]), where, n_devices, bar)
                 curve.update(_judge(cfg, m, t, law))
             res.setdefault(f"{law}/{g}", {})[cond.name] = summary(m, curve)
-        # Every compiled program holds ~165 memory mappings on the CPU backend; a structural key
-        # (sim.delay) compiles one per value and structure, which can pass Linux's limit of
-        # 65530 in one process. The next condition recompiles what it needs.
-        import jax
-
-        jax.clear_caches()
     if bar is not None:
         bar.close()
     return res

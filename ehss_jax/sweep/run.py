@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 
 from .. import runspec as R
 from .._io import atomic_write_text
+from .._memory import free_if_crowded
 from ..errors import ConfigError
 from ..metrics import to_columns
 from ..scenarios import split_overrides
@@ -193,12 +194,14 @@ def execute(plan: Plan, out_dir: str, runner: Runner, process_index: int = 0, pr
         bar = tqdm(total=sum(len(c.rows) for c in mine), initial=done_rollouts, unit="rollout",
                    desc=f"sweep {plan.cfg.name}" + (f" [{process_index}/{process_count}]" if process_count > 1 else ""),
                    dynamic_ncols=True, smoothing=0.1)
-    for c in todo:
+    for i, c in enumerate(todo):
         table = runner.run_chunk(c)
         write_chunk(out_dir, c, table)
         R.test_hook("chunk", out_dir)
         if bar is not None:
             bar.update(len(c.rows))
+        if i + 1 == len(todo) or structure_of(plan, todo[i + 1]) != structure_of(plan, c):
+            free_if_crowded()  # a grid over a structural key can compile hundreds of programs
     if bar is not None:
         bar.close()
     return len(todo)
