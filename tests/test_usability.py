@@ -302,6 +302,33 @@ def test_sweep_figures_name_no_run_label_gains_and_keep_fronts_apart(tmp_path, m
     assert ax.get_xlabel().startswith("median chattering_valve")
 
 
+def test_a_trade_off_of_many_conditions_colours_its_fronts_instead_of_naming_each(tmp_path, monkeypatch):
+    """Nine conditions of one numeric key: one legend entry for the fronts and a colour bar
+    labelled with the key (a legend entry each made a figure 5746 px tall for 100 delays);
+    two conditions: one entry each, the values written as numbers are (2, not 2.0)."""
+    from ehss_jax.cli import main
+
+    figs = _captured_figures(monkeypatch)
+    base = ('scenario = "fig4.10"\ncontrollers = ["bs_tv", "smc"]\nn_samples = 1\nmetric = "rms_error"\n'
+            '[set]\n"sim.ts" = 1e-3\n"sim.t_final" = 0.1\n[grid]\n')
+    cfg = tmp_path / "many.toml"
+    cfg.write_text(base + '"disturbance.amplitude" = [0.0, 0.025, 0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2]\n')
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "many"), "--no-progress"]) == 0
+    fig = figs["tradeoff"]
+    ax = fig.axes[0]
+    fronts = [t.get_text() for t in ax.get_legend().get_texts() if "Pareto" in t.get_text()]
+    assert fronts == ["Pareto fronts, one per condition (9)"]
+    bars = [a for a in fig.axes[1:] if "disturbance.amplitude" in a.get_xlabel()]
+    assert len(bars) == 1 and bars[0].get_xlim() == pytest.approx((0.0, 0.2))
+    cfg = tmp_path / "two.toml"
+    cfg.write_text(base + '"disturbance.amplitude" = [0.0, 2.0]\n')
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "two"), "--no-progress"]) == 0
+    ax = figs["tradeoff"].axes[0]
+    fronts = sorted(t.get_text() for t in ax.get_legend().get_texts() if "Pareto" in t.get_text())
+    assert fronts == ["Pareto front (disturbance.amplitude=0)", "Pareto front (disturbance.amplitude=2)"]
+    assert len(figs["tradeoff"].axes) == 1
+
+
 def test_a_flat_or_emptylog_panel_reads(monkeypatch):
     import matplotlib
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 
+import matplotlib.cm
 import matplotlib.colors
 import numpy as np
 
@@ -21,6 +22,7 @@ from .summary import aggregate
 FORMATS = ("png", "svg", "pdf")
 MARKERS = (".", "x", "+", "^", "s", "v", "d", "*")
 LINESTYLES = ("-", "--", ":", "-.")
+MAX_FRONT_ENTRIES = 8  # conditions a trade-off figure names in its legend, one front each
 
 
 def _safe(name: str) -> str:
@@ -31,6 +33,11 @@ def _spans_decades(v) -> bool:
     v = np.asarray(v, float)
     v = v[np.isfinite(v)]
     return bool(v.size and v.min() > 0 and v.max() > 10 * v.min())
+
+
+def _fmt(v) -> str:
+    """A grid value as a reader writes it: ``0`` and ``1e+05``, not ``0.0`` and ``100000.0``."""
+    return v if isinstance(v, str) else f"{v:g}"
 
 
 def _label(key: str) -> str:
@@ -250,14 +257,30 @@ def _tradeoff(P) -> bool:
                                       for k in gains), (x, y), fontsize=6,
                             xytext=(3, 3), textcoords="offset points", color=colors[ctrl])
         ax.plot(xs_, ys_, "o", color=colors[ctrl], label=names[ctrl])
+    # Past a few conditions a legend entry each is unreadable (100 delays made a legend taller
+    # than the figure): the fronts take a colour scale instead, a colour bar where one numeric
+    # key is the condition.
+    many = len(by_cond) > MAX_FRONT_ENTRIES
+    scale = None
+    if many and len(conds) == 1 and all(isinstance(c[0], (int, float)) for c in by_cond):
+        vals = [float(c[0]) for c in by_cond]
+        scale = matplotlib.cm.ScalarMappable(matplotlib.colors.Normalize(min(vals), max(vals)), "viridis")
     for ci, (cond, pts) in enumerate(by_cond.items()):
         F = np.asarray(pts)
         front = [p for p in F if not np.any((F[:, 0] <= p[0]) & (F[:, 1] <= p[1]) & np.any(F != p, axis=1))]
         front = np.asarray(sorted(map(tuple, front)))
-        label = "Pareto front" + (" (" + ", ".join(f"{k}={v}" for k, v in zip(conds, cond)) + ")" if conds else "")
+        label = "Pareto front" + (" (" + ", ".join(f"{k}={_fmt(v)}" for k, v in zip(conds, cond)) + ")" if conds else "")
+        style = dict(ls=LINESTYLES[ci % len(LINESTYLES)], color="k", alpha=0.6, label=label)
+        if many:
+            color = scale.to_rgba(float(cond[0])) if scale is not None else "k"
+            style = dict(ls="-", color=color, alpha=0.6 if scale is not None else 0.3,
+                         label=f"Pareto fronts, one per condition ({len(by_cond)})" if ci == 0 else None)
         # Rings on the front's points, so that a front of one point (one law dominating) shows too.
-        ax.plot(front[:, 0], front[:, 1], ls=LINESTYLES[ci % len(LINESTYLES)], color="k", lw=1, alpha=0.6,
-                marker="o", mfc="none", ms=10, label=label)
+        ax.plot(front[:, 0], front[:, 1], lw=1, marker="o", mfc="none", ms=10, **style)
+    if scale is not None:
+        # Below the axes: the legend holds the right-hand side.
+        fig.colorbar(scale, ax=ax, location="bottom", pad=0.16, fraction=0.05, aspect=40).set_label(
+            f"front's {_label(conds[0])}")
     allx = np.asarray([p[0] for pts in by_cond.values() for p in pts])
     if allx.size and _spans_decades(allx):
         ax.set_xscale("log")
