@@ -7,6 +7,7 @@ import tomllib
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from ehss_jax.tune.config import TRAIN, parse
@@ -213,8 +214,6 @@ def test_best_set_pairs_against_an_independent_count(bench_run):
     results.parquet: the best set by median error (diverged infinite), then the paired share."""
     import json
 
-    import pyarrow.parquet as pq
-
     t = pq.read_table(bench_run / "results.parquet").to_pydict()
     S = json.load(open(bench_run / "bench.json"))
     rows = {}
@@ -327,6 +326,44 @@ def test_a_trade_off_of_many_conditions_colours_its_fronts_instead_of_naming_eac
     fronts = sorted(t.get_text() for t in ax.get_legend().get_texts() if "Pareto" in t.get_text())
     assert fronts == ["Pareto front (disturbance.amplitude=0)", "Pareto front (disturbance.amplitude=2)"]
     assert len(figs["tradeoff"].axes) == 1
+
+
+def test_a_heatmap_shows_each_cells_median_and_names_its_rows_once(tmp_path, monkeypatch):
+    """A 3 x 2 grid, two laws: each cell's number is the median of its rollouts' metric, read
+    here from results.parquet (in mm, at 3 significant digits), on the cell it belongs to; only
+    the first panel labels the rows (the second's labels fell onto the first). Eleven columns:
+    no numbers, which at 7 pt ran into each other."""
+    import numpy as np
+
+    from ehss_jax.cli import main
+
+    figs = _captured_figures(monkeypatch)
+    base = ('scenario = "fig4.10"\ncontrollers = ["bs_tv", "smc"]\nn_samples = 2\nseed = 3\naggregate = "median"\n'
+            '[set]\n"sim.ts" = 1e-3\n"sim.t_final" = 0.2\n[sample."plant.dkl"]\ndist = "uniform"\n'
+            'low = -2500.0\nhigh = 2500.0\n[grid]\n"plant.Ps" = [1e7, 2e7]\n')
+    cfg = tmp_path / "h.toml"
+    amps = [0.0, 0.1, 0.2]
+    cfg.write_text(base + f'"disturbance.amplitude" = {amps}\n')
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "h"), "--no-progress"]) == 0
+    t = pq.read_table(tmp_path / "h" / "results.parquet").to_pydict()
+    fig = figs["heatmap"]
+    panels = [a for a in fig.axes if a.get_title()]
+    assert [a.get_title().split(":")[0] for a in panels] == ["bs_tv", "smc"]
+    for ax, law in zip(panels, ["bs_tv", "smc"]):
+        cells = {(round(x.get_position()[0]), round(x.get_position()[1])): x.get_text() for x in ax.texts}
+        assert len(cells) == 6
+        for j, ps in enumerate([1e7, 2e7]):
+            for i, a in enumerate(amps):
+                v = [e for e, c, p_, d in zip(t["max_abs_error_ss"], t["controller"], t["plant.Ps"],
+                                               t["disturbance.amplitude"]) if c == law and p_ == ps and d == a]
+                assert len(v) == 2 and cells[(j, i)] == f"{np.median(v) * 1e3:.3g}", (law, ps, a)
+    assert [x.get_text() for x in panels[0].get_yticklabels()] == ["0", "0.1", "0.2"]
+    fig.canvas.draw()
+    assert not any(x.get_visible() for x in panels[1].get_yticklabels())
+    cfg.write_text(base.replace('"plant.Ps" = [1e7, 2e7]', '"plant.Ps" = ' + str([1e7 + 1e6 * k for k in range(11)]))
+                   + '"disturbance.amplitude" = [0.0, 0.1]\n')
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "wide"), "--no-progress"]) == 0
+    assert not [x for a in figs["heatmap"].axes for x in a.texts]
 
 
 def test_a_flat_or_emptylog_panel_reads(monkeypatch):

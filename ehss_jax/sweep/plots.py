@@ -22,6 +22,7 @@ from .summary import aggregate
 FORMATS = ("png", "svg", "pdf")
 MARKERS = (".", "x", "+", "^", "s", "v", "d", "*")
 LINESTYLES = ("-", "--", ":", "-.")
+MAX_ANNOTATED = (10, 16)  # heatmap columns and rows up to which each cell shows its number
 MAX_FRONT_ENTRIES = 8  # conditions a trade-off figure names in its legend, one front each
 
 
@@ -168,24 +169,29 @@ def _heatmap(P) -> None:
                 else matplotlib.colors.Normalize(fin.min(), fin.max()))
     else:
         norm = None
+    # A cell's number needs about four characters at 7 pt: past MAX_ANNOTATED columns (rows)
+    # they run into each other, and the colour bar and summary.md give the values.
+    numbers = len(xs) <= MAX_ANNOTATED[0] and len(ys) <= MAX_ANNOTATED[1]
     for ax, ctrl, Z in zip(axes[0], P.cfg.controllers, Zs):
         im = ax.imshow(np.ma.masked_invalid(Z), origin="lower", aspect="auto", cmap="viridis", norm=norm)
         for i in range(len(ys)):
             for j in range(len(xs)):
-                if np.isfinite(Z[i, j]):
+                if np.isfinite(Z[i, j]) and numbers:
                     rgb = im.cmap(im.norm(Z[i, j]))[:3]
                     ax.text(j, i, f"{Z[i, j]:.3g}", ha="center", va="center", fontsize=7,
                             color="k" if sum(rgb) > 1.5 else "w")
                 elif Z[i, j] == np.inf:
-                    ax.text(j, i, "div.", ha="center", va="center", fontsize=7, color="r")
-        ax.set_xticks(range(len(xs)), [f"{v:g}" if not isinstance(v, str) else v for v in xs], rotation=45)
-        ax.set_yticks(range(len(ys)), [f"{v:g}" if not isinstance(v, str) else v for v in ys])
+                    ax.text(j, i, "div." if numbers else "x", ha="center", va="center", fontsize=7, color="r")
+        ax.set_xticks(range(len(xs)), [_fmt(v) for v in xs], rotation=45)
+        ax.set_yticks(range(len(ys)), [_fmt(v) for v in ys])
         ax.set_xlabel(_label(kx))
         if ax is axes[0][0]:
             ax.set_ylabel(_label(ky))
+        else:
+            ax.tick_params(labelleft=False)  # the rows are the first panel's; its labels name them
         ax.set_title(f"{ctrl}: {P.cfg.aggregate} {P.m} [{P.unit}]")
     cb = fig.colorbar(im, ax=list(axes[0]), label=f"{P.cfg.aggregate} {P.m} [{P.unit}]" + (
-        " (div.: a rollout diverged)" if P.cfg.aggregate in ("max", "cvar") else ""))
+        f" ({'div.' if numbers else 'x'}: a rollout diverged)" if P.cfg.aggregate in ("max", "cvar") else ""))
     if isinstance(norm, matplotlib.colors.LogNorm):
         # Labels at 1, 2 and 5 of each decade, in plain numbers: matplotlib's own labels every
         # minor tick of a short log range, and they overlap.
