@@ -326,6 +326,17 @@ def test_a_trade_off_of_many_conditions_colours_its_fronts_instead_of_naming_eac
     fronts = sorted(t.get_text() for t in ax.get_legend().get_texts() if "Pareto" in t.get_text())
     assert fronts == ["Pareto front (disturbance.amplitude=0)", "Pareto front (disturbance.amplitude=2)"]
     assert len(figs["tradeoff"].axes) == 1
+    # 2 x 13 gain points: past 24 labels only the fronts' points keep their gains.
+    cfg = tmp_path / "gains.toml"
+    phis = [1e3 * 2 ** k for k in range(13)]
+    cfg.write_text(base.replace('["bs_tv", "smc"]', '["smc"]') + '"disturbance.amplitude" = [0.0, 0.1]\n'
+                   f'"controller.phi" = {phis}\n')
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "gains"), "--no-progress"]) == 0
+    ax = figs["tradeoff"].axes[0]
+    rings = {tuple(map(float, xy)) for line in ax.get_lines() if line.get_mfc() == "none" for xy in line.get_xydata()}
+    tags = [t for t in ax.texts if t.get_text().startswith("phi=")]
+    assert 0 < len(tags) <= 24 and len(rings) < 26
+    assert all(tuple(map(float, t.xy)) in rings for t in tags)
 
 
 def test_a_heatmap_shows_each_cells_median_and_names_its_rows_once(tmp_path, monkeypatch):

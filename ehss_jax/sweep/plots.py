@@ -24,6 +24,7 @@ MARKERS = (".", "x", "+", "^", "s", "v", "d", "*")
 LINESTYLES = ("-", "--", ":", "-.")
 MAX_ANNOTATED = (10, 16)  # heatmap columns and rows up to which each cell shows its number
 MAX_FRONT_ENTRIES = 8  # conditions a trade-off figure names in its legend, one front each
+MAX_GAIN_LABELS = 24  # points of a trade-off figure labelled with their gains
 
 
 def _safe(name: str) -> str:
@@ -147,6 +148,16 @@ def _map(P, key: str) -> None:
     P.finish(fig, ax, f"map_{_safe(key)}", f"{P.m} against {key}{band}")
 
 
+def _log_ticks(axis) -> None:
+    """A log colour bar's labels at 1, 2 and 5 of each decade, in plain numbers: matplotlib's
+    own label every minor tick of a short log range, and they overlap."""
+    import matplotlib.ticker as mticker
+
+    axis.set_major_locator(mticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(mticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    axis.set_minor_formatter(mticker.NullFormatter())
+
+
 def _heatmap(P) -> None:
     """``heatmap``: a 2-D grid's aggregate per cell, one panel per law on one colour scale."""
     kx, ky = list(P.cfg.grid)
@@ -193,13 +204,7 @@ def _heatmap(P) -> None:
     cb = fig.colorbar(im, ax=list(axes[0]), label=f"{P.cfg.aggregate} {P.m} [{P.unit}]" + (
         f" ({'div.' if numbers else 'x'}: a rollout diverged)" if P.cfg.aggregate in ("max", "cvar") else ""))
     if isinstance(norm, matplotlib.colors.LogNorm):
-        # Labels at 1, 2 and 5 of each decade, in plain numbers: matplotlib's own labels every
-        # minor tick of a short log range, and they overlap.
-        import matplotlib.ticker as mticker
-
-        cb.ax.yaxis.set_major_locator(mticker.LogLocator(subs=(1.0, 2.0, 5.0)))
-        cb.ax.yaxis.set_major_formatter(mticker.FuncFormatter(lambda v, _: f"{v:g}"))
-        cb.ax.yaxis.set_minor_formatter(mticker.NullFormatter())
+        _log_ticks(cb.ax.yaxis)
     P.save(fig, "heatmap")
 
 
@@ -247,6 +252,7 @@ def _tradeoff(P) -> bool:
     gains = [k for k in cfg.grid if k.split(".")[0] in GAIN_SECTIONS]
     conds = [k for k in cfg.grid if k not in gains]
     by_cond: dict = {}
+    tags = []  # (x, y, text, colour): each point's gains, drawn once the fronts are known
     for ctrl in cfg.controllers:
         xs_, ys_ = [], []
         for g in np.unique(gp):
@@ -259,9 +265,7 @@ def _tradeoff(P) -> bool:
             pt = points[int(g)] if points else {}
             by_cond.setdefault(tuple(pt.get(k) for k in conds), []).append((x, y))
             if gains:
-                ax.annotate(", ".join(f"{k.split('.')[1]}=" + (pt[k] if isinstance(pt[k], str) else f"{pt[k]:g}")
-                                      for k in gains), (x, y), fontsize=6,
-                            xytext=(3, 3), textcoords="offset points", color=colors[ctrl])
+                tags.append((x, y, ", ".join(f"{k.split('.')[1]}={_fmt(pt[k])}" for k in gains), colors[ctrl]))
         ax.plot(xs_, ys_, "o", color=colors[ctrl], label=names[ctrl])
     # Past a few conditions a legend entry each is unreadable (100 delays made a legend taller
     # than the figure): the fronts take a colour scale instead, a colour bar where one numeric
@@ -270,11 +274,14 @@ def _tradeoff(P) -> bool:
     scale = None
     if many and len(conds) == 1 and all(isinstance(c[0], (int, float)) for c in by_cond):
         vals = [float(c[0]) for c in by_cond]
-        scale = matplotlib.cm.ScalarMappable(matplotlib.colors.Normalize(min(vals), max(vals)), "viridis")
+        norm = (matplotlib.colors.LogNorm if _spans_decades(vals) else matplotlib.colors.Normalize)(min(vals), max(vals))
+        scale = matplotlib.cm.ScalarMappable(norm, "viridis")
+    on_front = set()
     for ci, (cond, pts) in enumerate(by_cond.items()):
         F = np.asarray(pts)
         front = [p for p in F if not np.any((F[:, 0] <= p[0]) & (F[:, 1] <= p[1]) & np.any(F != p, axis=1))]
         front = np.asarray(sorted(map(tuple, front)))
+        on_front |= set(map(tuple, front))
         label = "Pareto front" + (" (" + ", ".join(f"{k}={_fmt(v)}" for k, v in zip(conds, cond)) + ")" if conds else "")
         style = dict(ls=LINESTYLES[ci % len(LINESTYLES)], color="k", alpha=0.6, label=label)
         if many:
@@ -285,8 +292,16 @@ def _tradeoff(P) -> bool:
         ax.plot(front[:, 0], front[:, 1], lw=1, marker="o", mfc="none", ms=10, **style)
     if scale is not None:
         # Below the axes: the legend holds the right-hand side.
-        fig.colorbar(scale, ax=ax, location="bottom", pad=0.16, fraction=0.05, aspect=40).set_label(
-            f"front's {_label(conds[0])}")
+        cb = fig.colorbar(scale, ax=ax, location="bottom", pad=0.16, fraction=0.05, aspect=40)
+        cb.set_label(f"front's {_label(conds[0])}")
+        if isinstance(scale.norm, matplotlib.colors.LogNorm):
+            _log_ticks(cb.ax.xaxis)
+    # Every point's gains while they stay legible, else the fronts' only, else none (225 labels
+    # of a 15 x 15 grid covered the data); summary.md has every point.
+    if len(tags) > MAX_GAIN_LABELS:
+        tags = [t for t in tags if (t[0], t[1]) in on_front]
+    for x, y, text, color in tags if len(tags) <= MAX_GAIN_LABELS else ():
+        ax.annotate(text, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points", color=color)
     allx = np.asarray([p[0] for pts in by_cond.values() for p in pts])
     if allx.size and _spans_decades(allx):
         ax.set_xscale("log")
