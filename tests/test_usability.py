@@ -271,7 +271,12 @@ def _captured_figures(monkeypatch):
     def keep(fig, path):
         import os
 
-        figs[os.path.basename(path).rsplit(".", 1)[0]] = fig
+        import matplotlib.pyplot as plt
+
+        name = os.path.basename(path).rsplit(".", 1)[0]
+        if name in figs:
+            plt.close(figs[name])  # a later sweep's figure of that name replaces it
+        figs[name] = fig
 
     monkeypatch.setattr(plots, "save_figure", keep)
     monkeypatch.setattr(plots._Plot, "save", lambda self, fig, name: (keep(fig, f"{name}.png"),
@@ -303,16 +308,23 @@ def test_sweep_figures_name_no_run_label_gains_and_keep_fronts_apart(tmp_path, m
 
 def test_a_trade_off_of_many_conditions_colours_its_fronts_instead_of_naming_each(tmp_path, monkeypatch):
     """Nine conditions of one numeric key: one legend entry for the fronts and a colour bar
-    labelled with the key (a legend entry each made a figure 5746 px tall for 100 delays);
-    two conditions: one entry each, the values written as numbers are (2, not 2.0)."""
+    labelled with the key (a legend entry each made a figure 5746 px tall for 100 delays), and
+    a drawn key's map that pools them; two conditions: one entry each, the values written as
+    numbers are (2, not 2.0); 26 gain points: only the fronts' labelled, and a geometric
+    grid's map on a log axis."""
     from ehss_jax.cli import main
 
     figs = _captured_figures(monkeypatch)
     base = ('scenario = "fig4.10"\ncontrollers = ["bs_tv", "smc"]\nn_samples = 1\nmetric = "rms_error"\n'
             '[set]\n"sim.ts" = 1e-3\n"sim.t_final" = 0.1\n[grid]\n')
     cfg = tmp_path / "many.toml"
-    cfg.write_text(base + '"disturbance.amplitude" = [0.0, 0.025, 0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2]\n')
+    cfg.write_text(base + '"disturbance.amplitude" = [0.0, 0.025, 0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2]\n'
+                   '[sample."plant.dkl"]\ndist = "uniform"\nlow = -2500.0\nhigh = 2500.0\n')
     assert main(["sweep", str(cfg), "--out", str(tmp_path / "many"), "--no-progress"]) == 0
+    # The drawn key's map pools the nine grid points (a marker and a legend entry each, before).
+    names = [t.get_text() for t in figs["map_plant.dkl"].axes[0].get_legend().get_texts()]
+    assert "9 grid points, pooled" in names and not any("disturbance.amplitude=" in n for n in names)
+    assert figs["map_plant.dkl"].axes[0].get_xscale() == "linear"
     fig = figs["tradeoff"]
     ax = fig.axes[0]
     fronts = [t.get_text() for t in ax.get_legend().get_texts() if "Pareto" in t.get_text()]
@@ -337,6 +349,7 @@ def test_a_trade_off_of_many_conditions_colours_its_fronts_instead_of_naming_eac
     tags = [t for t in ax.texts if t.get_text().startswith("phi=")]
     assert 0 < len(tags) <= 24 and len(rings) < 26
     assert all(tuple(map(float, t.xy)) in rings for t in tags)
+    assert figs["map_controller.phi"].axes[0].get_xscale() == "log"  # 1e3 to 4.1e6, geometric
 
 
 def test_a_heatmap_shows_each_cells_median_and_names_its_rows_once(tmp_path, monkeypatch):

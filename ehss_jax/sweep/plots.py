@@ -131,14 +131,20 @@ def _map(P, key: str) -> None:
                 ax.set_xticks(range(len(levels)), levels)
             else:
                 xs = P.cols[key].astype(float)
+            # A marker shape per grid point while the legend can name them; past that, pooled.
+            pooled = len(points) > MAX_FRONT_ENTRIES
             for gi, g in enumerate(points):
                 sel = P.ok & mine & (gp == g)
-                ax.plot(xs[sel], P.y_all[sel], MARKERS[gi % len(MARKERS)], ms=3,
+                ax.plot(xs[sel], P.y_all[sel], "." if pooled else MARKERS[gi % len(MARKERS)], ms=3,
                         alpha=0.6, color=P.colors[ctrl], label=f"{P.names[ctrl]}{tag}" if gi == 0 else None)
             if len(points) > 1 and ci == len(P.cfg.controllers) - 1:
-                for gi, pt in enumerate(grid_points(P.cfg)):
+                if pooled:
+                    ax.plot([], [], ".", color="grey", label=f"{len(points)} grid points, pooled")
+                for gi, pt in enumerate(grid_points(P.cfg) if not pooled else ()):
                     ax.plot([], [], MARKERS[gi % len(MARKERS)], color="grey",
-                            label=", ".join(f"{k}={v}" for k, v in pt.items()))
+                            label=", ".join(f"{k}={_fmt(v)}" for k, v in pt.items()))
+    if not categorical and _spans_decades(P.cols[key].astype(float)):
+        ax.set_xscale("log")  # a geometric grid (gains, bandwidths) crowds its low end on a linear axis
     ax.set_xlabel(_label(key))
     ax.set_ylabel(f"{P.m} [{P.unit}]")
     if P.log:
