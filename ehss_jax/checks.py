@@ -114,6 +114,22 @@ def result_warnings(metrics: dict, amplitude) -> list[str]:
             "equilibrium of the law's gains, or still on its way: a longer horizon tells which)"]
 
 
+def saturation_warnings(metrics: dict, share: float = SATURATED_SHARE) -> list[str]:
+    """The valve on its limit (``saturation_fraction`` above ``share``, the level every sweep
+    and bench table flags "sat."), for ``simulate``, which has no table: its errors, effort
+    and chattering are then a bang-bang law's, whatever the law's equation says."""
+    sat = np.asarray([np.nan if v is None else v for v in np.atleast_1d(metrics["saturation_fraction"])], float)
+    sat = sat[~np.asarray(np.atleast_1d(metrics["diverged"]), bool) & np.isfinite(sat)]
+    over = sat > share
+    if not over.any():
+        return []
+    who = "the valve" if sat.size == 1 else f"{int(over.sum())} of {sat.size} rollouts: the valve"
+    return [f"{who} saturated on {100 * float(np.median(sat[over])):.3g} % of the sample periods"
+            f"{' (median)' if over.sum() > 1 else ''} (sweep and bench tables flag \"sat.\" past "
+            f"{100 * share:g} %): the law acts bang-bang there, so its error, effort and chattering are set by "
+            "the valve's limit"]
+
+
 def saturated(saturation_fraction, diverged=None, share: float = SATURATED_SHARE) -> bool:
     """Whether a group of rollouts is saturated: the median ``saturation_fraction`` over its
     non-diverged rollouts exceeds ``share`` (False when every one diverged)."""

@@ -523,7 +523,8 @@ def _checked(run, scn, save_every, warn, scenario=None):
     checks.warn(checks.numerical_warnings(scn, scenario))
     out = run()
     m = out[0] if save_every > 0 else out
-    checks.warn(checks.result_warnings(m.as_dict(), checks.reference_amplitude(scn)))
+    checks.warn(checks.result_warnings(m.as_dict(), checks.reference_amplitude(scn))
+                + checks.saturation_warnings(m.as_dict()))
     return out
 
 

@@ -59,6 +59,34 @@ def test_saturated_is_the_median_over_the_live_rollouts():
             checks.saturation_share(bad)
 
 
+def test_simulate_warns_when_the_valve_sits_on_its_limit(capsys):
+    """``ehss simulate`` has no table to flag "sat." in: smc at u_max = 5 mA on fig4.6 (about
+    three quarters of the periods saturated) warns with its own share, read here from its
+    JSON; at the default 50 mA (no saturation) it does not."""
+    args = ["simulate", "fig4.6", "--set", "sim.t_final=0.2", "--set", "controller.kind=smc", "--json"]
+    capsys.readouterr()
+    assert main(args + ["--set", "plant.u_max=0.005"]) == 0
+    out = capsys.readouterr()
+    share = json.loads(out.out)["metrics"]["saturation_fraction"]
+    lines = [w for w in out.err.splitlines() if "saturated on" in w]
+    assert 0.5 < share < 1 and lines == [f"ehss: warning: the valve saturated on {100 * share:.3g} % of the sample "
+                                         'periods (sweep and bench tables flag "sat." past 5 %): the law acts '
+                                         "bang-bang there, so its error, effort and chattering are set by the "
+                                         "valve's limit"]
+    assert main(args) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["metrics"]["saturation_fraction"] <= 0.05 and "saturated on" not in out.err
+
+
+def test_a_batch_names_how_many_rollouts_saturate():
+    m = {"saturation_fraction": np.array([0.9, 0.01, 0.7, 0.8]), "diverged": np.array([False, False, False, True])}
+    assert checks.saturation_warnings(m) == [
+        '2 of 3 rollouts: the valve saturated on 80 % of the sample periods (median) (sweep and bench tables flag '
+        '"sat." past 5 %): the law acts bang-bang there, so its error, effort and chattering are set by the '
+        "valve's limit"]
+    assert checks.saturation_warnings({"saturation_fraction": [0.05], "diverged": [False]}) == []
+
+
 @pytest.fixture(scope="module")
 def sat_bench(tmp_path_factory):
     d = tmp_path_factory.mktemp("satbench")
