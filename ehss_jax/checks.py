@@ -52,6 +52,35 @@ def numerical_warnings(scn, scenario: str | None = None) -> list[str]:
     phis = [np.asarray(getattr(c, f)) for f in ("phi", "phi1", "phi2") if hasattr(c, f)]
     if ts >= 1e-4 - 1e-12 and phis and any(np.any(p == 0) for p in phis):
         out.append(pure_sign_warning(scenario, law_kind(c), ts))
+    return out + hardware_warnings(scn, ts, tf)
+
+
+def hardware_warnings(scn, ts: float, tf: float) -> list[str]:
+    """Loop and sensor settings that run but leave no loop to judge (a unit slip, most
+    likely: the keys are in periods, metres and pascals):
+
+    - a delay of the whole horizon or more: no command ever reaches the valve;
+    - a position quantum of a tenth or more of the reference's amplitude;
+    - pressure noise (state feedback) of a tenth or more of ``Ps - Pr``."""
+    out = []
+    if scn.delay and scn.delay >= scn.n_steps:
+        out.append(f"sim.delay = {scn.delay} periods ({scn.delay * ts:g} s) is the horizon ({tf:g} s) or more: "
+                   "no command reaches the valve, and the results are the open loop's")
+    s = scn.sensor
+    if s is None:
+        return out
+    res = float(np.max(np.asarray(s.position_resolution)))
+    amp = getattr(scn.reference, "amplitude", None)
+    a = float(np.max(np.abs(np.asarray(amp)))) if amp is not None else 0.0
+    if res > 0 and a > 0 and res >= 0.1 * a:
+        out.append(f"sensor.position_resolution = {res:g} m is a tenth or more of the reference's amplitude "
+                   f"({a:g} m): the law reads the position in steps of {res / a:.2g} of it (the key is in metres: "
+                   "a 2 um encoder is 2e-6)")
+    noise = float(np.max(np.asarray(s.pressure_noise_std)))
+    pd = float(np.min(np.asarray(scn.plant.Pd)))
+    if scn.observer is None and noise > 0 and noise >= 0.1 * pd:
+        out.append(f"sensor.pressure_noise_std = {noise:g} Pa is a tenth or more of Ps - Pr ({pd:g} Pa): the law's "
+                   "pressure feedback is mostly noise (the key is in pascals: 0.4 bar is 4e4)")
     return out
 
 

@@ -498,3 +498,25 @@ def test_the_observers_position_is_quantized_only_when_a_resolution_is_set():
         assert abs(float(y) / 1e-3 - round(float(y) / 1e-3)) < 1e-9 and abs(float(err) - (float(y) - x3)) < 1e-15
     m = simulate(q, warn=False)
     assert not bool(m.diverged) and float(m.est_rms_position) > float(simulate(plain, warn=False).est_rms_position)
+
+
+def test_settings_that_leave_no_loop_to_judge_warn_and_the_typical_profile_does_not():
+    """A unit slip in a hardware key runs but judges no loop: a delay of the whole horizon (no
+    command arrives), a position quantum of a tenth of the step or more (fig4.16-tv: 0.3 m),
+    pressure noise of a tenth of Ps - Pr or more (2.99e7 Pa). Just under each bound, and on the
+    `typical` profile, nothing is said."""
+    from ehss_jax.checks import numerical_warnings
+
+    def said(over, what):
+        scn = build("fig4.16-tv", {"sim.t_final": "0.005", "sim.ts": "1e-4", **over})
+        return [w for w in numerical_warnings(scn, "fig4.16-tv") if w.startswith(what)]
+
+    assert len(said({"sim.delay": "50"}, "sim.delay")) == 1  # 50 periods = the horizon
+    assert said({"sim.delay": "49"}, "sim.delay") == []
+    pd = float(PlantParams().Pd)
+    assert len(said({"sensor.position_resolution": "0.03"}, "sensor.position_resolution")) == 1
+    assert said({"sensor.position_resolution": "0.0299"}, "sensor.position_resolution") == []
+    assert len(said({"sensor.pressure_noise_std": repr(0.1 * pd)}, "sensor.pressure_noise_std")) == 1
+    assert said({"sensor.pressure_noise_std": repr(0.099 * pd)}, "sensor.pressure_noise_std") == []
+    typical = build("fig4.16-tv", expand("typical", "fig4.16-tv", {}))
+    assert not [w for w in numerical_warnings(typical, "fig4.16-tv") if w.startswith(("sim.delay", "sensor."))]
