@@ -53,6 +53,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
 
 from ehss_jax._io import atomic_write_text, dumps  # noqa: E402
+from ehss_jax._memory import free_if_crowded  # noqa: E402
 
 SEEDS = 3
 N_TEST = 48
@@ -176,6 +177,7 @@ def worker(a) -> None:
         res = solve(problem(a.seed, i))
         atomic_write_text(_path(a.out, i), dumps(res, indent=1))
         print(f"problem {i}: {res['wall_s']:.0f} s", flush=True)
+        free_if_crowded()  # a worker compiles each problem's programs anew: hundreds over a suite
 
 
 # ------------------------------------------------------------------ the summary
