@@ -5,8 +5,9 @@ structures took the process from 435 to 1759 mappings, a sweep of 40 structures 
 8122; ``jax.clear_caches()`` gives them back). A process that compiles about 340 programs
 passes Linux's default limit of 65530 (``vm.max_map_count``), and XLA's compiler fails with
 "LLVM compilation error: Cannot allocate memory", then segfaults: a sweep over ``sim.delay`` =
-0..99 with four laws (400 structures) did, at its 379th. The sweep, and everything run through it (bench, margins), frees
-the compiled programs between structures once the process is crowded."""
+0..99 with four laws (400 structures) did, at its 379th. The sweep, and everything run through
+it (bench, margins), frees the compiled programs between structures once the process is
+crowded."""
 
 from __future__ import annotations
 

@@ -280,7 +280,8 @@ def _tradeoff(P) -> bool:
     scale = None
     if many and len(conds) == 1 and all(isinstance(c[0], (int, float)) for c in by_cond):
         vals = [float(c[0]) for c in by_cond]
-        norm = (matplotlib.colors.LogNorm if _spans_decades(vals) else matplotlib.colors.Normalize)(min(vals), max(vals))
+        kind = matplotlib.colors.LogNorm if _spans_decades(vals) else matplotlib.colors.Normalize
+        norm = kind(min(vals), max(vals))
         scale = matplotlib.cm.ScalarMappable(norm, "viridis")
     on_front = set()
     for ci, (cond, pts) in enumerate(by_cond.items()):
@@ -288,7 +289,8 @@ def _tradeoff(P) -> bool:
         front = [p for p in F if not np.any((F[:, 0] <= p[0]) & (F[:, 1] <= p[1]) & np.any(F != p, axis=1))]
         front = np.asarray(sorted(map(tuple, front)))
         on_front |= set(map(tuple, front))
-        label = "Pareto front" + (" (" + ", ".join(f"{k}={_fmt(v)}" for k, v in zip(conds, cond)) + ")" if conds else "")
+        named = ", ".join(f"{k}={_fmt(v)}" for k, v in zip(conds, cond))
+        label = "Pareto front" + (f" ({named})" if conds else "")
         style = dict(ls=LINESTYLES[ci % len(LINESTYLES)], color="k", alpha=0.6, label=label)
         if many:
             color = scale.to_rgba(float(cond[0])) if scale is not None else "k"
@@ -306,7 +308,9 @@ def _tradeoff(P) -> bool:
     # of a 15 x 15 grid covered the data); summary.md has every point.
     if len(tags) > MAX_GAIN_LABELS:
         tags = [t for t in tags if (t[0], t[1]) in on_front]
-    for x, y, text, color in tags if len(tags) <= MAX_GAIN_LABELS else ():
+    if len(tags) > MAX_GAIN_LABELS:
+        tags = []
+    for x, y, text, color in tags:
         ax.annotate(text, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points", color=color)
     allx = np.asarray([p[0] for pts in by_cond.values() for p in pts])
     if allx.size and _spans_decades(allx):
