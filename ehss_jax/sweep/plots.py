@@ -304,8 +304,8 @@ def _tradeoff(P) -> bool:
         cb.set_label(f"front's {_label(conds[0])}")
         if isinstance(scale.norm, matplotlib.colors.LogNorm):
             _log_ticks(cb.ax.xaxis)
-    # Every point's gains while they stay legible, else the fronts' only, else none (225 labels
-    # of a 15 x 15 grid covered the data); summary.md has every point.
+    # Every point's gains while they stay legible, else the fronts' only, else none (450 labels,
+    # a 15 x 15 grid of two laws, covered the data); summary.md has every point.
     if len(tags) > MAX_GAIN_LABELS:
         tags = [t for t in tags if (t[0], t[1]) in on_front]
     if len(tags) > MAX_GAIN_LABELS:
