@@ -21,12 +21,18 @@ def _leaf(v):
     return a.tolist()
 
 
+def _kind(registry: dict, component) -> str:
+    """The name ``--set`` takes for ``component`` (``smc``, ``constant``), not its class's."""
+    return next((k for k, cls in registry.items() if cls is type(component)), type(component).__name__)
+
+
 def resolve(name: str, overrides: dict | None = None, hardware: str = "ideal") -> dict:
     """Every parameter of the scenario after ``overrides`` on the ``hardware`` profile
     (:mod:`ehss_jax.hardware`): ``{key: {value, unit, meaning, source}}``; a profile's value
     names its datasheet or textbook source."""
     from .hardware import expand, profile_source
-    from .scenarios import META, OBSERVER_SENSOR_KEYS, build, get_spec, numeric_fields
+    from .scenarios import (CONTROLLERS, DISTURBANCES, META, OBSERVER_SENSOR_KEYS, OBSERVERS, REFERENCES, build,
+                            get_spec, numeric_fields)
 
     explicit = dict(overrides or {})
     overrides = expand(hardware, name, explicit)
@@ -63,8 +69,8 @@ def resolve(name: str, overrides: dict | None = None, hardware: str = "ideal") -
             if section == "controller" and f in spec.controller_kwargs and key not in overrides:
                 src = f"thesis {name} (registry)"
             add(key, _leaf(getattr(mod, f)), src)
-    add("controller.kind", type(scn.controller).__name__, "scenario")
-    out["controller.kind"]["meaning"] = "the law"
+    add("controller.kind", _kind(CONTROLLERS, scn.controller), "scenario")
+    out["controller.kind"]["meaning"] = f"the law ({type(scn.controller).__name__})"
     add("sim.t_final", float(scn.t_final))
     add("sim.solver", scn.solver)
     add("sim.substeps", scn.substeps)
@@ -74,13 +80,14 @@ def resolve(name: str, overrides: dict | None = None, hardware: str = "ideal") -
         add("sensor.velocity", "true" if scn.sensor is None else scn.sensor.velocity)
     add("sim.n_steps", scn.n_steps)
     out["sim.n_steps"].update(unit="-", meaning="sample periods, t_final / ts", source="derived")
-    out["reference.kind"] = {"value": type(scn.reference).__name__, "unit": "-", "meaning": "reference type",
-                             "source": "thesis figure"}
-    out["disturbance.kind"] = {"value": type(scn.disturbance).__name__, "unit": "-", "meaning": "disturbance type",
+    out["reference.kind"] = {"value": _kind(REFERENCES, scn.reference), "unit": "-",
+                             "meaning": f"reference type ({type(scn.reference).__name__})", "source": "thesis figure"}
+    out["disturbance.kind"] = {"value": _kind(DISTURBANCES, scn.disturbance), "unit": "-",
+                               "meaning": f"disturbance type ({type(scn.disturbance).__name__})",
                                "source": "thesis figure"}
     if scn.observer is not None:
-        out["observer.kind"] = {"value": type(scn.observer).__name__, "unit": "-", "meaning": "observer type",
-                                "source": "scenario"}
+        out["observer.kind"] = {"value": _kind(OBSERVERS, scn.observer), "unit": "-",
+                                "meaning": f"observer type ({type(scn.observer).__name__})", "source": "scenario"}
     return out, scn
 
 

@@ -131,3 +131,19 @@ def test_observer_plot_shows_estimates(tmp_path):
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     data = np.load(traj)
     assert data["x_hat"].shape == data["x"].shape and data["theta"].shape[1] == 5
+
+
+def test_show_names_each_kind_as_set_takes_it():
+    """``ehss show`` gives ``controller.kind``, ``observer.kind`` and ``disturbance.kind`` as the
+    names ``--set`` accepts (``smc``, not ``SlidingModeClassical``): for every scenario, setting
+    them back builds the same components."""
+    from ehss_jax.scenarios import build
+    from ehss_jax.show import resolve
+
+    for name in REGISTRY:
+        params, scn = resolve(name)
+        kinds = {k: params[k]["value"] for k in ("controller.kind", "observer.kind", "disturbance.kind") if k in params}
+        again = build(name, kinds)
+        for part in ("controller", "observer", "disturbance"):
+            assert type(getattr(again, part)) is type(getattr(scn, part)), (name, part, kinds)
+        assert params["controller.kind"]["meaning"] == f"the law ({type(scn.controller).__name__})"
