@@ -174,12 +174,18 @@ def cmd_show(args) -> int:
     from .scenarios import get_spec
 
     print(f"{args.name}: {get_spec(args.name).description}")
-    w = max(len(k) for k in params)
+    def text(v) -> str:
+        if isinstance(v, list):
+            return "[" + ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v) + "]"
+        return f"{v:.6g}" if isinstance(v, float) else str(v)
+
+    values = {key: text(p["value"]) for key, p in params.items()}
+    # Columns as wide as their longest entry: a kind (second_order) or a unit ("units of the
+    # switched variable") wider than a fixed column pushed the rest of its line out of line.
+    w, vw = max(map(len, params)), max(12, *map(len, values.values()))
+    uw = max(len(p["unit"]) for p in params.values())
     for key, p in params.items():
-        v = p["value"]
-        vs = (f"{v:.6g}" if isinstance(v, float) else str(v)) if not isinstance(v, list) else \
-            "[" + ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v) + "]"
-        print(f"  {key:<{w}}  {vs:>12} {p['unit']:<20} {p['meaning']}  [{p['source']}]")
+        print(f"  {key:<{w}}  {values[key]:>{vw}} {p['unit']:<{uw}} {p['meaning']}  [{p['source']}]")
     if dem is not None:
         print(f"  sine reference demand at no disturbance: peak load pressure {dem['peak_pressure_over_Pd']:.2f} Pd "
               f"({dem['peak_pressure_Pa'] / 1e5:.1f} bar), peak flow {1e3 * dem['peak_flow_m3_s']:.3g} L/s, "
