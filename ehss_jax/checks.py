@@ -86,9 +86,9 @@ def hardware_warnings(scn, ts: float, tf: float) -> list[str]:
 
 def law_kind(controller) -> str | None:
     """The registry's name of a law (``controller.kind``)."""
-    from .scenarios import CONTROLLERS
+    from .scenarios import CONTROLLERS, kind_name
 
-    return next((k for k, cls in CONTROLLERS.items() if type(controller) is cls), None)
+    return kind_name(CONTROLLERS, controller)
 
 
 def pure_sign_warning(scenario: str | None, law: str | None, ts: float) -> str:
@@ -120,11 +120,24 @@ def pure_sign_warning(scenario: str | None, law: str | None, ts: float) -> str:
             + f"; {check}")
 
 
+def _floats(v) -> np.ndarray:
+    """Per-rollout values as floats, a missing one (None in a results table) NaN."""
+    return np.asarray([np.nan if x is None else x for x in np.atleast_1d(v)], float)
+
+
+def _live_saturation(saturation_fraction, diverged=None) -> np.ndarray:
+    """The finite ``saturation_fraction`` of the rollouts that did not diverge."""
+    v = _floats(saturation_fraction)
+    if diverged is not None:
+        v = v[~np.asarray(np.atleast_1d(diverged), bool)]
+    return v[np.isfinite(v)]
+
+
 def stuck(metrics: dict, amplitude) -> np.ndarray:
     """Per rollout: not diverged, a steady-state RMS error above ``STUCK_FRACTION`` of the
     reference amplitude ``amplitude`` [m], and the valve saturated on under
     ``STUCK_SATURATION`` of the periods. ``metrics``: per-rollout arrays by name."""
-    rms = np.asarray([np.nan if v is None else v for v in np.atleast_1d(metrics["rms_error"])], float)
+    rms = _floats(metrics["rms_error"])
     sat = np.asarray(np.atleast_1d(metrics["saturation_fraction"]), float)
     div = np.asarray(np.atleast_1d(metrics["diverged"]), bool)
     amp = np.abs(np.broadcast_to(np.asarray(amplitude, float), rms.shape))
@@ -137,7 +150,7 @@ def result_warnings(metrics: dict, amplitude) -> list[str]:
     s = stuck(metrics, amplitude)
     if not s.any():
         return []
-    rms = np.asarray([np.nan if v is None else v for v in np.atleast_1d(metrics["rms_error"])], float)[s]
+    rms = _floats(metrics["rms_error"])[s]
     return [f"{int(s.sum())} of {s.size} rollouts stayed {1e3 * float(np.median(rms)):.3g} mm (median RMS over the "
             "steady-state window) from the step with the valve unsaturated: not tracking there (stuck at an "
             "equilibrium of the law's gains, or still on its way: a longer horizon tells which)"]
@@ -147,8 +160,7 @@ def saturation_warnings(metrics: dict, share: float = SATURATED_SHARE) -> list[s
     """The valve on its limit (``saturation_fraction`` above ``share``, the level every sweep
     and bench table flags "sat."), for ``simulate``, which has no table: its errors, effort
     and chattering are then a bang-bang law's, whatever the law's equation says."""
-    sat = np.asarray([np.nan if v is None else v for v in np.atleast_1d(metrics["saturation_fraction"])], float)
-    sat = sat[~np.asarray(np.atleast_1d(metrics["diverged"]), bool) & np.isfinite(sat)]
+    sat = _live_saturation(metrics["saturation_fraction"], metrics["diverged"])
     over = sat > share
     if not over.any():
         return []
@@ -162,10 +174,7 @@ def saturation_warnings(metrics: dict, share: float = SATURATED_SHARE) -> list[s
 def saturated(saturation_fraction, diverged=None, share: float = SATURATED_SHARE) -> bool:
     """Whether a group of rollouts is saturated: the median ``saturation_fraction`` over its
     non-diverged rollouts exceeds ``share`` (False when every one diverged)."""
-    v = np.asarray([np.nan if x is None else x for x in np.atleast_1d(saturation_fraction)], float)
-    if diverged is not None:
-        v = v[~np.asarray(np.atleast_1d(diverged), bool)]
-    v = v[np.isfinite(v)]
+    v = _live_saturation(saturation_fraction, diverged)
     return bool(v.size and float(np.median(v)) > share)
 
 

@@ -174,6 +174,7 @@ def cmd_show(args) -> int:
     from .scenarios import get_spec
 
     print(f"{args.name}: {get_spec(args.name).description}")
+
     def text(v) -> str:
         if isinstance(v, list):
             return "[" + ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v) + "]"

@@ -21,18 +21,17 @@ def _leaf(v):
     return a.tolist()
 
 
-def _kind(registry: dict, component) -> str:
-    """The name ``--set`` takes for ``component`` (``smc``, ``constant``), not its class's."""
-    return next((k for k, cls in registry.items() if cls is type(component)), type(component).__name__)
-
-
 def resolve(name: str, overrides: dict | None = None, hardware: str = "ideal") -> dict:
     """Every parameter of the scenario after ``overrides`` on the ``hardware`` profile
     (:mod:`ehss_jax.hardware`): ``{key: {value, unit, meaning, source}}``; a profile's value
     names its datasheet or textbook source."""
     from .hardware import expand, profile_source
     from .scenarios import (CONTROLLERS, DISTURBANCES, META, OBSERVER_SENSOR_KEYS, OBSERVERS, REFERENCES, build,
-                            get_spec, numeric_fields)
+                            get_spec, kind_name, numeric_fields)
+
+    def kind(registry, component) -> str:
+        """The name ``--set`` takes (``smc``, ``constant``), not the class's."""
+        return kind_name(registry, component) or type(component).__name__
 
     explicit = dict(overrides or {})
     overrides = expand(hardware, name, explicit)
@@ -69,7 +68,7 @@ def resolve(name: str, overrides: dict | None = None, hardware: str = "ideal") -
             if section == "controller" and f in spec.controller_kwargs and key not in overrides:
                 src = f"thesis {name} (registry)"
             add(key, _leaf(getattr(mod, f)), src)
-    add("controller.kind", _kind(CONTROLLERS, scn.controller), "scenario")
+    add("controller.kind", kind(CONTROLLERS, scn.controller), "scenario")
     out["controller.kind"]["meaning"] = f"the law ({type(scn.controller).__name__})"
     add("sim.t_final", float(scn.t_final))
     add("sim.solver", scn.solver)
@@ -80,13 +79,13 @@ def resolve(name: str, overrides: dict | None = None, hardware: str = "ideal") -
         add("sensor.velocity", "true" if scn.sensor is None else scn.sensor.velocity)
     add("sim.n_steps", scn.n_steps)
     out["sim.n_steps"].update(unit="-", meaning="sample periods, t_final / ts", source="derived")
-    out["reference.kind"] = {"value": _kind(REFERENCES, scn.reference), "unit": "-",
+    out["reference.kind"] = {"value": kind(REFERENCES, scn.reference), "unit": "-",
                              "meaning": f"reference type ({type(scn.reference).__name__})", "source": "thesis figure"}
-    out["disturbance.kind"] = {"value": _kind(DISTURBANCES, scn.disturbance), "unit": "-",
+    out["disturbance.kind"] = {"value": kind(DISTURBANCES, scn.disturbance), "unit": "-",
                                "meaning": f"disturbance type ({type(scn.disturbance).__name__})",
                                "source": "thesis figure"}
     if scn.observer is not None:
-        out["observer.kind"] = {"value": _kind(OBSERVERS, scn.observer), "unit": "-",
+        out["observer.kind"] = {"value": kind(OBSERVERS, scn.observer), "unit": "-",
                                 "meaning": f"observer type ({type(scn.observer).__name__})", "source": "scenario"}
     return out, scn
 

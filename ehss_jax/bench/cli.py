@@ -61,17 +61,13 @@ def _dry_run(cfg, ps, n_devices, bt=None) -> int:
     runner's width holds for all."""
     import numpy as np
 
-    from .._memory import free_if_crowded
     from ..sweep.run import Runner, calibrate, structure_of
 
     chunks = [(p, c, structure_of(p, c)) for *_, p in ps for c in p.chunks]
     first = {}
     for p, c, s in chunks:
         first.setdefault(s, (p, c))
-    cal = {}  # structure -> (rate, compile s)
-    for s, (p, c) in first.items():
-        cal[s] = calibrate(Runner(p, n_devices), c)
-        free_if_crowded()  # one program per structure, as the run itself compiles them
+    cal = {s: calibrate(Runner(p, n_devices), c) for s, (p, c) in first.items()}  # structure -> (rate, compile s)
     runner = Runner(ps[0][3], n_devices)
     width = runner.width
     steps = [width * p.n_steps[c.structural] for p, c, _ in chunks]

@@ -20,7 +20,7 @@ from ..errors import ConfigError, one_line
 
 _EXPORTS = {
     "_registry": ("REGISTRY", "SINE_T", "Component", "ScenarioSpec", "get_spec"),
-    "_components": ("CONTROLLERS", "OBSERVERS", "DISTURBANCES", "REFERENCES", "numeric_fields",
+    "_components": ("CONTROLLERS", "OBSERVERS", "DISTURBANCES", "REFERENCES", "kind_name", "numeric_fields",
                     "make_disturbance", "make_component"),
     "_keys": ("RANGES", "REAL", "POSITIVE", "NON_NEGATIVE", "STRUCTURAL", "STRUCTURAL_NUMERIC", "MAX_STEPS",
               "INTEGER_KEYS", "PLANT_RULES", "PlantRule", "PlantViolation", "range_text", "observer_kind",

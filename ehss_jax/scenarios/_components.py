@@ -44,6 +44,12 @@ DISTURBANCES = {"constant": ConstantDisturbance, "sine": SineDisturbance, "rando
 REFERENCES = {"constant": Constant, "sine": Sine, "sum_of_sines": SumOfSines, "chirp": Chirp}
 
 
+def kind_name(registry: dict, component) -> str | None:
+    """The name ``--set`` takes for ``component`` in ``registry`` (``smc``, ``constant``);
+    None where it has none."""
+    return next((k for k, cls in registry.items() if cls is type(component)), None)
+
+
 def numeric_fields(module) -> list[str]:
     """The names of a component's numeric leaves (what ``--set`` may change)."""
     return [f.name for f in dataclasses.fields(module) if not f.metadata.get("static", False)

@@ -162,12 +162,7 @@ def _dry_run(plan, runner) -> int:
     first = {}
     for c in plan.chunks:
         first.setdefault(c.structural, c)
-    from .._memory import free_if_crowded
-
-    cal = {}  # structural -> (rate, compile s)
-    for s, c in first.items():
-        cal[s] = calibrate(runner, c)
-        free_if_crowded()  # one program per structural value: a grid of hundreds passes Linux's limit
+    cal = {s: calibrate(runner, c) for s, c in first.items()}  # structural -> (rate, compile s)
     structs = structures(plan)
     est = (sum(runner.width * plan.n_steps[c.structural] / cal[c.structural][0] for c in plan.chunks)
            + sum(cal[s[3]][1] for s in structs))

@@ -17,7 +17,7 @@ import numpy as np
 from ..metrics import display
 from ..plotting import pyplot, save_figure
 from .config import grid_points
-from .summary import aggregate
+from .summary import aggregate, grid_value
 
 FORMATS = ("png", "svg", "pdf")
 MARKERS = (".", "x", "+", "^", "s", "v", "d", "*")
@@ -35,11 +35,6 @@ def _spans_decades(v) -> bool:
     v = np.asarray(v, float)
     v = v[np.isfinite(v)]
     return bool(v.size and v.min() > 0 and v.max() > 10 * v.min())
-
-
-def _fmt(v) -> str:
-    """A grid value as a reader writes it: ``0`` and ``1e+05``, not ``0.0`` and ``100000.0``."""
-    return v if isinstance(v, str) else f"{v:g}"
 
 
 def _label(key: str) -> str:
@@ -142,7 +137,7 @@ def _map(P, key: str) -> None:
                     ax.plot([], [], ".", color="grey", label=f"{len(points)} grid points, pooled")
                 for gi, pt in enumerate(grid_points(P.cfg) if not pooled else ()):
                     ax.plot([], [], MARKERS[gi % len(MARKERS)], color="grey",
-                            label=", ".join(f"{k}={_fmt(v)}" for k, v in pt.items()))
+                            label=", ".join(f"{k}={grid_value(v)}" for k, v in pt.items()))
     if not categorical and _spans_decades(P.cols[key].astype(float)):
         ax.set_xscale("log")  # a geometric grid (gains, bandwidths) crowds its low end on a linear axis
     ax.set_xlabel(_label(key))
@@ -199,8 +194,8 @@ def _heatmap(P) -> None:
                             color="k" if sum(rgb) > 1.5 else "w")
                 elif Z[i, j] == np.inf:
                     ax.text(j, i, "div." if numbers else "x", ha="center", va="center", fontsize=7, color="r")
-        ax.set_xticks(range(len(xs)), [_fmt(v) for v in xs], rotation=45)
-        ax.set_yticks(range(len(ys)), [_fmt(v) for v in ys])
+        ax.set_xticks(range(len(xs)), [grid_value(v) for v in xs], rotation=45)
+        ax.set_yticks(range(len(ys)), [grid_value(v) for v in ys])
         ax.set_xlabel(_label(kx))
         if ax is axes[0][0]:
             ax.set_ylabel(_label(ky))
@@ -271,7 +266,7 @@ def _tradeoff(P) -> bool:
             pt = points[int(g)] if points else {}
             by_cond.setdefault(tuple(pt.get(k) for k in conds), []).append((x, y))
             if gains:
-                tags.append((x, y, ", ".join(f"{k.split('.')[1]}={_fmt(pt[k])}" for k in gains), colors[ctrl]))
+                tags.append((x, y, ", ".join(f"{k.split('.')[1]}={grid_value(pt[k])}" for k in gains), colors[ctrl]))
         ax.plot(xs_, ys_, "o", color=colors[ctrl], label=names[ctrl])
     # Past a few conditions a legend entry each is unreadable (100 delays made a legend taller
     # than the figure): the fronts take a colour scale instead, a colour bar where one numeric
@@ -289,7 +284,7 @@ def _tradeoff(P) -> bool:
         front = [p for p in F if not np.any((F[:, 0] <= p[0]) & (F[:, 1] <= p[1]) & np.any(F != p, axis=1))]
         front = np.asarray(sorted(map(tuple, front)))
         on_front |= set(map(tuple, front))
-        named = ", ".join(f"{k}={_fmt(v)}" for k, v in zip(conds, cond))
+        named = ", ".join(f"{k}={grid_value(v)}" for k, v in zip(conds, cond))
         label = "Pareto front" + (f" ({named})" if conds else "")
         style = dict(ls=LINESTYLES[ci % len(LINESTYLES)], color="k", alpha=0.6, label=label)
         if many:

@@ -29,7 +29,8 @@ from .plan import Chunk, Plan
 
 def calibrate(runner: "Runner", chunk: Chunk | None = None) -> tuple[float, float]:
     """``(rollout-steps/s, compile s)`` of a short run of ``chunk``'s structure (default the
-    runner's first chunk)."""
+    runner's first chunk). A dry run calibrates every structure, each a program of its own:
+    a crowded process frees them after (:mod:`ehss_jax._memory`)."""
     import dataclasses
 
     import jax
@@ -46,7 +47,9 @@ def calibrate(runner: "Runner", chunk: Chunk | None = None) -> tuple[float, floa
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
     jax.block_until_ready(simulate_batch(b, warn=False))
-    return runner.width * n_cal / (time.perf_counter() - t0), t_compile
+    rate = runner.width * n_cal / (time.perf_counter() - t0)
+    free_if_crowded()
+    return rate, t_compile
 
 
 def structure_of(plan: Plan, chunk: Chunk) -> tuple:

@@ -141,8 +141,13 @@ def law_gains_of(cfg) -> dict:
     return {c: law_gains(cfg.scenario, c, cfg.fixed, tuple(cfg.swept_keys)) for c in cfg.controllers}
 
 
+def grid_value(v) -> str:
+    """A grid value as a reader writes it: ``0`` and ``1e+05``, not ``0.0`` and ``100000.0``."""
+    return v if isinstance(v, str) else f"{v:g}"
+
+
 def _point(point: dict) -> str:
-    return ", ".join(f"{k}={v:g}" if not isinstance(v, str) else f"{k}={v}" for k, v in point.items()) or "all"
+    return ", ".join(f"{k}={grid_value(v)}" for k, v in point.items()) or "all"
 
 
 def _cell(v, scale):
@@ -276,10 +281,10 @@ def _grids(v: _View) -> list:
         cellv = {(g["point"][kx], g["point"][ky]): g["metrics"][v.m0].get(field)
                  for g in v.s["groups"] if g["controller"] == law}
         L += ["", f"## {agg.capitalize()} `{v.m0}` [{unit}], {law}: `{kx}` (rows) x `{ky}` (columns)", "",
-              f"| {kx} \\ {ky} | " + " | ".join(f"{y:g}" if not isinstance(y, str) else y for y in grid[ky]) + " |",
+              f"| {kx} \\ {ky} | " + " | ".join(grid_value(y) for y in grid[ky]) + " |",
               "|---|" + "---|" * len(grid[ky])]
         for xv in grid[kx]:
-            L.append((f"| {xv:g} | " if not isinstance(xv, str) else f"| {xv} | ")
+            L.append(f"| {grid_value(xv)} | "
                      + " | ".join(_cell(cellv.get((xv, yv)), scale) for yv in grid[ky]) + " |")
     return L
 
