@@ -422,6 +422,37 @@ def test_a_sweep_config_takes_the_profile_and_its_draws(tmp_path):
     assert flagged.fixed["sim.delay"] == 1 and flagged.text.startswith('hardware = "typical"')
 
 
+
+def _sweep_rows(tmp_path, name, head):
+    import pyarrow.parquet as pq
+
+    cfg = tmp_path / f"{name}.toml"
+    cfg.write_text(f'scenario = "fig4.16-tv"\ncontrollers = ["bs_tv", "smc"]\nn_samples = 3\nseed = 5\n{head}'
+                   '[set]\n"sim.ts" = 1e-4\n"sim.t_final" = 0.05\n'
+                   '[sample."plant.dkl"]\ndist = "uniform"\nlow = -2500.0\nhigh = 2500.0\n')
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / name), "--no-progress"]) == 0
+    return pq.read_table(tmp_path / name / "results.parquet").to_pydict()
+
+
+def test_a_grid_over_hardware_runs_each_profile_as_its_own_sweep_would(tmp_path):
+    """grid.hardware = ["ideal", "typical"] pairs the profiles on the same draws: its ideal rows
+    are a plain sweep's and its typical rows a hardware = "typical" sweep's, bit for bit, and
+    the pressure noise of each row is seeded by its recorded disturbance.seed."""
+    both = _sweep_rows(tmp_path, "both", '[grid]\nhardware = ["ideal", "typical"]\n')
+    alone = {"ideal": _sweep_rows(tmp_path, "ideal", ""), "typical": _sweep_rows(tmp_path, "typical",
+                                                                                'hardware = "typical"\n')}
+    assert sorted(set(both["hardware"])) == ["ideal", "typical"] and "disturbance.seed" in both
+    for hw, ref in alone.items():
+        rows = [i for i, h in enumerate(both["hardware"]) if h == hw]
+        for m in ("rms_error", "max_abs_error_ss", "control_effort", "chattering_valve", "saturation_fraction"):
+            assert [both[m][i] for i in rows] == ref[m], (hw, m)
+        assert [both["plant.dkl"][i] for i in rows] == ref["plant.dkl"]
+    assert alone["ideal"]["rms_error"] != alone["typical"]["rms_error"]  # the profile changes the loop
+    seeds = {hw: [s for s, h, c in zip(both["disturbance.seed"], both["hardware"], both["controller"])
+                  if h == hw and c == "smc"] for hw in alone}
+    assert len(set(seeds["ideal"])) == 3 and seeds["ideal"] == seeds["typical"]  # one per draw, paired
+
+
 BAD_HW = [
     (["simulate", "fig4.10", "--set", "plant.valve_model=third_order"], "plant.valve_model"),
     (["simulate", "fig4.10", "--set", "plant.valve_bandwidth=0"], "plant.valve_bandwidth"),
@@ -456,6 +487,30 @@ def test_bad_hardware_input_is_refused_in_one_line(tmp_path, capsys, monkeypatch
     lines = err.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err, err
     assert os.listdir(tmp_path) == []
+
+
+BAD_HW_GRID = [
+    ('[grid]\nhardware = ["ideal", "lab"]\n', "grid.hardware: ['ideal', 'lab']; allowed: a list of profiles"),
+    ('[grid]\nhardware = ["typical", "typical"]\n', "names a profile twice"),
+    ('[grid]\nhardware = "typical"\n', "grid.hardware: 'typical'; allowed: a list"),
+    ('hardware = "typical"\n[grid]\nhardware = ["ideal", "typical"]\n', "the config also says hardware"),
+    ('[sample.hardware]\ndist = "choice"\nvalues = ["ideal", "typical"]\n', "sample.hardware: names a profile"),
+    ('[set]\nhardware = "typical"\n', "set.hardware: names a profile"),
+]
+
+
+@pytest.mark.parametrize("body,needle", BAD_HW_GRID)
+def test_a_bad_grid_over_hardware_is_refused(tmp_path, capsys, body, needle):
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('scenario = "fig4.10"\n' + body)
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "out").exists()
+    good = tmp_path / "g.toml"
+    good.write_text('scenario = "fig4.10"\n[grid]\nhardware = ["ideal", "typical"]\n')
+    assert main(["sweep", str(good), "--hardware", "typical", "--out", str(tmp_path / "out")]) == 2
+    assert "the config also says hardware" in capsys.readouterr().err and not (tmp_path / "out").exists()
 
 
 def test_a_config_with_an_unknown_profile_is_refused(tmp_path):

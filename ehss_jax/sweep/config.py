@@ -46,8 +46,8 @@ TOP_KEYS = R.fields(
     saturated_share=("flag a group whose median saturation_fraction exceeds it, in [0, 1]", "0.05"),
     chunk_size=("rollouts per compiled call, at most 65536", "256"),
     set=R.SHARED, set_file=R.SHARED, sample=R.SHARED,
-    grid=("table of KEY = [values]: the cartesian product, any `--set` key (structural ones too), at most 1e5 points",
-          "{}"),
+    grid=("table of KEY = [values]: the cartesian product, any `--set` key (structural ones too) or `hardware` "
+          "(profiles compared on the same draws), at most 1e5 points", "{}"),
     hardware=R.SHARED, provenance=R.SHARED)
 
 
@@ -151,6 +151,9 @@ def _summary_options(raw: dict) -> tuple:
 
 
 def _check_key(section, key):
+    if key == "hardware":
+        raise ConfigError(f"{section}.hardware: names a profile, not a --set key; allowed: the top-level hardware key, "
+                          "or grid.hardware = [\"ideal\", \"typical\"] to compare profiles on the same draws")
     if key not in all_keys():
         raise ConfigError(f"{section}.{key}: unknown key; allowed: any 'ehss simulate --set' key, e.g. "
                           "plant.dkl, disturbance.amplitude, controller.lam_max, reference.frequency, "
@@ -174,6 +177,10 @@ def _swept_and_fixed(raw: dict, setv: dict) -> tuple:
     grid = {}
     n_points = 1
     for key, vals in (raw.get("grid") or {}).items():
+        if key == "hardware":
+            grid[key] = _hardware_grid(raw, vals)
+            n_points *= len(vals)
+            continue
         _check_key("grid", key)
         if key in R.SEED_KEYS:
             raise ConfigError(f"grid.{key}: drawn per sample from the seed, so a grid over it would be "
@@ -214,6 +221,8 @@ def _check_structures(cfg: SweepConfig) -> None:
                 for key, s in cfg.sample.items():
                     probe[key] = s["values"][0] if s["dist"] == "choice" else s.get("low", s.get("mean"))
                 probe.update(choice)
+                fixed, probe = group_overrides(cfg, probe)
+                probe = {**fixed, **probe}
                 validate(cfg.scenario, {k: v for k, v in probe.items() if k in known}, lenient_controller_keys=True)
                 st = {k: v for k, v in probe.items() if k in STRUCTURAL}
                 # Keys and metrics depend on the structure only; a numeric grid repeats it.
@@ -246,6 +255,38 @@ def _check_structures(cfg: SweepConfig) -> None:
         if m not in measured:
             raise ConfigError(f"{label}: {m!r} is not measured by any rollout of scenario {cfg.scenario}; "
                               f"allowed there: {', '.join(x for x in TABLE_METRICS if x in measured)}")
+
+
+def _hardware_grid(raw: dict, vals) -> list[str]:
+    """``grid.hardware``: profile names (:mod:`ehss_jax.hardware`), each once, and no
+    top-level ``hardware`` beside it."""
+    from ..hardware import PROFILES
+
+    if "hardware" in raw:
+        raise ConfigError(f"grid.hardware: the config also says hardware = {raw['hardware']!r} (or --hardware); "
+                          "allowed: one of them")
+    if not isinstance(vals, list) or not vals or not all(isinstance(v, str) and v in PROFILES for v in vals):
+        raise ConfigError(f"grid.hardware: {vals!r}; allowed: a list of profiles out of {', '.join(PROFILES)}")
+    if len(set(vals)) != len(vals):
+        raise ConfigError(f"grid.hardware: {vals!r} names a profile twice; allowed: each profile once")
+    return list(vals)
+
+
+def group_overrides(cfg: SweepConfig, structural: dict) -> tuple[dict, dict]:
+    """``(fixed, structural)`` of a structure group: the ``hardware`` profile of its grid point
+    under the config's ``[set]`` (as a top-level ``hardware`` is: ``[set]``, the grid's other keys
+    and the draws win; under output feedback only the keys that apply there), and the group's
+    other structural keys."""
+    structural = dict(structural)
+    name = structural.pop("hardware", None)
+    if name is None or name == "ideal":
+        return cfg.fixed, structural
+    from ..hardware import expand
+
+    observer = structural.get("observer.kind", cfg.fixed.get("observer.kind"))
+    profile = expand(name, cfg.scenario, {} if observer is None else {"observer.kind": observer})
+    own = set(cfg.grid) | set(cfg.sample) | {"observer.kind"}
+    return {**{k: v for k, v in profile.items() if k not in own}, **cfg.fixed}, structural
 
 
 def grid_points(cfg: SweepConfig) -> list[dict]:

@@ -15,7 +15,8 @@ from ..runspec import check_draws, draw
 from ..scenarios import STRUCTURAL, STRUCTURAL_NUMERIC, get_spec
 from .config import SweepConfig, grid_points
 
-STRUCT_KEYS = tuple(STRUCTURAL) + tuple(STRUCTURAL_NUMERIC)
+# A grid over ``hardware`` groups its rows by profile: each profile is one set of structural keys.
+STRUCT_KEYS = tuple(STRUCTURAL) + tuple(STRUCTURAL_NUMERIC) + ("hardware",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,10 +47,13 @@ class Plan:
         return sum(len(c.rows) * self.n_steps[c.structural] for c in self.chunks)
 
     def uses_sensor(self) -> bool:
-        """Whether some rollout runs an observer (and so draws sensor noise from the seed)."""
+        """Whether some rollout has a sensor (an observer's, or the state-feedback sensors of a
+        hardware profile or a ``sensor.*`` key), and so draws its noise from the row's seed."""
         kinds = set(np.asarray(self.columns.get("observer.kind", [])).tolist())
         kinds.add(self.cfg.fixed.get("observer.kind", get_spec(self.cfg.scenario).observer))
-        return bool(kinds - {"none"})
+        keys = set(self.cfg.fixed) | set(self.cfg.grid) | set(self.cfg.sample)
+        profiles = set(self.cfg.grid.get("hardware", [])) - {"ideal"}
+        return bool(kinds - {"none"}) or bool(profiles) or any(k.startswith("sensor.") for k in keys)
 
     def uses_random_disturbance(self) -> bool:
         kinds = set(np.asarray(self.columns.get("disturbance.kind", [])).tolist())

@@ -88,6 +88,23 @@ def write_chunk(out_dir: str, chunk: Chunk, table) -> None:
     atomic_write_bytes(chunk_path(out_dir, chunk), data)
 
 
+def row_keys(plan: Plan) -> list[str]:
+    """The keys each rollout of a plan sets itself (a ``hardware`` profile is its group's)."""
+    cfg = plan.cfg
+    return [k for k in cfg.grid if k != "hardware"] + list(cfg.sample) + ["disturbance.seed"]
+
+
+def group_batch(plan: Plan, controller: str, structural: tuple, rows, width: int):
+    """The batch of ``rows`` of one structure group under ``controller``: the config's ``[set]``
+    over the group's hardware profile (:func:`~ehss_jax.sweep.config.group_overrides`), then
+    the group's structure, then each row's own values."""
+    from .config import group_overrides
+
+    fixed, st = group_overrides(plan.cfg, dict(structural))
+    return R.make_batch(plan.cfg.scenario, fixed, {**st, "controller.kind": controller}, plan.columns, rows,
+                        width, row_keys(plan), skip_missing=True)
+
+
 def swept_columns(plan: Plan) -> list[str]:
     cols = plan.cfg.swept_keys
     if plan.uses_random_disturbance() or plan.uses_sensor():
@@ -108,15 +125,12 @@ class Runner:
         self.sharding = self.place.sharding
 
     def batch_for(self, chunk: Chunk):
-        cfg = self.plan.cfg
-        return R.make_batch(cfg.scenario, cfg.fixed, {**dict(chunk.structural), "controller.kind": chunk.controller},
-                            self.plan.columns, chunk.rows, self.width, self.keys, skip_missing=True)
+        return group_batch(self.plan, chunk.controller, chunk.structural, chunk.rows, self.width)
 
     @property
     def keys(self) -> list[str]:
         """The keys set per rollout."""
-        cfg = self.plan.cfg
-        return list(cfg.grid) + list(cfg.sample) + ["disturbance.seed"]
+        return row_keys(self.plan)
 
     def place_batch(self, batch):
         """``batch`` split (the keys set per rollout stay per-rollout) and put on the devices."""
@@ -270,19 +284,18 @@ def sweep_warnings(plan: Plan) -> list[str]:
     groups: dict = {}
     for c in plan.chunks:
         groups.setdefault((c.controller, c.structural), []).append(c.rows)
-    keys = list(cfg.grid) + list(cfg.sample)
+    keys = row_keys(plan)
     for (ctrl, st), rows in groups.items():
         rows = np.concatenate(rows)
         # The checks read extremes (the smallest eps1, the largest ts, any phi = 0): the rows at
         # each swept number's least and greatest value stand for all of them.
         pick = {int(rows[0])}
-        for k in keys:
+        for k in keys[:-1]:
             v = plan.columns[k][rows]
             if v.dtype != object:
                 pick |= {int(rows[np.argmin(v)]), int(rows[np.argmax(v)])}
         rows = np.asarray(sorted(pick))
-        scn = R.make_batch(cfg.scenario, cfg.fixed, {**dict(st), "controller.kind": ctrl}, plan.columns, rows,
-                           len(rows), keys + ["disturbance.seed"], skip_missing=True)
+        scn = group_batch(plan, ctrl, st, rows, len(rows))
         for w in numerical_warnings(scn, cfg.scenario):
             w = f"{ctrl}: {w}"
             if w not in out:
