@@ -7,7 +7,8 @@ passes Linux's default limit of 65530 (``vm.max_map_count``), and XLA's compiler
 "LLVM compilation error: Cannot allocate memory", then segfaults: a sweep over ``sim.delay`` =
 0..99 with four laws (400 structures) did, at its 379th. The sweep, and everything run through
 it (bench, margins), frees the compiled programs between structures once the process is
-crowded."""
+crowded; :func:`~ehss_jax.closed_loop.simulate` and ``simulate_batch`` called in a loop of
+one's own (a notebook over many structures) look every :data:`CHECK_EVERY` new programs."""
 
 from __future__ import annotations
 
@@ -31,11 +32,36 @@ def map_limit() -> int:
         return 65530
 
 
-def free_if_crowded(fraction: float = 0.5) -> None:
+# Rollout programs compiled since the last free; the API looks at the mappings every
+# CHECK_EVERY of them (16 programs hold about 2 700 mappings), as reading /proc/self/maps
+# costs up to 30 ms in a crowded process.
+CHECK_EVERY = 16
+_compiled = [0]
+
+
+def free_if_crowded(fraction: float = 0.5, pending=None) -> None:
     """Drop every compiled program once the process holds ``fraction`` of the limit. Below
     it the programs stay, so a later caller of the same structure does not compile it again;
-    above it the next structure compiles afresh (about a second on a 2-core CPU)."""
+    above it the next structure compiles afresh (about a second on a 2-core CPU). ``pending``:
+    arrays still being computed, waited for first."""
     if mappings() > fraction * map_limit():
         import jax  # here, not at the top: ``ehss --help`` imports no jax
 
+        if pending is not None:
+            jax.block_until_ready(pending)
         jax.clear_caches()
+        _compiled[0] = 0
+
+
+def note_compile() -> None:
+    """Count one rollout program compiled (called at trace time)."""
+    _compiled[0] += 1
+
+
+def free_after_compiles(pending=None) -> None:
+    """After :data:`CHECK_EVERY` programs compiled since the last look, free them if the
+    process holds three quarters of the limit: a safety net under the commands' own freeing at
+    one half, which it never preempts within a structure."""
+    if _compiled[0] >= CHECK_EVERY:
+        _compiled[0] = 0
+        free_if_crowded(0.75, pending)

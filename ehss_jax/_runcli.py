@@ -78,9 +78,10 @@ def add_hardware_flag(p, default="ideal") -> None:
                    help=f"hardware profile: {', '.join(PROFILES)} ({where}); explicit keys win")
 
 
-def check_out_path(path, suffix: str, flag: str) -> None:
-    """An output file's path, checked before any compute (see ``_validate.out_file``)."""
-    out_file(path, (suffix,), flag)
+def check_out_path(path, suffix: str | tuple, flag: str) -> None:
+    """An output file's path, checked before any compute (see ``_validate.out_file``);
+    ``suffix``: the one allowed, or a tuple of them."""
+    out_file(path, suffix if isinstance(suffix, tuple) else (suffix,), flag)
 
 
 def add_run_flags(p, devices_help="local devices to shard over (CPU: host devices)",
@@ -91,7 +92,7 @@ def add_run_flags(p, devices_help="local devices to shard over (CPU: host device
     p.add_argument("--dry-run", action="store_true", help=dry_run_help)
     p.add_argument("--format", choices=("png", "svg", "pdf"), default="png", help="figure format (default png)")
     add_dpi_flag(p)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_distributed(p)
 
 
@@ -118,8 +119,8 @@ def add_dpi_flag(p) -> None:
 def add_distributed(p) -> None:
     g = p.add_argument_group("multi-process (jax.distributed)")
     g.add_argument("--coordinator", metavar="HOST:PORT", help="coordinator address of process 0")
-    g.add_argument("--num-processes", type=int, metavar="N")
-    g.add_argument("--process-id", type=int, metavar="I")
+    g.add_argument("--num-processes", type=int, metavar="N", help="processes in the job (with --coordinator)")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process's index, 0 to N - 1")
     g.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() with cluster auto-detection (SLURM, ...)")
 

@@ -62,7 +62,7 @@ def cmd_simulate(args) -> int:
             overrides = {**read_set_file(args.set_file), **overrides}  # explicit --set wins
         explicit = overrides
         overrides = expand(args.hardware, args.name, overrides)
-        check_out_path(args.plot, ".png", "--plot")
+        check_out_path(args.plot, (".png", ".svg", ".pdf"), "--plot")
         check_out_path(args.save_trajectory, ".npz", "--save-trajectory")
         scn = build(args.name, overrides)
         fine = None
@@ -253,20 +253,22 @@ def _main(argv=None) -> int:
     p = sub.add_parser("list", help="list the named scenarios")
     p.set_defaults(func=cmd_list)
     p = sub.add_parser("simulate", help="run one scenario")
-    p.add_argument("name")
+    p.add_argument("name", help="a scenario, named after the thesis's figure (ehss list)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter")
     p.add_argument("--set-file", metavar="FILE.toml",
                    help="a [set] table of overrides (e.g. an 'ehss tune' run's gains.toml); --set wins")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     add_hardware_flag(p)
-    p.add_argument("--plot", metavar="FILE.png")
+    p.add_argument("--plot", metavar="FILE.png|.svg|.pdf",
+                   help="write a figure of the position, error, current and pressure, with an observer's estimates "
+                        "(.png, .svg or .pdf)")
     add_dpi_flag(p)
-    p.add_argument("--save-trajectory", metavar="FILE.npz")
+    p.add_argument("--save-trajectory", metavar="FILE.npz", help="write t, x, r, u (and i, x_hat, theta) as .npz, about 5000 samples; units in its 'meta'")
     p.add_argument("--ts-check", action="store_true",
                    help="also run at Ts / 10 and print what the sample period changes (error, effort, chattering)")
     p.set_defaults(func=cmd_simulate)
     p = sub.add_parser("show", help="every parameter of a scenario: value, unit, meaning, source")
-    p.add_argument("name")
+    p.add_argument("name", help="a scenario, named after the thesis's figure (ehss list)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter")
     p.add_argument("--set-file", metavar="FILE.toml", help="a [set] table of overrides; --set wins")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -275,9 +277,9 @@ def _main(argv=None) -> int:
                         "at which the sine is feasible")
     add_hardware_flag(p)
     p.set_defaults(func=cmd_show)
-    p = sub.add_parser("claims", help="measure the thesis's Chapter 4 claims")
-    p.add_argument("--out", metavar="FILE.md")
-    p.add_argument("--json", action="store_true")
+    p = sub.add_parser("claims", help="measure the thesis's claims (chapters 4 to 6), each against its criterion")
+    p.add_argument("--out", metavar="FILE.md", help="write the verdicts as a Markdown table")
+    p.add_argument("--json", action="store_true", help="print one JSON object of metrics and verdicts")
     add_hardware_flag(p)
     p.set_defaults(func=_claims)
     try:

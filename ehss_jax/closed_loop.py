@@ -35,6 +35,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from . import metrics as _metrics
+from ._memory import free_after_compiles, note_compile
 from .controllers import AbstractController
 from .disturbances import AbstractDisturbance
 from .observers import AbstractObserver
@@ -483,11 +484,13 @@ def split_batch(scenarios: Scenario, batched=()) -> SplitBatch:
 
 @eqx.filter_jit
 def _batch(b: SplitBatch, save_every, block, unroll):
+    note_compile()  # at trace time only
     return b.map(lambda s: rollout(s, save_every, block, unroll))
 
 
 @eqx.filter_jit
 def _single(scn, save_every, block, unroll):
+    note_compile()
     return rollout(scn, save_every, block, unroll)
 
 
@@ -515,13 +518,17 @@ def simulate(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unr
 
 
 def _checked(run, scn, save_every, warn, scenario=None):
-    """``run()``, with the checks of ``scn`` around it when ``warn``."""
+    """``run()``, with the checks of ``scn`` around it when ``warn``; a process crowded with
+    compiled programs frees them after (``ehss_jax._memory.free_after_compiles``)."""
     if not warn:
-        return run()
+        out = run()
+        free_after_compiles(out)
+        return out
     from . import checks
 
     checks.warn(checks.numerical_warnings(scn, scenario))
     out = run()
+    free_after_compiles(out)
     m = out[0] if save_every > 0 else out
     checks.warn(checks.result_warnings(m.as_dict(), checks.reference_amplitude(scn))
                 + checks.saturation_warnings(m.as_dict()))

@@ -169,3 +169,25 @@ def test_shared_leaves_give_the_per_rollout_result_and_compile_once_per_split():
     assert len(n) == 1
     run(split_batch(same))  # dkl shared: another split, another program
     assert len(n) == 2
+
+
+@pytest.mark.parametrize("crowded,delay", [(False, 37), (True, 38)])
+def test_a_loop_of_api_calls_frees_a_crowded_process(monkeypatch, crowded, delay):
+    """A notebook that calls ``simulate`` over hundreds of structures meets Linux's limit on
+    memory mappings as a sweep does (``ehss_jax/_memory.py``): every ``CHECK_EVERY`` new
+    programs the API looks, and a crowded process frees them, so the same structure compiles
+    again; an uncrowded one keeps them. Freeing changes no result."""
+    import ehss_jax._memory as memory
+    import ehss_jax.closed_loop as closed_loop
+
+    traces, real = [], memory.note_compile
+    monkeypatch.setattr(closed_loop, "note_compile", lambda: (traces.append(1), real())[1])
+    monkeypatch.setattr(memory, "CHECK_EVERY", 1)
+    monkeypatch.setattr(memory, "map_limit", lambda: 0 if crowded else 1 << 40)
+    scn = build("fig4.10", {"sim.ts": 1e-3, "sim.t_final": 0.05, "sim.delay": delay})  # compiled nowhere else
+    first, again = simulate(scn, warn=False), simulate(scn)
+    assert len(traces) == (2 if crowded else 1)
+    assert first.as_dict() == again.as_dict()
+    batch = broadcast(scn, 2)
+    simulate_batch(batch, warn=False), simulate_batch(batch, warn=False)
+    assert len(traces) == (4 if crowded else 2)

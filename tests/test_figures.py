@@ -71,3 +71,15 @@ def test_front_points_at_one_place_share_one_label():
           {"limit": 30.0, "value": 5.0, "p95_error": 1e-4}, {"limit": inf, "value": 5.0, "p95_error": 1e-4},
           {"limit": 3.0, "value": 2.0, "p95_error": 1e-3}]
     assert point_labels(fr) == {(1.0, 2.0): "<= 0.1, 0.3", (2.0, 1.0): "<= 3", (5.0, 0.1): "<= 30, unconstrained"}
+
+
+def test_a_trajectory_plot_is_written_in_the_format_its_name_asks(tmp_path, capsys):
+    base = ["simulate", "fig4.16-tv", "--set", "sim.t_final=0.05", "--set", "sim.ts=1e-4"]
+    assert main([*base, "--plot", str(tmp_path / "a.svg")]) == 0
+    assert main([*base, "--plot", str(tmp_path / "a.pdf")]) == 0
+    assert (tmp_path / "a.svg").read_text().lstrip().startswith(("<?xml", "<svg"))
+    assert (tmp_path / "a.pdf").read_bytes()[:5] == b"%PDF-"
+    capsys.readouterr()
+    assert main([*base, "--plot", str(tmp_path / "a.jpg")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and ".png or .svg or .pdf" in err and not (tmp_path / "a.jpg").exists()
