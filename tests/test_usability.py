@@ -304,6 +304,14 @@ def test_sweep_figures_name_no_run_label_gains_and_keep_fronts_apart(tmp_path, m
     fronts = [t.get_text() for t in ax.get_legend().get_texts() if t.get_text().startswith("Pareto front")]
     assert sorted(fronts) == ["Pareto front (disturbance.kind=constant)", "Pareto front (disturbance.kind=sine)"]
     assert ax.get_xlabel().startswith("median chattering_valve")
+    # Each condition its shape, on its points and on its front's legend entry, so that a point
+    # off every front still tells its condition; the law's entry is its colour alone.
+    legend = dict(zip([t.get_text() for t in ax.get_legend().get_texts()], ax.get_legend().legend_handles))
+    shape = {k: legend[f"Pareto front (disturbance.kind={k})"].get_marker() for k in ("constant", "sine")}
+    assert shape["constant"] != shape["sine"]
+    dots = [line for line in ax.get_lines() if len(line.get_xydata()) == 1 and line.get_mfc() != "none"]
+    assert len(dots) == 4 and sorted(d.get_marker() for d in dots) == sorted([shape["constant"], shape["sine"]] * 2)
+    assert legend[next(n for n in legend if n.startswith("bs_tv"))].get_marker() in ("None", "", None)
 
 
 def test_a_trade_off_of_many_conditions_colours_its_fronts_instead_of_naming_each(tmp_path, monkeypatch):

@@ -21,6 +21,8 @@ from .summary import aggregate, grid_value
 
 FORMATS = ("png", "svg", "pdf")
 MARKERS = (".", "x", "+", "^", "s", "v", "d", "*")
+# A trade-off's conditions, one shape each (filled: the law's colour; a ring: on its front).
+CONDITION_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 LINESTYLES = ("-", "--", ":", "-.")
 MAX_ANNOTATED = (10, 16)  # heatmap columns and rows up to which each cell shows its number
 MAX_FRONT_ENTRIES = 8  # conditions a trade-off figure names in its legend, one front each
@@ -252,26 +254,32 @@ def _tradeoff(P) -> bool:
     points = grid_points(cfg)
     gains = [k for k in cfg.grid if k.split(".")[0] in GAIN_SECTIONS]
     conds = [k for k in cfg.grid if k not in gains]
-    by_cond: dict = {}
+    cond_of = [tuple(pt.get(k) for k in conds) for pt in points] or [()]
+    order = list(dict.fromkeys(cond_of))
+    # Past a few conditions a legend entry each is unreadable (100 delays made a legend taller
+    # than the figure): the fronts take a colour scale instead, a colour bar where one numeric
+    # key is the condition. Up to there each condition has its shape, so that a point off every
+    # front still tells its condition.
+    many = len(order) > MAX_FRONT_ENTRIES
+    shape = {c: "o" if many else CONDITION_MARKERS[i] for i, c in enumerate(order)}
+    by_cond: dict = {c: [] for c in order}
     tags = []  # (x, y, text, colour): each point's gains, drawn once the fronts are known
     for ctrl in cfg.controllers:
-        xs_, ys_ = [], []
         for g in np.unique(gp):
             sel = ok & (cols["controller"] == ctrl) & (gp == g)
             if not sel.any():
                 continue
             x, y = float(np.median(yo[sel])), float(np.median(y_all[sel]))
-            xs_.append(x)
-            ys_.append(y)
             pt = points[int(g)] if points else {}
-            by_cond.setdefault(tuple(pt.get(k) for k in conds), []).append((x, y))
+            cond = cond_of[int(g)] if points else ()
+            by_cond[cond].append((x, y))
+            ax.plot([x], [y], shape[cond], color=colors[ctrl])
             if gains:
                 tags.append((x, y, ", ".join(f"{k.split('.')[1]}={grid_value(pt[k])}" for k in gains), colors[ctrl]))
-        ax.plot(xs_, ys_, "o", color=colors[ctrl], label=names[ctrl])
-    # Past a few conditions a legend entry each is unreadable (100 delays made a legend taller
-    # than the figure): the fronts take a colour scale instead, a colour bar where one numeric
-    # key is the condition.
-    many = len(by_cond) > MAX_FRONT_ENTRIES
+        # The law's legend entry: its colour alone where the shapes are the conditions'.
+        ax.plot([], [], *(["-"] if len(order) > 1 and not many else ["o"]), lw=6, color=colors[ctrl],
+                label=names[ctrl])
+    by_cond = {c: pts for c, pts in by_cond.items() if pts}
     scale = None
     if many and len(conds) == 1 and all(isinstance(c[0], (int, float)) for c in by_cond):
         vals = [float(c[0]) for c in by_cond]
@@ -292,7 +300,7 @@ def _tradeoff(P) -> bool:
             style = dict(ls="-", color=color, alpha=0.6 if scale is not None else 0.3,
                          label=f"Pareto fronts, one per condition ({len(by_cond)})" if ci == 0 else None)
         # Rings on the front's points, so that a front of one point (one law dominating) shows too.
-        ax.plot(front[:, 0], front[:, 1], lw=1, marker="o", mfc="none", ms=10, **style)
+        ax.plot(front[:, 0], front[:, 1], lw=1, marker=shape[cond], mfc="none", ms=10, **style)
     if scale is not None:
         # Below the axes: the legend holds the right-hand side.
         cb = fig.colorbar(scale, ax=ax, location="bottom", pad=0.16, fraction=0.05, aspect=40)
