@@ -500,17 +500,12 @@ BAD_HW_GRID = [
 
 
 @pytest.mark.parametrize("body,needle", BAD_HW_GRID)
-def test_a_bad_grid_over_hardware_is_refused(tmp_path, capsys, body, needle):
-    cfg = tmp_path / "s.toml"
-    cfg.write_text('scenario = "fig4.10"\n' + body)
-    assert main(["sweep", str(cfg), "--out", str(tmp_path / "out")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and needle in err[0], err
-    assert not (tmp_path / "out").exists()
-    good = tmp_path / "g.toml"
-    good.write_text('scenario = "fig4.10"\n[grid]\nhardware = ["ideal", "typical"]\n')
-    assert main(["sweep", str(good), "--hardware", "typical", "--out", str(tmp_path / "out")]) == 2
-    assert "the config also says hardware" in capsys.readouterr().err and not (tmp_path / "out").exists()
+def test_a_bad_grid_over_hardware_is_refused(tmp_path, refused, body, needle):
+    (tmp_path / "s.toml").write_text('scenario = "fig4.10"\n' + body)
+    refused(["sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "out")], tmp_path / "out", needle)
+    (tmp_path / "g.toml").write_text('scenario = "fig4.10"\n[grid]\nhardware = ["ideal", "typical"]\n')
+    refused(["sweep", str(tmp_path / "g.toml"), "--hardware", "typical", "--out", str(tmp_path / "out")],
+            tmp_path / "out", "the config also says hardware")
 
 
 def test_a_config_with_an_unknown_profile_is_refused(tmp_path):
