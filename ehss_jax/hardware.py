@@ -74,3 +74,36 @@ def expand(name: str, scenario: str, overrides: dict) -> dict:
 
 def profile_source(key: str) -> str:
     return SOURCES.get(key, "")
+
+
+# The keys of the hardware between the law and the plant: what a profile sets, and the
+# observers' position noise.
+LOOP_KEYS = ("plant.valve_model", "plant.valve_bandwidth", "plant.valve_damping", "sim.delay",
+             "sensor.position_resolution", "sensor.pressure_noise_std", "sensor.noise_std", "sensor.velocity",
+             "sensor.velocity_cutoff")
+
+
+def loop_line(profile: str, fixed: dict, swept=(), scenario: str = "NAME") -> str:
+    """One sentence naming the loop a run's numbers come from: the ideal one, or the profile
+    and every hardware key fixed (with its unit), and the hardware keys swept or drawn. A table
+    read without it would pass a typical loop's numbers for the thesis's."""
+    from .scenarios._meta import META
+
+    def value(k, v):
+        unit = META.get(k, ("-",))[0]
+        text = f"{v:g}" if isinstance(v, float) else str(v)
+        if unit == "periods" and float(v) == 1:
+            unit = "period"
+        return f"`{k}` = {text}" + (f" {unit}" if unit not in ("-", "") else "")
+
+    keys = [value(k, fixed[k]) for k in LOOP_KEYS if k in fixed]
+    moved = [k for k in swept if k == "hardware" or k in LOOP_KEYS]
+    if not keys and not moved and profile == "ideal":
+        return "Loop: the thesis's ideal one (a static valve, no delay, exact sensors)."
+    named = [f"`{k}`" + (" (a profile per grid point)" if k == "hardware" else "") for k in moved]
+    parts = ([", ".join(keys)] if keys else []) + (["swept or drawn: " + ", ".join(named)] if moved else [])
+    line = (f"Loop: the `{profile}` hardware profile" + (": " if parts else "") if profile != "ideal" else "Loop: ")
+    line += "; ".join(parts)
+    if profile != "ideal":
+        line += f" (`ehss show {scenario} --hardware {profile}` gives each value's source)"
+    return line + "."

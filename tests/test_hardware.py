@@ -451,6 +451,45 @@ def test_a_grid_over_hardware_runs_each_profile_as_its_own_sweep_would(tmp_path)
     seeds = {hw: [s for s, h, c in zip(both["disturbance.seed"], both["hardware"], both["controller"])
                   if h == hw and c == "smc"] for hw in alone}
     assert len(set(seeds["ideal"])) == 3 and seeds["ideal"] == seeds["typical"]  # one per draw, paired
+    # Each summary names the loop its numbers come from, in the text and the LaTeX caption.
+    md = {name: (tmp_path / name / "summary.md").read_text() for name in ("both", "ideal", "typical")}
+    assert "Loop: the thesis's ideal one" in md["ideal"] and "Loop: the `typical` hardware profile" in md["typical"]
+    assert "`hardware` (a profile per grid point)" in md["both"] and "Loop: the `typical`" not in md["both"]
+    assert "Loop: the typical hardware profile" in (tmp_path / "typical" / "summary.tex").read_text()
+
+
+
+def test_the_loop_line_names_the_profile_its_values_and_what_is_drawn():
+    """Every run's report says which loop its numbers come from: the ideal one, or the profile
+    with each value in effect (an explicit key's over the profile's) and the keys drawn."""
+    from ehss_jax.hardware import loop_line
+    from ehss_jax.sweep import config as C
+    from ehss_jax.tune import config as T
+
+    raw = {"scenario": "fig4.10", "hardware": "typical", "set": {"sim.delay": 3},
+           "sample": {"plant.valve_bandwidth": {"dist": "uniform", "low": 80.0, "high": 300.0}}}
+    c = C.parse(raw)
+    line = loop_line(c.hardware, c.fixed, c.swept_keys, c.scenario)
+    fixed, drawn = line.split("; swept or drawn: ")
+    assert fixed.startswith("Loop: the `typical` hardware profile: ") and "--hardware typical" in drawn
+    for key, v in PROFILES["typical"].items():
+        if key == "plant.valve_bandwidth":
+            assert f"`{key}` =" not in fixed and drawn.startswith(f"`{key}`")
+        elif key == "sim.delay":
+            assert "`sim.delay` = 3 periods" in fixed
+        else:
+            assert (f"`{key}` = {v:g}" if isinstance(v, float) else f"`{key}` = {v}") in fixed, key
+    assert loop_line("ideal", C.parse({"scenario": "fig4.10"}).fixed) == (
+        "Loop: the thesis's ideal one (a static valve, no delay, exact sensors).")
+    own = C.parse({"scenario": "fig4.10", "set": {"plant.valve_model": "first_order", "sim.delay": 1}})
+    assert loop_line(own.hardware, own.fixed) == "Loop: `plant.valve_model` = first_order, `sim.delay` = 1 period."
+    t = T.parse({"scenario": "fig4.10", "hardware": "typical", "tune": {
+        "params": {"controller.lam_max": {"low": 1.0, "high": 100.0}},
+        "objective": [{"metric": "rms_error", "reduce": "mean", "weight": 1.0}]}})
+    assert t.hardware == "typical" and t.fixed["sim.delay"] == 1
+    assert t.fingerprint() == T.parse({"scenario": "fig4.10", "set": dict(t.fixed), "tune": {
+        "params": {"controller.lam_max": {"low": 1.0, "high": 100.0}},
+        "objective": [{"metric": "rms_error", "reduce": "mean", "weight": 1.0}]}}).fingerprint()
 
 
 BAD_HW = [

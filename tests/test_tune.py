@@ -272,6 +272,7 @@ def test_run_writes_every_output(small_run):
               "config.toml",
               "plots/convergence.png", "plots/params.png", "checkpoint.npz"):
         assert os.path.exists(os.path.join(out, f)), f
+    assert "Loop: the thesis's ideal one" in open(os.path.join(out, "tune.md")).read()
     j = json.load(open(os.path.join(out, "tune.json")))
     assert set(j["params"]) == set(cfg.keys)
     for k in ("train_initial", "train_final", "test_initial", "test_final"):

@@ -70,6 +70,7 @@ class SweepConfig:
     metrics: tuple = ()  # the summary's tables (default: the one ``metric``)
     aggregate: str = "mean"  # what a heatmap cell shows: mean, median, max or cvar (worst 10 %)
     saturated_share: float = SATURATED_SHARE  # a group above this median saturation is flagged
+    hardware: str = "ideal"  # the top-level profile, its keys in ``fixed`` (ehss_jax.hardware)
 
     @property
     def table_metrics(self) -> tuple:
@@ -82,7 +83,7 @@ class SweepConfig:
     def fingerprint(self) -> str:
         """Hash of everything that determines the results (not the chunk size)."""
         return R.fingerprint(self, ("text", "name", "chunk_size", "set_file", "metrics", "aggregate",
-                                     "saturated_share"))
+                                     "saturated_share", "hardware"))
 
 
 def load(path: str, set_file: str | None = None, hardware: str | None = None) -> SweepConfig:
@@ -115,7 +116,8 @@ def parse(raw: dict, text: str = "", default_name: str = "sweep", base_dir: str 
     sizes(n, n_points, n * n_points * len(controllers), chunk)
     cfg = SweepConfig(head.name, head.scenario, tuple(controllers), n, head.seed, tol, qs,
                       metric, chunk, fixed, sample, grid, text, dict(from_file), tuple(dict.fromkeys(metrics)),
-                      aggregate, saturation_share(raw.get("saturated_share", SATURATED_SHARE)))
+                      aggregate, saturation_share(raw.get("saturated_share", SATURATED_SHARE)),
+                      raw.get("hardware", "ideal"))
     _check_structures(cfg)
     return cfg
 

@@ -14,6 +14,7 @@ import itertools
 import numpy as np
 
 from ..checks import SATURATED_SHARE, saturated
+from ..hardware import loop_line
 from ..metrics import ALL_METRIC_NAMES, OBSERVER_METRIC_NAMES, display, label
 from ..runspec import paired, scores, wilson, wins
 
@@ -118,7 +119,8 @@ def summarize(cfg, table) -> dict:
             "grid": cfg.grid,
             "sample": cfg.sample, "groups": groups, "paired": comparisons,
             "paired_pooled": _pooled(pooled, cfg),
-            "gains": law_gains_of(cfg)}
+            "gains": law_gains_of(cfg),
+            "loop": loop_line(cfg.hardware, cfg.fixed, cfg.swept_keys, cfg.scenario)}
 
 
 def _pooled(pooled: dict, cfg) -> list:
@@ -190,6 +192,7 @@ def _head(v: _View) -> list:
          f"point, seed {s['seed']}. Success: not diverged and `max_abs_error_ss` <= "
          f"{s['tolerance'] * tol_scale:g} {tol_unit}. Statistics over the non-diverged rollouts; the worst "
          "case counts a divergence as the worst.", ""]
+    L += [s["loop"], ""] if s.get("loop") else []
     L += [f"> warning: {w}" for w in s.get("warnings", [])] + ([""] if s.get("warnings") else [])
     if s.get("gains"):
         from ..show import gains_text

@@ -68,7 +68,8 @@ def latex(summary: dict) -> str:
          r"draws per grid point: " + _tex(label(m)) + f" [{_tex(unit)}], median"
          + (f" [q{lo:g}, q{hi:g}]" if qs else "") + r", worst (\textit{diverged} where a rollout diverged), "
          r"success [\%] with its Wilson 95\,\% interval, median saturation [\%] ($^\dagger$: above "
-         + f"{100 * share:g}" + r"\,\%).}",
+         + f"{100 * share:g}" + r"\,\%)." + (" " + _tex(summary["loop"].replace("`", "")) if summary.get("loop") else "")
+         + "}",
          r"\label{tab:" + name + "-summary}", fit,
          r"\begin{tabular}{" + "l" * (len(keys) + 1) + "rrrr}", r"\toprule",
          " & ".join([*(_tex(k) for k in keys), "Law", "Median", "Worst", "Success", "Saturation"]) + r" \\",

@@ -236,6 +236,7 @@ class TuneConfig:
     front: Front | None = None
     penalty: float = 100.0  # rho of the exact penalty (ehss_jax.tune.objective)
     derived: tuple = ()  # the settings ehss_jax.tune.defaults derived (the table left them out)
+    hardware: str = "ideal"  # the top-level profile, its keys in ``fixed`` (ehss_jax.hardware)
 
     @property
     def keys(self) -> list[str]:
@@ -253,7 +254,7 @@ class TuneConfig:
 
     def fingerprint(self) -> str:
         """Hash of everything that determines the result."""
-        return R.fingerprint(self, ("text", "name", "checkpoint_every", "set_file"))
+        return R.fingerprint(self, ("text", "name", "checkpoint_every", "set_file", "hardware"))
 
     def t_final(self) -> float:
         return float(self.fixed.get("sim.t_final", get_spec(self.scenario).t_final))
@@ -341,7 +342,7 @@ def parse(raw: dict, text: str = "", default_name: str = "tune", base_dir: str =
     cfg = TuneConfig(head.name, spec.name, controller, head.seed, fixed, sample, n_train, n_test,
                      phi_train=phi_train, curriculum=curriculum, params=tuple(params), objective=tuple(terms),
                      text=text, set_file=dict(from_file), constraints=tuple(constraints), front=front,
-                     derived=tuple(sorted(derived)), **opts)
+                     derived=tuple(sorted(derived)), hardware=raw.get("hardware", "ideal"), **opts)
     check_budget(cfg, (cfg.method,))
     return cfg
 
