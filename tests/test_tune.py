@@ -688,3 +688,18 @@ def test_divergence_and_overfitting_are_warned(small_run):
     w = warnings(cfg, bad)
     assert any(f"diverge on 3 of {cfg.n_test} held-out draws" in x for x in w), w
     assert any("fit the" in x and "raise n_train" in x for x in w), w
+
+
+def test_a_tuning_run_frees_a_crowded_process_at_its_end(tmp_path, monkeypatch):
+    """A bench's or a notebook's many tuning runs each compile programs of their own
+    (``ehss_jax/_memory.py``): crowded, a run frees them once its outputs are written."""
+    import jax
+
+    import ehss_jax._memory as memory
+
+    real, calls = jax.clear_caches, []
+    monkeypatch.setattr(jax, "clear_caches", lambda: (calls.append(os.path.exists(tmp_path / "r" / "tune.md")),
+                                                      real())[1])
+    monkeypatch.setattr(memory, "map_limit", lambda: 0)
+    tune(small(baseline="none", method="random", budget=40, chaos=False), str(tmp_path / "r"), progress=False)
+    assert calls and calls[-1]  # the last free after tune.md was written

@@ -35,6 +35,7 @@ import numpy as np
 from .. import records as V
 from .. import runspec as R
 from .._io import atomic_write_bytes
+from .._memory import free_if_crowded
 from ..errors import ConfigError
 from ..runspec import paired, scores, test_hook, wins
 from ..scenarios import getter
@@ -838,4 +839,5 @@ def tune(cfg: TuneConfig, out: str, resume: bool = False, n_devices: int | None 
         write_outputs(cfg, out, result, history, base["curve"], tuner, m, us, fmt, stamp=stamp)
     else:
         stamp(result)
+    free_if_crowded()  # a run compiles its own programs: a bench's or a notebook's many runs add up
     return result
