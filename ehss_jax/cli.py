@@ -263,7 +263,8 @@ def _main(argv=None) -> int:
                    help="write a figure of the position, error, current and pressure, with an observer's estimates "
                         "(.png, .svg or .pdf)")
     add_dpi_flag(p)
-    p.add_argument("--save-trajectory", metavar="FILE.npz", help="write t, x, r, u (and i, x_hat, theta) as .npz, about 5000 samples; units in its 'meta'")
+    p.add_argument("--save-trajectory", metavar="FILE.npz",
+                   help="write t, x, r, u (and i, x_hat, theta) as .npz, about 5000 samples; units in its 'meta'")
     p.add_argument("--ts-check", action="store_true",
                    help="also run at Ts / 10 and print what the sample period changes (error, effort, chattering)")
     p.set_defaults(func=cmd_simulate)

@@ -284,13 +284,13 @@ def sweep_warnings(plan: Plan) -> list[str]:
     groups: dict = {}
     for c in plan.chunks:
         groups.setdefault((c.controller, c.structural), []).append(c.rows)
-    keys = row_keys(plan)
+    swept = [k for k in row_keys(plan) if k != "disturbance.seed"]
     for (ctrl, st), rows in groups.items():
         rows = np.concatenate(rows)
         # The checks read extremes (the smallest eps1, the largest ts, any phi = 0): the rows at
         # each swept number's least and greatest value stand for all of them.
         pick = {int(rows[0])}
-        for k in keys[:-1]:
+        for k in swept:
             v = plan.columns[k][rows]
             if v.dtype != object:
                 pick |= {int(rows[np.argmin(v)]), int(rows[np.argmax(v)])}
