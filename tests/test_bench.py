@@ -156,6 +156,23 @@ def bench_run(tmp_path_factory):
     return d, out
 
 
+def test_each_condition_names_its_scenario_and_loop(bench_run):
+    """bench.md says which loop each condition's numbers come from: the ideal one, or the
+    profile with each value in effect and the hardware keys drawn."""
+    from ehss_jax.bench.config import Condition
+    from ehss_jax.bench.report import condition_line
+
+    _, out = bench_run
+    md = (out / "bench.md").read_text()
+    assert md[md.index("### const"):].splitlines()[2] == (
+        "Scenario `fig4.6`. Loop: the thesis's ideal one (a static valve, no delay, exact sensors).")
+    drawn = {"plant.valve_bandwidth": {"dist": "uniform", "low": 80.0, "high": 300.0}}
+    line = condition_line(Condition("t", "fig4.10", {"sim.delay": 2}, drawn, "typical"))
+    assert line.startswith("Scenario `fig4.10`. Loop: the `typical` hardware profile: ")
+    assert "`sim.delay` = 2 periods" in line and "`plant.valve_model` = second_order" in line
+    assert "swept or drawn: `plant.valve_bandwidth`" in line and "`plant.valve_bandwidth` =" not in line
+
+
 def test_bench_writes_its_outputs(bench_run):
     d, out = bench_run
     for f in ("bench.md", "bench.csv", "bench.tex", "bench.json", "results.parquet", "config.toml",

@@ -69,8 +69,9 @@ def markdown(cfg, S: dict) -> str:
                          + (f" ({s['diverged']} div.)" if s["diverged"] else "") + _satmark(S, c, e))
         L.append(f"| {c} | " + " | ".join(cells) + " |")
     L += ["", "## Per condition", ""]
+    by_name = {cond.name: cond for cond in cfg.conditions}
     for c in conds:
-        L += [f"### {c}", "",
+        L += [f"### {c}", "", condition_line(by_name[c]), "",
               "| entry | max err median / IQM / p95 [mm] | rms err median / IQM / p95 [mm] | success | "
               "effort [A^2 s] | chattering_valve, horizon / steady state [A/s] | chattering (raw) [A/s] | "
               "saturation [% of periods] | diverged |",
@@ -109,6 +110,14 @@ def markdown(cfg, S: dict) -> str:
     if S.get("warnings"):
         L += ["", "## Warnings", "", *[f"- {w}" for w in S["warnings"]]]
     return "\n".join(L) + "\n"
+
+
+def condition_line(cond) -> str:
+    """A condition's scenario and the loop it runs on (:func:`ehss_jax.hardware.loop_line`)."""
+    from ..hardware import expand, loop_line
+
+    fixed = {k: v for k, v in expand(cond.hardware, cond.scenario, cond.fixed).items() if k not in cond.sample}
+    return f"Scenario `{cond.scenario}`. " + loop_line(cond.hardware, fixed, list(cond.sample), cond.scenario)
 
 
 def tuning_lines(S: dict) -> list:
