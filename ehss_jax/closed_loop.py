@@ -520,18 +520,16 @@ def simulate(scn: Scenario, save_every: int = 0, block: int = DEFAULT_BLOCK, unr
 def _checked(run, scn, save_every, warn, scenario=None):
     """``run()``, with the checks of ``scn`` around it when ``warn``; a process crowded with
     compiled programs frees them after (``ehss_jax._memory.free_after_compiles``)."""
-    if not warn:
-        out = run()
-        free_after_compiles(out)
-        return out
     from . import checks
 
-    checks.warn(checks.numerical_warnings(scn, scenario))
+    if warn:
+        checks.warn(checks.numerical_warnings(scn, scenario))
     out = run()
     free_after_compiles(out)
-    m = out[0] if save_every > 0 else out
-    checks.warn(checks.result_warnings(m.as_dict(), checks.reference_amplitude(scn))
-                + checks.saturation_warnings(m.as_dict()))
+    if warn:
+        m = out[0] if save_every > 0 else out
+        checks.warn(checks.result_warnings(m.as_dict(), checks.reference_amplitude(scn))
+                    + checks.saturation_warnings(m.as_dict()))
     return out
 
 

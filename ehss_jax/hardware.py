@@ -72,6 +72,14 @@ def expand(name: str, scenario: str, overrides: dict) -> dict:
     return {**profile(name, observer), **overrides}
 
 
+def beneath(name: str, scenario: str, observer=None, own=()) -> dict:
+    """What profile ``name`` sets for ``scenario`` beneath a config's own keys: less ``own``
+    (the keys the config sets, sweeps or draws itself), and under output feedback when
+    ``observer`` (an ``observer.kind``; None: the scenario's) is an observer."""
+    values = expand(name, scenario, {} if observer is None else {"observer.kind": observer})
+    return {k: v for k, v in values.items() if k not in own and k != "observer.kind"}
+
+
 def profile_source(key: str) -> str:
     return SOURCES.get(key, "")
 

@@ -131,7 +131,7 @@ def with_hardware(raw: dict, text: str, flag: str | None) -> tuple[dict, str]:
 def hardware_profile(raw: dict) -> dict:
     """The keys a config's ``hardware`` profile sets for its scenario (:mod:`ehss_jax.hardware`),
     less those the config sweeps or draws itself."""
-    from ..hardware import check, expand
+    from ..hardware import beneath, check
 
     name = check(raw.get("hardware", "ideal"))
     if name == "ideal":
@@ -140,9 +140,8 @@ def hardware_profile(raw: dict) -> dict:
     if not isinstance(scenario, str):
         return {}
     explicit = raw.get("set") if isinstance(raw.get("set"), dict) else {}
-    values = expand(name, scenario_name(raw), {k: v for k, v in explicit.items() if k == "observer.kind"})
     drawn = set(raw.get("grid") or {}) | set(raw.get("sample") or {})
-    return {k: v for k, v in values.items() if k not in drawn and k != "observer.kind"}
+    return beneath(name, scenario_name(raw), explicit.get("observer.kind"), drawn)
 
 
 def merged_set(raw: dict, base_dir: str, set_file: str | None) -> tuple[dict, dict]:

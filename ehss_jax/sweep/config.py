@@ -283,12 +283,10 @@ def group_overrides(cfg: SweepConfig, structural: dict) -> tuple[dict, dict]:
     name = structural.pop("hardware", None)
     if name is None or name == "ideal":
         return cfg.fixed, structural
-    from ..hardware import expand
+    from ..hardware import beneath
 
     observer = structural.get("observer.kind", cfg.fixed.get("observer.kind"))
-    profile = expand(name, cfg.scenario, {} if observer is None else {"observer.kind": observer})
-    own = set(cfg.grid) | set(cfg.sample) | {"observer.kind"}
-    return {**{k: v for k, v in profile.items() if k not in own}, **cfg.fixed}, structural
+    return {**beneath(name, cfg.scenario, observer, set(cfg.grid) | set(cfg.sample)), **cfg.fixed}, structural
 
 
 def grid_points(cfg: SweepConfig) -> list[dict]:
