@@ -17,7 +17,7 @@ import numpy as np
 from ..metrics import display
 from ..plotting import pyplot, save_figure
 from .config import grid_points
-from .summary import aggregate, grid_value
+from .summary import aggregate, grid_value, point_text
 
 FORMATS = ("png", "svg", "pdf")
 MARKERS = (".", "x", "+", "^", "s", "v", "d", "*")
@@ -139,7 +139,7 @@ def _map(P, key: str) -> None:
                     ax.plot([], [], ".", color="grey", label=f"{len(points)} grid points, pooled")
                 for gi, pt in enumerate(grid_points(P.cfg) if not pooled else ()):
                     ax.plot([], [], MARKERS[gi % len(MARKERS)], color="grey",
-                            label=", ".join(f"{k}={grid_value(v)}" for k, v in pt.items()))
+                            label=point_text(pt))
     if not categorical and _spans_decades(P.cols[key].astype(float)):
         ax.set_xscale("log")  # a geometric grid (gains, bandwidths) crowds its low end on a linear axis
     ax.set_xlabel(_label(key))
@@ -292,8 +292,7 @@ def _tradeoff(P) -> bool:
         front = [p for p in F if not np.any((F[:, 0] <= p[0]) & (F[:, 1] <= p[1]) & np.any(F != p, axis=1))]
         front = np.asarray(sorted(map(tuple, front)))
         on_front |= set(map(tuple, front))
-        named = ", ".join(f"{k}={grid_value(v)}" for k, v in zip(conds, cond))
-        label = "Pareto front" + (f" ({named})" if conds else "")
+        label = "Pareto front" + (f" ({point_text(dict(zip(conds, cond)))})" if conds else "")
         style = dict(ls=LINESTYLES[ci % len(LINESTYLES)], color="k", alpha=0.6, label=label)
         if many:
             color = scale.to_rgba(float(cond[0])) if scale is not None else "k"

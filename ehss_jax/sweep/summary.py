@@ -148,7 +148,8 @@ def grid_value(v) -> str:
     return v if isinstance(v, str) else f"{v:g}"
 
 
-def _point(point: dict) -> str:
+def point_text(point: dict) -> str:
+    """A grid point as ``key=value, ...`` (``all`` for the one point of no grid)."""
     return ", ".join(f"{k}={grid_value(v)}" for k, v in point.items()) or "all"
 
 
@@ -219,7 +220,7 @@ def _pivot(v: _View, m: str) -> list:
             else:
                 row.append(f"{_cell(st['median'], scale)} [{_cell(st[f'q{v.lo:g}'], scale)}, "
                            f"{_cell(st[f'q{v.hi:g}'], scale)}]")
-        L.append(f"| {_point(v.points[gp])} | " + " | ".join(row) + " |")
+        L.append(f"| {point_text(v.points[gp])} | " + " | ".join(row) + " |")
     return L + [""]
 
 
@@ -250,7 +251,7 @@ def _worst(v: _View) -> list:
             lo, hi = g.get("success_interval") or (None, None)
             ci = "" if lo is None else f" [{100 * lo:.0f}, {100 * hi:.0f}]"
             row.append(f"{wtxt}; {100 * g['success_probability']:.0f} %{ci} ({g['diverged']} div.){_sat(g)}")
-        L.append(f"| {_point(v.points[gp])} | " + " | ".join(row) + " |")
+        L.append(f"| {point_text(v.points[gp])} | " + " | ".join(row) + " |")
     return L
 
 
@@ -301,6 +302,6 @@ def _estimation(v: _View) -> list:
          "| law | grid point | " + " | ".join(f"`{n}` [{display(n)[1]}]" for n in est) + " |",
          "|---|---|" + "---|" * len(est)]
     for g in v.s["groups"]:
-        L.append(f"| {g['controller']} | {_point(g['point'])} | "
+        L.append(f"| {g['controller']} | {point_text(g['point'])} | "
                  + " | ".join(_cell(g["metrics"].get(n, {}).get("mean"), display(n)[0]) for n in est) + " |")
     return L
