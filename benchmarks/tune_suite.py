@@ -31,7 +31,11 @@ method, against CMA-ES:
   reach each target (the problem's best held-out objective times 1 + 10, 3, 1, 0.3, 0.1,
   0.03, 0.01), over problems, seeds and targets.
 
-    python benchmarks/tune_suite.py --seed S --n N [--out DIR] [--jobs J] [--resume] [--json]
+    python benchmarks/tune_suite.py --seed S --n N [--out DIR] [--jobs J] [--resume] [--json] [--hardware]
+
+``--hardware`` puts every problem on the ``typical`` profile, its valve order, delay and drawn
+bandwidth range drawn per problem (:func:`on_hardware`): whether ``auto`` still holds where
+quantized, noisy sensors make the loop only piecewise smooth in the gains.
 
 ``--jobs`` runs problems in J processes of one CPU device each (2 on this 2-core machine);
 a finished problem is written to ``DIR/problems/`` at once, atomically, and ``--resume``
@@ -74,8 +78,9 @@ PHI = {"smc": ("controller.phi", 1.0, 1e7, 1e3), "smcd": ("controller.phi", 1.0,
 KL, B, MT = 12500.0, 590.0, 70.0  # the nominal plant (thesis Table 4.1)
 
 
-def problem(seed: int, i: int) -> dict:
-    """Problem ``i`` of the suite ``seed``: its config as a TOML table, and its classes."""
+def problem(seed: int, i: int, hardware: bool = False) -> dict:
+    """Problem ``i`` of the suite ``seed``: its config as a TOML table, and its classes. With
+    ``hardware``, the same problem on the ``typical`` profile (:func:`on_hardware`)."""
     from ehss_jax.scenarios import get_spec, getter, structure
 
     rng = np.random.default_rng([seed, i])
@@ -131,7 +136,25 @@ def problem(seed: int, i: int) -> dict:
     classes = {"law": law, "boundary_layer": "tuned" if smooth else "pure sign", "reference": "sine" if sine else "step",
                "objective": kind + (" + effort" if effort else ""), "constraint": "yes" if constrained else "no",
                "gains": len(params), "budget_per_draw": budget // n_train}
-    return {"raw": raw, "classes": classes}
+    return on_hardware(seed, i, raw, classes) if hardware else {"raw": raw, "classes": classes}
+
+
+def on_hardware(seed: int, i: int, raw: dict, classes: dict) -> dict:
+    """The problem on the ``typical`` profile, its loop drawn from the stream ``[seed, i, 1]``
+    (so the problem's law, box, draws and objective are those of the ideal suite's problem
+    ``i``): a second-order valve (a first-order one on a quarter), one or two periods of delay,
+    and the valve's bandwidth drawn in the training and held-out draws, uniform over a range
+    whose low end is 60-120 Hz and whose width is 1.5-3.5 times it (the shipped hw configs draw
+    80-300 Hz); the sensors are the profile's."""
+    rng = np.random.default_rng([seed, i, 1])
+    model = "first_order" if rng.random() < 0.25 else "second_order"
+    delay = int(rng.choice([1, 2]))
+    low = float(np.round(rng.uniform(60.0, 120.0)))
+    high = float(np.round(low * rng.uniform(1.5, 3.5)))
+    raw = {**raw, "name": raw["name"].replace("suite", "suitehw"), "hardware": "typical",
+           "set": {**raw["set"], "plant.valve_model": model, "sim.delay": delay},
+           "sample": {**raw["sample"], "plant.valve_bandwidth": {"dist": "uniform", "low": low, "high": high}}}
+    return {"raw": raw, "classes": {**classes, "hardware": f"{model.replace('_', ' ')}, delay {delay}"}}
 
 
 def config(p: dict):
@@ -174,7 +197,7 @@ def worker(a) -> None:
     for i in range(a.n):
         if i % a.jobs != a.worker or os.path.exists(_path(a.out, i)):
             continue
-        res = solve(problem(a.seed, i))
+        res = solve(problem(a.seed, i, a.hardware))
         atomic_write_text(_path(a.out, i), dumps(res, indent=1))
         print(f"problem {i}: {res['wall_s']:.0f} s", flush=True)
         free_if_crowded()  # a worker compiles each problem's programs anew: hundreds over a suite
@@ -222,9 +245,9 @@ def summarise(results: list) -> dict:
                          "geomean_ratio": gmean(rs), "worst_ratio": float(max(rs)), "best_ratio": float(min(rs)),
                          "over_1.5x": int(sum(r > 1.5 for r in rs))}
     classes = {}
-    for field in ("law", "boundary_layer", "reference", "constraint", "objective"):
-        for value in sorted({r["classes"][field] for r in results}):
-            idx = [j for j, r in enumerate(results) if r["classes"][field] == value]
+    for field in ("law", "boundary_layer", "reference", "constraint", "objective", "hardware"):
+        for value in sorted({r["classes"][field] for r in results if field in r["classes"]}):
+            idx = [j for j, r in enumerate(results) if r["classes"].get(field) == value]
             classes[f"{field}={value}"] = {
                 "problems": len(idx),
                 **{name: {"geomean_ratio": gmean([per[j][name]["ratio"] for j in idx]),
@@ -325,11 +348,13 @@ def tables(s: dict) -> dict:
         C.append(f"| {c} | {v['problems']} | " + " | ".join(
             f"{v[n]['geomean_ratio']:.3g} ({v[n]['better']}/{v[n]['worse']})" for n in names) + " |")
     classes = "\n".join(C) + "\n"
-    P = ["| problem | law | boundary layer | reference | objective | constraint | gains | budget [fpe] | "
-         + " | ".join(names) + " |", "|---|---|---|---|---|---|---|---|" + "---|" * len(names)]
+    hw = any("hardware" in p for p in s["per_problem"])
+    P = ["| problem | law | boundary layer | reference | objective | constraint | " + ("valve, delay | " if hw else "")
+         + "gains | budget [fpe] | " + " | ".join(names) + " |",
+         "|---|---|---|---|---|---|---|---|" + ("---|" if hw else "") + "---|" * len(names)]
     for p in s["per_problem"]:
         P.append(f"| {p['name']} | {p['law']} | {p['boundary_layer']} | {p['reference']} | {p['objective']} | "
-                 f"{p['constraint']} | {p['gains']} | {p['budget']} | "
+                 f"{p['constraint']} | " + (f"{p['hardware']} | " if hw else "") + f"{p['gains']} | {p['budget']} | "
                  + " | ".join(f"{p['ratio_' + n]:.3g}" for n in names) + " |")
     problems = "\n".join(P) + "\n"
     W = [f"- {name}: " + (", ".join(f"{p} {r:.3g}" for p, r in w) if w else "nowhere")
@@ -376,12 +401,13 @@ def main() -> int:
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--hardware", action="store_true", help="each problem on the typical profile (on_hardware)")
     p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.n < 1 or a.jobs < 1:
         print("tune_suite: --n and --jobs: allowed: integers >= 1", file=sys.stderr)
         return 2
-    a.out = a.out or os.path.join("runs", f"tune-suite-{a.seed}")
+    a.out = a.out or os.path.join("runs", f"tune-suite-{'hw-' if a.hardware else ''}{a.seed}")
     if a.worker is not None:
         worker(a)
         return 0
@@ -391,7 +417,7 @@ def main() -> int:
     from ehss_jax.errors import ConfigError
 
     try:
-        specs = [problem(a.seed, i) for i in range(a.n)]
+        specs = [problem(a.seed, i, a.hardware) for i in range(a.n)]
         for s in specs:
             config(s)  # every problem checked before any compute
     except ConfigError as e:
@@ -400,7 +426,8 @@ def main() -> int:
     os.makedirs(os.path.join(a.out, "problems"), exist_ok=True)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
     procs = [subprocess.Popen([sys.executable, os.path.abspath(__file__), "--seed", str(a.seed), "--n", str(a.n),
-                               "--out", a.out, "--jobs", str(a.jobs), "--worker", str(j)], env=env)
+                               "--out", a.out, "--jobs", str(a.jobs), "--worker", str(j)]
+                              + (["--hardware"] if a.hardware else []), env=env)
              for j in range(a.jobs)]
     if any(pr.wait() for pr in procs):
         print("tune_suite: a worker failed; rerun with --resume", file=sys.stderr)

@@ -272,3 +272,23 @@ def test_the_suite_counts_worse_only_beyond_the_seed_range_and_draws_valid_probl
         cfg = T.config(p)
         assert cfg.method == "auto" and cfg.budget % cfg.n_train == 0 and len(cfg.params) >= 2
         assert T.problem(7, i)["raw"] == p["raw"]
+
+
+def test_the_hardware_suite_puts_the_ideal_suites_problems_on_the_typical_loop():
+    T = _suite()
+    for i in range(4):
+        ideal, hw = T.problem(7, i), T.problem(7, i, hardware=True)
+        # The same law, box, draws and objective: only the loop differs.
+        same = {k for k in ideal["raw"] if k not in ("name", "set", "sample")}
+        assert all(hw["raw"][k] == ideal["raw"][k] for k in same)
+        assert {k: v for k, v in hw["raw"]["set"].items() if k in ideal["raw"]["set"]} == ideal["raw"]["set"]
+        assert {k: v for k, v in hw["raw"]["sample"].items() if k in ideal["raw"]["sample"]} == ideal["raw"]["sample"]
+        cfg = T.config(hw)
+        assert cfg.hardware == "typical" and cfg.fixed["sim.delay"] in (1, 2)
+        assert cfg.fixed["plant.valve_model"] in ("first_order", "second_order")
+        # The profile's sensors beneath the problem's own keys; the bandwidth drawn, not fixed.
+        assert cfg.fixed["sensor.velocity"] == "differentiated" and cfg.fixed["sensor.position_resolution"] == 2e-6
+        assert "plant.valve_bandwidth" not in cfg.fixed
+        bw = hw["raw"]["sample"]["plant.valve_bandwidth"]
+        assert 60 <= bw["low"] <= 120 and 1.5 * bw["low"] <= bw["high"] + 0.5 <= 3.5 * bw["low"] + 1
+        assert hw["classes"]["hardware"].endswith(f"delay {int(cfg.fixed['sim.delay'])}")

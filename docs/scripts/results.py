@@ -2,6 +2,7 @@
 table is copied by hand.
 
     python docs/scripts/results.py [--bench DIR] [--hardware DIR] [--bench-tune DIR] [--tune-suite DIR]
+                                   [--tune-suite-hw DIR]
 
 - ``--bench DIR``: a folder of ``ehss bench sweeps/bench-smc-vs-backstepping.toml --out DIR``;
   its ``bench.md`` gives the headline ranks, the at-a-glance table and the best law at 100 A/s,
@@ -11,6 +12,7 @@ table is copied by hand.
 - ``--bench-tune DIR``: a folder of ``ehss bench sweeps/bench-tune.toml --tune --out DIR``: its
   headline and its tuning table;
 - ``--tune-suite DIR``: a folder of ``python benchmarks/tune_suite.py --out DIR``: its tables;
+- ``--tune-suite-hw DIR``: the same for ``--hardware`` (the tables ``tune-suite-hw-<name>.md``);
 - always: ``results/claims.md`` and ``results/claims-typical.md`` (``ehss claims --out ...``),
   split into their chapters.
 
@@ -313,13 +315,13 @@ def claims_changed() -> dict:
             f"{len(rows) - 2} change their verdict:\n\n" + "\n".join(rows) + "\n"}
 
 
-def tune_suite_tables(folder: str) -> dict:
+def tune_suite_tables(folder: str, prefix: str = "tune-suite") -> dict:
     """The tables ``benchmarks/tune_suite.py --out DIR`` wrote under ``DIR/tables/``, each as
-    ``tune-suite-<name>.md``."""
+    ``<prefix>-<name>.md``."""
     out = {}
     for name in ("methods", "readme", "classes", "problems", "wins", "verdict"):
         with open(os.path.join(folder, "tables", f"{name}.md")) as f:
-            out[f"tune-suite-{name}.md"] = f.read()
+            out[f"{prefix}-{name}.md"] = f.read()
     return out
 
 
@@ -347,6 +349,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--hardware", help="an 'ehss bench sweeps/bench-hardware.toml' folder")
     ap.add_argument("--bench-tune", help="an 'ehss bench sweeps/bench-tune.toml --tune' folder")
     ap.add_argument("--tune-suite", help="a 'python benchmarks/tune_suite.py --out DIR' folder")
+    ap.add_argument("--tune-suite-hw", help="a 'python benchmarks/tune_suite.py --hardware --out DIR' folder")
     args = ap.parse_args(argv)
     tables = {**claims_tables(), **claims_changed(), **hw_fronts_table()}
     if args.bench:
@@ -359,6 +362,8 @@ def main(argv: list[str]) -> int:
         tables.update(bench_tune_tables(args.bench_tune))
     if args.tune_suite:
         tables.update(tune_suite_tables(args.tune_suite))
+    if args.tune_suite_hw:
+        tables.update(tune_suite_tables(args.tune_suite_hw, "tune-suite-hw"))
     readme(tables)
     os.makedirs(OUT, exist_ok=True)
     for name, text in tables.items():
