@@ -311,7 +311,8 @@ def plot(results: list, out: str) -> str:
     ax.set_ylim(0, 1)
     ax.set_xlim(0, 1)
     ax.grid(alpha=0.3)
-    ax.set_title(f"{len(results)} generated problems, {SEEDS} seeds, targets best x (1 + "
+    loop = " on the typical loop" if any("hardware" in r["classes"] for r in results) else ""
+    ax.set_title(f"{len(results)} generated problems{loop}, {SEEDS} seeds, targets best x (1 + "
                  f"{', '.join(f'{d:g}' for d in DELTAS)}), held out")
     ax.title.set_fontsize(9)
     ax.legend(fontsize=8, loc="lower right")
@@ -380,7 +381,8 @@ def tables(s: dict) -> dict:
 def to_markdown(s: dict) -> str:
     t = tables(s)
     return "\n".join([
-        f"# Tuning methods on {s['problems']} generated problems (suite seed {s['seed']})", "",
+        f"# Tuning methods on {s['problems']} generated problems (suite seed {s['seed']}"
+        + (", on the typical hardware profile" if any("hardware" in p for p in s["per_problem"]) else "") + ")", "",
         f"Every method with its derived settings, at each problem's budget, {s['seeds']} seeds, judged on {N_TEST} "
         "held-out draws. Against CMA-ES: a method is *worse* on a problem where each of its seeds' held-out "
         "objectives lies above CMA-ES's worst seed (worse beyond the seed range), *better* where each lies below "

@@ -40,6 +40,8 @@ FIGURES = {
                                       "plots/margin_typical_plant.valve_bandwidth.png"),
     "tune-suite-ecdf.png": (f"python benchmarks/tune_suite.py --seed 4099 --n 24 --jobs 2 --out {RUNS}-tune-suite",
                             "plots/ecdf.png"),
+    "tune-suite-hw-ecdf.png": (f"python benchmarks/tune_suite.py --seed 8117 --n 24 --jobs 2 --hardware "
+                               f"--out {RUNS}-tune-suite-hw", "plots/ecdf.png"),
     "observer-noise-bandwidth-heatmap.png": (f"ehss sweep sweeps/observer-noise-bandwidth.toml --out {RUNS}-observer",
                                              "plots/heatmap.png"),
 }
