@@ -21,14 +21,15 @@ from ehss_jax.cli import main
 
 FLAGS = ["--set", "--set-file", "--json", "--plot", "--save-trajectory", "--out", "--resume", "--devices",
          "--chunk-size", "--format", "--dry-run", "--merge", "--gains", "--coordinator", "--num-processes",
-         "--process-id", "--no-progress"]
+         "--process-id", "--no-progress", "--hardware"]
 SWITCHES = ("--json", "--dry-run", "--no-progress")
 COMMANDS = ["sweep a\x00.toml", "tune a\x00b", "bench \x00", "simulate fig4.10", "show fig4.10", "list", "claims",
             "show", "simulate nope", "sweep sweeps/default.toml", "tune sweeps/tune-bs-tv.toml",
             "bench sweeps/bench-smc-vs-backstepping.toml", "tune tiny-tune.toml", "bench tiny-bench.toml",
             "tune --resume tuned", "bench --resume benched", "tune tiny-tune.toml --resume tuned",
             "tune --resume compared --compare", "tune --resume compared", "tune --resume tuned --compare",
-            "tune mutated-tune.toml", "bench mutated-bench.toml"]
+            "tune mutated-tune.toml", "bench mutated-bench.toml", "tune mutated-hw-tune.toml",
+            "sweep mutated-hw-sweep.toml", "simulate fig4.16-smc --hardware typical"]
 # Small configs, so that a valid draw's dry run is quick; "mutated" ones get a random value in
 # one of their numeric fields per example.
 TINY_TUNE = """scenario = "fig4.10"
@@ -66,13 +67,35 @@ dist = "uniform"
 low = -2500.0
 high = 2500.0
 """
+# The hardware in the loop: a profile, its keys drawn and fixed (issue 33).
+TINY_HW_TUNE = TINY_TUNE.replace('scenario = "fig4.10"', 'scenario = "fig4.10"\nhardware = "typical"').replace(
+    '"sim.t_final" = 0.02', '"sim.t_final" = 0.02\n"sim.delay" = 2\n"sensor.velocity_cutoff" = 300.0').replace(
+    "[tune]", '[sample."plant.valve_bandwidth"]\ndist = "uniform"\nlow = 80.0\nhigh = 300.0\n[tune]')
+TINY_HW_SWEEP = """scenario = "fig4.16-smc"
+controllers = ["smc"]
+n_samples = 2
+[set]
+"sim.ts" = 1e-3
+"sim.t_final" = 0.02
+"plant.valve_damping" = 0.7
+[grid]
+hardware = ["ideal", "typical"]
+"sim.delay" = [0, 1]
+[sample."sensor.pressure_noise_std"]
+dist = "uniform"
+low = 0.0
+high = 40000.0
+"""
 NUMBERS = st.sampled_from(["0", "-1", "1e308", "1e400", "nan", "inf", "-inf", "1.5", "2", "1e-300", "100000000",
                            "\"x\"", "[1]", "true", "-0.0", "3"])
 VALUES = st.one_of(st.text(max_size=20), st.sampled_from([
     "plant.dkl=1e400", "sim.ts=0", "controller.kind=x", "/proc/x", "1e9", "-1", "0", "nan", "inf", "a=b=c",
     "sim.t_final=-1", "plant.mt=nan", "reference.frequency=1e9", "/dev/null", "", "x:y", "localhost:99999",
     "sim.substeps=0", "disturbance.seed=-1", "a\x00b", "a\x00.toml", "x\x00.png", "p.npz\x00", "sweeps",
-    "sweeps/default.toml"]))
+    "sweeps/default.toml", "typical", "ideal", "plant.valve_model=x", "plant.valve_model=first_order",
+    "sim.delay=1.5", "sim.delay=101", "sim.delay=-1", "plant.valve_bandwidth=0", "plant.valve_bandwidth=nan",
+    "plant.valve_damping=-1", "sensor.velocity=x", "sensor.position_resolution=-1", "sensor.velocity_cutoff=inf",
+    "sensor.pressure_noise_std=-1", "hardware=typical"]))
 
 
 def corrupt_one(folder: str, where: int, which: int):
@@ -105,7 +128,8 @@ def run(n: int) -> list:
     @given(st.sampled_from(COMMANDS), st.lists(st.tuples(st.sampled_from(FLAGS), VALUES), max_size=3),
            st.integers(0, 10_000), NUMBERS)
     def one(cmd, flag_values, where, number):
-        for name, text in (("mutated-tune.toml", TINY_TUNE), ("mutated-bench.toml", TINY_BENCH)):
+        for name, text in (("mutated-tune.toml", TINY_TUNE), ("mutated-bench.toml", TINY_BENCH),
+                           ("mutated-hw-tune.toml", TINY_HW_TUNE), ("mutated-hw-sweep.toml", TINY_HW_SWEEP)):
             lines = text.splitlines()
             numeric = [i for i, line in enumerate(lines) if " = " in line and line.split(" = ")[1][:1] in "-0123456789"]
             i = numeric[where % len(numeric)]
