@@ -292,3 +292,37 @@ def test_the_hardware_suite_puts_the_ideal_suites_problems_on_the_typical_loop()
         bw = hw["raw"]["sample"]["plant.valve_bandwidth"]
         assert 60 <= bw["low"] <= 120 and 1.5 * bw["low"] <= bw["high"] + 0.5 <= 3.5 * bw["low"] + 1
         assert hw["classes"]["hardware"].endswith(f"delay {int(cfg.fixed['sim.delay'])}")
+
+
+def test_the_paired_suite_table_divides_each_loops_objective_by_its_own_cmaes(tmp_path):
+    import importlib.util
+    import json
+    import math
+    import os
+
+    path = os.path.join(os.path.dirname(__file__), "..", "docs", "scripts", "results.py")
+    spec = importlib.util.spec_from_file_location("results_script", path)
+    R = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(R)
+    T = _suite()
+
+    def write(folder, hardware, scale):
+        os.makedirs(tmp_path / folder / "problems")
+        for i in range(2):
+            p = T.problem(7, i, hardware)
+            runs = {m: [{"test_final": scale[i] * f * x} for x in (0.9, 1.0, 1.1)]
+                    for m, f in (("cmaes", 1.0), ("auto", 1.2), ("gradient", 0.5))}
+            with open(tmp_path / folder / "problems" / f"p{i:03d}.json", "w") as f:
+                json.dump({**p, "runs": runs}, f)
+        return str(tmp_path / folder)
+
+    ideal, hw = write("ideal", False, (1.0, 2.0)), write("hw", True, (4.0, 32.0))
+    text = R.tune_suite_paired(ideal, hw)["tune-suite-paired.md"]
+    # CMA-ES 4x and 16x worse on the hardware: 8x in geometric mean; each method's ratio is to
+    # its own loop's CMA-ES, so 1.2 and 0.5 on both.
+    assert f"is {math.sqrt(4 * 16):.3g}x the ideal loop's" in text and "from 4x to 16x" in text
+    assert "auto 1.2 → 1.2, the trust region 0.5 → 0.5" in text
+    rows = [r for r in text.splitlines() if r.startswith("| 00")]
+    assert len(rows) == 2 and rows[1].split(" | ")[4:7] == ["2", "32", "16"]
+    with pytest.raises(SystemExit, match="same suite"):
+        R.tune_suite_paired(ideal, ideal)

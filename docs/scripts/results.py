@@ -2,7 +2,7 @@
 table is copied by hand.
 
     python docs/scripts/results.py [--bench DIR] [--hardware DIR] [--bench-tune DIR] [--tune-suite DIR]
-                                   [--tune-suite-hw DIR]
+                                   [--tune-suite-hw DIR] [--tune-suite-pair IDEAL HW]
 
 - ``--bench DIR``: a folder of ``ehss bench sweeps/bench-smc-vs-backstepping.toml --out DIR``;
   its ``bench.md`` gives the headline ranks, the at-a-glance table and the best law at 100 A/s,
@@ -13,6 +13,8 @@ table is copied by hand.
   headline and its tuning table;
 - ``--tune-suite DIR``: a folder of ``python benchmarks/tune_suite.py --out DIR``: its tables;
 - ``--tune-suite-hw DIR``: the same for ``--hardware`` (the tables ``tune-suite-hw-<name>.md``);
+- ``--tune-suite-pair IDEAL HW``: one suite seed's folders without and with ``--hardware``: the
+  same problems on both loops (``tune-suite-paired.md``);
 - always: ``results/claims.md`` and ``results/claims-typical.md`` (``ehss claims --out ...``),
   split into their chapters.
 
@@ -325,6 +327,46 @@ def tune_suite_tables(folder: str, prefix: str = "tune-suite") -> dict:
     return out
 
 
+def tune_suite_paired(ideal: str, hw: str) -> dict:
+    """The same generated problems on the ideal loop and on the typical hardware
+    (``tune_suite.py --seed S`` and ``--seed S --hardware``): per problem, CMA-ES's median
+    held-out objective on each loop and ``auto``'s and the trust region's ratio to it."""
+    import numpy as np
+
+    def load(folder):
+        names = sorted(f for f in os.listdir(os.path.join(folder, "problems")) if f.endswith(".json"))
+        return [json.load(open(os.path.join(folder, "problems", f))) for f in names]
+
+    med = lambda rs: float(np.median([r["test_final"] for r in rs]))  # noqa: E731
+    a, b = load(ideal), load(hw)
+    if [r["raw"]["name"].replace("suite", "suitehw") for r in a] != [r["raw"]["name"] for r in b]:
+        raise SystemExit(f"results.py: {ideal} and {hw} do not hold the same suite's problems")
+    rows = ["| problem | law | boundary layer | valve, delay | CMA-ES held out: ideal | typical | typical / ideal "
+            "| auto / CMA-ES: ideal | typical | gradient / CMA-ES: ideal | typical |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    up, ratios = [], {"auto": ([], []), "gradient": ([], [])}
+    for x, y in zip(a, b):
+        cx, cy = med(x["runs"]["cmaes"]), med(y["runs"]["cmaes"])
+        up.append(cy / cx)
+        cells = []
+        for m in ("auto", "gradient"):
+            rx, ry = med(x["runs"][m]) / cx, med(y["runs"][m]) / cy
+            ratios[m][0].append(rx)
+            ratios[m][1].append(ry)
+            cells += [f"{rx:.3g}", f"{ry:.3g}"]
+        c = y["classes"]
+        rows.append(f"| {x['raw']['name'].split('-')[-1]} | {c['law']} | {c['boundary_layer']} | {c['hardware']} | "
+                    f"{cx:.3g} | {cy:.3g} | {cy / cx:.3g} | " + " | ".join(cells) + " |")
+    g = lambda v: float(np.exp(np.mean(np.log(v))))  # noqa: E731
+    head = (f"On the typical hardware CMA-ES's held-out objective is {g(up):.3g}x the ideal loop's in geometric mean "
+            f"(from {min(up):.3g}x to {max(up):.3g}x) over the {len(a)} problems. The ratio to CMA-ES, geometric "
+            f"mean, ideal → typical: auto {g(ratios['auto'][0]):.3g} → {g(ratios['auto'][1]):.3g}, the trust region "
+            f"{g(ratios['gradient'][0]):.3g} → {g(ratios['gradient'][1]):.3g}; auto at most "
+            f"{max(ratios['auto'][0]):.3g}x → {max(ratios['auto'][1]):.3g}x.\n\n")
+    source = f"{ideal}/problems and {hw}/problems"
+    return {"tune-suite-paired.md": note(source) + head + "\n".join(rows) + "\n"}
+
+
 def readme(tables: dict) -> None:
     """Each ``<!-- results:NAME -->`` ... ``<!-- /results -->`` block of README.md replaced by
     the table NAME (a block whose table was not generated is left as it is)."""
@@ -350,6 +392,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--bench-tune", help="an 'ehss bench sweeps/bench-tune.toml --tune' folder")
     ap.add_argument("--tune-suite", help="a 'python benchmarks/tune_suite.py --out DIR' folder")
     ap.add_argument("--tune-suite-hw", help="a 'python benchmarks/tune_suite.py --hardware --out DIR' folder")
+    ap.add_argument("--tune-suite-pair", nargs=2, metavar=("IDEAL", "HW"),
+                    help="the same suite seed's ideal and --hardware folders: the paired table")
     args = ap.parse_args(argv)
     tables = {**claims_tables(), **claims_changed(), **hw_fronts_table()}
     if args.bench:
@@ -364,6 +408,8 @@ def main(argv: list[str]) -> int:
         tables.update(tune_suite_tables(args.tune_suite))
     if args.tune_suite_hw:
         tables.update(tune_suite_tables(args.tune_suite_hw, "tune-suite-hw"))
+    if args.tune_suite_pair:
+        tables.update(tune_suite_paired(*args.tune_suite_pair))
     readme(tables)
     os.makedirs(OUT, exist_ok=True)
     for name, text in tables.items():
