@@ -267,7 +267,8 @@ def summarise(results: list) -> dict:
             vs_member.append(min(t) > max(x["test_final"] for x in r["runs"][best]))
     auto = [r["runs"]["auto"] for r in results if "auto" in r["runs"]]
     finals = [a["auto"]["final_from"] for rs in auto for a in rs]
-    return {"problems": len(results), "seeds": SEEDS, "methods": methods, "classes": classes, "wins": wins,
+    return {"problems": len(results), "seeds": SEEDS, "hardware": any("hardware" in r["classes"] for r in results),
+            "methods": methods, "classes": classes, "wins": wins,
             "auto_no_worse_than_best_member": float(np.mean([not w for w in vs_member])) if vs_member else None,
             "auto_final_from": {m: finals.count(m) for m in sorted(set(finals))},
             "per_problem": [{"name": r["raw"]["name"], **r["classes"], "budget": r["budget"],
@@ -349,7 +350,7 @@ def tables(s: dict) -> dict:
         C.append(f"| {c} | {v['problems']} | " + " | ".join(
             f"{v[n]['geomean_ratio']:.3g} ({v[n]['better']}/{v[n]['worse']})" for n in names) + " |")
     classes = "\n".join(C) + "\n"
-    hw = any("hardware" in p for p in s["per_problem"])
+    hw = s.get("hardware", False)
     P = ["| problem | law | boundary layer | reference | objective | constraint | " + ("valve, delay | " if hw else "")
          + "gains | budget [fpe] | " + " | ".join(names) + " |",
          "|---|---|---|---|---|---|---|---|" + ("---|" if hw else "") + "---|" * len(names)]
@@ -382,7 +383,7 @@ def to_markdown(s: dict) -> str:
     t = tables(s)
     return "\n".join([
         f"# Tuning methods on {s['problems']} generated problems (suite seed {s['seed']}"
-        + (", on the typical hardware profile" if any("hardware" in p for p in s["per_problem"]) else "") + ")", "",
+        + (", on the typical hardware profile" if s.get("hardware") else "") + ")", "",
         f"Every method with its derived settings, at each problem's budget, {s['seeds']} seeds, judged on {N_TEST} "
         "held-out draws. Against CMA-ES: a method is *worse* on a problem where each of its seeds' held-out "
         "objectives lies above CMA-ES's worst seed (worse beyond the seed range), *better* where each lies below "
@@ -425,6 +426,12 @@ def main() -> int:
     except ConfigError as e:
         print(f"tune_suite: {e}", file=sys.stderr)
         return 2
+    for i, spec in enumerate(specs):  # a resumed folder must hold this suite's problems, not another's
+        if os.path.exists(_path(a.out, i)) and json.load(open(_path(a.out, i)))["raw"] != json.loads(dumps(spec["raw"])):
+            print(f"tune_suite: {_path(a.out, i)} is not problem {i} of suite {a.seed}"
+                  f"{' with' if a.hardware else ' without'} --hardware; allowed: that suite's folder, or another --out",
+                  file=sys.stderr)
+            return 2
     os.makedirs(os.path.join(a.out, "problems"), exist_ok=True)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
     procs = [subprocess.Popen([sys.executable, os.path.abspath(__file__), "--seed", str(a.seed), "--n", str(a.n),
