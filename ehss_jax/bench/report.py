@@ -114,9 +114,10 @@ def markdown(cfg, S: dict) -> str:
 
 def condition_line(cond) -> str:
     """A condition's scenario and the loop it runs on (:func:`ehss_jax.hardware.loop_line`)."""
-    from ..hardware import expand, loop_line
+    from ..hardware import beneath, loop_line
 
-    fixed = {k: v for k, v in expand(cond.hardware, cond.scenario, cond.fixed).items() if k not in cond.sample}
+    own = {**beneath(cond.hardware, cond.scenario, cond.fixed.get("observer.kind"), cond.sample), **cond.fixed}
+    fixed = {k: v for k, v in own.items() if k not in cond.sample}
     return f"Scenario `{cond.scenario}`. " + loop_line(cond.hardware, fixed, list(cond.sample), cond.scenario)
 
 

@@ -23,7 +23,6 @@ import numpy as np
 
 from .. import records as V
 from .._io import atomic_write_text, dumps
-from ..hardware import loop_line
 from ..runspec import test_hook
 from .config import TuneConfig, objective_unit
 from .methods import default_budget, fpe
@@ -162,7 +161,7 @@ def to_markdown(cfg: TuneConfig, summary: dict, fpe_per_grad: float) -> str:
          f"one gradient rollout {fpe_per_grad:g}, measured in this run), on the same {cfg.n_train} training draws; "
          f"judged on {cfg.n_test} held-out draws with the law as deployed. Stochastic methods: {SEEDS} seeds "
          f"(median, and range in brackets). The initial gains: {summary['test_initial']:.4g}.", "",
-         loop_line(cfg.hardware, cfg.fixed, list(cfg.sample), cfg.scenario), "",
+         cfg.loop_line(), "",
          f"| method | seeds | held-out objective [{objective_unit(cfg.objective)}] | fpe spent | fpe to reach "
          "CMA-ES's final | wall [s] |",
          "|---|---|---|---|---|---|"]

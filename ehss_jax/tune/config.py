@@ -256,6 +256,12 @@ class TuneConfig:
         """Hash of everything that determines the result."""
         return R.fingerprint(self, ("text", "name", "checkpoint_every", "set_file", "hardware"))
 
+    def loop_line(self) -> str:
+        """The loop the run's numbers come from (:func:`ehss_jax.hardware.loop_line`)."""
+        from ..hardware import loop_line
+
+        return loop_line(self.hardware, self.fixed, list(self.sample), self.scenario)
+
     def t_final(self) -> float:
         return float(self.fixed.get("sim.t_final", get_spec(self.scenario).t_final))
 

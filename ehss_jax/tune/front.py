@@ -29,7 +29,6 @@ import numpy as np
 
 from .. import records as V
 from .._io import atomic_write_text, dumps, toml_value
-from ..hardware import loop_line
 from ..plotting import save_figure
 from ..runspec import test_hook, write_table
 from ..metrics import UNITS
@@ -269,7 +268,7 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
          f"Every point: {cfg.method}, {cfg.budget if cfg.budget else 'default'} forward-pass equivalents, "
          f"the same {cfg.n_train} training draws; every number below on {cfg.n_test} held-out draws "
          "(another stream of the same seed), the law as deployed.", "",
-         loop_line(cfg.hardware, cfg.fixed, list(cfg.sample), cfg.scenario), "",
+         cfg.loop_line(), "",
          f"| point | limit | held-out {f['label']} | met | held-out objective | "
          + " | ".join(result["points"][0]["test_terms"]) + " | diverged | fpe | " + " | ".join(cfg.keys) + " |",
          "|---|---|---|---|---|" + "---|" * (len(result["points"][0]["test_terms"]) + 2 + len(cfg.keys))]

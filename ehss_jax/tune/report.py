@@ -9,7 +9,6 @@ import os
 import numpy as np
 
 from .._io import atomic_write_text, dumps, toml_value
-from ..hardware import loop_line
 from ..plotting import save_figure
 from ..runspec import write_table
 from .config import TEST, TuneConfig, objective_unit
@@ -104,10 +103,11 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
     terms = " + ".join(result["objective"]["terms"])
     cost = result["cost"]
     mc = cost[result["method"]]
+    gens = f"{result['steps']} generation{'s' * (result['steps'] != 1)}"
     how = (auto_line(result["auto"]) if result["method"] == "auto" else
-           f"{result['steps']} generation{'s' * (result['steps'] != 1)} of guided ES ({2 * cfg.zo_pairs} candidates each, sigma {cfg.sigma:g})"
+           f"{gens} of guided ES ({2 * cfg.zo_pairs} candidates each, sigma {cfg.sigma:g})"
            if result["method"] == "guided_es" else
-           f"{result['steps']} generation{'s' * (result['steps'] != 1)} of {result['method']} on the law as deployed"
+           f"{gens} of {result['method']} on the law as deployed"
            if result["method"] in ("cmaes", "random") else
            f"{result['steps']} line-searched {cfg.optimizer} steps ({result['method']}), learning rate "
            f"{cfg.learning_rate:g} of the normalised box, {result['gradient_mode']}-mode gradients")
@@ -117,7 +117,7 @@ def to_markdown(cfg: TuneConfig, result: dict) -> str:
          f"(another stream of seed {cfg.seed}). {how}; {mc['fpe']:.0f} forward-pass equivalents "
          f"({result['rollouts']} deployed rollouts, {result['grad_rollouts']} gradient rollouts at "
          f"{mc['fpe_per_grad_rollout']:g} each), {result['wall_s']:.1f} s." + _wall_line(result), "",
-         loop_line(cfg.hardware, cfg.fixed, list(cfg.sample), cfg.scenario), ""]
+         cfg.loop_line(), ""]
     if cfg.phi_train:
         pt = ", ".join(f"`{k}` {s:g} -> {e:g}" for k, (s, e) in cfg.phi_train.items())
         dep = ", ".join(f"`{k}` = {v:g}" for k, v in result["phi_deployed"].items())
